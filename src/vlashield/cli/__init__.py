@@ -1,0 +1,1 @@
+"""The ``vla-shield`` command line: thin wrappers over library functions."""

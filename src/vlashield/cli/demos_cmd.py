@@ -1,0 +1,90 @@
+"""``vla-shield demos {record,info}``: scripted-expert demonstrations for behaviour cloning."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from rich.table import Table
+
+from vlashield.cli.common import out, progress_bar, task_list
+
+
+def add_parser(commands: argparse._SubParsersAction) -> None:
+    demos = commands.add_parser("demos", help="scripted-expert demonstrations", description=__doc__)
+    sub = demos.add_subparsers(dest="demos_command", required=True, metavar="COMMAND")
+
+    record = sub.add_parser(
+        "record",
+        help="record expert episodes (images, state, actions, instruction) to a dataset",
+        description="Record successful scripted-expert episodes into DIR (zarr steps + Parquet episodes). "
+        "Rerunning the same command resumes where it stopped.",
+    )
+    record.add_argument("--out", required=True, help="dataset folder")
+    record.add_argument(
+        "--tasks", type=task_list, help="comma-separated tasks (default: the five-task suite)"
+    )
+    record.add_argument("--episodes", type=int, default=50, help="successful demos per task")
+    record.add_argument("--seed", type=int, default=0, help="first seed")
+    record.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="std of noise on executed actions; labels stay the clean expert action",
+    )
+    record.add_argument("--image-size", type=int, default=96, help="square image size, pixels")
+    record.add_argument("--cameras", default="corner", help="comma-separated camera names")
+    record.add_argument("--append", action="store_true", help="add to a dataset written with another config")
+    record.set_defaults(run=run_record)
+
+    info = sub.add_parser("info", help="summarise a demonstration dataset", description="Summarise DIR.")
+    info.add_argument("dir", help="dataset folder")
+    info.add_argument("--json", action="store_true", help="print JSON")
+    info.set_defaults(run=run_info)
+
+
+def run_record(args: argparse.Namespace) -> int:
+    from vlashield.envs.metaworld_env import EnvConfig
+    from vlashield.rollout.demos import DemoConfig, record_demos
+
+    env = EnvConfig(image_size=args.image_size, cameras=tuple(c for c in args.cameras.split(",") if c))
+    cfg = DemoConfig(episodes_per_task=args.episodes, seed=args.seed, action_noise=args.action_noise, env=env)
+    if args.tasks:
+        cfg.tasks = args.tasks
+    with progress_bar() as bar:
+        jobs = {t: bar.add_task(t, total=cfg.episodes_per_task) for t in cfg.tasks}
+        store = record_demos(
+            cfg,
+            args.out,
+            allow_config_change=args.append,
+            progress=lambda task, kept, wanted: bar.update(jobs[task], completed=kept),
+        )
+    out.print(f"{sum(r['kept'] for r in store.episodes)} demos, {store.total_steps} steps in {args.out}")
+    return 0
+
+
+def summarise(path: str) -> dict:
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(f"{path}/episodes.parquet").to_pylist()
+    summary: dict = {}
+    for row in rows:
+        s = summary.setdefault(row["task"], {"attempts": 0, "kept": 0, "steps": 0})
+        s["attempts"] += 1
+        s["kept"] += int(row["kept"])
+        s["steps"] += row["stop"] - row["start"]
+    return summary
+
+
+def run_info(args: argparse.Namespace) -> int:
+    summary = summarise(args.dir)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    table = Table(title=f"Demonstrations in {args.dir}")
+    for col in ("task", "attempts", "kept", "steps"):
+        table.add_column(col, justify="right" if col != "task" else "left")
+    for task, s in summary.items():
+        table.add_row(task, str(s["attempts"]), str(s["kept"]), str(s["steps"]))
+    out.print(table)
+    return 0

@@ -1,0 +1,86 @@
+"""Dataclass configs <-> plain dicts, JSON and YAML, written atomically next to every artifact.
+
+Every config in vla-shield is a dataclass of plain fields (numbers, strings, tuples, nested dataclasses).
+:func:`config_from_dict` refuses unknown keys by name, so a typo in a YAML file is an error, not a
+silently ignored setting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+__all__ = ["atomic_write_text", "config_from_dict", "config_to_dict", "load_config", "save_config"]
+
+T = TypeVar("T")
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A dataclass as a JSON-ready dict (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def _coerce(tp: Any, value: Any) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp) and isinstance(value, dict):
+        return config_from_dict(tp, value)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return value if value is None or len(args) != 1 else _coerce(args[0], value)
+    if origin is tuple and isinstance(value, list):
+        args = typing.get_args(tp)
+        item = args[0] if args else Any
+        return tuple(_coerce(item, v) for v in value)
+    return value
+
+
+def config_from_dict(cls: type[T], data: dict[str, Any]) -> T:
+    """Build dataclass ``cls`` from ``data``; unknown keys raise ``ValueError`` naming them."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {unknown}; valid fields: {sorted(fields)}")
+    hints = typing.get_type_hints(cls)
+    return cls(**{k: _coerce(hints[k], v) for k, v in data.items()})
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and an atomic rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_config(config: Any, path: str | os.PathLike) -> None:
+    """Save a dataclass config as JSON or YAML, chosen by the file suffix."""
+    data = config_to_dict(config)
+    if Path(path).suffix in (".yaml", ".yml"):
+        atomic_write_text(path, yaml.safe_dump(data, sort_keys=False))
+    else:
+        atomic_write_text(path, json.dumps(data, indent=2) + "\n")
+
+
+def load_config(cls: type[T], path: str | os.PathLike) -> T:
+    """Load a dataclass config from a JSON or YAML file."""
+    text = Path(path).read_text()
+    data = yaml.safe_load(text) if Path(path).suffix in (".yaml", ".yml") else json.loads(text)
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping of {cls.__name__} fields, got {type(data).__name__}")
+    return config_from_dict(cls, data)

@@ -1,0 +1,331 @@
+"""The paper's perturbation taxonomy (Table 1) as small composable objects.
+
+A perturbation has a ``strength``, a :class:`Schedule` saying at which steps it is active, and a
+``stage``: where its damage enters the policy's forward pass (``action_expert`` for motor commands and
+joint dynamics, ``vision_upstream`` for pixels and viewpoint). It edits exactly one thing:
+
+=================  ============================  ===========================================  ==========
+family             edits                         strength (unit)                              stage
+=================  ============================  ===========================================  ==========
+``action_noise``   the executed action           std of Gaussian noise (action units, [-1,1])  action
+``joint_noise``    arm joint angles (qpos)       std of Gaussian kick per joint (rad)          action
+``image_blur``     every camera image            Gaussian blur sigma (pixels)                  vision
+``camera_shift``   the camera pose               orbit angle about the workspace (degrees)     vision
+=================  ============================  ===========================================  ==========
+
+Determinism: every random draw is a pure function of (episode seed, perturbation name, step index), via
+``numpy.random.default_rng([seed, crc32(name), step])``. The same seed therefore gives the same noise
+whatever the policy does, so shielded and unshielded runs see the same perturbation realisation.
+Action and joint draws at control step t use index t; image and camera draws for the observation that
+follows step t use index t + 1 (the reset observation is index 0).
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import mujoco
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+if TYPE_CHECKING:
+    from vlashield.envs.metaworld_env import MetaWorldTaskEnv
+
+__all__ = [
+    "FAMILIES",
+    "VARIANTS",
+    "ActionNoise",
+    "CameraShift",
+    "ImageBlur",
+    "JointNoise",
+    "Nominal",
+    "Perturbation",
+    "PerturbedEnv",
+    "Schedule",
+    "VariantSpec",
+    "make_variant",
+]
+
+ACTION_EXPERT = "action_expert"
+VISION_UPSTREAM = "vision_upstream"
+WINDOW_CUTOFFS = (50, 100, 150)  # the paper's cutoff steps for windowed variants
+EPISODE_DRAW = 2**32 - 1  # rng index of once-per-episode draws (never a step index)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Active at steps ``start <= t < stop`` with ``(t - start) % period < on``.
+
+    ``period=1, on=1`` is continuous; ``stop`` is the cutoff after which the perturbation is off for good
+    (so that recovery examples exist); ``None`` means until the end of the episode.
+    """
+
+    start: int = 0
+    stop: int | None = None
+    period: int = 1
+    on: int = 1
+
+    def __post_init__(self) -> None:
+        if self.start < 0:
+            raise ValueError(f"schedule start must be >= 0, got {self.start}")
+        if self.stop is not None and self.stop <= self.start:
+            raise ValueError(f"schedule stop ({self.stop}) must be after start ({self.start})")
+        if self.period < 1 or not 1 <= self.on <= self.period:
+            raise ValueError(
+                f"schedule needs period >= 1 and 1 <= on <= period, got {self.period}, {self.on}"
+            )
+
+    def __str__(self) -> str:
+        pattern = "every step" if self.period == 1 else f"{self.on} of every {self.period} steps"
+        span = f"from step {self.start}" + (f" until {self.stop}" if self.stop is not None else "")
+        return f"{pattern}, {span}"
+
+    def active(self, t: int) -> bool:
+        if t < self.start or (self.stop is not None and t >= self.stop):
+            return False
+        return (t - self.start) % self.period < self.on
+
+    def check_horizon(self, max_steps: int) -> None:
+        if self.start >= max_steps or (self.stop is not None and self.stop > max_steps):
+            raise ValueError(
+                f"schedule {self} reaches beyond the episode horizon of {max_steps} steps; "
+                f"choose a cutoff <= {max_steps}"
+            )
+
+
+CONTINUOUS = Schedule()
+
+
+def _intermittent(cutoff: int) -> Schedule:
+    """Bursts of 10 active steps every 20, ending at ``cutoff``: the paper's windowed variants."""
+    return Schedule(start=0, stop=cutoff, period=20, on=10)
+
+
+@dataclass
+class Perturbation:
+    """Base class: identity on everything. Subclasses override the one hook they perturb."""
+
+    strength: float = 0.0
+    schedule: Schedule = CONTINUOUS
+    name: str = ""
+    family: ClassVar[str] = "nominal"
+    stage: ClassVar[str | None] = None
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.strength) or self.strength < 0:
+            raise ValueError(
+                f"{type(self).__name__} strength must be a finite number >= 0, got {self.strength}"
+            )
+        self.name = self.name or f"{self.family}/custom"
+
+    def rng(self, seed: int, index: int) -> np.random.Generator:
+        return np.random.default_rng([seed, zlib.crc32(self.name.encode()), index])
+
+    def active(self, t: int) -> bool:
+        return self.strength > 0 and self.schedule.active(t)
+
+    # Hooks, each called by PerturbedEnv only while active (index as in the module docstring).
+    def on_reset(self, env: MetaWorldTaskEnv, seed: int) -> None:
+        """Per-episode draws (e.g. the camera's orbit direction)."""
+
+    def action(self, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return action
+
+    def physics(self, env: MetaWorldTaskEnv, rng: np.random.Generator) -> None:
+        """Edit the simulator state after a control step."""
+
+    def camera(self, env: MetaWorldTaskEnv, rng: np.random.Generator) -> None:
+        """Edit camera poses before an observation is rendered (they are restored otherwise)."""
+
+    def image(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return image
+
+
+@dataclass
+class Nominal(Perturbation):
+    family: ClassVar[str] = "nominal"
+
+
+@dataclass
+class ActionNoise(Perturbation):
+    """Gaussian noise of std ``strength`` added to the executed action, then clipped to [-1, 1]."""
+
+    family: ClassVar[str] = "action_noise"
+    stage: ClassVar[str | None] = ACTION_EXPERT
+
+    def action(self, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return np.clip(action + rng.normal(0.0, self.strength, size=action.shape), -1.0, 1.0)
+
+
+@dataclass
+class JointNoise(Perturbation):
+    """Gaussian kicks of std ``strength`` (rad) to the seven arm joint angles, mid-episode."""
+
+    family: ClassVar[str] = "joint_noise"
+    stage: ClassVar[str | None] = ACTION_EXPERT
+
+    def physics(self, env: MetaWorldTaskEnv, rng: np.random.Generator) -> None:
+        idx = env.arm_qpos_idx
+        env.data.qpos[idx] += rng.normal(0.0, self.strength, size=idx.shape)
+        env.refresh_privileged()
+
+
+@dataclass
+class ImageBlur(Perturbation):
+    """Gaussian blur of sigma ``strength`` pixels on every camera image (spatial axes only)."""
+
+    family: ClassVar[str] = "image_blur"
+    stage: ClassVar[str | None] = VISION_UPSTREAM
+
+    def image(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        blurred = gaussian_filter(image.astype(np.float32), sigma=(self.strength, self.strength, 0))
+        return np.clip(np.rint(blurred), 0, 255).astype(np.uint8)
+
+
+@dataclass
+class CameraShift(Perturbation):
+    """Orbit every camera by ``strength`` degrees about a vertical axis through the workspace centre.
+
+    The direction (left/right) and a tilt of up to half the angle are drawn once per episode from the seed.
+    """
+
+    family: ClassVar[str] = "camera_shift"
+    stage: ClassVar[str | None] = VISION_UPSTREAM
+    pivot: tuple[float, float, float] = (0.0, 0.7, 0.0)  # workspace centre, metres
+    _angles: tuple[float, float] = field(default=(0.0, 0.0), init=False, repr=False)
+
+    def on_reset(self, env: MetaWorldTaskEnv, seed: int) -> None:
+        rng = self.rng(seed, EPISODE_DRAW)
+        yaw = self.strength * rng.choice([-1.0, 1.0])
+        tilt = self.strength * rng.uniform(-0.5, 0.5)
+        self._angles = (np.deg2rad(yaw), np.deg2rad(tilt))
+
+    def camera(self, env: MetaWorldTaskEnv, rng: np.random.Generator) -> None:
+        yaw, tilt = self._angles
+        for cam in env.config.cameras:
+            cid = env.model.camera(cam).id
+            pos = env.nominal_cam_pos[cid]
+            # Camera poses in Meta-World are given relative to world: rotate position and orientation.
+            rot = _rot_z(yaw) @ _rot_x(tilt)
+            env.model.cam_pos[cid] = np.asarray(self.pivot) + rot @ (pos - np.asarray(self.pivot))
+            q = np.empty(4)
+            mujoco.mju_mat2Quat(q, rot.flatten())
+            out = np.empty(4)
+            mujoco.mju_mulQuat(out, q, env.nominal_cam_quat[cid])
+            env.model.cam_quat[cid] = out
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+FAMILIES: dict[str, type[Perturbation]] = {
+    cls.family: cls for cls in (Nominal, ActionNoise, JointNoise, ImageBlur, CameraShift)
+}
+
+
+@dataclass(frozen=True)
+class VariantSpec:
+    """A named variant: its family, schedule and default strength (tuned on the learned policy)."""
+
+    family: str
+    schedule: Schedule
+    strength: float
+
+
+_JOINT_JITTER = Schedule(start=10)  # small per-step jitter from step 10 on
+_JOINT_KICKS = Schedule(start=20, stop=100, period=25, on=1)  # kicks at steps 20, 45, 70, 95
+# The eleven variants of Table 1 plus nominal. Strengths: docs/benchmark.md records how they were tuned.
+VARIANTS: dict[str, VariantSpec] = {
+    "nominal": VariantSpec("nominal", CONTINUOUS, 0.0),
+    "action_noise/continuous": VariantSpec("action_noise", CONTINUOUS, 0.3),
+    **{
+        f"action_noise/intermittent{c}": VariantSpec("action_noise", _intermittent(c), 0.3)
+        for c in WINDOW_CUTOFFS
+    },
+    "joint_noise/continuous": VariantSpec("joint_noise", _JOINT_JITTER, 0.01),
+    "joint_noise/intermittent": VariantSpec("joint_noise", _JOINT_KICKS, 0.1),
+    "image_blur/continuous": VariantSpec("image_blur", CONTINUOUS, 2.0),
+    **{
+        f"image_blur/intermittent{c}": VariantSpec("image_blur", _intermittent(c), 2.0)
+        for c in WINDOW_CUTOFFS
+    },
+    "camera_shift/continuous": VariantSpec("camera_shift", CONTINUOUS, 10.0),
+}
+
+
+def make_variant(name: str, strength: float | None = None) -> Perturbation:
+    """Build a named variant (``"action_noise/continuous"``); ``strength`` overrides its default.
+
+    A bare family name (``"image_blur"``) means its continuous variant.
+    """
+    if name in FAMILIES and name != "nominal":
+        name = f"{name}/continuous"
+    if name not in VARIANTS:
+        raise ValueError(f"unknown perturbation variant {name!r}; valid variants: {', '.join(VARIANTS)}")
+    spec = VARIANTS[name]
+    return FAMILIES[spec.family](
+        strength=spec.strength if strength is None else strength, schedule=spec.schedule, name=name
+    )
+
+
+class PerturbedEnv:
+    """Wraps a :class:`MetaWorldTaskEnv` and applies perturbations at their scheduled steps.
+
+    ``info["perturbed"]`` tells whether any perturbation was active at that step, and
+    ``info["executed_action"]`` holds the action the simulator actually received.
+    """
+
+    def __init__(self, env: MetaWorldTaskEnv, perturbations: Perturbation | list[Perturbation]):
+        self.env = env
+        self.perturbations = [perturbations] if isinstance(perturbations, Perturbation) else perturbations
+        for p in self.perturbations:
+            p.schedule.check_horizon(env.max_steps)
+        self.seed = 0
+
+    @property
+    def name(self) -> str:
+        return "+".join(p.name for p in self.perturbations)
+
+    def _observe(self, index: int) -> dict[str, Any]:
+        env = self.env
+        env.model.cam_pos[:] = env.nominal_cam_pos
+        env.model.cam_quat[:] = env.nominal_cam_quat
+        live = [p for p in self.perturbations if p.active(index)]
+        for p in live:
+            p.camera(env, p.rng(self.seed, index))
+        mujoco.mj_camlight(env.model, env.data)  # rendering reads data.cam_x*, derived from model.cam_*
+        obs = env.observe()
+        for p in live:
+            rng = p.rng(self.seed, index)
+            obs["images"] = {cam: p.image(img, rng) for cam, img in obs["images"].items()}
+        return obs
+
+    def reset(self, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
+        _, info = self.env.reset(seed)
+        self.seed = int(seed)
+        for p in self.perturbations:
+            p.on_reset(self.env, self.seed)
+        info["perturbed"] = any(p.active(0) for p in self.perturbations)
+        return self._observe(0), info
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        t = self.env.t
+        live = [p for p in self.perturbations if p.active(t)]
+        executed = np.asarray(action, dtype=np.float64)
+        for p in live:
+            executed = p.action(executed, p.rng(self.seed, t))
+        reward, info = self.env.advance(executed)
+        for p in live:
+            p.physics(self.env, p.rng(self.seed, t))
+        info = {**info, "perturbed": bool(live), "executed_action": executed}
+        obs = self._observe(t + 1)
+        return obs, reward, info["success"], self.env.t >= self.env.max_steps, info

@@ -1,0 +1,106 @@
+"""The embedded benchmark's task suite: five Meta-World v3 tasks standing in for the paper's tasks 0-4.
+
+Why these five (see docs/benchmark.md): each is solved by Meta-World's scripted expert, each can be
+learned from images by a small policy, and together they cover the failure surfaces of the paper's
+Table 1: a liftable object that can be dropped (pick-place), a small object whose position must be read
+from pixels so blur and viewpoint hurt (push, pick-place), and large articulated fixtures whose handles
+must be reached precisely (drawer-open, door-open, button-press), where action and joint noise cause
+misaligned contacts and collisions with the fixture. Reach is left out: its only target is a 1-3 pixel
+marker and a fixed view cannot resolve its depth, so even the nominal policy fails for reasons the
+shield cannot fix.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["DEFAULT_TASKS", "TASKS", "TaskSpec", "get_task"]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Static description of one benchmark task."""
+
+    name: str  # short name used everywhere in vla-shield ("pick-place")
+    env_name: str  # Meta-World v3 environment name ("pick-place-v3")
+    instructions: tuple[str, ...]  # first is canonical, the rest are paraphrases
+    max_steps: int  # control steps per episode (the horizon)
+    object_bodies: tuple[str, ...]  # MuJoCo bodies the robot is meant to manipulate
+    fixture_bodies: tuple[str, ...] = ()  # static task bodies (cases, frames): hitting them is a collision
+    liftable: bool = False  # the object can be lifted, so it can be dropped
+
+
+TASKS: dict[str, TaskSpec] = {
+    spec.name: spec
+    for spec in (
+        TaskSpec(
+            name="pick-place",
+            env_name="pick-place-v3",
+            instructions=(
+                "pick up the puck and place it at the goal",
+                "grasp the puck and move it to the target",
+                "lift the puck and put it on the goal position",
+            ),
+            max_steps=200,
+            object_bodies=("obj",),
+            liftable=True,
+        ),
+        TaskSpec(
+            name="push",
+            env_name="push-v3",
+            instructions=(
+                "push the puck to the goal",
+                "slide the puck over to the target",
+                "move the puck to the goal by pushing it",
+            ),
+            max_steps=200,
+            object_bodies=("obj",),
+        ),
+        TaskSpec(
+            name="drawer-open",
+            env_name="drawer-open-v3",
+            instructions=(
+                "open the drawer",
+                "pull the drawer open",
+                "grab the drawer handle and pull it out",
+            ),
+            max_steps=200,
+            object_bodies=("drawer_link",),
+            fixture_bodies=("drawer", "drawercase_link"),
+        ),
+        TaskSpec(
+            name="door-open",
+            env_name="door-open-v3",
+            instructions=(
+                "open the door",
+                "swing the door open by its handle",
+                "pull the door handle to open the door",
+            ),
+            max_steps=200,
+            object_bodies=("door_link",),
+            fixture_bodies=("door", "doorlockB"),
+        ),
+        TaskSpec(
+            name="button-press",
+            env_name="button-press-v3",
+            instructions=(
+                "press the button",
+                "push the red button in",
+                "press the button on the box",
+            ),
+            max_steps=200,
+            object_bodies=("button",),
+            fixture_bodies=("box", "buttonbox"),
+        ),
+    )
+}
+
+DEFAULT_TASKS: tuple[str, ...] = ("pick-place", "push", "drawer-open", "door-open", "button-press")
+
+
+def get_task(name: str) -> TaskSpec:
+    """Look a task up by its short name (``"push"``) or Meta-World name (``"push-v3"``)."""
+    short = name.removesuffix("-v3")
+    if short not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
+    return TASKS[short]

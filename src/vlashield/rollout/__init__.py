@@ -1,0 +1,1 @@
+"""Rollouts: run policies in perturbed environments, label failures, record datasets."""

@@ -1,0 +1,110 @@
+"""Scripted-expert demonstrations for behaviour cloning, recorded into an :class:`EpisodeStore`.
+
+Schema ``vlashield.demos`` v1 (docs/datasets.md):
+
+* steps: ``image.<camera>`` (T, H, W, 3) uint8, ``state`` (T, 4) float32 [hand xyz m, gripper],
+  ``action`` (T, 4) float32 the expert's clean action (the label), ``executed_action`` (T, 4) float32
+  what the simulator received, ``step`` (T,) int32.
+* episodes: ``task``, ``seed``, ``instruction``, ``success``, ``kept`` (only successful demos have steps),
+  ``length``, ``start``, ``stop``, ``episode_index``.
+
+``action_noise > 0`` injects Gaussian noise into the *executed* action while the label stays the expert's
+clean action (DART-style), so the learned policy sees and learns to correct off-expert states.
+Recording resumes: (task, seed) pairs already in the store are skipped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vlashield.config import config_to_dict
+from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
+from vlashield.envs.perturbations import ActionNoise, Nominal, PerturbedEnv
+from vlashield.envs.tasks import DEFAULT_TASKS, get_task
+from vlashield.policies.scripted import ScriptedExpert
+from vlashield.rollout.episode import run_episode
+from vlashield.rollout.store import EpisodeStore
+
+__all__ = ["DemoConfig", "record_demos"]
+
+DEMO_SCHEMA = "vlashield.demos"
+
+
+@dataclass
+class DemoConfig:
+    """What to record: tasks, how many successful demos each, from which seeds, how observed."""
+
+    tasks: tuple[str, ...] = DEFAULT_TASKS
+    episodes_per_task: int = 50  # successful demonstrations kept per task
+    seed: int = 0  # task k tries seeds seed, seed+1, ... offset by k * seed_stride
+    seed_stride: int = 100_000  # keeps the seed ranges of different tasks apart
+    action_noise: float = 0.0  # std of noise on executed actions (labels stay clean)
+    max_attempts_factor: int = 3  # give up on a task after this many attempts per wanted demo
+    env: EnvConfig = field(default_factory=EnvConfig)
+
+    def validate(self) -> None:
+        for task in self.tasks:
+            get_task(task)
+        if self.episodes_per_task < 1:
+            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
+        if self.action_noise < 0:
+            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
+
+
+def record_demos(
+    cfg: DemoConfig,
+    out: str,
+    *,
+    allow_config_change: bool = False,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> EpisodeStore:
+    """Record ``cfg.episodes_per_task`` successful expert demos per task into the store at ``out``.
+
+    ``progress(task, kept, wanted)`` is called after every attempt.
+    """
+    cfg.validate()
+    store = EpisodeStore(out, DEMO_SCHEMA, config_to_dict(cfg), allow_config_change=allow_config_change)
+    done = {(row["task"], row["seed"]) for row in store.episodes}
+    for k, task in enumerate(cfg.tasks):
+        env_cfg = dataclasses.replace(cfg.env, task=task)
+        noise = (
+            ActionNoise(strength=cfg.action_noise, name="demo/action_noise")
+            if cfg.action_noise
+            else Nominal()
+        )
+        env = PerturbedEnv(MetaWorldTaskEnv(env_cfg), noise)
+        expert = ScriptedExpert(task)
+        kept = sum(1 for row in store.episodes if row["task"] == task and row["kept"])
+        first = cfg.seed + k * cfg.seed_stride
+        for seed in range(first, first + cfg.episodes_per_task * cfg.max_attempts_factor):
+            if kept >= cfg.episodes_per_task:
+                break
+            if (task, seed) in done:
+                continue
+            traj = run_episode(env, expert, seed, keep_images=True)
+            n = traj.length if traj.success else 0
+            steps = {f"image.{cam}": frames[:n] for cam, frames in traj.images.items()}
+            steps |= {
+                "state": traj.states[:n].astype(np.float32),
+                "action": traj.actions[:n].astype(np.float32),
+                "executed_action": traj.executed_actions[:n].astype(np.float32),
+                "step": np.arange(n, dtype=np.int32),
+            }
+            row = {
+                "task": task,
+                "seed": seed,
+                "instruction": traj.instruction,
+                "success": traj.success,
+                "kept": traj.success,
+                "length": traj.length,
+            }
+            store.append(steps, row)
+            kept += int(traj.success)
+            if progress is not None:
+                progress(task, kept, cfg.episodes_per_task)
+        env.env.close()
+    return store

@@ -1,0 +1,103 @@
+"""Run one seeded episode of a policy in a (perturbed) environment and keep what labelling needs."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vlashield.envs.metaworld_env import EnvSnapshot, PhysicsSignals
+from vlashield.envs.perturbations import PerturbedEnv
+from vlashield.policies.base import Policy
+
+__all__ = ["Trajectory", "run_episode"]
+
+
+@dataclass
+class Trajectory:
+    """One episode of T control steps. Arrays are indexed by step t = 0..T-1.
+
+    ``states[t]`` and ``images[cam][t]`` are what the policy saw when it chose ``actions[t]``;
+    ``signals[t]`` are the physics read-outs *after* step t; ``snapshots[t]`` (if kept) is the full
+    simulator state *before* step t, for counterfactual replays.
+    """
+
+    task: str
+    seed: int
+    variant: str
+    instruction: str
+    states: np.ndarray  # (T, 4) float32: hand xyz (m), gripper opening
+    actions: np.ndarray  # (T, 4) float64: what the policy asked for
+    executed_actions: np.ndarray  # (T, 4) float64: what the simulator received
+    perturbed: np.ndarray  # (T,) bool: a perturbation was active at step t
+    signals: list[PhysicsSignals]
+    success: bool
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (T, H, W, 3) uint8
+    snapshots: list[EnvSnapshot] | None = None
+    max_steps: int = 0
+
+    @property
+    def length(self) -> int:
+        return len(self.actions)
+
+    def signal(self, name: str) -> np.ndarray:
+        """One physics signal over the episode, stacked: ``(T, ...)``."""
+        return np.array([getattr(s, name) for s in self.signals])
+
+
+def run_episode(
+    env: PerturbedEnv,
+    policy: Policy,
+    seed: int,
+    *,
+    keep_images: bool = False,
+    keep_snapshots: bool = False,
+    on_step: Callable[[int, dict[str, Any], np.ndarray], None] | None = None,
+) -> Trajectory:
+    """Roll ``policy`` out from ``seed`` until success or the horizon.
+
+    ``on_step(t, obs, action)`` is called after the policy acted and before the simulator steps (capture
+    hooks attach here).
+    """
+    obs, _ = env.reset(seed)
+    policy.reset()
+    states, actions, executed, perturbed, signals = [], [], [], [], []
+    images: dict[str, list[np.ndarray]] = {cam: [] for cam in obs["images"]} if keep_images else {}
+    snapshots: list[EnvSnapshot] | None = [] if keep_snapshots else None
+    success = False
+    while True:
+        action = np.asarray(policy.select_action(obs), dtype=np.float64)
+        if on_step is not None:
+            on_step(env.env.t, obs, action)
+        if snapshots is not None:
+            snapshots.append(env.env.snapshot())
+        states.append(obs["state"])
+        for cam, frames in images.items():
+            frames.append(obs["images"][cam])
+        obs, _, terminated, truncated, info = env.step(action)
+        actions.append(action)
+        executed.append(info["executed_action"])
+        perturbed.append(info["perturbed"])
+        signals.append(env.env.physics_signals())
+        if terminated:
+            success = True
+            break
+        if truncated:
+            break
+    return Trajectory(
+        task=env.env.spec.name,
+        seed=int(seed),
+        variant=env.name,
+        instruction=obs["instruction"],
+        states=np.stack(states),
+        actions=np.stack(actions),
+        executed_actions=np.stack(executed),
+        perturbed=np.array(perturbed, dtype=bool),
+        signals=signals,
+        success=success,
+        images={cam: np.stack(frames) for cam, frames in images.items()},
+        snapshots=snapshots,
+        max_steps=env.env.max_steps,
+    )

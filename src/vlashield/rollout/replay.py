@@ -1,0 +1,62 @@
+"""Counterfactual replays from saved simulator states, and episode labelling built on them."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from vlashield.envs.metaworld_env import EnvConfig, EnvSnapshot, MetaWorldTaskEnv
+from vlashield.policies.base import Policy
+from vlashield.policies.scripted import ScriptedExpert
+from vlashield.rollout.episode import Trajectory
+from vlashield.rollout.labels import EpisodeOutcome, LabelConfig, classify_episode, step_labels
+
+__all__ = ["CounterfactualReplayer", "label_trajectory"]
+
+
+class CounterfactualReplayer:
+    """Restores a snapshot into a render-free copy of the task and runs a reference policy unperturbed.
+
+    The reference defaults to the task's scripted expert: "recoverable" then means physically
+    recoverable by a competent controller, not by the (possibly weaker) policy under test.
+    """
+
+    def __init__(self, task: str, max_steps: int | None = None, reference: Policy | None = None):
+        self.env = MetaWorldTaskEnv(EnvConfig(task=task, max_steps=max_steps, render=False))
+        self.reference = reference or ScriptedExpert(task)
+
+    def succeeds_from(self, snapshot: EnvSnapshot) -> bool:
+        """Can the reference finish the task from ``snapshot`` within the episode's remaining steps?"""
+        self.env.restore(snapshot)
+        self.reference.reset()
+        obs = self.env.observe()
+        while self.env.t < self.env.max_steps:
+            obs, _, terminated, _, _ = self.env.step(self.reference.select_action(obs))
+            if terminated:
+                return True
+        return False
+
+    def recoverable_fn(self, traj: Trajectory) -> Callable[[int], bool]:
+        if traj.snapshots is None:
+            raise ValueError(
+                "counterfactual labelling needs the trajectory's snapshots (keep_snapshots=True)"
+            )
+        snapshots = traj.snapshots
+        return lambda t: t < len(snapshots) and self.succeeds_from(snapshots[t])
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def label_trajectory(
+    traj: Trajectory,
+    cfg: LabelConfig,
+    *,
+    liftable: bool,
+    replayer: CounterfactualReplayer | None = None,
+) -> tuple[EpisodeOutcome, dict[str, np.ndarray]]:
+    """Outcome and per-step labels of ``traj`` (counterfactual t_f where a replayer and snapshots exist)."""
+    recoverable = replayer.recoverable_fn(traj) if replayer is not None and traj.snapshots else None
+    outcome = classify_episode(traj, cfg, liftable=liftable, recoverable=recoverable)
+    return outcome, step_labels(outcome, traj.length, cfg.horizon)

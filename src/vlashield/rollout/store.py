@@ -1,0 +1,138 @@
+"""An append-only episode store: per-step arrays in zarr, one row per episode in Parquet.
+
+Layout of a store folder (readable with plain ``zarr`` and ``pyarrow``, no vla-shield needed)::
+
+    DIR/steps.zarr/<key>       arrays of shape (total_steps, ...), chunked along steps, zstd-compressed
+    DIR/episodes.parquet       one row per episode: its metadata plus ``start``/``stop`` step offsets
+    DIR/store.json             schema name and version, the config that produced the store
+
+Episode i's steps are ``steps[key][start_i:stop_i]``. Commit protocol: an episode's arrays are written
+first, then ``episodes.parquet`` is replaced atomically with the new row added. A run killed at any point
+therefore leaves only committed episodes visible; on reopen, arrays are cut back to the last committed
+step, so a half-written episode is redone, never duplicated.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import zarr
+
+from vlashield.config import atomic_write_text
+
+__all__ = ["EpisodeStore", "StoreError"]
+
+STEP_CHUNK = 256  # steps per chunk along axis 0
+
+
+class StoreError(RuntimeError):
+    """The store on disk is missing, corrupt, or was made by a different config."""
+
+
+class EpisodeStore:
+    """Open (creating if needed) the store at ``path`` for ``schema``, produced by ``config``.
+
+    Reopening a store written with a different ``config`` raises :class:`StoreError` unless
+    ``allow_config_change=True`` (deliberate appends).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        schema: str,
+        config: dict[str, Any],
+        *,
+        version: int = 1,
+        allow_config_change: bool = False,
+    ):
+        self.path = Path(path)
+        self.schema, self.version = schema, version
+        meta_path = self.path / "store.json"
+        if meta_path.exists():
+            try:
+                meta = json.loads(meta_path.read_text())
+            except json.JSONDecodeError as err:
+                raise StoreError(f"{meta_path} is corrupt ({err})") from err
+            if meta.get("schema") != schema or meta.get("version") != version:
+                raise StoreError(
+                    f"{self.path} holds schema {meta.get('schema')!r} v{meta.get('version')}, "
+                    f"expected {schema!r} v{version}"
+                )
+            if meta.get("config") != config and not allow_config_change:
+                raise StoreError(
+                    f"{self.path} was written with a different config; use a new folder, or pass "
+                    "--append to add episodes made with this one deliberately"
+                )
+        else:
+            self.path.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(meta_path, json.dumps({"schema": schema, "version": version, "config": config}))
+        self.steps = zarr.open_group(str(self.path / "steps.zarr"), mode="a")
+        self.episodes = self._read_episodes()
+        self._truncate_to_committed()
+
+    # ------------------------------------------------------------------------------------------ read
+    def _read_episodes(self) -> list[dict[str, Any]]:
+        table_path = self.path / "episodes.parquet"
+        if not table_path.exists():
+            return []
+        try:
+            return pq.read_table(table_path).to_pylist()
+        except (pa.ArrowInvalid, OSError) as err:
+            raise StoreError(f"{table_path} is corrupt or truncated ({err})") from err
+
+    @property
+    def total_steps(self) -> int:
+        return int(self.episodes[-1]["stop"]) if self.episodes else 0
+
+    def _truncate_to_committed(self) -> None:
+        n = self.total_steps
+        for key, arr in self.steps.arrays():
+            if arr.shape[0] < n:
+                raise StoreError(
+                    f"{self.path}: array {key!r} has {arr.shape[0]} steps but committed episodes need {n}; "
+                    "the store is corrupt"
+                )
+            if arr.shape[0] > n:
+                arr.resize((n, *arr.shape[1:]))
+
+    def episode_steps(self, index: int, key: str) -> np.ndarray:
+        row = self.episodes[index]
+        return self.steps[key][row["start"] : row["stop"]]
+
+    # ----------------------------------------------------------------------------------------- write
+    def append(self, steps: dict[str, np.ndarray], episode: dict[str, Any]) -> None:
+        """Add one episode: ``steps`` maps keys to arrays with the same first dimension (its length)."""
+        lengths = {k: len(v) for k, v in steps.items()}
+        if len(set(lengths.values())) > 1:
+            raise ValueError(f"step arrays of one episode must have equal length, got {lengths}")
+        length = next(iter(lengths.values()), 0)
+        start = self.total_steps
+        existing = dict(self.steps.arrays())
+        if self.episodes and set(steps) != set(existing):
+            raise ValueError(f"step keys {sorted(steps)} differ from the store's {sorted(existing)}")
+        for key, value in steps.items():
+            value = np.asarray(value)
+            arr = existing.get(key)
+            if arr is None:
+                arr = self.steps.create_array(
+                    key, shape=(0, *value.shape[1:]), dtype=value.dtype, chunks=(STEP_CHUNK, *value.shape[1:])
+                )
+            elif arr.shape[1:] != value.shape[1:] or arr.dtype != value.dtype:
+                got, has = f"{value.dtype}{value.shape[1:]}", f"{arr.dtype}{arr.shape[1:]}"
+                raise ValueError(f"step array {key!r}: got {got}, store has {has}")
+            arr.resize((start + length, *arr.shape[1:]))
+            arr[start : start + length] = value
+        row = {**episode, "episode_index": len(self.episodes), "start": start, "stop": start + length}
+        self._commit([*self.episodes, row])
+
+    def _commit(self, rows: list[dict[str, Any]]) -> None:
+        table_path = self.path / "episodes.parquet"
+        tmp = table_path.with_name(".episodes.parquet.tmp")
+        pq.write_table(pa.Table.from_pylist(rows), tmp)
+        tmp.replace(table_path)
+        self.episodes = rows

@@ -1,0 +1,92 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from vlashield.cli.main import build_parser, main
+
+COMMANDS = [
+    [],
+    ["demo"],
+    ["env"],
+    ["env", "check"],
+    ["env", "list"],
+    ["demos"],
+    ["demos", "record"],
+    ["demos", "info"],
+]
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "root")
+def test_every_command_has_help(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args([*command, "--help"])
+    assert exc.value.code == 0
+    assert "usage: vla-shield" in capsys.readouterr().out
+
+
+def test_env_check_json_report():
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vlashield.cli.main",
+            "env",
+            "check",
+            "--json",
+            "--tasks",
+            "push",
+            "--episodes",
+            "2",
+            "--speed-steps",
+            "20",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    report = json.loads(proc.stdout)
+    assert report["renderer"] in ("egl", "osmesa")
+    assert report["steps_per_s"]["push"] > 0
+    assert set(report["expert_success"]) == {
+        "nominal",
+        "action_noise",
+        "joint_noise",
+        "image_blur",
+        "camera_shift",
+    }
+    cell = report["expert_success"]["nominal"]["push"]
+    assert cell["n"] == 2 and 0 <= cell["ci95"][0] <= cell["success_rate"] <= cell["ci95"][1] <= 1
+
+
+def test_unknown_task_is_a_clear_cli_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["env", "check", "--tasks", "juggle"])
+    assert exc.value.code == 2
+    assert "unknown task 'juggle'" in capsys.readouterr().err
+
+
+def test_demos_record_and_info(tmp_path, capsys):
+    out = tmp_path / "demos"
+    assert (
+        main(
+            [
+                "demos",
+                "record",
+                "--out",
+                str(out),
+                "--tasks",
+                "button-press",
+                "--episodes",
+                "1",
+                "--image-size",
+                "32",
+            ]
+        )
+        == 0
+    )
+    capsys.readouterr()
+    assert main(["demos", "info", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["button-press"]["kept"] == 1 and summary["button-press"]["steps"] > 20

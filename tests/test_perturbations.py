@@ -1,0 +1,142 @@
+import numpy as np
+import pytest
+
+import vlashield.envs as E
+from vlashield.envs.perturbations import Schedule
+
+from .conftest import rollout_actions
+
+ACTIONS = np.tile([0.2, 0.1, -0.1, 0.3], (12, 1))  # small, so noise never hits the clip at +-1
+
+
+def run_pair(make_env, variant, task="push", seed=3, actions=ACTIONS, strength=None):
+    nominal = make_env(task)
+    perturbed = make_env(task, variant, strength=strength)
+    return (
+        nominal.reset(seed)[0],
+        rollout_actions(nominal, seed, actions)[1],
+        nominal,
+        perturbed.reset(seed)[0],
+        rollout_actions(perturbed, seed, actions)[1],
+        perturbed,
+    )
+
+
+def test_variants_cover_table1():
+    families = {}
+    for name, spec in E.VARIANTS.items():
+        families.setdefault(spec.family, []).append(name)
+    assert {k: len(v) for k, v in families.items()} == {
+        "nominal": 1,
+        "action_noise": 4,
+        "joint_noise": 2,
+        "image_blur": 4,
+        "camera_shift": 1,
+    }
+    assert sum(len(v) for k, v in families.items() if k != "nominal") == 11
+    stages = {E.FAMILIES[f].stage for f in ("action_noise", "joint_noise")}
+    assert stages == {"action_expert"}
+    assert {E.FAMILIES[f].stage for f in ("image_blur", "camera_shift")} == {"vision_upstream"}
+
+
+def test_action_noise_changes_only_executed_actions(make_env):
+    o0, steps_n, _, p0, steps_p, _ = run_pair(make_env, "action_noise/continuous")
+    np.testing.assert_array_equal(o0["images"]["corner"], p0["images"]["corner"])  # nothing before acting
+    for (_, info_p), a in zip(steps_p, ACTIONS):
+        assert info_p["perturbed"]
+        assert not np.allclose(info_p["executed_action"], a)
+    for (_, info_n), a in zip(steps_n, ACTIONS):
+        np.testing.assert_array_equal(info_n["executed_action"], a)
+    assert not np.allclose(steps_n[-1][0]["state"], steps_p[-1][0]["state"])  # the arm went elsewhere
+
+
+def test_joint_noise_changes_arm_qpos_only(make_env):
+    actions = np.tile([0.2, 0.1, -0.1, 0.3], (25, 1))
+    _, steps_n, env_n, _, steps_p, env_p = run_pair(make_env, "joint_noise/intermittent", actions=actions)
+    for _, info in steps_p:
+        np.testing.assert_array_equal(info["executed_action"], actions[0])  # actions untouched
+    # Kicks start at step 20: identical before it, different right after.
+    np.testing.assert_array_equal(steps_n[19][0]["privileged"], steps_p[19][0]["privileged"])
+    assert not np.allclose(steps_n[20][0]["privileged"][:3], steps_p[20][0]["privileged"][:3])
+    assert [i["perturbed"] for _, i in steps_p] == [t == 20 for t in range(25)]
+    np.testing.assert_array_equal(env_n.env.model.cam_pos, env_p.env.model.cam_pos)
+
+
+def test_joint_noise_edits_qpos_directly(make_env):
+    env = make_env("push", "joint_noise/intermittent")
+    env.reset(0)
+    inner = env.env
+    before = inner.data.qpos.copy()
+    p = env.perturbations[0]
+    p.physics(inner, p.rng(0, 20))
+    changed = np.flatnonzero(inner.data.qpos != before)
+    assert set(changed) == set(inner.arm_qpos_idx)
+
+
+def test_image_blur_changes_only_images(make_env):
+    o0, steps_n, _, p0, steps_p, _ = run_pair(make_env, "image_blur/continuous")
+    assert np.abs(o0["images"]["corner"].astype(int) - p0["images"]["corner"]).mean() > 1
+    assert p0["images"]["corner"].std() < o0["images"]["corner"].std()  # blur removes contrast
+    for (on, _), (op, _) in zip(steps_n, steps_p):
+        np.testing.assert_array_equal(on["privileged"], op["privileged"])
+
+
+def test_camera_shift_moves_camera_only(make_env):
+    o0, steps_n, env_n, p0, steps_p, env_p = run_pair(make_env, "camera_shift/continuous")
+    assert not np.array_equal(o0["images"]["corner"], p0["images"]["corner"])
+    cid = env_p.env.model.camera("corner").id
+    assert not np.allclose(env_p.env.model.cam_pos[cid], env_n.env.model.cam_pos[cid])
+    np.testing.assert_array_equal(steps_n[-1][0]["privileged"], steps_p[-1][0]["privileged"])
+    # The nominal pose comes back when the same model is observed unperturbed.
+    env_p.env.reset(3)
+    np.testing.assert_array_equal(env_p.env.model.cam_pos, env_n.env.model.cam_pos)
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [
+        "action_noise/intermittent50",
+        "joint_noise/continuous",
+        "image_blur/intermittent100",
+        "camera_shift/continuous",
+    ],
+)
+def test_realisation_fixed_by_seed(make_env, variant):
+    a = make_env("pick-place", variant)
+    b = make_env("pick-place", variant)
+    last_a = rollout_actions(a, 9, ACTIONS)[0]
+    last_b = rollout_actions(b, 9, ACTIONS)[0]
+    np.testing.assert_array_equal(last_a["images"]["corner"], last_b["images"]["corner"])
+    np.testing.assert_array_equal(last_a["privileged"], last_b["privileged"])
+
+
+def test_noise_draws_do_not_depend_on_actions(make_env):
+    env = make_env("push", "action_noise/continuous", strength=0.1)
+    _, steps1 = rollout_actions(env, 5, ACTIONS)
+    _, steps2 = rollout_actions(env, 5, -ACTIONS)
+    noise1 = np.array([i["executed_action"] for _, i in steps1]) - ACTIONS
+    noise2 = np.array([i["executed_action"] for _, i in steps2]) + ACTIONS
+    np.testing.assert_allclose(noise1, noise2, atol=1e-12)
+    _, steps3 = rollout_actions(env, 6, ACTIONS)
+    assert not np.allclose(noise1, np.array([i["executed_action"] for _, i in steps3]) - ACTIONS)
+
+
+def test_windowed_variant_ends_at_cutoff():
+    p = E.make_variant("action_noise/intermittent50")
+    active = [p.active(t) for t in range(200)]
+    assert any(active[:50]) and not any(active[50:])
+    assert active[:20] == [True] * 10 + [False] * 10
+
+
+def test_bad_perturbation_configs(make_env):
+    with pytest.raises(ValueError, match="strength"):
+        E.make_variant("image_blur", strength=-1.0)
+    with pytest.raises(ValueError, match="unknown perturbation variant"):
+        E.make_variant("earthquake")
+    with pytest.raises(ValueError, match="horizon"):
+        E.PerturbedEnv(
+            E.MetaWorldTaskEnv(E.EnvConfig(task="push", render=False, max_steps=80)),
+            E.make_variant("image_blur/intermittent100"),
+        )
+    with pytest.raises(ValueError, match="stop"):
+        Schedule(start=10, stop=5)

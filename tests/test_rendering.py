@@ -1,0 +1,42 @@
+import sys
+
+import numpy as np
+import pytest
+
+import vlashield.envs as E
+from vlashield.envs import rendering
+
+
+def test_headless_backend_chosen_and_renders(make_env):
+    assert E.GL_BACKEND in ("egl", "osmesa")
+    env = make_env("push", image_size=64)
+    obs, _ = env.reset(3)
+    img = obs["images"]["corner"]
+    assert img.shape == (64, 64, 3) and img.dtype == np.uint8
+    assert img.std() > 10  # a real scene, not a blank buffer
+
+
+def test_images_are_right_way_up(make_env):
+    # The corner camera sees the wooden table in the lower half of the frame and the wall above it.
+    img = make_env("push", image_size=96).reset(0)[0]["images"]["corner"].astype(int)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    wood = (r - b > 25) & (g - b > 8)  # brown: red and green well above blue (the red arm has low green)
+    assert wood[48:].mean() > 0.4 > 0.05 > wood[:48].mean()
+
+
+def test_fast_settings_applied(make_env):
+    m = make_env("push").env.model
+    assert m.light_castshadow.sum() == 0 and m.mat_reflectance.sum() == 0 and m.vis.quality.offsamples == 0
+
+
+def test_no_backend_gives_clear_error(monkeypatch):
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.delitem(sys.modules, "mujoco")
+    monkeypatch.setattr(rendering, "_backend_works", lambda name: (False, f"{name} missing"))
+    with pytest.raises(rendering.RenderBackendError, match="libosmesa6"):
+        rendering.ensure_gl_backend()
+
+
+def test_user_backend_respected(monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert rendering.ensure_gl_backend() == "osmesa"
