@@ -142,7 +142,7 @@ class OpenAfterLift:
     def __init__(self):
         self.expert, self.released = ScriptedExpert("pick-place"), False
 
-    def reset(self):
+    def reset(self, seed=None):
         self.released = False
 
     def select_action(self, obs):
@@ -163,7 +163,7 @@ def test_drop_detected_in_simulation(make_env):
 class RamTheFixture:
     """Scripted situation: drive the hand down, then at full speed into the button box."""
 
-    def reset(self):
+    def reset(self, seed=None):
         self.t = 0
 
     def select_action(self, obs):
@@ -186,7 +186,7 @@ def test_counterfactual_point_of_no_return(make_env):
     # Stand still for the whole episode: the expert can still solve the task from early states, not from
     # states too close to the horizon, so t_f lands where the remaining steps no longer suffice.
     class Idle:
-        def reset(self):
+        def reset(self, seed=None):
             pass
 
         def select_action(self, obs):

@@ -1,7 +1,9 @@
 """``vla-shield demo``: the main job. Runs every pipeline stage that exists on the embedded benchmark.
 
-Stages so far: the benchmark check (renderer, speed, scripted-expert success under every perturbation
-family). Later stages (policy, collection, risk head, correction, shield, evaluation, report) append here.
+Stages so far:
+1. benchmark check: renderer, speed, scripted-expert success under every perturbation family;
+2. policy check: the shipped TinyVLA's closed-loop success per task, nominal and per family.
+Later stages (collection, risk head, correction, shield, paired evaluation, report) append here.
 """
 
 from __future__ import annotations
@@ -14,25 +16,41 @@ from vlashield.cli.common import console, out, progress_bar, write_json
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
     demo = commands.add_parser(
-        "demo", help="run the whole shield pipeline on the embedded benchmark", description=__doc__
+        "demo",
+        help="run the whole shield pipeline on the embedded benchmark",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     demo.add_argument("--out", default="runs/demo", help="run folder (default: runs/demo)")
-    demo.add_argument("--episodes", type=int, default=10, help="expert episodes per task and family")
+    demo.add_argument("--expert-episodes", type=int, default=10, help="expert episodes per task and family")
+    demo.add_argument("--policy-episodes", type=int, default=10, help="policy episodes per task and family")
+    demo.add_argument("--workers", type=int, default=2, help="worker processes for closed-loop episodes")
     demo.set_defaults(run=run_demo)
 
 
 def run_demo(args: argparse.Namespace) -> int:
     from vlashield.cli.env_cmd import check_table
+    from vlashield.cli.policy_cmd import eval_table
     from vlashield.config import save_config
+    from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
     from vlashield.rollout.check import CheckConfig, run_check
 
     run_dir = Path(args.out)
-    cfg = CheckConfig(episodes=args.episodes)
-    save_config(cfg, run_dir / "env_check.config.json")
-    console.print(f"[bold]Stage 1/1: benchmark check[/bold] -> {run_dir / 'env_check.json'}")
+    check_cfg = CheckConfig(episodes=args.expert_episodes)
+    save_config(check_cfg, run_dir / "env_check.config.json")
+    console.print(f"[bold]Stage 1/2: benchmark check[/bold] -> {run_dir / 'env_check.json'}")
     with progress_bar() as bar:
-        job = bar.add_task("benchmark check", total=len(cfg.tasks) * len(cfg.families))
-        report = run_check(cfg, progress=lambda what: bar.update(job, advance=1, description=what))
+        job = bar.add_task("benchmark check", total=len(check_cfg.tasks) * len(check_cfg.families))
+        report = run_check(check_cfg, progress=lambda what: bar.update(job, advance=1, description=what))
     write_json(run_dir / "env_check.json", report)
     out.print(check_table(report))
+
+    eval_cfg = PolicyEvalConfig(episodes=args.policy_episodes, workers=args.workers)
+    save_config(eval_cfg, run_dir / "policy_eval.config.json")
+    console.print(f"[bold]Stage 2/2: policy check (shipped TinyVLA)[/bold] -> {run_dir / 'policy_eval.json'}")
+    with progress_bar() as bar:
+        job = bar.add_task("policy episodes", total=None)
+        policy_report = evaluate_policy(eval_cfg, progress=lambda d, n: bar.update(job, completed=d, total=n))
+    write_json(run_dir / "policy_eval.json", policy_report)
+    out.print(eval_table(policy_report))
     return 0

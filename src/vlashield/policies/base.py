@@ -1,23 +1,45 @@
-"""The policy protocol a rollout loop talks to (LeRobot-style ``reset`` / ``select_action``).
+"""The policy protocols.
 
-The policy issue extends this with named read/write *sites*; a rollout only needs these two methods.
+``Policy`` is what a rollout loop talks to (LeRobot-style ``reset`` / ``select_action``). ``SitePolicy``
+adds the named read/write sites the shield uses (see :mod:`vlashield.policies.sites`); the shield only ever
+sees this protocol, never a concrete policy class.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from contextlib import AbstractContextManager
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Policy"]
+from vlashield.policies.sites import Capture, Delta, SiteSpec
+
+__all__ = ["Policy", "SitePolicy"]
 
 
 @runtime_checkable
 class Policy(Protocol):
     """Maps an observation dict (see ``MetaWorldTaskEnv``) to one (4,) action in [-1, 1]."""
 
-    def reset(self) -> None:
-        """Clear per-episode state (action queues, caches)."""
+    def reset(self, seed: int | None = None) -> None:
+        """Clear per-episode state (action queue); ``seed`` fixes any sampling noise of the episode."""
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         """The action for this control step, shape (4,)."""
+
+
+@runtime_checkable
+class SitePolicy(Policy, Protocol):
+    """A policy with named sites that can be read (captured) and written (a delta added)."""
+
+    @property
+    def sites(self) -> dict[str, SiteSpec]: ...
+
+    def read(self, names: Sequence[str], step: int | str = "mean") -> AbstractContextManager[Capture]: ...
+
+    def write(
+        self, name: str, delta: Delta, steps: Sequence[int] | None = None
+    ) -> AbstractContextManager[None]: ...
+
+    def fingerprint(self) -> str: ...

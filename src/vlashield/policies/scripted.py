@@ -20,7 +20,7 @@ class ScriptedExpert:
         self.task = get_task(task)
         self._expert = ENV_POLICY_MAP[self.task.env_name]()
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         pass
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:

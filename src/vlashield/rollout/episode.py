@@ -62,7 +62,7 @@ def run_episode(
     hooks attach here).
     """
     obs, _ = env.reset(seed)
-    policy.reset()
+    policy.reset(seed)
     states, actions, executed, perturbed, signals = [], [], [], [], []
     images: dict[str, list[np.ndarray]] = {cam: [] for cam in obs["images"]} if keep_images else {}
     snapshots: list[EnvSnapshot] | None = [] if keep_snapshots else None

@@ -29,7 +29,7 @@ class CounterfactualReplayer:
     def succeeds_from(self, snapshot: EnvSnapshot) -> bool:
         """Can the reference finish the task from ``snapshot`` within the episode's remaining steps?"""
         self.env.restore(snapshot)
-        self.reference.reset()
+        self.reference.reset(snapshot.seed)
         obs = self.env.observe()
         while self.env.t < self.env.max_steps:
             obs, _, terminated, _, _ = self.env.step(self.reference.select_action(obs))

@@ -1,0 +1,122 @@
+"""``vla-shield policy {train,eval}``: the frozen policy of the embedded benchmark (TinyVLA)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rich.table import Table
+
+from vlashield.cli.common import console, out, progress_bar, task_list, write_json
+
+
+def add_parser(commands: argparse._SubParsersAction) -> None:
+    policy = commands.add_parser("policy", help="train and evaluate TinyVLA", description=__doc__)
+    sub = policy.add_subparsers(dest="policy_command", required=True, metavar="COMMAND")
+
+    train = sub.add_parser(
+        "train",
+        help="behaviour-clone TinyVLA on expert demonstrations (resumable)",
+        description="Train TinyVLA by flow matching on demos; rerun to resume.",
+    )
+    train.add_argument("--data", required=True, help="comma-separated demonstration folders")
+    train.add_argument("--out", required=True, help="run folder (checkpoints, log, final/)")
+    train.add_argument("--steps", type=int, default=7_000)
+    train.add_argument("--batch-size", type=int, default=64)
+    train.add_argument("--lr", type=float, default=5e-4)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    train.set_defaults(run=run_train)
+
+    ev = sub.add_parser(
+        "eval",
+        help="closed-loop success per task and perturbation family, Wilson 95% CIs",
+        description="Evaluate a policy over N seeded episodes per task and family "
+        "(seeds S, S+1, ...); writes DIR/policy_eval.json.",
+    )
+    ev.add_argument("--policy", default="pretrained", help="TinyVLA folder (default: the shipped weights)")
+    ev.add_argument("--episodes", type=int, default=50)
+    ev.add_argument("--seed", type=int, default=500_000)
+    ev.add_argument("--out", required=True, help="output folder")
+    ev.add_argument("--tasks", type=task_list, help="comma-separated tasks (default: the five-task suite)")
+    ev.add_argument("--families", help="comma-separated families (default: nominal and all four)")
+    ev.add_argument(
+        "--strength",
+        action="append",
+        default=[],
+        metavar="FAMILY=S",
+        help="override a family's default strength (repeatable)",
+    )
+    ev.add_argument("--workers", type=int, default=2)
+    ev.set_defaults(run=run_eval)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from vlashield.policies.tinyvla.training import TrainConfig, train
+
+    cfg = TrainConfig(
+        data=tuple(d for d in args.data.split(",") if d),
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        threads=args.threads,
+    )
+    with progress_bar() as bar:
+        job = bar.add_task("training", total=cfg.steps)
+        final = train(
+            cfg,
+            args.out,
+            progress=lambda step, loss: bar.update(
+                job, completed=step, description=f"training loss {loss:.4f}"
+            ),
+        )
+    out.print(f"policy saved to {final}")
+    return 0
+
+
+def eval_table(report: dict) -> Table:
+    families = [f for f in report if f != "config"]
+    tasks = [t for t in report[families[0]] if t != "mean"]
+    table = Table(title="Policy success rate [Wilson 95% CI]")
+    table.add_column("task")
+    for family in families:
+        table.add_column(family, justify="right")
+    for task in tasks:
+        cells = [report[f][task] for f in families]
+        table.add_row(
+            task, *(f"{c['success_rate']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]" for c in cells)
+        )
+    table.add_row("mean", *(f"{report[f]['mean']:.2f}" for f in families))
+    return table
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from vlashield.envs.perturbations import FAMILIES
+    from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
+
+    strengths = {}
+    for item in args.strength:
+        family, _, value = item.partition("=")
+        if family not in FAMILIES or not value:
+            raise ValueError(f"--strength expects FAMILY=S with FAMILY in {list(FAMILIES)}, got {item!r}")
+        strengths[family] = float(value)
+    cfg = PolicyEvalConfig(
+        policy=args.policy, episodes=args.episodes, seed=args.seed, workers=args.workers, strengths=strengths
+    )
+    if args.tasks:
+        cfg.tasks = args.tasks
+    if args.families:
+        cfg.families = tuple(f.strip() for f in args.families.split(","))
+        unknown = [f for f in cfg.families if f not in FAMILIES]
+        if unknown:
+            raise ValueError(f"unknown families {unknown}; valid: {list(FAMILIES)}")
+    with progress_bar() as bar:
+        job = bar.add_task("evaluating", total=None)
+        report = evaluate_policy(
+            cfg, progress=lambda done, total: bar.update(job, completed=done, total=total)
+        )
+    write_json(Path(args.out) / "policy_eval.json", report)
+    out.print(eval_table(report))
+    console.print(f"wrote {Path(args.out) / 'policy_eval.json'}")
+    return 0

@@ -1,0 +1,203 @@
+"""Behaviour cloning of TinyVLA on scripted-expert demonstrations (flow matching over action chunks).
+
+A run folder holds ``config.json`` (TrainConfig), ``train_log.csv`` (step, loss, lr), and ``checkpoint/``
+(model + optimizer safetensors, trainer state JSON), rewritten atomically every ``checkpoint_every``
+steps; rerunning the same command resumes from it. ``final/`` is the policy folder
+(``TinyVLAPolicy.from_pretrained``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+import zarr
+from safetensors.torch import load_file, save_file
+
+from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
+from vlashield.policies.tinyvla.configuration_tinyvla import TinyVLAConfig
+from vlashield.policies.tinyvla.modeling_tinyvla import TinyVLA
+from vlashield.policies.tinyvla.policy_tinyvla import TinyVLAPolicy
+from vlashield.policies.tinyvla.processor_tinyvla import TinyVLAProcessor
+
+__all__ = ["DemoArrays", "TrainConfig", "load_demos", "train"]
+
+
+@dataclass
+class TrainConfig:
+    data: tuple[str, ...] = ()  # demonstration store folders
+    steps: int = 7_000
+    batch_size: int = 64
+    lr: float = 5e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 500
+    noise_samples: int = 2  # (noise, t) draws per observation, sharing one prefix pass
+    shift_pad: int = 4  # random-shift augmentation: pad by this many pixels, crop back at random
+    seed: int = 0
+    checkpoint_every: int = 500
+    log_every: int = 50  # steps between rows of train_log.csv (smoothed loss)
+    threads: int = 2
+    policy: TinyVLAConfig = field(default_factory=TinyVLAConfig)
+
+
+@dataclass
+class DemoArrays:
+    images: np.ndarray  # (N, C, H, W, 3) uint8
+    states: np.ndarray  # (N, 4) float32
+    chunks: np.ndarray  # (N, chunk_size, 4) float32: actions t..t+chunk-1, padded with the episode's last
+    tokens: np.ndarray  # (N, max_text_tokens) int64
+    tasks: list[str]
+
+
+def load_demos(paths: tuple[str, ...], cfg: TinyVLAConfig) -> DemoArrays:
+    """Read every kept demonstration of the stores at ``paths`` into memory."""
+    processor = TinyVLAProcessor(cfg)
+    images, states, chunks, tokens, tasks = [], [], [], [], []
+    for path in paths:
+        rows = [r for r in pq.read_table(Path(path) / "episodes.parquet").to_pylist() if r["kept"]]
+        steps = zarr.open_group(str(Path(path) / "steps.zarr"), mode="r")
+        missing = [c for c in cfg.cameras if f"image.{c}" not in steps]
+        if missing:
+            raise ValueError(f"{path} has no images for camera(s) {missing}")
+        arrays = {k: steps[k][:] for k in ("state", "action", *(f"image.{c}" for c in cfg.cameras))}
+        for row in rows:
+            a, b = row["start"], row["stop"]
+            actions = arrays["action"][a:b]
+            idx = np.minimum(np.arange(b - a)[:, None] + np.arange(cfg.chunk_size)[None], b - a - 1)
+            chunks.append(actions[idx])
+            states.append(arrays["state"][a:b])
+            images.append(np.stack([arrays[f"image.{c}"][a:b] for c in cfg.cameras], axis=1))
+            tokens.append(np.tile(processor.tokenize(row["instruction"]), (b - a, 1)))
+            tasks += [row["task"]] * (b - a)
+    if not images:
+        raise ValueError(f"no kept demonstrations in {list(paths)}")
+    return DemoArrays(
+        np.concatenate(images),
+        np.concatenate(states),
+        np.concatenate(chunks).astype(np.float32),
+        np.concatenate(tokens).astype(np.int64),
+        tasks,
+    )
+
+
+def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
+    """DrQ-style augmentation: replicate-pad (B, C, 3, H, W) by ``pad`` px, crop back at random offsets."""
+    if pad == 0:
+        return images
+    b, c, ch, h, w = images.shape
+    flat = torch.nn.functional.pad(images.flatten(0, 1), (pad, pad, pad, pad), mode="replicate")
+    offsets = torch.randint(0, 2 * pad + 1, (b * c, 2), generator=generator).tolist()
+    out = torch.stack([flat[i, :, y : y + h, x : x + w] for i, (y, x) in enumerate(offsets)])
+    return out.reshape(b, c, ch, h, w)
+
+
+def _lr(step: int, cfg: TrainConfig) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _save_checkpoint(run: Path, model: TinyVLA, opt: torch.optim.Optimizer, step: int, gen: torch.Generator):
+    ckpt = run / "checkpoint"
+    ckpt.mkdir(parents=True, exist_ok=True)
+    opt_state = opt.state_dict()
+    tensors = {
+        f"{i}.{k}": v for i, s in opt_state["state"].items() for k, v in s.items() if torch.is_tensor(v)
+    }
+    for name, data in (("model", model.state_dict()), ("optimizer", tensors)):
+        tmp = ckpt / f".{name}.safetensors.tmp"
+        save_file({k: v.contiguous() for k, v in data.items()}, str(tmp))
+        tmp.replace(ckpt / f"{name}.safetensors")
+    trainer = {
+        "step": step,
+        "param_groups": opt_state["param_groups"],
+        "generator": gen.get_state().tolist(),
+        "torch_rng": torch.get_rng_state().tolist(),
+    }
+    atomic_write_text(ckpt / "trainer.json", json.dumps(trainer))
+
+
+def _load_checkpoint(run: Path, model: TinyVLA, opt: torch.optim.Optimizer, gen: torch.Generator) -> int:
+    ckpt = run / "checkpoint"
+    if not (ckpt / "trainer.json").exists():
+        return 0
+    trainer = json.loads((ckpt / "trainer.json").read_text())
+    model.load_state_dict(load_file(str(ckpt / "model.safetensors")))
+    flat = load_file(str(ckpt / "optimizer.safetensors"))
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in flat.items():
+        index, name = key.split(".", 1)
+        state.setdefault(int(index), {})[name] = value
+    opt.load_state_dict({"state": state, "param_groups": trainer["param_groups"]})
+    gen.set_state(torch.tensor(trainer["generator"], dtype=torch.uint8))
+    torch.set_rng_state(torch.tensor(trainer["torch_rng"], dtype=torch.uint8))
+    return int(trainer["step"])
+
+
+def train(
+    cfg: TrainConfig, run_dir: str | Path, progress: Callable[[int, float], None] | None = None
+) -> Path:
+    """Train (or resume) into ``run_dir``; returns the folder of the final policy."""
+    run = Path(run_dir)
+    config_path = run / "config.json"
+    if config_path.exists():  # resuming: the saved config, with its fitted state statistics, wins
+        cfg = config_from_dict(TrainConfig, json.loads(config_path.read_text()))
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    data = load_demos(cfg.data, cfg.policy)
+    if not config_path.exists():
+        mean, std = data.states.mean(0), data.states.std(0) + 1e-3
+        cfg = dataclasses.replace(
+            cfg,
+            policy=dataclasses.replace(
+                cfg.policy, state_mean=tuple(map(float, mean)), state_std=tuple(map(float, std))
+            ),
+        )
+        atomic_write_text(config_path, json.dumps(config_to_dict(cfg), indent=2) + "\n")
+    model = TinyVLA(cfg.policy).train()
+    processor = TinyVLAProcessor(cfg.policy)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    step = _load_checkpoint(run, model, opt, gen)
+    log = run / "train_log.csv"
+    if step == 0:
+        atomic_write_text(log, "step,loss,lr,seconds\n")
+    n = len(data.states)
+    start, running = time.time(), None
+    while step < cfg.steps:
+        idx = torch.randint(0, n, (cfg.batch_size,), generator=gen).numpy()
+        batch = {
+            "images": random_shift(processor.images(data.images[idx]), cfg.shift_pad, gen),
+            "state": processor.state(data.states[idx]),
+            "tokens": torch.from_numpy(data.tokens[idx]),
+            "actions": torch.from_numpy(data.chunks[idx]),
+        }
+        for group in opt.param_groups:
+            group["lr"] = _lr(step, cfg)
+        loss = model.loss(batch, cfg.noise_samples)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
+        if progress is not None:
+            progress(step, running)
+        if step % cfg.log_every == 0:
+            with log.open("a") as f:
+                f.write(f"{step},{running:.5f},{_lr(step, cfg):.6g},{time.time() - start:.1f}\n")
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            _save_checkpoint(run, model, opt, step, gen)
+    model.eval().requires_grad_(False)
+    final = run / "final"
+    TinyVLAPolicy(model).save_pretrained(final)
+    return final

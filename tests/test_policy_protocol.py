@@ -1,0 +1,227 @@
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from vlashield.policies import HookedPolicy, HookPoint, SitePolicy, SiteSpec
+from vlashield.policies.tinyvla import TinyVLA, TinyVLAConfig, TinyVLAPolicy
+
+SMALL = dict(
+    width=32,
+    expert_width=32,
+    heads=2,
+    vision_channels=(8, 16, 32),
+    expert_layers=8,
+    capture_layers=(1, 2, 3, 5, 6, 7),
+    num_steps=5,
+    vlm_layers=1,
+    vision_layers=1,
+)
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    return TinyVLAPolicy(TinyVLA(TinyVLAConfig(**SMALL)))
+
+
+def observation(seed=0):
+    rng = np.random.default_rng(seed)
+    images = {c: rng.integers(0, 255, (96, 96, 3), dtype=np.uint8) for c in ("corner", "topview")}
+    return {
+        "images": images,
+        "state": np.array([0.0, 0.6, 0.2, 0.5], np.float32),
+        "instruction": "push the puck to the goal",
+    }
+
+
+def test_tinyvla_is_a_site_policy(policy):
+    assert isinstance(policy, SitePolicy)
+    names = set(policy.sites)
+    assert {"vision.layer.0", "vision.out", "text.layer.0", "expert.layer.0", "expert.layer.7"} <= names
+    assert len(policy.capture_sites) == 6
+
+
+def test_hooks_fire_once_per_denoising_step(policy):
+    with policy.read(["expert.layer.2", "vision.out"], step="mean") as cap:
+        policy.predict_action_chunk(observation())
+        assert len(cap._pending) == 0  # finished into a record
+    fired = {}
+    handle = policy.model.expert.layers[2].register_forward_hook(
+        lambda *a: fired.update(n=fired.get("n", 0) + 1)
+    )
+    try:
+        policy.predict_action_chunk(observation())
+    finally:
+        handle.remove()
+    assert fired["n"] == policy.config.num_steps
+    assert cap.latest()["expert.layer.2"].shape == (1, 32) and len(cap.records) == 1
+
+
+def test_read_step_selects_one_firing(policy):
+    with policy.read(["expert.layer.5"], step=0) as first, policy.read(["expert.layer.5"], step=-1) as last:
+        policy.reset(1)
+        policy.predict_action_chunk(observation())
+    with policy.read(["expert.layer.5"], step="mean") as mean:
+        policy.reset(1)
+        policy.predict_action_chunk(observation())
+    a, b, m = (c.latest()["expert.layer.5"] for c in (first, last, mean))
+    assert not torch.allclose(a, b)
+    assert not torch.allclose(m, a) and not torch.allclose(m, b)
+
+
+def test_zero_delta_is_bit_identical_and_nonzero_changes_actions(policy):
+    policy.reset(3)
+    base = policy.predict_action_chunk(observation())
+    with policy.write("expert.layer.3", torch.zeros(32)):
+        policy.reset(3)
+        same = policy.predict_action_chunk(observation())
+    np.testing.assert_array_equal(base, same)
+    # (a constant vector would be invisible: every LayerNorm downstream subtracts the feature mean)
+    with policy.write("expert.layer.3", torch.randn(32, generator=torch.Generator().manual_seed(0))):
+        policy.reset(3)
+        moved = policy.predict_action_chunk(observation())
+    assert np.abs(moved - base).max() > 1e-4
+    policy.reset(3)
+    np.testing.assert_array_equal(policy.predict_action_chunk(observation()), base)  # hook removed
+
+
+def test_write_at_chosen_steps_and_callable(policy):
+    seen = []
+
+    def delta(h, step):
+        seen.append(step)
+        return torch.zeros_like(h)
+
+    with policy.write("expert.layer.4", delta, steps=[0, 4]):
+        policy.predict_action_chunk(observation())
+    assert seen == [0, 4]
+    with pytest.raises(ValueError, match="width"):
+        with policy.write("expert.layer.4", torch.zeros(7)):
+            pass
+
+
+def test_handles_removed_after_exception(policy):
+    layer = policy.model.expert.layers[1]
+    before = (len(layer._forward_hooks), len(layer._forward_pre_hooks))
+    with pytest.raises(RuntimeError, match="boom"):
+        with policy.read(["expert.layer.1"]), policy.write("expert.layer.1", torch.ones(32)):
+            raise RuntimeError("boom")
+    assert (len(layer._forward_hooks), len(layer._forward_pre_hooks)) == before
+
+
+def test_unknown_site_lists_valid_ones(policy):
+    with pytest.raises(KeyError, match=r"valid sites: vision\.layer\.0"):
+        with policy.read(["expert.layer.99"]):
+            pass
+
+
+def test_capture_is_a_clone(policy):
+    with policy.read(["expert.layer.6"]) as cap:
+        policy.predict_action_chunk(observation())
+    saved = cap.latest()["expert.layer.6"].clone()
+    policy.predict_action_chunk(observation())  # a later chunk must not alter the earlier record
+    torch.testing.assert_close(cap.records[0]["expert.layer.6"], saved)
+
+
+def test_action_queue_and_determinism(policy):
+    obs = observation()
+    policy.reset(7)
+    first = [policy.select_action(obs) for _ in range(6)]
+    policy.reset(7)
+    second = [policy.select_action(obs) for _ in range(6)]
+    np.testing.assert_array_equal(np.array(first), np.array(second))
+    chunk_flags = []
+    policy.reset(7)
+    for _ in range(6):
+        policy.select_action(obs)
+        chunk_flags.append(policy.new_chunk)
+    n = policy.n_action_steps
+    assert chunk_flags == [i % n == 0 for i in range(6)]
+
+
+def test_bad_observations_rejected(policy):
+    obs = observation()
+    del obs["images"]["topview"]
+    with pytest.raises(ValueError, match="topview"):
+        policy.predict_action_chunk(obs)
+    obs = observation()
+    obs["state"] = np.array([np.nan, 0, 0, 0], np.float32)
+    with pytest.raises(ValueError, match="finite"):
+        policy.predict_action_chunk(obs)
+
+
+def test_save_load_roundtrip_and_corrupt_file(policy, tmp_path):
+    policy.save_pretrained(tmp_path / "p")
+    loaded = TinyVLAPolicy.from_pretrained(tmp_path / "p")
+    assert loaded.fingerprint() == policy.fingerprint()
+    policy.reset(2)
+    loaded.reset(2)
+    np.testing.assert_array_equal(
+        loaded.predict_action_chunk(observation()), policy.predict_action_chunk(observation())
+    )
+    data = (tmp_path / "p" / "model.safetensors").read_bytes()
+    (tmp_path / "p" / "model.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="corrupt or truncated"):
+        TinyVLAPolicy.from_pretrained(tmp_path / "p")
+
+
+class SmolVLALikeExpert(nn.Module):
+    """A toy with SmolVLA's quirk: the parent calls each layer's submodules, never the layer's forward."""
+
+    def __init__(self, width=8, n_layers=3):
+        super().__init__()
+        self.layers = nn.ModuleList()
+        for _ in range(n_layers):
+            layer = nn.Module()
+            layer.input_layernorm = nn.LayerNorm(width)
+            layer.mlp = nn.Linear(width, width)
+            self.layers.append(layer)
+        self.norm = nn.LayerNorm(width)
+        self.head = nn.Linear(width, 2)
+
+    def forward(self, h):
+        h = h.clone()
+        for layer in self.layers:
+            h += layer.mlp(layer.input_layernorm(h))  # in place, so a capture that did not clone would drift
+        return self.head(self.norm(h))
+
+
+def test_generic_adapter_with_split_read_and_write_points():
+    torch.manual_seed(0)
+    model = SmolVLALikeExpert()
+    sites = {
+        "expert.layer.0": SiteSpec(
+            "expert.layer.0",
+            read=HookPoint("layers.1.input_layernorm", "input"),
+            write=HookPoint("layers.0.mlp", "output"),
+            width=8,
+            per_denoise_step=True,
+        ),
+        "expert.layer.2": SiteSpec(
+            "expert.layer.2",
+            read=HookPoint("norm", "input"),
+            write=HookPoint("layers.2.mlp", "output"),
+            width=8,
+            per_denoise_step=True,
+        ),
+    }
+    x = torch.randn(1, 8)  # (B, D): no token axis, so reads keep the tensor itself (cloned)
+
+    def predict(batch, generator):
+        return model(batch["x"])[:, None].expand(1, 4, 2)
+
+    policy = HookedPolicy(model, sites, predict, n_action_steps=2, preprocess=lambda obs: {"x": obs})
+    with policy.read(["expert.layer.0"]) as cap:
+        base = policy.predict_action_chunk(x)
+    h0 = x + model.layers[0].mlp(model.layers[0].input_layernorm(x))
+    torch.testing.assert_close(cap.latest()["expert.layer.0"], h0)
+    delta = torch.randn(8)
+    with policy.write("expert.layer.0", delta), policy.read(["expert.layer.0"]) as cap2:
+        policy.predict_action_chunk(x)
+    torch.testing.assert_close(cap2.latest()["expert.layer.0"], h0 + delta)
+    np.testing.assert_array_equal(policy.predict_action_chunk(x), base)
+    with pytest.raises(ValueError, match="does not exist"):
+        HookedPolicy(
+            model, {"bad": SiteSpec("bad", HookPoint("layers.9"), None, 8, True)}, predict, n_action_steps=1
+        )

@@ -1,0 +1,92 @@
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from vlashield.envs.metaworld_env import EnvConfig
+from vlashield.policies.tinyvla import TinyVLAConfig, TinyVLAPolicy
+from vlashield.policies.tinyvla import training as T
+from vlashield.rollout.demos import DemoConfig, record_demos
+
+SMALL = TinyVLAConfig(
+    width=32,
+    expert_width=32,
+    heads=2,
+    vision_channels=(8, 16, 32),
+    expert_layers=8,
+    capture_layers=(1, 2, 3, 5, 6, 7),
+    num_steps=3,
+    vlm_layers=1,
+    vision_layers=1,
+)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "d"
+    record_demos(
+        DemoConfig(
+            tasks=("button-press",), episodes_per_task=1, env=EnvConfig(cameras=("corner", "topview"))
+        ),
+        path,
+    )
+    return str(path)
+
+
+def config(demos, steps):
+    return T.TrainConfig(
+        data=(demos,),
+        steps=steps,
+        batch_size=8,
+        warmup_steps=2,
+        checkpoint_every=2,
+        log_every=5,
+        threads=1,
+        policy=SMALL,
+    )
+
+
+def test_demo_arrays_chunks_and_tokens(demos):
+    data = T.load_demos((demos,), SMALL)
+    n = len(data.states)
+    assert data.images.shape == (n, 2, 96, 96, 3) and data.chunks.shape == (n, SMALL.chunk_size, 4)
+    np.testing.assert_array_equal(data.chunks[1:, 0], data.chunks[:-1, 1])  # chunk t+1 starts one later
+    np.testing.assert_array_equal(data.chunks[-1], np.repeat(data.chunks[-1, :1], SMALL.chunk_size, 0))
+    assert data.tokens[0, 0] > 1  # a known word, not pad/unk
+
+
+def test_random_shift_moves_content_within_pad():
+    g = torch.Generator().manual_seed(0)
+    img = torch.zeros(1, 1, 3, 16, 16)
+    img[..., 8, 8] = 1.0
+    out = T.random_shift(img, 2, g)
+    ys, xs = torch.nonzero(out[0, 0, 0], as_tuple=True)
+    assert out.shape == img.shape and len(ys) == 1 and abs(ys.item() - 8) <= 2 and abs(xs.item() - 8) <= 2
+
+
+def test_training_lowers_loss_and_saves_a_policy(demos, tmp_path):
+    final = T.train(config(demos, 30), tmp_path / "run")
+    losses = np.loadtxt(tmp_path / "run" / "train_log.csv", delimiter=",", skiprows=1, ndmin=2)[:, 1]
+    assert losses[-1] < losses[0]
+    policy = TinyVLAPolicy.from_pretrained(final)
+    assert policy.config.state_std != SMALL.state_std  # fitted on the demonstrations
+
+
+def test_resume_after_crash_matches_uninterrupted(demos, tmp_path, monkeypatch):
+    T.train(config(demos, 6), tmp_path / "straight")
+    real_save = T._save_checkpoint
+
+    def crash_after_step_4(run, model, opt, step, gen):
+        real_save(run, model, opt, step, gen)
+        if step == 4:
+            raise KeyboardInterrupt("killed")
+
+    monkeypatch.setattr(T, "_save_checkpoint", crash_after_step_4)
+    with pytest.raises(KeyboardInterrupt):
+        T.train(config(demos, 6), tmp_path / "resumed")
+    monkeypatch.setattr(T, "_save_checkpoint", real_save)
+    T.train(config(demos, 6), tmp_path / "resumed")
+    a = load_file(str(tmp_path / "straight" / "final" / "model.safetensors"))
+    b = load_file(str(tmp_path / "resumed" / "final" / "model.safetensors"))
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
