@@ -20,11 +20,16 @@ def make_env():
         env.close()
 
 
+def rendered(obs):
+    """The observation with its lazily rendered images materialised (safe to keep past the next step)."""
+    return {**obs, "images": dict(obs["images"])}
+
+
 def rollout_actions(env, seed, actions):
-    """Apply a fixed action sequence; returns per-step (obs, info) after each step, and the reset obs."""
+    """Apply a fixed action sequence; returns the last obs and per-step (obs, info), images rendered."""
     obs, _ = env.reset(seed)
     out = []
     for a in actions:
         obs, _, _, _, info = env.step(np.asarray(a, dtype=np.float64))
-        out.append((obs, info))
-    return obs, out
+        out.append((rendered(obs), info))
+    return rendered(obs), out

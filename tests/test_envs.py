@@ -6,6 +6,17 @@ from vlashield.policies import ScriptedExpert
 from vlashield.rollout.episode import run_episode
 
 
+def test_images_render_lazily_and_refuse_when_stale(make_env):
+    env = make_env("push")
+    obs, _ = env.reset(0)
+    kept, _ = env.reset(1)
+    image = kept["images"]["corner"]  # rendered now, for seed 1's state
+    env.step(np.zeros(4))
+    np.testing.assert_array_equal(kept["images"]["corner"], image)  # cached: still the old frame
+    with pytest.raises(RuntimeError, match="moved on"):
+        obs["images"]["corner"]  # never rendered, and the state has changed since
+
+
 def test_same_seed_same_goal_and_instruction(make_env):
     a, b = make_env("pick-place"), make_env("pick-place")
     oa, ia = a.reset(17)

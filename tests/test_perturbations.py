@@ -4,7 +4,7 @@ import pytest
 import vlashield.envs as E
 from vlashield.envs.perturbations import Schedule
 
-from .conftest import rollout_actions
+from .conftest import rendered, rollout_actions
 
 ACTIONS = np.tile([0.2, 0.1, -0.1, 0.3], (12, 1))  # small, so noise never hits the clip at +-1
 
@@ -12,14 +12,11 @@ ACTIONS = np.tile([0.2, 0.1, -0.1, 0.3], (12, 1))  # small, so noise never hits 
 def run_pair(make_env, variant, task="push", seed=3, actions=ACTIONS, strength=None):
     nominal = make_env(task)
     perturbed = make_env(task, variant, strength=strength)
-    return (
-        nominal.reset(seed)[0],
-        rollout_actions(nominal, seed, actions)[1],
-        nominal,
-        perturbed.reset(seed)[0],
-        rollout_actions(perturbed, seed, actions)[1],
-        perturbed,
-    )
+    first_n = rendered(nominal.reset(seed)[0])
+    first_p = rendered(perturbed.reset(seed)[0])
+    steps_n = rollout_actions(nominal, seed, actions)[1]
+    steps_p = rollout_actions(perturbed, seed, actions)[1]
+    return first_n, steps_n, nominal, first_p, steps_p, perturbed
 
 
 def test_variants_cover_table1():
@@ -88,8 +85,9 @@ def test_camera_shift_moves_camera_only(make_env):
     assert not np.allclose(env_p.env.model.cam_pos[cid], env_n.env.model.cam_pos[cid])
     np.testing.assert_array_equal(steps_n[-1][0]["privileged"], steps_p[-1][0]["privileged"])
     # The nominal pose comes back when the same model is observed unperturbed.
-    env_p.env.reset(3)
+    unperturbed = env_p.env.reset(3)[0]["images"]["corner"]
     np.testing.assert_array_equal(env_p.env.model.cam_pos, env_n.env.model.cam_pos)
+    np.testing.assert_array_equal(unperturbed, o0["images"]["corner"])
 
 
 @pytest.mark.parametrize(

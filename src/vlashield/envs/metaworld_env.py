@@ -12,6 +12,7 @@ layout for every seed.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -85,6 +86,31 @@ class EnvSnapshot:
     instruction: str
 
 
+class LazyImages(Mapping):
+    """``{camera: (H, W, 3) uint8}`` rendered on first access, for the state the observation was made in."""
+
+    def __init__(self, env: MetaWorldTaskEnv, version: int, before_render, after_render):
+        self._env, self._version = env, version
+        self._hooks = (before_render, after_render)
+        self._images: dict[str, np.ndarray] | None = None
+
+    def _load(self) -> dict[str, np.ndarray]:
+        if self._images is None:
+            if self._env._version != self._version:
+                raise RuntimeError("these images were never rendered and the environment has moved on since")
+            self._images = self._env._render(*self._hooks)
+        return self._images
+
+    def __getitem__(self, camera: str) -> np.ndarray:
+        return self._load()[camera]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._env.config.cameras)
+
+    def __len__(self) -> int:
+        return len(self._env.config.cameras)
+
+
 class MetaWorldTaskEnv:
     """A seeded Meta-World task returning VLA-style observations.
 
@@ -110,7 +136,6 @@ class MetaWorldTaskEnv:
         self.nominal_cam_quat = self.model.cam_quat.copy()
         for name, fovy in self.config.camera_fovy.items():
             self.model.cam_fovy[self.model.camera(name).id] = fovy
-        self.nominal_cam_fovy = self.model.cam_fovy.copy()
         if self.config.fast_render:
             apply_fast_render_settings(self.model)
         self._renderer = (
@@ -126,6 +151,7 @@ class MetaWorldTaskEnv:
         self.instruction = self.spec.instructions[0]
         self._privileged = np.zeros(39)
         self._last_info: dict[str, Any] = {}
+        self._version = 0  # bumped whenever the simulator state changes (stale lazy images then refuse)
 
     # ----------------------------------------------------------------------------------------- episode
     def reset(self, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -133,9 +159,7 @@ class MetaWorldTaskEnv:
         if not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         self.seed = int(seed)
-        self.model.cam_pos[:] = self.nominal_cam_pos
-        self.model.cam_quat[:] = self.nominal_cam_quat
-        self.model.cam_fovy[:] = self.nominal_cam_fovy
+        self._version += 1
         self._mw.seed(self.seed)
         privileged, _ = self._mw.reset()
         mujoco.mj_forward(self.model, self.data)  # the reset draws twice; refresh sites before rendering
@@ -157,6 +181,7 @@ class MetaWorldTaskEnv:
             raise ValueError(f"action must have shape (4,), got {action.shape}")
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action has non-finite values: {action}")
+        self._version += 1
         privileged, reward, _, _, info = self._mw.step(np.clip(action, -1.0, 1.0).astype(np.float32))
         self._privileged = np.asarray(privileged, dtype=np.float64)
         self.t += 1
@@ -170,11 +195,20 @@ class MetaWorldTaskEnv:
         reward, info = self.advance(action)
         return self.observe(), reward, info["success"], self.t >= self.max_steps, info
 
-    def observe(self) -> dict[str, Any]:
-        """The observation for the current state (renders every configured camera)."""
-        images = {}
+    def observe(
+        self,
+        before_render: Callable[[], None] | None = None,
+        after_render: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None,
+    ) -> dict[str, Any]:
+        """The observation for the current state.
+
+        Images render lazily, on first access, so a policy that only looks when it computes a new action
+        chunk pays for rendering only then. ``before_render`` may move cameras (poses are nominal
+        otherwise) and ``after_render`` may edit the images: this is where perturbations act.
+        """
+        images: Mapping[str, np.ndarray] = {}
         if self._renderer is not None:
-            images = {cam: self._renderer.render(self.data, cam) for cam in self.config.cameras}
+            images = LazyImages(self, self._version, before_render, after_render)
         return {
             "images": images,
             "state": self._privileged[:4].astype(np.float32),
@@ -183,8 +217,18 @@ class MetaWorldTaskEnv:
             "privileged": self._privileged.copy(),
         }
 
+    def _render(self, before_render, after_render) -> dict[str, np.ndarray]:
+        self.model.cam_pos[:] = self.nominal_cam_pos
+        self.model.cam_quat[:] = self.nominal_cam_quat
+        if before_render is not None:
+            before_render()
+        mujoco.mj_camlight(self.model, self.data)  # rendering reads data.cam_x*, derived from model.cam_*
+        images = {cam: self._renderer.render(self.data, cam) for cam in self.config.cameras}
+        return images if after_render is None else after_render(images)
+
     def refresh_privileged(self) -> None:
         """Recompute the current-frame part of the privileged observation after the state was edited."""
+        self._version += 1
         mujoco.mj_forward(self.model, self.data)
         self._privileged[:18] = self._mw._get_curr_obs_combined_no_goal()
 
@@ -264,6 +308,7 @@ class MetaWorldTaskEnv:
 
     def restore(self, snapshot: EnvSnapshot) -> None:
         """Return to ``snapshot`` exactly: replaying the same actions gives the same observations."""
+        self._version += 1
         mujoco.mj_setState(self.model, self.data, snapshot.physics, self._state_spec)
         for k, v in snapshot.python_state.items():
             setattr(self._mw, k, copy.deepcopy(v))

@@ -296,18 +296,19 @@ class PerturbedEnv:
         return "+".join(p.name for p in self.perturbations)
 
     def _observe(self, index: int) -> dict[str, Any]:
-        env = self.env
-        env.model.cam_pos[:] = env.nominal_cam_pos
-        env.model.cam_quat[:] = env.nominal_cam_quat
         live = [p for p in self.perturbations if p.active(index)]
-        for p in live:
-            p.camera(env, p.rng(self.seed, index))
-        mujoco.mj_camlight(env.model, env.data)  # rendering reads data.cam_x*, derived from model.cam_*
-        obs = env.observe()
-        for p in live:
-            rng = p.rng(self.seed, index)
-            obs["images"] = {cam: p.image(img, rng) for cam, img in obs["images"].items()}
-        return obs
+
+        def move_cameras() -> None:
+            for p in live:
+                p.camera(self.env, p.rng(self.seed, index))
+
+        def edit_images(images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+            for p in live:
+                rng = p.rng(self.seed, index)
+                images = {cam: p.image(img, rng) for cam, img in images.items()}
+            return images
+
+        return self.env.observe(move_cameras, edit_images)
 
     def reset(self, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
         _, info = self.env.reset(seed)
