@@ -15,6 +15,13 @@ COMMANDS = [
     ["demos"],
     ["demos", "record"],
     ["demos", "info"],
+    ["policy"],
+    ["policy", "train"],
+    ["policy", "eval"],
+    ["collect"],
+    ["dataset"],
+    ["dataset", "info"],
+    ["dataset", "split"],
 ]
 
 

@@ -2,8 +2,10 @@
 
 Stages so far:
 1. benchmark check: renderer, speed, scripted-expert success under every perturbation family;
-2. policy check: the shipped TinyVLA's closed-loop success per task, nominal and per family.
-Later stages (collection, risk head, correction, shield, paired evaluation, report) append here.
+2. policy check: the shipped TinyVLA's closed-loop success per task, nominal and per family;
+3. collection: the ``quick`` preset of labelled, perturbed episodes with six-site activations (Ray
+   workers), split by episode into train/val/test.
+Later stages (risk head, correction, shield, paired evaluation, report) append here.
 """
 
 from __future__ import annotations
@@ -25,20 +27,26 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     demo.add_argument("--expert-episodes", type=int, default=10, help="expert episodes per task and family")
     demo.add_argument("--policy-episodes", type=int, default=10, help="policy episodes per task and family")
     demo.add_argument("--workers", type=int, default=2, help="worker processes for closed-loop episodes")
+    demo.add_argument(
+        "--preset", default="quick", choices=("smoke", "quick", "paper"), help="collection size"
+    )
     demo.set_defaults(run=run_demo)
 
 
 def run_demo(args: argparse.Namespace) -> int:
+    from vlashield.cli.collect_cmd import dataset_table
     from vlashield.cli.env_cmd import check_table
     from vlashield.cli.policy_cmd import eval_table
     from vlashield.config import save_config
     from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
     from vlashield.rollout.check import CheckConfig, run_check
+    from vlashield.rollout.collect import PRESETS, collect
+    from vlashield.rollout.dataset import RolloutDataset
 
     run_dir = Path(args.out)
     check_cfg = CheckConfig(episodes=args.expert_episodes)
     save_config(check_cfg, run_dir / "env_check.config.json")
-    console.print(f"[bold]Stage 1/2: benchmark check[/bold] -> {run_dir / 'env_check.json'}")
+    console.print(f"[bold]Stage 1/3: benchmark check[/bold] -> {run_dir / 'env_check.json'}")
     with progress_bar() as bar:
         job = bar.add_task("benchmark check", total=len(check_cfg.tasks) * len(check_cfg.families))
         report = run_check(check_cfg, progress=lambda what: bar.update(job, advance=1, description=what))
@@ -47,10 +55,28 @@ def run_demo(args: argparse.Namespace) -> int:
 
     eval_cfg = PolicyEvalConfig(episodes=args.policy_episodes, workers=args.workers)
     save_config(eval_cfg, run_dir / "policy_eval.config.json")
-    console.print(f"[bold]Stage 2/2: policy check (shipped TinyVLA)[/bold] -> {run_dir / 'policy_eval.json'}")
+    console.print(f"[bold]Stage 2/3: policy check (shipped TinyVLA)[/bold] -> {run_dir / 'policy_eval.json'}")
     with progress_bar() as bar:
         job = bar.add_task("policy episodes", total=None)
         policy_report = evaluate_policy(eval_cfg, progress=lambda d, n: bar.update(job, completed=d, total=n))
     write_json(run_dir / "policy_eval.json", policy_report)
     out.print(eval_table(policy_report))
+
+    data_dir = run_dir / "dataset"
+    collect_cfg = PRESETS[args.preset]
+    console.print(f"[bold]Stage 3/3: collection ({args.preset} preset)[/bold] -> {data_dir}")
+    with progress_bar() as bar:
+        job = bar.add_task("episodes", total=None)
+        collect(
+            collect_cfg,
+            data_dir,
+            workers=args.workers,
+            progress=lambda d, n: bar.update(job, completed=d, total=n),
+        )
+    dataset = RolloutDataset(data_dir, verify=True)
+    splits = dataset.split()
+    info = dataset.info()
+    write_json(run_dir / "dataset_info.json", info)
+    out.print(dataset_table(info))
+    out.print(", ".join(f"{k}: {len(v)} episodes" for k, v in splits.items()))
     return 0

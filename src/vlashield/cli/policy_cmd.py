@@ -30,7 +30,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
 
     ev = sub.add_parser(
         "eval",
-        help="closed-loop success per task and perturbation family, Wilson 95% CIs",
+        help="closed-loop success per task and perturbation family, Wilson 95%% CIs",
         description="Evaluate a policy over N seeded episodes per task and family "
         "(seeds S, S+1, ...); writes DIR/policy_eval.json.",
     )

@@ -3,7 +3,7 @@
 Layout of a store folder (readable with plain ``zarr`` and ``pyarrow``, no vla-shield needed)::
 
     DIR/steps.zarr/<key>       arrays of shape (total_steps, ...), chunked along steps, zstd-compressed
-    DIR/episodes.parquet       one row per episode: its metadata plus ``start``/``stop`` step offsets
+    DIR/episodes.parquet       one row per episode: its metadata, ``start``/``stop`` step offsets, a crc32
     DIR/store.json             schema name and version, the config that produced the store
 
 Episode i's steps are ``steps[key][start_i:stop_i]``. Commit protocol: an episode's arrays are written
@@ -15,6 +15,7 @@ step, so a half-written episode is redone, never duplicated.
 from __future__ import annotations
 
 import json
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +29,15 @@ from vlashield.config import atomic_write_text
 __all__ = ["EpisodeStore", "StoreError"]
 
 STEP_CHUNK = 256  # steps per chunk along axis 0
+
+
+def _checksum(steps: dict[str, np.ndarray]) -> int:
+    """crc32 over an episode's step arrays (sorted by key), stored per episode to detect tampering."""
+    crc = 0
+    for key in sorted(steps):
+        crc = zlib.crc32(key.encode(), crc)
+        crc = zlib.crc32(np.ascontiguousarray(steps[key]).tobytes(), crc)
+    return crc
 
 
 class StoreError(RuntimeError):
@@ -45,13 +55,14 @@ class EpisodeStore:
         self,
         path: str | Path,
         schema: str,
-        config: dict[str, Any],
+        config: dict[str, Any] | None = None,
         *,
         version: int = 1,
         allow_config_change: bool = False,
+        readonly: bool = False,
     ):
         self.path = Path(path)
-        self.schema, self.version = schema, version
+        self.schema, self.version, self.readonly = schema, version, readonly
         meta_path = self.path / "store.json"
         if meta_path.exists():
             try:
@@ -63,15 +74,19 @@ class EpisodeStore:
                     f"{self.path} holds schema {meta.get('schema')!r} v{meta.get('version')}, "
                     f"expected {schema!r} v{version}"
                 )
-            if meta.get("config") != config and not allow_config_change:
+            if not readonly and meta.get("config") != config and not allow_config_change:
                 raise StoreError(
                     f"{self.path} was written with a different config; use a new folder, or pass "
                     "--append to add episodes made with this one deliberately"
                 )
+            self.config = meta.get("config")
+        elif readonly:
+            raise StoreError(f"{self.path} is not a {schema} store (no store.json)")
         else:
             self.path.mkdir(parents=True, exist_ok=True)
             atomic_write_text(meta_path, json.dumps({"schema": schema, "version": version, "config": config}))
-        self.steps = zarr.open_group(str(self.path / "steps.zarr"), mode="a")
+            self.config = config
+        self.steps = zarr.open_group(str(self.path / "steps.zarr"), mode="r" if readonly else "a")
         self.episodes = self._read_episodes()
         self._truncate_to_committed()
 
@@ -97,16 +112,29 @@ class EpisodeStore:
                     f"{self.path}: array {key!r} has {arr.shape[0]} steps but committed episodes need {n}; "
                     "the store is corrupt"
                 )
-            if arr.shape[0] > n:
+            if arr.shape[0] > n and not self.readonly:
                 arr.resize((n, *arr.shape[1:]))
 
     def episode_steps(self, index: int, key: str) -> np.ndarray:
         row = self.episodes[index]
         return self.steps[key][row["start"] : row["stop"]]
 
+    def verify(self) -> None:
+        """Recompute every episode's checksum; raises :class:`StoreError` naming the first mismatch."""
+        arrays = {key: arr[: self.total_steps] for key, arr in self.steps.arrays()}
+        for row in self.episodes:
+            steps = {key: value[row["start"] : row["stop"]] for key, value in arrays.items()}
+            if _checksum(steps) != row["checksum"]:
+                raise StoreError(
+                    f"{self.path}: episode {row['episode_index']} fails its checksum; the store was modified "
+                    "or corrupted after it was written"
+                )
+
     # ----------------------------------------------------------------------------------------- write
     def append(self, steps: dict[str, np.ndarray], episode: dict[str, Any]) -> None:
         """Add one episode: ``steps`` maps keys to arrays with the same first dimension (its length)."""
+        if self.readonly:
+            raise StoreError(f"{self.path} was opened read-only")
         lengths = {k: len(v) for k, v in steps.items()}
         if len(set(lengths.values())) > 1:
             raise ValueError(f"step arrays of one episode must have equal length, got {lengths}")
@@ -127,7 +155,13 @@ class EpisodeStore:
                 raise ValueError(f"step array {key!r}: got {got}, store has {has}")
             arr.resize((start + length, *arr.shape[1:]))
             arr[start : start + length] = value
-        row = {**episode, "episode_index": len(self.episodes), "start": start, "stop": start + length}
+        row = {
+            **episode,
+            "episode_index": len(self.episodes),
+            "start": start,
+            "stop": start + length,
+            "checksum": _checksum(steps),
+        }
         self._commit([*self.episodes, row])
 
     def _commit(self, rows: list[dict[str, Any]]) -> None:

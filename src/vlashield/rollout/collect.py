@@ -1,0 +1,276 @@
+"""Rollout collection with activation capture: the paper's Phase 1-2 dataset on the embedded benchmark.
+
+Every episode is one (task, variant, seed) triple. For each task, variant v gets ``variants[v]`` episodes
+with seeds ``seed, seed+1, ...``: the same seeds, hence the same layouts, for every variant, so nominal and
+perturbed episodes come in matched sets. Episodes are independent and run as Ray tasks on actors (one
+torch thread each), locally by default or on a cluster (``ray_address``); ``workers=0`` runs in-process.
+
+Each actor writes its own shard, ``DIR/shards/shard-<i>/`` (an :class:`EpisodeStore`), so there is no
+central writer; the driver only receives one summary row per episode. On a cluster DIR must be on a
+filesystem all nodes see. A restarted run reads the committed episodes of every shard and runs only the
+rest: finished episodes are kept exactly once, unfinished ones are redone.
+
+Per step (schema ``vlashield.rollouts`` v1, docs/datasets.md): ``act.<site>`` (T, D) float16 (the pooled
+activations of the chunk that produced the step's action), ``new_chunk``, ``action``, ``executed_action``,
+``state``, ``perturbed``, ``y``, ``ttf``, ``failure_type``, ``behaviour``, ``step`` and, if asked,
+``image.<camera>``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlashield.config import atomic_write_text, config_to_dict
+from vlashield.envs.perturbations import VARIANTS
+from vlashield.envs.tasks import DEFAULT_TASKS, get_task
+from vlashield.rollout.labels import LabelConfig
+from vlashield.rollout.store import EpisodeStore, StoreError
+
+__all__ = ["PRESETS", "CollectConfig", "collect", "load_policy"]
+
+DATASET_SCHEMA = "vlashield.rollouts"
+SHARD_SCHEMA = "vlashield.rollouts.shard"
+
+
+def _mix(nominal: int, each: int) -> dict[str, int]:
+    return {name: (nominal if name == "nominal" else each) for name in VARIANTS}
+
+
+@dataclass
+class CollectConfig:
+    """What to collect. ``variants`` maps a variant name to episodes per task."""
+
+    policy: str = "pretrained"  # a TinyVLA folder, or "pretrained" for the shipped weights
+    tasks: tuple[str, ...] = DEFAULT_TASKS
+    variants: dict[str, int] = field(default_factory=lambda: _mix(nominal=4, each=2))
+    seed: int = 1_000_000  # far from demonstration and evaluation seeds
+    sites: tuple[str, ...] = ()  # () = the policy's default capture sites
+    read_step: int | str = "mean"  # which denoising step's activations (see policies.sites)
+    keep_images: bool = False  # images dominate size: keep them only for videos
+    activation_dtype: str = "float16"
+    labels: LabelConfig = field(default_factory=LabelConfig)
+
+    def validate(self) -> None:
+        for task in self.tasks:
+            get_task(task)
+        unknown = sorted(set(self.variants) - set(VARIANTS))
+        if unknown:
+            raise ValueError(f"unknown variants {unknown}; valid: {list(VARIANTS)}")
+        if any(n < 0 for n in self.variants.values()):
+            raise ValueError("episode counts per variant must be >= 0")
+        if self.activation_dtype not in ("float16", "float32"):
+            raise ValueError(f"activation_dtype must be float16 or float32, got {self.activation_dtype!r}")
+
+    def episodes(self) -> list[tuple[str, str, int]]:
+        """Every (task, variant, seed) of the collection, in a fixed order."""
+        return [
+            (task, variant, self.seed + i)
+            for task in self.tasks
+            for variant, n in self.variants.items()
+            for i in range(n)
+        ]
+
+
+PRESETS: dict[str, CollectConfig] = {
+    # seconds: two tasks, nominal and one windowed variant, for tests and CI
+    "smoke": CollectConfig(
+        tasks=("button-press", "pick-place"), variants={"nominal": 1, "action_noise/intermittent50": 1}
+    ),
+    # the main job: 26 episodes per task (4 nominal + 2 of each of the 11 variants), a few minutes here
+    "quick": CollectConfig(),
+    # the paper's scale, ~5,000 episodes (100 nominal + 82 of each variant per task), for a cluster
+    "paper": CollectConfig(variants=_mix(nominal=100, each=82)),
+}
+
+
+def load_policy(path: str):
+    from vlashield.policies.tinyvla import PRETRAINED_DIR, TinyVLAPolicy
+
+    return TinyVLAPolicy.from_pretrained(PRETRAINED_DIR if path == "pretrained" else path)
+
+
+class EpisodeCollector:
+    """Runs and labels episodes with capture, writing them to one shard. One per worker process."""
+
+    def __init__(self, cfg: CollectConfig, shard_dir: str | Path, *, append: bool = False):
+        import torch
+
+        from vlashield.rollout.replay import CounterfactualReplayer
+
+        torch.set_num_threads(1)
+        self.cfg = cfg
+        self.policy = load_policy(cfg.policy)
+        self.sites = list(cfg.sites) or self.policy.capture_sites
+        self.store = EpisodeStore(shard_dir, SHARD_SCHEMA, config_to_dict(cfg), allow_config_change=append)
+        self._envs: dict[str, Any] = {}
+        self._replayers = {task: CounterfactualReplayer(task) for task in cfg.tasks}
+
+    def _env(self, task: str):
+        from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
+
+        if task not in self._envs:
+            pc = self.policy.config
+            self._envs[task] = MetaWorldTaskEnv(
+                EnvConfig(task=task, cameras=pc.cameras, image_size=pc.image_size)
+            )
+        return self._envs[task]
+
+    def run(self, task: str, variant: str, seed: int) -> dict[str, Any]:
+        """Collect, label and commit one episode; returns its episode row."""
+        from vlashield.envs.perturbations import PerturbedEnv, make_variant
+        from vlashield.rollout.episode import run_episode
+        from vlashield.rollout.replay import label_trajectory
+
+        started = time.time()
+        env = PerturbedEnv(self._env(task), make_variant(variant))
+        acts: dict[str, list[np.ndarray]] = {site: [] for site in self.sites}
+        fresh: list[bool] = []
+        with self.policy.read(self.sites, self.cfg.read_step) as capture:
+
+            def record(t: int, obs: dict, action: np.ndarray) -> None:
+                latest = capture.latest()
+                for site in self.sites:
+                    acts[site].append(latest[site][0].numpy())
+                fresh.append(self.policy.new_chunk)
+
+            traj = run_episode(
+                env, self.policy, seed, keep_images=self.cfg.keep_images, keep_snapshots=True, on_step=record
+            )
+        spec = get_task(task)
+        outcome, labels = label_trajectory(
+            traj, self.cfg.labels, liftable=spec.liftable, replayer=self._replayers[task]
+        )
+        dtype = np.dtype(self.cfg.activation_dtype)
+        steps = {f"act.{site}": np.stack(v).astype(dtype) for site, v in acts.items()}
+        if not all(np.isfinite(a).all() for a in steps.values()):
+            raise FloatingPointError(f"non-finite activations in {task} {variant} seed {seed}")
+        steps |= {f"image.{cam}": frames for cam, frames in traj.images.items()}
+        steps |= {
+            "new_chunk": np.array(fresh, dtype=bool),
+            "action": traj.actions.astype(np.float32),
+            "executed_action": traj.executed_actions.astype(np.float32),
+            "state": traj.states.astype(np.float32),
+            "perturbed": traj.perturbed,
+            "step": np.arange(traj.length, dtype=np.int32),
+            **labels,
+        }
+        family = VARIANTS[variant].family
+        row = {
+            "task": task,
+            "variant": variant,
+            "family": family,
+            "seed": seed,
+            "instruction": traj.instruction,
+            "success": outcome.success,
+            "failure_type": outcome.failure_type.value,
+            "t_f": -1 if outcome.t_f is None else outcome.t_f,
+            "t_f_rule": outcome.t_f_rule,
+            "behaviour": outcome.behaviour,
+            "length": traj.length,
+        }
+        self.store.append(steps, row)
+        return {**row, "shard": self.store.path.name, "started_at": started, "finished_at": time.time()}
+
+
+def _committed(out: Path) -> set[tuple[str, str, int]]:
+    done = set()
+    for shard in sorted((out / "shards").glob("shard-*")):
+        for row in EpisodeStore(shard, SHARD_SCHEMA, readonly=True).episodes:
+            done.add((row["task"], row["variant"], int(row["seed"])))
+    return done
+
+
+def _check_manifest(
+    out: Path, cfg: CollectConfig, fingerprint: str, sites: dict[str, int], append: bool
+) -> None:
+    manifest = {
+        "schema": DATASET_SCHEMA,
+        "version": 1,
+        "config": config_to_dict(cfg),
+        "policy_fingerprint": fingerprint,
+        "sites": sites,
+    }
+    path = out / "dataset.json"
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise StoreError(f"{path} is corrupt ({err})") from err
+        if old.get("policy_fingerprint") != fingerprint and not append:
+            raise StoreError(
+                f"{out} was collected with another policy ({old.get('policy_fingerprint')}, this one "
+                f"is {fingerprint}); use a new folder or --append deliberately"
+            )
+        if old.get("config") != manifest["config"] and not append:
+            raise StoreError(f"{out} was collected with a different config; use a new folder or --append")
+        if old.get("sites") != sites:
+            raise StoreError(f"{out} holds sites {old.get('sites')}, this run captures {sites}")
+        if not append:
+            return
+        manifest = {**old, "appended": [*old.get("appended", []), manifest["config"]]}
+    atomic_write_text(path, json.dumps(manifest, indent=2) + "\n")
+
+
+def collect(
+    cfg: CollectConfig,
+    out: str | Path,
+    *,
+    workers: int = 2,
+    ray_address: str | None = None,
+    append: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Collect every episode of ``cfg`` not yet in ``out``; returns the rows collected by this call."""
+    cfg.validate()
+    out = Path(out)
+    policy = load_policy(cfg.policy)
+    sites = list(cfg.sites) or policy.capture_sites
+    _check_manifest(out, cfg, policy.fingerprint(), {s: policy.sites[s].width for s in sites}, append)
+    todo = [spec for spec in cfg.episodes() if spec not in _committed(out)]
+    rows: list[dict[str, Any]] = []
+    if not todo:
+        return rows
+    if workers == 0:
+        collector = EpisodeCollector(cfg, out / "shards" / "shard-000", append=append)
+        for i, spec in enumerate(todo, start=1):
+            rows.append(collector.run(*spec))
+            if progress is not None:
+                progress(i, len(todo))
+        return rows
+    return _collect_with_ray(cfg, out, todo, workers, ray_address, append, progress)
+
+
+def _collect_with_ray(cfg, out, todo, workers, ray_address, append, progress) -> list[dict[str, Any]]:
+    import ray
+    from ray.util import ActorPool
+
+    started = not ray.is_initialized()
+    if started:
+        runtime = {"env_vars": {"OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "")}}
+        if ray_address:
+            ray.init(address=ray_address, runtime_env=runtime, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, runtime_env=runtime, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1)(EpisodeCollector)
+        actors = [
+            remote.remote(cfg, str(out / "shards" / f"shard-{i:03d}"), append=append) for i in range(workers)
+        ]
+        pool = ActorPool(actors)
+        rows = []
+        for i, row in enumerate(pool.map_unordered(lambda a, spec: a.run.remote(*spec), todo), start=1):
+            rows.append(row)
+            if progress is not None:
+                progress(i, len(todo))
+        return rows
+    finally:
+        if started:
+            ray.shutdown()

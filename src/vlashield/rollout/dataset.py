@@ -1,0 +1,147 @@
+"""Reading a collected rollout dataset: episodes across shards, step arrays, summary, episode-level splits."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlashield.config import atomic_write_text
+from vlashield.rollout.collect import DATASET_SCHEMA, SHARD_SCHEMA
+from vlashield.rollout.store import EpisodeStore, StoreError
+
+__all__ = ["RolloutDataset", "episode_id"]
+
+SPLITS = ("train", "val", "test")
+
+
+def episode_id(row: dict[str, Any]) -> str:
+    """The stable name of an episode: ``task|variant|seed``."""
+    return f"{row['task']}|{row['variant']}|{row['seed']}"
+
+
+class RolloutDataset:
+    """A read-only view of ``DIR``: ``episodes`` (rows with ``shard`` and ``id``), ``steps(key)``."""
+
+    def __init__(self, path: str | Path, verify: bool = False):
+        self.path = Path(path)
+        manifest_path = self.path / "dataset.json"
+        if not manifest_path.exists():
+            raise StoreError(f"{self.path} is not a rollout dataset (no dataset.json)")
+        self.manifest = json.loads(manifest_path.read_text())
+        if self.manifest.get("schema") != DATASET_SCHEMA:
+            raise StoreError(
+                f"{manifest_path} has schema {self.manifest.get('schema')!r}, expected {DATASET_SCHEMA!r}"
+            )
+        self.shards = [
+            EpisodeStore(p, SHARD_SCHEMA, readonly=True)
+            for p in sorted((self.path / "shards").glob("shard-*"))
+        ]
+        if verify:
+            for shard in self.shards:
+                shard.verify()
+        self.episodes = [
+            {**row, "shard": i, "id": episode_id(row)}
+            for i, shard in enumerate(self.shards)
+            for row in shard.episodes
+        ]
+        ids = [e["id"] for e in self.episodes]
+        if len(ids) != len(set(ids)):
+            dupes = [k for k, n in Counter(ids).items() if n > 1][:3]
+            raise StoreError(f"{self.path}: episodes stored twice ({dupes})")
+
+    @property
+    def sites(self) -> dict[str, int]:
+        return self.manifest["sites"]
+
+    def episode_steps(self, episode: dict[str, Any], key: str) -> np.ndarray:
+        return self.shards[episode["shard"]].episode_steps(episode["episode_index"], key)
+
+    def steps(self, key: str, episodes: list[dict[str, Any]] | None = None) -> np.ndarray:
+        """One step array concatenated over ``episodes`` (default: all, in ``self.episodes`` order)."""
+        chosen = self.episodes if episodes is None else episodes
+        by_shard: dict[int, np.ndarray] = {}
+        parts = []
+        for e in chosen:
+            if e["shard"] not in by_shard:
+                by_shard[e["shard"]] = self.shards[e["shard"]].steps[key][:]
+            parts.append(by_shard[e["shard"]][e["start"] : e["stop"]])
+        return np.concatenate(parts) if parts else np.zeros((0,))
+
+    def size_bytes(self) -> int:
+        return sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
+
+    def info(self) -> dict[str, Any]:
+        """Episodes, steps, size, failure rate by variant and by task, label balance, failure types."""
+
+        def rate(rows):
+            return {"episodes": len(rows), "failure_rate": float(np.mean([not r["success"] for r in rows]))}
+
+        by_variant, by_task = defaultdict(list), defaultdict(list)
+        for e in self.episodes:
+            by_variant[e["variant"]].append(e)
+            by_task[e["task"]].append(e)
+        y = self.steps("y") if self.episodes else np.zeros(0)
+        steps = int(sum(e["length"] for e in self.episodes))
+        activation_bytes = sum(
+            arr.nbytes_stored() for s in self.shards for k, arr in s.steps.arrays() if k.startswith("act.")
+        )
+        return {
+            "episodes": len(self.episodes),
+            "steps": steps,
+            "size_bytes": self.size_bytes(),
+            "activation_bytes_per_step_per_site": activation_bytes / max(1, steps * len(self.sites)),
+            "sites": self.sites,
+            "policy_fingerprint": self.manifest["policy_fingerprint"],
+            "failure_rate_by_variant": {k: rate(v) for k, v in sorted(by_variant.items())},
+            "failure_rate_by_task": {k: rate(v) for k, v in sorted(by_task.items())},
+            "failure_types": dict(Counter(e["failure_type"] for e in self.episodes if not e["success"])),
+            "behaviours": dict(Counter(e["behaviour"] for e in self.episodes)),
+            "label_balance": {
+                "positive_steps": int(y.sum()),
+                "fraction_positive": float(y.mean()) if len(y) else 0.0,
+            },
+            "splits": self.splits() is not None,
+        }
+
+    # ----------------------------------------------------------------------------------------- splits
+    def split(
+        self, fractions: tuple[float, float, float] = (0.7, 0.15, 0.15), seed: int = 0
+    ) -> dict[str, list[str]]:
+        """Episode-level train/val/test split, stratified by (task, variant); saved to ``splits.json``."""
+        if len(fractions) != 3 or any(f < 0 for f in fractions) or not np.isclose(sum(fractions), 1.0):
+            raise ValueError(f"fractions must be three non-negative numbers summing to 1, got {fractions}")
+        rng = np.random.default_rng(seed)
+        groups = defaultdict(list)
+        for e in self.episodes:
+            groups[(e["task"], e["variant"])].append(e["id"])
+        out: dict[str, list[str]] = {name: [] for name in SPLITS}
+        for key in sorted(groups):
+            ids = sorted(groups[key])
+            rng.shuffle(ids)
+            n_val, n_test = (round(f * len(ids)) for f in fractions[1:])
+            out["test"] += ids[:n_test]
+            out["val"] += ids[n_test : n_test + n_val]
+            out["train"] += ids[n_test + n_val :]
+        atomic_write_text(
+            self.path / "splits.json",
+            json.dumps({"fractions": list(fractions), "seed": seed, **out}, indent=2) + "\n",
+        )
+        return out
+
+    def splits(self) -> dict[str, list[str]] | None:
+        path = self.path / "splits.json"
+        if not path.exists():
+            return None
+        data = json.loads(path.read_text())
+        return {name: data[name] for name in SPLITS}
+
+    def split_episodes(self, name: str) -> list[dict[str, Any]]:
+        splits = self.splits()
+        if splits is None:
+            raise StoreError(f"{self.path} has no splits yet: run `vla-shield dataset split {self.path}`")
+        wanted = set(splits[name])
+        return [e for e in self.episodes if e["id"] in wanted]

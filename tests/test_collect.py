@@ -1,0 +1,164 @@
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from vlashield.envs.perturbations import make_variant
+from vlashield.policies.tinyvla import TinyVLA, TinyVLAConfig, TinyVLAPolicy
+from vlashield.rollout import collect as C
+from vlashield.rollout.dataset import RolloutDataset
+from vlashield.rollout.labels import EpisodeOutcome, FailureType, step_labels
+from vlashield.rollout.store import EpisodeStore, StoreError
+
+TINY = TinyVLAConfig(
+    width=32,
+    expert_width=32,
+    heads=2,
+    vision_channels=(8, 16, 32),
+    expert_layers=8,
+    capture_layers=(1, 2, 3, 5, 6, 7),
+    num_steps=3,
+    vlm_layers=1,
+    vision_layers=1,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("policy") / "tiny"
+    TinyVLAPolicy(TinyVLA(TinyVLAConfig(**dataclasses.asdict(TINY)))).save_pretrained(path)
+    return str(path)
+
+
+def small_config(policy, **kw):
+    variants = {"nominal": 1, "action_noise/intermittent50": 1, "joint_noise/intermittent": 1}
+    return C.CollectConfig(policy=policy, tasks=("button-press",), variants=variants, **kw)
+
+
+def snapshot(path):
+    ds = RolloutDataset(path, verify=True)
+    return {
+        e["id"]: {k: ds.episode_steps(e, k) for k in ("act.expert.layer.3", "y", "action")}
+        for e in ds.episodes
+    }
+
+
+def test_collects_labelled_episodes_with_activations(tiny_policy, tmp_path):
+    C.collect(small_config(tiny_policy), tmp_path / "d", workers=0)
+    ds = RolloutDataset(tmp_path / "d", verify=True)
+    assert len(ds.episodes) == 3 and set(ds.sites) == {f"expert.layer.{k}" for k in (1, 2, 3, 5, 6, 7)}
+    for e in ds.episodes:
+        act = ds.episode_steps(e, "act.expert.layer.5")
+        assert act.shape == (e["length"], 32) and act.dtype == np.float16
+        new_chunk = ds.episode_steps(e, "new_chunk")
+        assert new_chunk[0] and new_chunk.sum() == -(-e["length"] // TINY.n_action_steps)
+        # activations only change when a new chunk was computed
+        changed = np.any(act[1:] != act[:-1], axis=1)
+        assert not changed[~new_chunk[1:]].any()
+    assert "image.corner" not in ds.shards[0].steps
+
+
+def test_labels_agree_with_recomputation(tiny_policy, tmp_path):
+    C.collect(small_config(tiny_policy), tmp_path / "d", workers=0)
+    ds = RolloutDataset(tmp_path / "d")
+    for e in ds.episodes:
+        outcome = EpisodeOutcome(
+            e["success"],
+            FailureType(e["failure_type"]),
+            None if e["t_f"] < 0 else e["t_f"],
+            e["t_f_rule"],
+            e["behaviour"],
+        )
+        expected = step_labels(outcome, e["length"], ds.manifest["config"]["labels"]["horizon"])
+        for key in ("y", "ttf", "failure_type", "behaviour"):
+            np.testing.assert_array_equal(ds.episode_steps(e, key), expected[key])
+        schedule = make_variant(e["variant"])
+        np.testing.assert_array_equal(
+            ds.episode_steps(e, "perturbed"), [schedule.active(t) for t in range(e["length"])]
+        )
+        assert (e["behaviour"] == "failure") == (not e["success"])
+
+
+def test_resume_after_crash_loses_and_duplicates_nothing(tiny_policy, tmp_path, monkeypatch):
+    cfg = small_config(tiny_policy)
+    C.collect(cfg, tmp_path / "ref", workers=0)
+    calls = {"n": 0}
+    real = EpisodeStore._commit
+
+    def crash_on_second(self, rows):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt("killed")
+        real(self, rows)
+
+    monkeypatch.setattr(EpisodeStore, "_commit", crash_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        C.collect(cfg, tmp_path / "run", workers=0)
+    monkeypatch.setattr(EpisodeStore, "_commit", real)
+    assert len(RolloutDataset(tmp_path / "run").episodes) == 1
+    rows = C.collect(cfg, tmp_path / "run", workers=0)
+    assert len(rows) == 2
+    ref, run = snapshot(tmp_path / "ref"), snapshot(tmp_path / "run")
+    assert ref.keys() == run.keys()
+    for key in ref:
+        for name in ref[key]:
+            np.testing.assert_array_equal(ref[key][name], run[key][name])
+    assert C.collect(cfg, tmp_path / "run", workers=0) == []  # nothing left to do
+
+
+def test_other_config_or_policy_refused(tiny_policy, tmp_path):
+    C.collect(small_config(tiny_policy), tmp_path / "d", workers=0)
+    with pytest.raises(StoreError, match="different config"):
+        C.collect(small_config(tiny_policy, seed=5), tmp_path / "d", workers=0)
+    other = tmp_path / "other_policy"
+    torch.manual_seed(1)
+    TinyVLAPolicy(TinyVLA(TinyVLAConfig(**dataclasses.asdict(TINY)))).save_pretrained(other)
+    with pytest.raises(StoreError, match="another policy"):
+        C.collect(small_config(str(other)), tmp_path / "d", workers=0)
+    rows = C.collect(small_config(tiny_policy, seed=5), tmp_path / "d", workers=0, append=True)
+    assert len(rows) == 3 and len(RolloutDataset(tmp_path / "d").episodes) == 6
+
+
+def test_tampered_or_truncated_shard_detected(tiny_policy, tmp_path):
+    C.collect(small_config(tiny_policy), tmp_path / "d", workers=0)
+    shard = tmp_path / "d" / "shards" / "shard-000"
+    store = EpisodeStore(shard, C.SHARD_SCHEMA, readonly=True)
+    import zarr
+
+    arr = zarr.open_array(str(shard / "steps.zarr" / "act.expert.layer.3"), mode="r+")
+    arr[5] = arr[5] + 1
+    with pytest.raises(StoreError, match="checksum"):
+        RolloutDataset(tmp_path / "d", verify=True)
+    arr.resize((store.total_steps - 3, 32))
+    with pytest.raises(StoreError, match="corrupt"):
+        RolloutDataset(tmp_path / "d")
+
+
+def test_splits_are_episode_level_and_disjoint(tiny_policy, tmp_path):
+    cfg = C.CollectConfig(policy=tiny_policy, tasks=("button-press",), variants={"nominal": 6})
+    C.collect(cfg, tmp_path / "d", workers=0)
+    ds = RolloutDataset(tmp_path / "d")
+    splits = ds.split((0.5, 0.25, 0.25), seed=3)
+    ids = [set(splits[k]) for k in ("train", "val", "test")]
+    assert not (ids[0] & ids[1]) and not (ids[0] & ids[2]) and not (ids[1] & ids[2])
+    assert set().union(*ids) == {e["id"] for e in ds.episodes}
+    assert RolloutDataset(tmp_path / "d").splits() == splits  # stored in the dataset
+    with pytest.raises(ValueError, match="fractions"):
+        ds.split((0.5, 0.5, 0.5))
+
+
+def test_bad_collect_configs(tiny_policy):
+    with pytest.raises(ValueError, match="unknown variants"):
+        C.collect(C.CollectConfig(policy=tiny_policy, variants={"tornado": 1}), "/nonexistent", workers=0)
+    with pytest.raises(ValueError, match="unknown task"):
+        C.CollectConfig(tasks=("nope",)).validate()
+
+
+def test_smoke_preset_with_ray_workers(tiny_policy, tmp_path):
+    cfg = dataclasses.replace(C.PRESETS["smoke"], policy=tiny_policy)
+    rows = C.collect(cfg, tmp_path / "d", workers=2)
+    ds = RolloutDataset(tmp_path / "d", verify=True)
+    assert len(rows) == len(cfg.episodes()) == len(ds.episodes)
+    assert {r["shard"] for r in rows} <= {"shard-000", "shard-001"}
