@@ -162,3 +162,33 @@ def test_smoke_preset_with_ray_workers(tiny_policy, tmp_path):
     ds = RolloutDataset(tmp_path / "d", verify=True)
     assert len(rows) == len(cfg.episodes()) == len(ds.episodes)
     assert {r["shard"] for r in rows} <= {"shard-000", "shard-001"}
+
+
+def test_kill_9_mid_collection_then_same_command_resumes(tiny_policy, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from vlashield.config import save_config
+
+    cfg = small_config(tiny_policy)
+    save_config(cfg, tmp_path / "collect.yaml")
+    out = tmp_path / "d"
+    cmd = [sys.executable, "-m", "vlashield.cli.main", "collect", "--config", str(tmp_path / "collect.yaml"),
+           "--out", str(out), "--workers", "0"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    table = out / "shards" / "shard-000" / "episodes.parquet"
+    deadline = time.time() + 120
+    while not table.exists() and time.time() < deadline:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 1 <= len(RolloutDataset(out).episodes) < 3
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    C.collect(cfg, tmp_path / "ref", workers=0)
+    ref, run = snapshot(tmp_path / "ref"), snapshot(out)
+    assert ref.keys() == run.keys()
+    for key in ref:
+        np.testing.assert_array_equal(ref[key]["act.expert.layer.3"], run[key]["act.expert.layer.3"])
