@@ -2,6 +2,33 @@ import numpy as np
 import pytest
 
 import vlashield.envs as E
+from vlashield.policies.tinyvla import TinyVLA, TinyVLAConfig, TinyVLAPolicy
+
+
+def tiny_vla_config() -> TinyVLAConfig:
+    """A TinyVLA small enough for tests: same structure (8 expert layers, 6 capture sites), tiny widths."""
+    return TinyVLAConfig(
+        width=32,
+        expert_width=32,
+        heads=2,
+        vision_channels=(8, 16, 32),
+        expert_layers=8,
+        capture_layers=(1, 2, 3, 5, 6, 7),
+        num_steps=3,
+        vlm_layers=1,
+        vision_layers=1,
+    )
+
+
+@pytest.fixture(scope="session")
+def tiny_policy_dir(tmp_path_factory):
+    """A randomly initialised tiny TinyVLA saved as a policy folder; returns its path as a string."""
+    import torch
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("policy") / "tiny"
+    TinyVLAPolicy(TinyVLA(tiny_vla_config())).save_pretrained(path)
+    return str(path)
 
 
 @pytest.fixture

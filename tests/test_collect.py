@@ -5,31 +5,13 @@ import pytest
 import torch
 
 from vlashield.envs.perturbations import make_variant
-from vlashield.policies.tinyvla import TinyVLA, TinyVLAConfig, TinyVLAPolicy
+from vlashield.policies.tinyvla import TinyVLA, TinyVLAPolicy
 from vlashield.rollout import collect as C
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.rollout.labels import EpisodeOutcome, FailureType, step_labels
 from vlashield.rollout.store import EpisodeStore, StoreError
 
-TINY = TinyVLAConfig(
-    width=32,
-    expert_width=32,
-    heads=2,
-    vision_channels=(8, 16, 32),
-    expert_layers=8,
-    capture_layers=(1, 2, 3, 5, 6, 7),
-    num_steps=3,
-    vlm_layers=1,
-    vision_layers=1,
-)
-
-
-@pytest.fixture(scope="module")
-def tiny_policy(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("policy") / "tiny"
-    TinyVLAPolicy(TinyVLA(TinyVLAConfig(**dataclasses.asdict(TINY)))).save_pretrained(path)
-    return str(path)
+from .conftest import tiny_vla_config
 
 
 def small_config(policy, **kw):
@@ -45,23 +27,23 @@ def snapshot(path):
     }
 
 
-def test_collects_labelled_episodes_with_activations(tiny_policy, tmp_path):
-    C.collect(small_config(tiny_policy), tmp_path / "d", workers=0)
+def test_collects_labelled_episodes_with_activations(tiny_policy_dir, tmp_path):
+    C.collect(small_config(tiny_policy_dir), tmp_path / "d", workers=0)
     ds = RolloutDataset(tmp_path / "d", verify=True)
     assert len(ds.episodes) == 3 and set(ds.sites) == {f"expert.layer.{k}" for k in (1, 2, 3, 5, 6, 7)}
     for e in ds.episodes:
         act = ds.episode_steps(e, "act.expert.layer.5")
         assert act.shape == (e["length"], 32) and act.dtype == np.float16
         new_chunk = ds.episode_steps(e, "new_chunk")
-        assert new_chunk[0] and new_chunk.sum() == -(-e["length"] // TINY.n_action_steps)
+        assert new_chunk[0] and new_chunk.sum() == -(-e["length"] // tiny_vla_config().n_action_steps)
         # activations only change when a new chunk was computed
         changed = np.any(act[1:] != act[:-1], axis=1)
         assert not changed[~new_chunk[1:]].any()
     assert "image.corner" not in ds.shards[0].steps
 
 
-def test_labels_agree_with_recomputation(tiny_policy, tmp_path):
-    C.collect(small_config(tiny_policy), tmp_path / "d", workers=0)
+def test_labels_agree_with_recomputation(tiny_policy_dir, tmp_path):
+    C.collect(small_config(tiny_policy_dir), tmp_path / "d", workers=0)
     ds = RolloutDataset(tmp_path / "d")
     for e in ds.episodes:
         outcome = EpisodeOutcome(
@@ -81,8 +63,8 @@ def test_labels_agree_with_recomputation(tiny_policy, tmp_path):
         assert (e["behaviour"] == "failure") == (not e["success"])
 
 
-def test_resume_after_crash_loses_and_duplicates_nothing(tiny_policy, tmp_path, monkeypatch):
-    cfg = small_config(tiny_policy)
+def test_resume_after_crash_loses_and_duplicates_nothing(tiny_policy_dir, tmp_path, monkeypatch):
+    cfg = small_config(tiny_policy_dir)
     C.collect(cfg, tmp_path / "ref", workers=0)
     calls = {"n": 0}
     real = EpisodeStore._commit
@@ -108,21 +90,21 @@ def test_resume_after_crash_loses_and_duplicates_nothing(tiny_policy, tmp_path, 
     assert C.collect(cfg, tmp_path / "run", workers=0) == []  # nothing left to do
 
 
-def test_other_config_or_policy_refused(tiny_policy, tmp_path):
-    C.collect(small_config(tiny_policy), tmp_path / "d", workers=0)
+def test_other_config_or_policy_refused(tiny_policy_dir, tmp_path):
+    C.collect(small_config(tiny_policy_dir), tmp_path / "d", workers=0)
     with pytest.raises(StoreError, match="different config"):
-        C.collect(small_config(tiny_policy, seed=5), tmp_path / "d", workers=0)
+        C.collect(small_config(tiny_policy_dir, seed=5), tmp_path / "d", workers=0)
     other = tmp_path / "other_policy"
     torch.manual_seed(1)
-    TinyVLAPolicy(TinyVLA(TinyVLAConfig(**dataclasses.asdict(TINY)))).save_pretrained(other)
+    TinyVLAPolicy(TinyVLA(tiny_vla_config())).save_pretrained(other)
     with pytest.raises(StoreError, match="another policy"):
         C.collect(small_config(str(other)), tmp_path / "d", workers=0)
-    rows = C.collect(small_config(tiny_policy, seed=5), tmp_path / "d", workers=0, append=True)
+    rows = C.collect(small_config(tiny_policy_dir, seed=5), tmp_path / "d", workers=0, append=True)
     assert len(rows) == 3 and len(RolloutDataset(tmp_path / "d").episodes) == 6
 
 
-def test_tampered_or_truncated_shard_detected(tiny_policy, tmp_path):
-    C.collect(small_config(tiny_policy), tmp_path / "d", workers=0)
+def test_tampered_or_truncated_shard_detected(tiny_policy_dir, tmp_path):
+    C.collect(small_config(tiny_policy_dir), tmp_path / "d", workers=0)
     shard = tmp_path / "d" / "shards" / "shard-000"
     store = EpisodeStore(shard, C.SHARD_SCHEMA, readonly=True)
     import zarr
@@ -136,8 +118,8 @@ def test_tampered_or_truncated_shard_detected(tiny_policy, tmp_path):
         RolloutDataset(tmp_path / "d")
 
 
-def test_splits_are_episode_level_and_disjoint(tiny_policy, tmp_path):
-    cfg = C.CollectConfig(policy=tiny_policy, tasks=("button-press",), variants={"nominal": 6})
+def test_splits_are_episode_level_and_disjoint(tiny_policy_dir, tmp_path):
+    cfg = C.CollectConfig(policy=tiny_policy_dir, tasks=("button-press",), variants={"nominal": 6})
     C.collect(cfg, tmp_path / "d", workers=0)
     ds = RolloutDataset(tmp_path / "d")
     splits = ds.split((0.5, 0.25, 0.25), seed=3)
@@ -149,22 +131,22 @@ def test_splits_are_episode_level_and_disjoint(tiny_policy, tmp_path):
         ds.split((0.5, 0.5, 0.5))
 
 
-def test_bad_collect_configs(tiny_policy):
+def test_bad_collect_configs(tiny_policy_dir):
     with pytest.raises(ValueError, match="unknown variants"):
-        C.collect(C.CollectConfig(policy=tiny_policy, variants={"tornado": 1}), "/nonexistent", workers=0)
+        C.collect(C.CollectConfig(policy=tiny_policy_dir, variants={"tornado": 1}), "/nonexistent", workers=0)
     with pytest.raises(ValueError, match="unknown task"):
         C.CollectConfig(tasks=("nope",)).validate()
 
 
-def test_smoke_preset_with_ray_workers(tiny_policy, tmp_path):
-    cfg = dataclasses.replace(C.PRESETS["smoke"], policy=tiny_policy)
+def test_smoke_preset_with_ray_workers(tiny_policy_dir, tmp_path):
+    cfg = dataclasses.replace(C.PRESETS["smoke"], policy=tiny_policy_dir)
     rows = C.collect(cfg, tmp_path / "d", workers=2)
     ds = RolloutDataset(tmp_path / "d", verify=True)
     assert len(rows) == len(cfg.episodes()) == len(ds.episodes)
     assert {r["shard"] for r in rows} <= {"shard-000", "shard-001"}
 
 
-def test_kill_9_mid_collection_then_same_command_resumes(tiny_policy, tmp_path):
+def test_kill_9_mid_collection_then_same_command_resumes(tiny_policy_dir, tmp_path):
     import os
     import signal
     import subprocess
@@ -173,11 +155,21 @@ def test_kill_9_mid_collection_then_same_command_resumes(tiny_policy, tmp_path):
 
     from vlashield.config import save_config
 
-    cfg = small_config(tiny_policy)
+    cfg = small_config(tiny_policy_dir)
     save_config(cfg, tmp_path / "collect.yaml")
     out = tmp_path / "d"
-    cmd = [sys.executable, "-m", "vlashield.cli.main", "collect", "--config", str(tmp_path / "collect.yaml"),
-           "--out", str(out), "--workers", "0"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "vlashield.cli.main",
+        "collect",
+        "--config",
+        str(tmp_path / "collect.yaml"),
+        "--out",
+        str(out),
+        "--workers",
+        "0",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     table = out / "shards" / "shard-000" / "episodes.parquet"
     deadline = time.time() + 120

@@ -4,25 +4,15 @@ import torch
 from torch import nn
 
 from vlashield.policies import HookedPolicy, HookPoint, SitePolicy, SiteSpec
-from vlashield.policies.tinyvla import TinyVLA, TinyVLAConfig, TinyVLAPolicy
+from vlashield.policies.tinyvla import TinyVLA, TinyVLAPolicy
 
-SMALL = dict(
-    width=32,
-    expert_width=32,
-    heads=2,
-    vision_channels=(8, 16, 32),
-    expert_layers=8,
-    capture_layers=(1, 2, 3, 5, 6, 7),
-    num_steps=5,
-    vlm_layers=1,
-    vision_layers=1,
-)
+from .conftest import tiny_vla_config
 
 
 @pytest.fixture(scope="module")
 def policy():
     torch.manual_seed(0)
-    return TinyVLAPolicy(TinyVLA(TinyVLAConfig(**SMALL)))
+    return TinyVLAPolicy(TinyVLA(tiny_vla_config()))
 
 
 def observation(seed=0):
@@ -93,9 +83,9 @@ def test_write_at_chosen_steps_and_callable(policy):
         seen.append(step)
         return torch.zeros_like(h)
 
-    with policy.write("expert.layer.4", delta, steps=[0, 4]):
+    with policy.write("expert.layer.4", delta, steps=[0, 2]):
         policy.predict_action_chunk(observation())
-    assert seen == [0, 4]
+    assert seen == [0, 2]
     with pytest.raises(ValueError, match="width"):
         with policy.write("expert.layer.4", torch.zeros(7)):
             pass

@@ -4,21 +4,13 @@ import torch
 from safetensors.torch import load_file
 
 from vlashield.envs.metaworld_env import EnvConfig
-from vlashield.policies.tinyvla import TinyVLAConfig, TinyVLAPolicy
+from vlashield.policies.tinyvla import TinyVLAPolicy
 from vlashield.policies.tinyvla import training as T
 from vlashield.rollout.demos import DemoConfig, record_demos
 
-SMALL = TinyVLAConfig(
-    width=32,
-    expert_width=32,
-    heads=2,
-    vision_channels=(8, 16, 32),
-    expert_layers=8,
-    capture_layers=(1, 2, 3, 5, 6, 7),
-    num_steps=3,
-    vlm_layers=1,
-    vision_layers=1,
-)
+from .conftest import tiny_vla_config
+
+SMALL = tiny_vla_config()
 
 
 @pytest.fixture(scope="module")
