@@ -35,6 +35,7 @@ def main() -> None:
     cfg = policy.config
     env = MetaWorldTaskEnv(EnvConfig(task="push", cameras=cfg.cameras, image_size=cfg.image_size))
     obs, _ = env.reset(0)
+    obs = {**obs, "images": dict(obs["images"])}  # render now: the benchmark times the policy only
     env.close()
     for _ in range(5):
         policy.predict_action_chunk(obs)

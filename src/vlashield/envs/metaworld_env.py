@@ -104,6 +104,9 @@ class LazyImages(Mapping):
     def __getitem__(self, camera: str) -> np.ndarray:
         return self._load()[camera]
 
+    def __contains__(self, camera: object) -> bool:
+        return camera in self._env.config.cameras
+
     def __iter__(self) -> Iterator[str]:
         return iter(self._env.config.cameras)
 
