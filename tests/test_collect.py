@@ -1,5 +1,3 @@
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
@@ -138,8 +136,31 @@ def test_bad_collect_configs(tiny_policy_dir):
         C.CollectConfig(tasks=("nope",)).validate()
 
 
-def test_smoke_preset_with_ray_workers(tiny_policy_dir, tmp_path):
-    cfg = dataclasses.replace(C.PRESETS["smoke"], policy=tiny_policy_dir)
+def test_write_error_fails_loudly_and_keeps_committed_episodes(tiny_policy_dir, tmp_path, monkeypatch):
+    import pyarrow.parquet as pq
+
+    from vlashield.rollout import store as S
+
+    cfg = small_config(tiny_policy_dir)
+    calls = {"n": 0}
+    real = pq.write_table
+
+    def disk_full_on_second(table, where, **kw):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise OSError(28, "No space left on device")
+        real(table, where, **kw)
+
+    monkeypatch.setattr(S.pq, "write_table", disk_full_on_second)
+    with pytest.raises(OSError, match="No space left"):
+        C.collect(cfg, tmp_path / "d", workers=0)
+    monkeypatch.setattr(S.pq, "write_table", real)
+    assert len(RolloutDataset(tmp_path / "d", verify=True).episodes) == 1
+    assert len(C.collect(cfg, tmp_path / "d", workers=0)) == 2
+
+
+def test_smoke_preset_with_ray_workers(tmp_path):
+    cfg = C.PRESETS["smoke"]  # the shipped policy, as the CLI runs it
     rows = C.collect(cfg, tmp_path / "d", workers=2)
     ds = RolloutDataset(tmp_path / "d", verify=True)
     assert len(rows) == len(cfg.episodes()) == len(ds.episodes)

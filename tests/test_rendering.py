@@ -40,3 +40,15 @@ def test_no_backend_gives_clear_error(monkeypatch):
 def test_user_backend_respected(monkeypatch):
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
     assert rendering.ensure_gl_backend() == "osmesa"
+
+
+def test_speed_measurement_renders_every_step(monkeypatch):
+    from vlashield.rollout.check import measure_steps_per_s
+
+    calls = []
+    real = rendering.CameraRenderer.render
+    monkeypatch.setattr(
+        rendering.CameraRenderer, "render", lambda self, d, c: calls.append(c) or real(self, d, c)
+    )
+    measure_steps_per_s(E.EnvConfig(task="push", image_size=48, cameras=("corner", "topview")), steps=7)
+    assert len(calls) == 14  # one frame per camera per timed step (images are otherwise lazy)

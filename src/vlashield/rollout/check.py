@@ -43,6 +43,7 @@ def measure_steps_per_s(env_cfg: EnvConfig, steps: int, seed: int = 0) -> float:
     while done < steps:
         start = time.perf_counter()
         obs, _, terminated, truncated, _ = env.step(expert.select_action(obs))
+        dict(obs["images"])  # images render lazily: force this step's frame
         elapsed += time.perf_counter() - start
         done += 1
         if terminated or truncated:
