@@ -124,6 +124,7 @@ def test_splits_are_episode_level_and_disjoint(tiny_policy_dir, tmp_path):
     ids = [set(splits[k]) for k in ("train", "val", "test")]
     assert not (ids[0] & ids[1]) and not (ids[0] & ids[2]) and not (ids[1] & ids[2])
     assert set().union(*ids) == {e["id"] for e in ds.episodes}
+    assert [len(x) for x in ids] == [2, 2, 2]  # fractions honoured within the task
     assert RolloutDataset(tmp_path / "d").splits() == splits  # stored in the dataset
     with pytest.raises(ValueError, match="fractions"):
         ds.split((0.5, 0.5, 0.5))

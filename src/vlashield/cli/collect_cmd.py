@@ -41,7 +41,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     split = sub.add_parser(
         "split",
         help="episode-level train/val/test split stored in the dataset",
-        description="Write DIR/splits.json: episode-level, stratified by task and variant.",
+        description="Write DIR/splits.json: episode-level, stratified by task.",
     )
     split.add_argument("dir")
     split.add_argument("--fractions", default="0.7,0.15,0.15", help="train,val,test")

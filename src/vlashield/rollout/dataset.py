@@ -111,13 +111,13 @@ class RolloutDataset:
     def split(
         self, fractions: tuple[float, float, float] = (0.7, 0.15, 0.15), seed: int = 0
     ) -> dict[str, list[str]]:
-        """Episode-level train/val/test split, stratified by (task, variant); saved to ``splits.json``."""
+        """Episode-level train/val/test split, stratified by task; saved to ``splits.json``."""
         if len(fractions) != 3 or any(f < 0 for f in fractions) or not np.isclose(sum(fractions), 1.0):
             raise ValueError(f"fractions must be three non-negative numbers summing to 1, got {fractions}")
         rng = np.random.default_rng(seed)
         groups = defaultdict(list)
         for e in self.episodes:
-            groups[(e["task"], e["variant"])].append(e["id"])
+            groups[e["task"]].append(e["id"])
         out: dict[str, list[str]] = {name: [] for name in SPLITS}
         for key in sorted(groups):
             ids = sorted(groups[key])
