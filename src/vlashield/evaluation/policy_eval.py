@@ -38,13 +38,14 @@ _POLICY: dict[str, Any] = {}
 
 
 def _load(path: str):
+    """The policy at ``path``, loaded once per worker process (one torch thread)."""
     import torch
 
-    from vlashield.policies.tinyvla import PRETRAINED_DIR, TinyVLAPolicy
+    from vlashield.policies.tinyvla import load_policy
 
     if path not in _POLICY:
         torch.set_num_threads(1)
-        _POLICY[path] = TinyVLAPolicy.from_pretrained(PRETRAINED_DIR if path == "pretrained" else path)
+        _POLICY[path] = load_policy(path)
     return _POLICY[path]
 
 

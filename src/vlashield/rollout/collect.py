@@ -34,7 +34,7 @@ from vlashield.envs.tasks import DEFAULT_TASKS, get_task
 from vlashield.rollout.labels import LabelConfig
 from vlashield.rollout.store import EpisodeStore, StoreError
 
-__all__ = ["PRESETS", "CollectConfig", "collect", "load_policy"]
+__all__ = ["PRESETS", "CollectConfig", "collect"]
 
 DATASET_SCHEMA = "vlashield.rollouts"
 SHARD_SCHEMA = "vlashield.rollouts.shard"
@@ -91,18 +91,13 @@ PRESETS: dict[str, CollectConfig] = {
 }
 
 
-def load_policy(path: str):
-    from vlashield.policies.tinyvla import PRETRAINED_DIR, TinyVLAPolicy
-
-    return TinyVLAPolicy.from_pretrained(PRETRAINED_DIR if path == "pretrained" else path)
-
-
 class EpisodeCollector:
     """Runs and labels episodes with capture, writing them to one shard. One per worker process."""
 
     def __init__(self, cfg: CollectConfig, shard_dir: str | Path, *, append: bool = False):
         import torch
 
+        from vlashield.policies.tinyvla import load_policy
         from vlashield.rollout.replay import CounterfactualReplayer
 
         torch.set_num_threads(1)
@@ -230,6 +225,8 @@ def collect(
 ) -> list[dict[str, Any]]:
     """Collect every episode of ``cfg`` not yet in ``out``; returns the rows collected by this call."""
     cfg.validate()
+    from vlashield.policies.tinyvla import load_policy
+
     out = Path(out)
     policy = load_policy(cfg.policy)
     sites = list(cfg.sites) or policy.capture_sites

@@ -14,7 +14,7 @@ from vlashield.policies.tinyvla.configuration_tinyvla import TinyVLAConfig
 from vlashield.policies.tinyvla.modeling_tinyvla import TinyVLA
 from vlashield.policies.tinyvla.processor_tinyvla import TinyVLAProcessor
 
-__all__ = ["PRETRAINED_DIR", "TinyVLAPolicy", "tinyvla_sites"]
+__all__ = ["PRETRAINED_DIR", "TinyVLAPolicy", "load_policy", "tinyvla_sites"]
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 
@@ -105,3 +105,8 @@ class TinyVLAPolicy(HookedPolicy):
             )
         model.requires_grad_(False)
         return cls(model)
+
+
+def load_policy(path: str | Path = "pretrained") -> TinyVLAPolicy:
+    """A TinyVLA folder, or ``"pretrained"`` for the weights shipped with vla-shield."""
+    return TinyVLAPolicy.from_pretrained(PRETRAINED_DIR if str(path) == "pretrained" else path)
