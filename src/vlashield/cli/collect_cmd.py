@@ -7,7 +7,7 @@ import json
 
 from rich.table import Table
 
-from vlashield.cli.common import out, progress_bar
+from vlashield.cli.common import out, with_progress
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
@@ -58,16 +58,17 @@ def run_collect(args: argparse.Namespace) -> int:
     cfg = load_config(CollectConfig, args.config) if args.config else PRESETS[args.preset]
     if args.policy:
         cfg = dataclasses.replace(cfg, policy=args.policy)
-    with progress_bar() as bar:
-        job = bar.add_task("episodes", total=None)
-        rows = collect(
+    rows = with_progress(
+        "episodes",
+        lambda progress: collect(
             cfg,
             args.out,
             workers=args.workers,
             ray_address=args.ray_address,
             append=args.append,
-            progress=lambda done, total: bar.update(job, completed=done, total=total),
-        )
+            progress=progress,
+        ),
+    )
     failures = sum(not r["success"] for r in rows)
     out.print(f"collected {len(rows)} episodes ({failures} failures) into {args.out}")
     return 0

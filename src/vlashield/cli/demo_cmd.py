@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vlashield.cli.common import console, out, progress_bar, write_json
+from vlashield.cli.common import console, out, with_progress, write_json
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
@@ -47,32 +47,25 @@ def run_demo(args: argparse.Namespace) -> int:
     check_cfg = CheckConfig(episodes=args.expert_episodes)
     save_config(check_cfg, run_dir / "env_check.config.json")
     console.print(f"[bold]Stage 1/3: benchmark check[/bold] -> {run_dir / 'env_check.json'}")
-    with progress_bar() as bar:
-        job = bar.add_task("benchmark check", total=len(check_cfg.tasks) * len(check_cfg.families))
-        report = run_check(check_cfg, progress=lambda what: bar.update(job, advance=1, description=what))
+    report = with_progress("benchmark check", lambda progress: run_check(check_cfg, progress=progress))
     write_json(run_dir / "env_check.json", report)
     out.print(check_table(report))
 
     eval_cfg = PolicyEvalConfig(episodes=args.policy_episodes, workers=args.workers)
     save_config(eval_cfg, run_dir / "policy_eval.config.json")
     console.print(f"[bold]Stage 2/3: policy check (shipped TinyVLA)[/bold] -> {run_dir / 'policy_eval.json'}")
-    with progress_bar() as bar:
-        job = bar.add_task("policy episodes", total=None)
-        policy_report = evaluate_policy(eval_cfg, progress=lambda d, n: bar.update(job, completed=d, total=n))
+    policy_report = with_progress(
+        "policy episodes", lambda progress: evaluate_policy(eval_cfg, progress=progress)
+    )
     write_json(run_dir / "policy_eval.json", policy_report)
     out.print(eval_table(policy_report))
 
     data_dir = run_dir / "dataset"
     collect_cfg = PRESETS[args.preset]
     console.print(f"[bold]Stage 3/3: collection ({args.preset} preset)[/bold] -> {data_dir}")
-    with progress_bar() as bar:
-        job = bar.add_task("episodes", total=None)
-        collect(
-            collect_cfg,
-            data_dir,
-            workers=args.workers,
-            progress=lambda d, n: bar.update(job, completed=d, total=n),
-        )
+    with_progress(
+        "episodes", lambda progress: collect(collect_cfg, data_dir, workers=args.workers, progress=progress)
+    )
     dataset = RolloutDataset(data_dir, verify=True)
     splits = dataset.split()
     info = dataset.info()

@@ -7,7 +7,7 @@ import json
 
 from rich.table import Table
 
-from vlashield.cli.common import out, progress_bar, task_list, write_json
+from vlashield.cli.common import out, task_list, with_progress, write_json
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
@@ -59,9 +59,7 @@ def run_check(args: argparse.Namespace) -> int:
         cfg.tasks = args.tasks
     if cfg.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {cfg.episodes}")
-    with progress_bar() as bar:
-        job = bar.add_task("benchmark check", total=len(cfg.tasks) * len(cfg.families))
-        report = check(cfg, progress=lambda what: bar.update(job, advance=1, description=what))
+    report = with_progress("benchmark check", lambda progress: check(cfg, progress=progress))
     if args.out:
         write_json(args.out, report)
     if args.json:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from rich.table import Table
 
-from vlashield.cli.common import console, out, progress_bar, task_list, write_json
+from vlashield.cli.common import console, out, progress_bar, task_list, with_progress, write_json
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
@@ -111,11 +111,7 @@ def run_eval(args: argparse.Namespace) -> int:
         unknown = [f for f in cfg.families if f not in FAMILIES]
         if unknown:
             raise ValueError(f"unknown families {unknown}; valid: {list(FAMILIES)}")
-    with progress_bar() as bar:
-        job = bar.add_task("evaluating", total=None)
-        report = evaluate_policy(
-            cfg, progress=lambda done, total: bar.update(job, completed=done, total=total)
-        )
+    report = with_progress("evaluating", lambda progress: evaluate_policy(cfg, progress=progress))
     write_json(Path(args.out) / "policy_eval.json", report)
     out.print(eval_table(report))
     console.print(f"wrote {Path(args.out) / 'policy_eval.json'}")

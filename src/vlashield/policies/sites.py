@@ -171,7 +171,6 @@ class SiteHooks:
             for spec in specs:
 
                 def record(h, name=spec.name):
-                    self._fire(f"read:{name}")
                     capture._pending.setdefault(name, []).append(_pool(h))
 
                 handles.append(self._install(spec.read, record))
@@ -196,7 +195,7 @@ class SiteHooks:
         chosen = None if steps is None else set(steps)
 
         def add(h):
-            index = self._fire(f"write:{name}")
+            index = self._fire(name)
             if chosen is not None and index not in chosen:
                 return None
             return _add(h, delta(h, index) if callable(delta) else delta)

@@ -53,8 +53,11 @@ def measure_steps_per_s(env_cfg: EnvConfig, steps: int, seed: int = 0) -> float:
     return done / elapsed
 
 
-def run_check(cfg: CheckConfig, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run the check; returns the JSON report (keys ``renderer``, ``steps_per_s``, ``expert_success``)."""
+def run_check(cfg: CheckConfig, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Run the check; returns the JSON report (keys ``renderer``, ``steps_per_s``, ``expert_success``).
+
+    ``progress(done, total)`` is called after every (task, family) cell.
+    """
     report: dict[str, Any] = {
         "renderer": GL_BACKEND,
         "image_size": cfg.env.image_size,
@@ -65,6 +68,7 @@ def run_check(cfg: CheckConfig, progress: Callable[[str], None] | None = None) -
         "episodes": cfg.episodes,
         "seed": cfg.seed,
     }
+    cells = 0
     for task in cfg.tasks:
         env_cfg = dataclasses.replace(cfg.env, task=task)
         report["steps_per_s"][task] = measure_steps_per_s(env_cfg, cfg.speed_steps)
@@ -75,7 +79,8 @@ def run_check(cfg: CheckConfig, progress: Callable[[str], None] | None = None) -
             env = PerturbedEnv(state_env, make_variant(family))
             wins = sum(run_episode(env, expert, cfg.seed + i).success for i in range(cfg.episodes))
             report["expert_success"][family][task] = SuccessRate(wins, cfg.episodes).to_dict()
+            cells += 1
             if progress is not None:
-                progress(f"{task} / {family}")
+                progress(cells, len(cfg.tasks) * len(cfg.families))
         state_env.close()
     return report

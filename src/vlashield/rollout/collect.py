@@ -175,12 +175,13 @@ class EpisodeCollector:
         return {**row, "shard": self.store.path.name, "started_at": started, "finished_at": time.time()}
 
 
+def open_shards(out: Path) -> list[EpisodeStore]:
+    """The dataset's shards, read-only, in name order."""
+    return [EpisodeStore(p, SHARD_SCHEMA, readonly=True) for p in sorted((out / "shards").glob("shard-*"))]
+
+
 def _committed(out: Path) -> set[tuple[str, str, int]]:
-    done = set()
-    for shard in sorted((out / "shards").glob("shard-*")):
-        for row in EpisodeStore(shard, SHARD_SCHEMA, readonly=True).episodes:
-            done.add((row["task"], row["variant"], int(row["seed"])))
-    return done
+    return {(r["task"], r["variant"], int(r["seed"])) for shard in open_shards(out) for r in shard.episodes}
 
 
 def _check_manifest(
@@ -231,7 +232,8 @@ def collect(
     policy = load_policy(cfg.policy)
     sites = list(cfg.sites) or policy.capture_sites
     _check_manifest(out, cfg, policy.fingerprint(), {s: policy.sites[s].width for s in sites}, append)
-    todo = [spec for spec in cfg.episodes() if spec not in _committed(out)]
+    done = _committed(out)  # read once: the shards' tables, not once per episode
+    todo = [spec for spec in cfg.episodes() if spec not in done]
     rows: list[dict[str, Any]] = []
     if not todo:
         return rows

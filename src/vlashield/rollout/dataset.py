@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 
 from vlashield.config import atomic_write_text
-from vlashield.rollout.collect import DATASET_SCHEMA, SHARD_SCHEMA
-from vlashield.rollout.store import EpisodeStore, StoreError
+from vlashield.rollout.collect import DATASET_SCHEMA, open_shards
+from vlashield.rollout.store import StoreError
 
 __all__ = ["RolloutDataset", "episode_id"]
 
@@ -36,10 +36,7 @@ class RolloutDataset:
             raise StoreError(
                 f"{manifest_path} has schema {self.manifest.get('schema')!r}, expected {DATASET_SCHEMA!r}"
             )
-        self.shards = [
-            EpisodeStore(p, SHARD_SCHEMA, readonly=True)
-            for p in sorted((self.path / "shards").glob("shard-*"))
-        ]
+        self.shards = open_shards(self.path)
         if verify:
             for shard in self.shards:
                 shard.verify()
