@@ -90,6 +90,20 @@ def test_camera_shift_moves_camera_only(make_env):
     np.testing.assert_array_equal(unperturbed, o0["images"]["corner"])
 
 
+
+
+def test_camera_shift_turns_wrist_camera_about_its_mount(make_env):
+    cams = ("corner", "gripperPOV")
+    nominal = make_env("push", cameras=cams)
+    shifted = make_env("push", "camera_shift/continuous", cameras=cams)
+    o_n, o_s = nominal.reset(3)[0], shifted.reset(3)[0]
+    assert np.abs(o_n["images"]["gripperPOV"].astype(int) - o_s["images"]["gripperPOV"]).mean() > 1
+    cid = shifted.env.model.camera("gripperPOV").id
+    assert shifted.env.model.cam_bodyid[cid] != 0  # mounted on the hand
+    # Its offset from the hand is kept (an orbit about the table would fling it off the arm).
+    np.testing.assert_array_equal(shifted.env.model.cam_pos[cid], nominal.env.model.cam_pos[cid])
+    np.testing.assert_array_equal(shifted.env.data.cam_xpos[cid], nominal.env.data.cam_xpos[cid])
+    assert not np.allclose(shifted.env.data.cam_xmat[cid], nominal.env.data.cam_xmat[cid])
 @pytest.mark.parametrize(
     "variant",
     [

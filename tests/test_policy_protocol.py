@@ -17,7 +17,7 @@ def policy():
 
 def observation(seed=0):
     rng = np.random.default_rng(seed)
-    images = {c: rng.integers(0, 255, (96, 96, 3), dtype=np.uint8) for c in ("corner", "topview")}
+    images = {c: rng.integers(0, 255, (96, 96, 3), dtype=np.uint8) for c in ("corner", "gripperPOV")}
     return {
         "images": images,
         "state": np.array([0.0, 0.6, 0.2, 0.5], np.float32),
@@ -132,8 +132,8 @@ def test_action_queue_and_determinism(policy):
 
 def test_bad_observations_rejected(policy):
     obs = observation()
-    del obs["images"]["topview"]
-    with pytest.raises(ValueError, match="topview"):
+    del obs["images"]["gripperPOV"]
+    with pytest.raises(ValueError, match="gripperPOV"):
         policy.predict_action_chunk(obs)
     obs = observation()
     obs["state"] = np.array([np.nan, 0, 0, 0], np.float32)

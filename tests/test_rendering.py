@@ -50,5 +50,5 @@ def test_speed_measurement_renders_every_step(monkeypatch):
     monkeypatch.setattr(
         rendering.CameraRenderer, "render", lambda self, d, c: calls.append(c) or real(self, d, c)
     )
-    measure_steps_per_s(E.EnvConfig(task="push", image_size=48, cameras=("corner", "topview")), steps=7)
+    measure_steps_per_s(E.EnvConfig(task="push", image_size=48, cameras=("corner", "gripperPOV")), steps=7)
     assert len(calls) == 14  # one frame per camera per timed step (images are otherwise lazy)

@@ -18,7 +18,7 @@ def demos(tmp_path_factory):
     path = tmp_path_factory.mktemp("demos") / "d"
     record_demos(
         DemoConfig(
-            tasks=("button-press",), episodes_per_task=1, env=EnvConfig(cameras=("corner", "topview"))
+            tasks=("button-press",), episodes_per_task=1, env=EnvConfig(cameras=("corner", "gripperPOV"))
         ),
         path,
     )

@@ -137,6 +137,7 @@ class MetaWorldTaskEnv:
         self.data: mujoco.MjData = env.data
         self.nominal_cam_pos = self.model.cam_pos.copy()
         self.nominal_cam_quat = self.model.cam_quat.copy()
+        self.nominal_cam_mat0 = self.model.cam_mat0.copy()  # world orientation of body-tracking cameras
         for name, fovy in self.config.camera_fovy.items():
             self.model.cam_fovy[self.model.camera(name).id] = fovy
         if self.config.fast_render:
@@ -223,6 +224,7 @@ class MetaWorldTaskEnv:
     def _render(self, before_render, after_render) -> dict[str, np.ndarray]:
         self.model.cam_pos[:] = self.nominal_cam_pos
         self.model.cam_quat[:] = self.nominal_cam_quat
+        self.model.cam_mat0[:] = self.nominal_cam_mat0
         if before_render is not None:
             before_render()
         mujoco.mj_camlight(self.model, self.data)  # rendering reads data.cam_x*, derived from model.cam_*

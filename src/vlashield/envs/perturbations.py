@@ -186,9 +186,12 @@ class ImageBlur(Perturbation):
 
 @dataclass
 class CameraShift(Perturbation):
-    """Orbit every camera by ``strength`` degrees about a vertical axis through the workspace centre.
+    """Shift every camera's viewpoint by ``strength`` degrees: yaw, plus a tilt of up to half the angle.
 
-    The direction (left/right) and a tilt of up to half the angle are drawn once per episode from the seed.
+    World-fixed cameras orbit a vertical axis through the workspace centre (the scene seen from
+    elsewhere); cameras mounted on a moving body (the wrist camera ``gripperPOV``) turn about their own
+    mount by the same rotation (a knocked mount), since their pose is relative to that body. The
+    direction (left/right) and the tilt are drawn once per episode from the seed.
     """
 
     family: ClassVar[str] = "camera_shift"
@@ -204,17 +207,22 @@ class CameraShift(Perturbation):
 
     def camera(self, env: MetaWorldTaskEnv, rng: np.random.Generator) -> None:
         yaw, tilt = self._angles
+        rot = _rot_z(yaw) @ _rot_x(tilt)
+        q = np.empty(4)
+        mujoco.mju_mat2Quat(q, rot.flatten())
+        model = env.model
         for cam in env.config.cameras:
-            cid = env.model.camera(cam).id
-            pos = env.nominal_cam_pos[cid]
-            # Camera poses in Meta-World are given relative to world: rotate position and orientation.
-            rot = _rot_z(yaw) @ _rot_x(tilt)
-            env.model.cam_pos[cid] = np.asarray(self.pivot) + rot @ (pos - np.asarray(self.pivot))
-            q = np.empty(4)
-            mujoco.mju_mat2Quat(q, rot.flatten())
+            cid = model.camera(cam).id
+            if model.cam_mode[cid] == mujoco.mjtCamLight.mjCAMLIGHT_TRACK:
+                # Follows a body at a world-frame offset with a constant world orientation (cam_mat0).
+                model.cam_mat0[cid] = (rot @ env.nominal_cam_mat0[cid].reshape(3, 3)).ravel()
+                continue
+            if model.cam_bodyid[cid] == 0:  # world-fixed: orbit the workspace centre
+                pos = env.nominal_cam_pos[cid] - np.asarray(self.pivot)
+                model.cam_pos[cid] = np.asarray(self.pivot) + rot @ pos
             out = np.empty(4)
             mujoco.mju_mulQuat(out, q, env.nominal_cam_quat[cid])
-            env.model.cam_quat[cid] = out
+            model.cam_quat[cid] = out
 
 
 def _rot_z(a: float) -> np.ndarray:

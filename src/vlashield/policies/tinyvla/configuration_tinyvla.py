@@ -16,7 +16,7 @@ def default_vocabulary() -> tuple[str, ...]:
 @dataclass
 class TinyVLAConfig:
     # Input / output structure
-    cameras: tuple[str, ...] = ("corner", "topview")
+    cameras: tuple[str, ...] = ("corner", "gripperPOV")  # scene view + wrist view, as LIBERO
     image_size: int = 96
     state_dim: int = 4
     action_dim: int = 4
