@@ -22,6 +22,13 @@ COMMANDS = [
     ["dataset"],
     ["dataset", "info"],
     ["dataset", "split"],
+    ["probe"],
+    ["train-risk"],
+    ["ablate-risk"],
+    ["calibrate"],
+    ["sweep-gate"],
+    ["baselines"],
+    ["phase1"],
 ]
 
 

@@ -90,8 +90,6 @@ def test_camera_shift_moves_camera_only(make_env):
     np.testing.assert_array_equal(unperturbed, o0["images"]["corner"])
 
 
-
-
 def test_camera_shift_turns_wrist_camera_about_its_mount(make_env):
     cams = ("corner", "gripperPOV")
     nominal = make_env("push", cameras=cams)
@@ -104,6 +102,8 @@ def test_camera_shift_turns_wrist_camera_about_its_mount(make_env):
     np.testing.assert_array_equal(shifted.env.model.cam_pos[cid], nominal.env.model.cam_pos[cid])
     np.testing.assert_array_equal(shifted.env.data.cam_xpos[cid], nominal.env.data.cam_xpos[cid])
     assert not np.allclose(shifted.env.data.cam_xmat[cid], nominal.env.data.cam_xmat[cid])
+
+
 @pytest.mark.parametrize(
     "variant",
     [

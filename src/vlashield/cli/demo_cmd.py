@@ -4,8 +4,10 @@ Stages so far:
 1. benchmark check: renderer, speed, scripted-expert success under every perturbation family;
 2. policy check: the shipped TinyVLA's closed-loop success per task, nominal and per family;
 3. collection: the ``quick`` preset of labelled, perturbed episodes with six-site activations (Ray
-   workers), split by episode into train/val/test.
-Later stages (risk head, correction, shield, paired evaluation, report) append here.
+   workers), split by episode into train/val/test;
+4. Phase 1: linear probes and the injection layer, the risk head, calibration, the gate sweep and the
+   SAFE-style baselines, all on the held-out test split (RUN/phase1/summary.md).
+Later stages (correction, shield, paired evaluation, report) append here.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from vlashield.cli.policy_cmd import eval_table
     from vlashield.config import save_config
     from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
+    from vlashield.risk.phase1 import run_phase1
     from vlashield.rollout.check import CheckConfig, run_check
     from vlashield.rollout.collect import PRESETS, collect
     from vlashield.rollout.dataset import RolloutDataset
@@ -46,14 +49,14 @@ def run_demo(args: argparse.Namespace) -> int:
     run_dir = Path(args.out)
     check_cfg = CheckConfig(episodes=args.expert_episodes)
     save_config(check_cfg, run_dir / "env_check.config.json")
-    console.print(f"[bold]Stage 1/3: benchmark check[/bold] -> {run_dir / 'env_check.json'}")
+    console.print(f"[bold]Stage 1/4: benchmark check[/bold] -> {run_dir / 'env_check.json'}")
     report = with_progress("benchmark check", lambda progress: run_check(check_cfg, progress=progress))
     write_json(run_dir / "env_check.json", report)
     out.print(check_table(report))
 
     eval_cfg = PolicyEvalConfig(episodes=args.policy_episodes, workers=args.workers)
     save_config(eval_cfg, run_dir / "policy_eval.config.json")
-    console.print(f"[bold]Stage 2/3: policy check (shipped TinyVLA)[/bold] -> {run_dir / 'policy_eval.json'}")
+    console.print(f"[bold]Stage 2/4: policy check (shipped TinyVLA)[/bold] -> {run_dir / 'policy_eval.json'}")
     policy_report = with_progress(
         "policy episodes", lambda progress: evaluate_policy(eval_cfg, progress=progress)
     )
@@ -62,7 +65,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     data_dir = run_dir / "dataset"
     collect_cfg = PRESETS[args.preset]
-    console.print(f"[bold]Stage 3/3: collection ({args.preset} preset)[/bold] -> {data_dir}")
+    console.print(f"[bold]Stage 3/4: collection ({args.preset} preset)[/bold] -> {data_dir}")
     with_progress(
         "episodes", lambda progress: collect(collect_cfg, data_dir, workers=args.workers, progress=progress)
     )
@@ -72,4 +75,16 @@ def run_demo(args: argparse.Namespace) -> int:
     write_json(run_dir / "dataset_info.json", info)
     out.print(dataset_table(info))
     out.print(", ".join(f"{k}: {len(v)} episodes" for k, v in splits.items()))
+
+    phase1_dir = run_dir / "phase1"
+    console.print(
+        f"[bold]Stage 4/4: Phase 1 (probes, risk head, calibration, gate, baselines)[/bold] -> {phase1_dir}"
+    )
+    with_progress(
+        "risk head epochs",
+        lambda progress: run_phase1(
+            dataset, phase1_dir, progress=lambda name: console.print(f"  {name}"), epoch_progress=progress
+        ),
+    )
+    out.print((phase1_dir / "summary.md").read_text())
     return 0

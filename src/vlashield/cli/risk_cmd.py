@@ -1,0 +1,202 @@
+"""Phase 1 commands: ``probe``, ``train-risk``, ``ablate-risk``, ``calibrate``, ``sweep-gate``,
+``baselines`` and ``phase1`` (all of them in order). Each reads a split rollout dataset and writes into a
+run folder: artifacts, PNG figures and ``RUN/metrics.json`` (docs/risk.md)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from vlashield.cli.common import console, out, with_progress
+
+
+def _weights(value: str) -> dict[str, float]:
+    try:
+        pairs = [item.split("=") for item in value.split(",") if item]
+        return {k.strip(): float(v) for k, v in pairs}
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"weights must look like bce=1,ttf=0.5,ntxent=0.5 ({err})") from err
+
+
+def _add_training_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="a RiskTrainConfig as YAML or JSON (options below override it)")
+    p.add_argument("--weights", type=_weights, help="loss weights, e.g. bce=1,ttf=0.5,ntxent=0.5")
+    p.add_argument("--epochs", type=int, help="maximum epochs (early stopping on validation loss)")
+    p.add_argument("--window", type=int, help="steps of activation history W")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--curves", choices=("csv", "tensorboard", "wandb"), help="also log curves there")
+
+
+def add_parser(commands: argparse._SubParsersAction) -> None:
+    def command(name, help, description, run, train=False, run_is_input=False):
+        p = commands.add_parser(name, help=help, description=description)
+        p.add_argument("data", help="split rollout dataset (vla-shield collect, then dataset split)")
+        if run_is_input:
+            p.add_argument(
+                "--run", dest="run_dir", required=True, help="run folder holding a trained risk head"
+            )
+        else:
+            p.add_argument("--out", required=True, help="run folder")
+        if train:
+            _add_training_options(p)
+        p.set_defaults(run=run)
+        return p
+
+    command(
+        "probe",
+        "per-layer, per-failure-type linear probe AUC and the injection layer",
+        "Linear probes per captured site and failure type (Figure 2), the chosen injection site and "
+        "why, and an LDA of its activations by failure type (Figure 3).",
+        run_probe,
+    )
+    tr = command(
+        "train-risk",
+        "train the multi-objective risk head (BCE, TTF, NT-Xent)",
+        "Train the risk head on the train split, early-stopped on val; evaluate on test.",
+        run_train,
+        train=True,
+    )
+    tr.add_argument("--losses", help="comma-separated subset of bce,ttf,ntxent")
+    command(
+        "ablate-risk",
+        "the paper's Runs A-D (Table 3) on one split and seed",
+        "Train Runs A (BCE), B (BCE+TTF), C (BCE+TTF+NT-Xent), D (NT-Xent) into OUT/run_<X>/ and write "
+        "OUT/table3.json and table3.md.",
+        run_ablate,
+        train=True,
+    )
+    command(
+        "calibrate",
+        "temperature scaling on val; ECE and Brier before/after (Figure 5)",
+        "Fit the risk head's temperature on the validation split and store it with the head.",
+        run_calibrate,
+        run_is_input=True,
+    )
+    command(
+        "sweep-gate",
+        "open-loop hysteresis-gate sweep: TPR/FPR/precision and lead time (Figure 6)",
+        "Sweep delta_high, delta_low and K over the test split's calibrated risk traces.",
+        run_sweep,
+        run_is_input=True,
+    )
+    command(
+        "baselines",
+        "SAFE-style last-layer MLP/LSTM with functional conformal bands",
+        "SAFE-style baselines on the deepest captured site, and the risk head, through the same "
+        "conformal bands (FPR <= alpha on successful rollouts).",
+        run_baselines,
+        run_is_input=True,
+    )
+    command(
+        "phase1",
+        "probe, train-risk, calibrate, sweep-gate and baselines into one run folder",
+        "All of Phase 1 and 1b in order, then RUN/summary.md.",
+        run_phase1,
+        train=True,
+    )
+
+
+def _dataset(path: str):
+    from vlashield.rollout.dataset import RolloutDataset
+
+    return RolloutDataset(path)
+
+
+def _train_config(args: argparse.Namespace):
+    from vlashield.config import load_config
+    from vlashield.risk.training import RiskTrainConfig
+
+    cfg = load_config(RiskTrainConfig, args.config) if args.config else RiskTrainConfig()
+    changes = {
+        "weights": args.weights and {**cfg.weights, **args.weights},
+        "max_epochs": args.epochs,
+        "seed": args.seed,
+        "curves": args.curves,
+        "losses": getattr(args, "losses", None)
+        and tuple(s.strip() for s in args.losses.split(",") if s.strip()),
+    }
+    cfg = dataclasses.replace(cfg, **{k: v for k, v in changes.items() if v is not None})
+    if args.window is not None:
+        cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, window=args.window))
+    cfg.validate()
+    return cfg
+
+
+def _report(metrics: dict, keys: tuple[str, ...], where: str) -> None:
+    def fmt(v):
+        return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+    out.print("  ".join(f"{k} {fmt(metrics.get(k))}" for k in keys))
+    out.print(f"wrote {where}/metrics.json")
+
+
+def run_probe(args: argparse.Namespace) -> int:
+    from vlashield.risk.phase1 import run_probe as probe
+
+    console.print("fitting linear probes per site and failure type")
+    m = probe(_dataset(args.data), args.out)
+    out.print(f"injection site {m['injection_site']['site']}: {m['injection_site']['reason']}")
+    _report(m["probe_best"], ("site", "wauc"), args.out)
+    return 0
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from vlashield.risk.phase1 import run_train as train
+
+    cfg = _train_config(args)
+    m = with_progress(
+        "risk head epochs", lambda progress: train(_dataset(args.data), args.out, cfg, progress)
+    )
+    _report(m, ("wauc", "auc", "ap", "ttf_pearson", "silhouette", "epochs"), args.out)
+    return 0
+
+
+def run_ablate(args: argparse.Namespace) -> int:
+    from vlashield.risk.phase1 import run_ablation, table3_markdown
+
+    table = run_ablation(
+        _dataset(args.data), args.out, _train_config(args), lambda name: console.print(f"Run {name}")
+    )
+    out.print(table3_markdown(table))
+    return 0
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    from vlashield.risk.phase1 import run_calibrate as calibrate
+
+    m = calibrate(_dataset(args.data), args.run_dir)
+    _report(m, ("temperature", "ece_before", "ece_after", "brier_before", "brier_after"), args.run_dir)
+    return 0
+
+
+def run_sweep(args: argparse.Namespace) -> int:
+    from vlashield.risk.phase1 import run_sweep as sweep
+
+    m = sweep(_dataset(args.data), args.run_dir)
+    best = m["gate_at_fpr"]["setting"]
+    out.print(
+        f"best gate at episode FPR <= 0.1: {best}" if best else "no gate setting reaches episode FPR <= 0.1"
+    )
+    return 0
+
+
+def run_baselines(args: argparse.Namespace) -> int:
+    from vlashield.risk.phase1 import run_baselines as baselines
+
+    m = baselines(_dataset(args.data), args.run_dir)
+    for name in ("safe_mlp", "safe_lstm", "risk_head_conformal"):
+        if name in m:
+            _report(m[name], ("auc", "tpr", "fpr", "balanced_accuracy", "detection_time"), args.run_dir)
+    return 0
+
+
+def run_phase1(args: argparse.Namespace) -> int:
+    from vlashield.risk.phase1 import run_phase1 as phase1
+
+    m = phase1(
+        _dataset(args.data), args.out, _train_config(args), lambda name: console.print(f"[bold]{name}")
+    )
+    out.print((Path(args.out) / "summary.md").read_text())
+    _report(m, ("wauc", "ece_after", "safe_auc", "median_lead_steps"), args.out)
+    return 0

@@ -1,0 +1,100 @@
+"""The risk head's input: per-step activations of the captured sites with labels, and sliding windows.
+
+A :class:`StepData` holds one split of a rollout dataset in memory, steps of all its episodes
+concatenated (N steps in all). A window of W steps ending at step t covers t-W+1..t of the same
+episode; steps before the episode's first are **edge-padded** (they repeat step 0), so a window at an
+episode start sees a constant history rather than zeros or another episode.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from vlashield.rollout.dataset import RolloutDataset
+from vlashield.rollout.labels import FAILURE_TYPES
+
+__all__ = ["StepData", "load_split", "window_indices"]
+
+
+@dataclass
+class StepData:
+    """Steps of a set of episodes. Arrays are (N, ...) and aligned; ``acts[site]`` is (N, D_site)."""
+
+    acts: dict[str, np.ndarray]  # float32 activations per site
+    y: np.ndarray  # (N,) int8: failure within H steps
+    ttf: np.ndarray  # (N,) float32 steps to failure, NaN for successful episodes (masked)
+    failure_type: np.ndarray  # (N,) int8 code into FAILURE_TYPES, the episode's type ("none" = success)
+    episode: np.ndarray  # (N,) int32 index into ``episodes``
+    step: np.ndarray  # (N,) int32 step within the episode
+    episodes: list[dict[str, Any]]  # the dataset's episode rows
+
+    def __post_init__(self) -> None:
+        n = len(self.y)
+        for name, arr in {**self.acts, "ttf": self.ttf, "episode": self.episode, "step": self.step}.items():
+            if len(arr) != n:
+                raise ValueError(f"StepData: {name} has {len(arr)} steps, labels have {n}")
+        for site, arr in self.acts.items():
+            if arr.ndim != 2:
+                raise ValueError(f"activations of {site} must be (N, D), got shape {arr.shape}")
+            if not np.isfinite(arr).all():
+                bad = int((~np.isfinite(arr)).any(axis=1).sum())
+                raise ValueError(f"activations of {site} hold non-finite values in {bad} steps")
+
+    def __len__(self) -> int:
+        return len(self.y)
+
+    @property
+    def sites(self) -> dict[str, int]:
+        return {site: arr.shape[1] for site, arr in self.acts.items()}
+
+    @property
+    def starts(self) -> np.ndarray:
+        """(N,) index of the first step of each step's episode."""
+        first = np.r_[0, np.flatnonzero(np.diff(self.episode)) + 1]
+        return np.repeat(first, np.diff(np.r_[first, len(self.episode)]))
+
+    def type_names(self) -> np.ndarray:
+        return np.asarray(FAILURE_TYPES)[self.failure_type]
+
+    def episode_slices(self) -> list[slice]:
+        """One slice per episode, in order."""
+        first = np.r_[0, np.flatnonzero(np.diff(self.episode)) + 1, len(self.episode)]
+        return [slice(a, b) for a, b in itertools.pairwise(first)]
+
+    def episode_outcomes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(E,) failed (bool) and t_f (int, -1 for successes) per episode, in order."""
+        failed = np.array([not e["success"] for e in self.episodes])
+        t_f = np.array([int(e["t_f"]) for e in self.episodes])
+        return failed, t_f
+
+
+def load_split(dataset: RolloutDataset, split: str, sites: Sequence[str] | None = None) -> StepData:
+    """Load split ``train``/``val``/``test`` (or ``all``) of ``dataset`` for ``sites`` (default: all)."""
+    episodes = dataset.episodes if split == "all" else dataset.split_episodes(split)
+    if not episodes:
+        raise ValueError(f"{dataset.path}: split {split!r} has no episodes")
+    sites = list(sites or dataset.sites)
+    unknown = [s for s in sites if s not in dataset.sites]
+    if unknown:
+        raise ValueError(f"{dataset.path} has no site(s) {unknown}; it holds {list(dataset.sites)}")
+    lengths = np.array([e["length"] for e in episodes])
+    return StepData(
+        acts={s: dataset.steps(f"act.{s}", episodes).astype(np.float32) for s in sites},
+        y=dataset.steps("y", episodes).astype(np.int8),
+        ttf=dataset.steps("ttf", episodes).astype(np.float32),
+        failure_type=dataset.steps("failure_type", episodes).astype(np.int8),
+        episode=np.repeat(np.arange(len(episodes), dtype=np.int32), lengths),
+        step=dataset.steps("step", episodes).astype(np.int32),
+        episodes=episodes,
+    )
+
+
+def window_indices(index: np.ndarray, starts: np.ndarray, window: int) -> np.ndarray:
+    """Row indices of the W-step windows ending at steps ``index``: (B,) -> (B, W), edge-padded."""
+    offsets = np.arange(1 - window, 1)  # -W+1 .. 0
+    return np.maximum(index[:, None] + offsets[None], starts[index][:, None])

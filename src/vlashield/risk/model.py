@@ -1,0 +1,123 @@
+"""The multi-objective risk head (the paper's §3.4): temporal CNN per layer, cross-layer attention, heads.
+
+Input: for each captured site s, a window of W steps of its pooled activations, (B, W, D_s). Each site is
+standardised with statistics fitted on the training split (stored as buffers), projected to C channels,
+and run through a shared temporal CNN (kernel 3, dilations 1, 2, 4 over the window) whose output at the
+window's last step is the site's token. The L site tokens, plus a layer embedding, go through
+cross-layer self-attention; a learned query attends over them to give the fused vector, projected to
+the embedding z_t (``z_dim``, 256 by default). Three outputs branch from z_t:
+
+- ``logit``: binary risk, p_t = sigmoid(logit / T) with the calibration temperature T (1 until fitted);
+- ``log_ttf``: predicted time to failure, as log(1 + TTF in steps);
+- ``z``: the embedding itself, trained with the supervised NT-Xent loss (positives: same failure type).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["RiskHead", "RiskHeadConfig"]
+
+
+@dataclass
+class RiskHeadConfig:
+    sites: dict[str, int] = field(default_factory=dict)  # captured site -> width, in input order
+    window: int = 16  # W steps of history (activations change once per action chunk, every 4 steps)
+    channels: int = 128  # C: per-site token width
+    z_dim: int = 256
+    heads: int = 4
+    attention_layers: int = 1
+    dropout: float = 0.1
+    horizon: int = 30  # H of the labels the head was trained on (steps)
+    policy_fingerprint: str = ""  # the policy whose activations it reads
+
+    def validate(self) -> None:
+        if not self.sites:
+            raise ValueError("RiskHeadConfig.sites is empty: name the captured sites and their widths")
+        if self.window < 1 or self.channels % self.heads:
+            raise ValueError("window must be >= 1 and channels divisible by heads")
+
+
+class TemporalCNN(nn.Module):
+    """(B, W, C) -> (B, C): residual dilated 1-D convolutions over time, read out at the last step."""
+
+    def __init__(self, channels: int, dropout: float):
+        super().__init__()
+        self.convs = nn.ModuleList(
+            nn.Conv1d(channels, channels, kernel_size=3, dilation=d, padding=d) for d in (1, 2, 4)
+        )
+        self.norm = nn.LayerNorm(channels)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = x.transpose(1, 2)  # (B, C, W)
+        for conv in self.convs:
+            h = h + self.drop(F.gelu(conv(h)))
+        return self.norm(h[:, :, -1])
+
+
+class RiskHead(nn.Module):
+    def __init__(self, cfg: RiskHeadConfig):
+        super().__init__()
+        cfg.validate()
+        self.config = cfg
+        c = cfg.channels
+        self.site_names = list(cfg.sites)
+        for i, width in enumerate(cfg.sites.values()):
+            self.register_buffer(f"mean_{i}", torch.zeros(width))
+            self.register_buffer(f"std_{i}", torch.ones(width))
+        self.inputs = nn.ModuleList(nn.Linear(width, c) for width in cfg.sites.values())
+        self.temporal = TemporalCNN(c, cfg.dropout)
+        self.layer_embed = nn.Parameter(torch.randn(len(cfg.sites), c) * 0.02)
+        block = nn.TransformerEncoderLayer(
+            c, cfg.heads, 2 * c, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.cross_layer = nn.TransformerEncoder(block, cfg.attention_layers, enable_nested_tensor=False)
+        self.query = nn.Parameter(torch.randn(1, 1, c) * 0.02)
+        self.pool = nn.MultiheadAttention(c, cfg.heads, batch_first=True)
+        self.to_z = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, cfg.z_dim))
+        self.risk_out = nn.Linear(cfg.z_dim, 1)
+        self.ttf_out = nn.Linear(cfg.z_dim, 1)
+        self.register_buffer("temperature", torch.ones(()))
+
+    def set_standardisation(self, means: dict[str, torch.Tensor], stds: dict[str, torch.Tensor]) -> None:
+        for i, site in enumerate(self.site_names):
+            getattr(self, f"mean_{i}").copy_(means[site])
+            getattr(self, f"std_{i}").copy_(stds[site].clamp_min(1e-4))
+
+    def check_inputs(self, windows: dict[str, torch.Tensor]) -> None:
+        """Refuse inputs whose site set, widths or window length differ from the config, naming them."""
+        if list(windows) != self.site_names:
+            raise ValueError(f"risk head reads sites {self.site_names} (in this order), got {list(windows)}")
+        for site, x in windows.items():
+            want = (self.config.window, self.config.sites[site])
+            if x.ndim != 3 or tuple(x.shape[1:]) != want:
+                raise ValueError(
+                    f"site {site}: expected windows (B, {want[0]}, {want[1]}), got {tuple(x.shape)}"
+                )
+            if not torch.isfinite(x).all():
+                raise ValueError(f"site {site}: activations hold NaN or inf")
+
+    def forward(self, windows: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """windows: site -> (B, W, D_site) -> {"logit": (B,), "log_ttf": (B,), "z": (B, z_dim)}."""
+        self.check_inputs(windows)
+        tokens = []
+        for i, site in enumerate(self.site_names):
+            x = (windows[site] - getattr(self, f"mean_{i}")) / getattr(self, f"std_{i}")
+            tokens.append(self.temporal(self.inputs[i](x)))
+        h = self.cross_layer(torch.stack(tokens, dim=1) + self.layer_embed)  # (B, L, C)
+        fused, _ = self.pool(self.query.expand(len(h), -1, -1), h, h, need_weights=False)
+        z = self.to_z(fused[:, 0])
+        return {
+            "logit": self.risk_out(z)[:, 0],
+            "log_ttf": self.ttf_out(z)[:, 0],
+            "z": z,
+        }
+
+    def risk(self, windows: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Calibrated probability of failure within H steps: (B,)."""
+        return torch.sigmoid(self(windows)["logit"] / self.temperature)

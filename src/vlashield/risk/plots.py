@@ -1,0 +1,93 @@
+"""Phase 1 figures as PNG files: probe AUC by layer (Fig. 2), LDA (Fig. 3), reliability (Fig. 5), gate sweep
+(Fig. 6) and training curves. Each function writes one file and returns its path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+__all__ = ["plot_gate_sweep", "plot_lda", "plot_probe_auc", "plot_reliability", "plot_training"]
+
+
+def _save(fig, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_probe_auc(probes: dict[str, dict], path: Path, split: str = "test") -> Path:
+    sites = list(probes)
+    types = sorted({t for r in probes.values() for t in r[split]["auc_by_type"]})
+    fig, ax = plt.subplots(figsize=(7, 4))
+    x = np.arange(len(sites))
+    for t in types:
+        ax.plot(x, [probes[s][split]["auc_by_type"].get(t, np.nan) for s in sites], "o-", label=t)
+    ax.plot(x, [probes[s][split]["all"] for s in sites], "k^--", label="all (wAUC)")
+    ax.set_xticks(x, [s.split(".")[-1] for s in sites])
+    ax.set_xlabel("captured layer (" + sites[0].rsplit(".", 1)[0] + ".<k>)")
+    ax.set_ylabel(f"linear probe ROC-AUC ({split})")
+    ax.set_ylim(0.4, 1.0)
+    ax.axhline(0.5, color="grey", lw=0.5)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_lda(coords: np.ndarray, labels: np.ndarray, site: str, path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(5, 4))
+    for name in np.unique(labels):
+        pts = coords[labels == name]
+        if coords.shape[1] == 1:
+            ax.hist(pts[:, 0], bins=40, alpha=0.5, label=name)
+        else:
+            ax.scatter(pts[:, 0], pts[:, 1], s=4, alpha=0.5, label=name)
+    ax.set_title(f"LDA of {site} by failure type")
+    ax.legend(fontsize=8, markerscale=3)
+    return _save(fig, path)
+
+
+def plot_reliability(before: dict, after: dict, path: Path, ece_before: float, ece_after: float) -> Path:
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    centres = 0.5 * (before["edges"][:-1] + before["edges"][1:])
+    ax.plot([0, 1], [0, 1], color="grey", lw=0.8)
+    for rel, name, ece in ((before, "before", ece_before), (after, "after", ece_after)):
+        filled = rel["count"] > 0
+        ax.plot(rel["confidence"][filled], rel["frequency"][filled], "o-", label=f"{name} (ECE {ece:.3f})")
+    ax.bar(centres, before["count"] / before["count"].sum(), width=1 / len(centres), alpha=0.15, color="k")
+    ax.set_xlabel("predicted risk")
+    ax.set_ylabel("observed frequency of failure within H")
+    ax.legend()
+    return _save(fig, path)
+
+
+def plot_gate_sweep(rows: list[dict], path: Path) -> Path:
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 4))
+    fpr = np.array([r["episode_fpr"] for r in rows])
+    tpr = np.array([r["episode_tpr"] for r in rows])
+    lead = np.array([r["median_lead_steps"] for r in rows])
+    sc = a1.scatter(fpr, tpr, c=[r["delta_high"] for r in rows], cmap="viridis", s=14)
+    a1.set_xlabel("episode FPR (successes that alarm)")
+    a1.set_ylabel("episode TPR (failures detected by t_f)")
+    fig.colorbar(sc, ax=a1, label="delta_high")
+    a2.scatter(fpr, lead, c=[r["exit_steps"] for r in rows], cmap="plasma", s=14)
+    a2.set_xlabel("episode FPR")
+    a2.set_ylabel("median lead time (steps before t_f)")
+    return _save(fig, path)
+
+
+def plot_training(rows: list[dict], path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    epochs = [r["epoch"] for r in rows]
+    for key in rows[0]:
+        if key.endswith("loss"):
+            ax.plot(epochs, [r[key] for r in rows], ("-" if key.startswith("train") else "--"), label=key)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("loss")
+    ax.legend(fontsize=7)
+    return _save(fig, path)

@@ -1,0 +1,261 @@
+"""Training the risk head on a rollout dataset's train split, early-stopped on its validation split.
+
+A run folder holds ``risk_head.safetensors`` (weights, standardisation, temperature), ``risk_head.json``
+(the :class:`RiskHeadConfig`: sites, widths, window, policy fingerprint), ``train_config.json`` and
+``train_log.csv`` (epoch, train and validation loss per term, validation AUC, seconds). The checkpoint
+is the epoch with the lowest validation loss; files are replaced atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from sklearn.metrics import roc_auc_score
+
+from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
+from vlashield.risk.data import StepData, window_indices
+from vlashield.risk.losses import bce_loss, nt_xent_loss, ttf_loss
+from vlashield.risk.model import RiskHead, RiskHeadConfig
+
+__all__ = ["LOSSES", "RiskTrainConfig", "load_risk_head", "predict", "save_risk_head", "train_risk_head"]
+
+LOSSES = ("bce", "ttf", "ntxent")
+
+
+@dataclass
+class RiskTrainConfig:
+    head: RiskHeadConfig = field(default_factory=RiskHeadConfig)  # sites are filled from the data
+    losses: tuple[str, ...] = LOSSES
+    weights: dict[str, float] = field(default_factory=lambda: {"bce": 1.0, "ttf": 0.5, "ntxent": 0.5})
+    ntxent_temperature: float = 0.1
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    max_epochs: int = 30
+    patience: int = 5  # epochs without a lower validation loss before stopping
+    seed: int = 0
+    threads: int = 1
+    curves: str = "csv"  # "csv", or also "tensorboard" / "wandb" (offline), if installed
+
+    def validate(self) -> None:
+        bad = [name for name in self.losses if name not in LOSSES]
+        if bad or not self.losses:
+            raise ValueError(f"losses must be a non-empty subset of {LOSSES}, got {list(self.losses)}")
+        missing = [name for name in self.losses if name not in self.weights]
+        if missing:
+            raise ValueError(f"no weight for loss(es) {missing}; weights: {self.weights}")
+        if self.curves not in ("csv", "tensorboard", "wandb"):
+            raise ValueError(f"curves must be csv, tensorboard or wandb, got {self.curves!r}")
+
+
+def _batch(data: StepData, index: np.ndarray, window: int, starts: np.ndarray) -> dict[str, torch.Tensor]:
+    rows = window_indices(index, starts, window)
+    return {site: torch.from_numpy(arr[rows]) for site, arr in data.acts.items()}
+
+
+def _losses(cfg: RiskTrainConfig, out: dict[str, torch.Tensor], data: StepData, index: np.ndarray):
+    y = torch.from_numpy(data.y[index])
+    terms = {}
+    if "bce" in cfg.losses:
+        terms["bce"] = bce_loss(out["logit"], y)
+    if "ttf" in cfg.losses:
+        terms["ttf"] = ttf_loss(out["log_ttf"], torch.from_numpy(data.ttf[index]))
+    if "ntxent" in cfg.losses:
+        labels = torch.from_numpy(data.failure_type[index].astype(np.int64))
+        terms["ntxent"] = nt_xent_loss(out["z"], labels, cfg.ntxent_temperature)
+    total = sum(cfg.weights[k] * v for k, v in terms.items())
+    return total, terms
+
+
+@torch.no_grad()
+def predict(head: RiskHead, data: StepData, batch_size: int = 1024) -> dict[str, np.ndarray]:
+    """Per-step outputs over ``data``: ``logit``, ``p`` (calibrated), ``ttf`` (steps), ``z`` (N, z_dim)."""
+    head.eval()
+    starts = data.starts
+    parts: dict[str, list[np.ndarray]] = {"logit": [], "log_ttf": [], "z": []}
+    for a in range(0, len(data), batch_size):
+        index = np.arange(a, min(a + batch_size, len(data)))
+        out = head(_batch(data, index, head.config.window, starts))
+        for key in parts:
+            parts[key].append(out[key].numpy())
+    res = {key: np.concatenate(v) for key, v in parts.items()}
+    res["p"] = 1.0 / (1.0 + np.exp(-res["logit"] / float(head.temperature)))
+    res["ttf"] = np.expm1(np.maximum(res.pop("log_ttf"), 0.0))
+    return res
+
+
+def _evaluate(head: RiskHead, cfg: RiskTrainConfig, data: StepData, seed: int) -> dict[str, float]:
+    """Validation loss (per term, over fixed seeded batches) and AUC of the risk logit."""
+    head.eval()
+    starts = data.starts
+    order = np.random.default_rng(seed).permutation(len(data))
+    sums: dict[str, float] = {}
+    logits = []
+    with torch.no_grad():
+        for a in range(0, len(order), cfg.batch_size):
+            index = order[a : a + cfg.batch_size]
+            out = head(_batch(data, index, cfg.head.window, starts))
+            total, terms = _losses(cfg, out, data, index)
+            for k, v in {"loss": total, **terms}.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * len(index)
+            logits.append(out["logit"].numpy())
+    metrics = {f"val_{k}": v / len(order) for k, v in sums.items()}
+    y = data.y[order]
+    both = len(np.unique(y)) == 2
+    metrics["val_auc"] = float(roc_auc_score(y, np.concatenate(logits))) if both else float("nan")
+    return metrics
+
+
+def _standardisation(data: StepData) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    means = {s: torch.from_numpy(a.mean(0)) for s, a in data.acts.items()}
+    stds = {s: torch.from_numpy(a.std(0)) for s, a in data.acts.items()}
+    return means, stds
+
+
+class _Curves:
+    """Training curves: always CSV in the run folder; also TensorBoard or W&B (offline) when asked."""
+
+    def __init__(self, run: Path, kind: str, config: dict):
+        self.path = run / "train_log.csv"
+        self.rows: list[dict[str, float]] = []
+        self.writer = None
+        if kind == "tensorboard":
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError as err:
+                raise RuntimeError(
+                    "curves='tensorboard' needs the tensorboard package: pip install tensorboard"
+                ) from err
+            self.writer = SummaryWriter(str(run / "tensorboard"))
+        elif kind == "wandb":
+            try:
+                import wandb
+            except ImportError as err:
+                raise RuntimeError("curves='wandb' needs the wandb package: pip install wandb") from err
+            self.writer = wandb.init(mode="offline", dir=str(run), config=config, reinit=True)
+
+    def log(self, row: dict[str, float]) -> None:
+        self.rows.append(row)
+        with self.path.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            w.writeheader()
+            w.writerows(self.rows)
+        if self.writer is not None and hasattr(self.writer, "add_scalar"):
+            for k, v in row.items():
+                if k != "epoch":
+                    self.writer.add_scalar(k, v, int(row["epoch"]))
+        elif self.writer is not None:
+            self.writer.log(row)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            (self.writer.close if hasattr(self.writer, "close") else self.writer.finish)()
+
+
+def train_risk_head(
+    cfg: RiskTrainConfig,
+    train: StepData,
+    val: StepData,
+    run_dir: str | Path,
+    *,
+    policy_fingerprint: str = "",
+    progress: Callable[[int, int], None] | None = None,
+) -> RiskHead:
+    """Fit a risk head on ``train``, early-stopped on ``val``; saves the best epoch into ``run_dir``."""
+    cfg.validate()
+    if train.sites != val.sites:
+        raise ValueError(f"train and validation data hold different sites: {train.sites} vs {val.sites}")
+    cfg = dataclasses.replace(
+        cfg, head=dataclasses.replace(cfg.head, sites=train.sites, policy_fingerprint=policy_fingerprint)
+    )
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run / "train_config.json", json.dumps(config_to_dict(cfg), indent=2) + "\n")
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    head = RiskHead(cfg.head)
+    head.set_standardisation(*_standardisation(train))
+    opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    starts = train.starts
+    curves = _Curves(run, cfg.curves, config_to_dict(cfg))
+    best, best_epoch, started = float("inf"), -1, time.time()
+    try:
+        for epoch in range(1, cfg.max_epochs + 1):
+            head.train()
+            order = rng.permutation(len(train))
+            sums: dict[str, float] = {}
+            n_batches = 0
+            for a in range(0, len(order) - cfg.batch_size + 1, cfg.batch_size):
+                index = order[a : a + cfg.batch_size]
+                total, terms = _losses(cfg, head(_batch(train, index, cfg.head.window, starts)), train, index)
+                opt.zero_grad(set_to_none=True)
+                total.backward()
+                torch.nn.utils.clip_grad_norm_(head.parameters(), 1.0)
+                opt.step()
+                for k, v in {"loss": total, **terms}.items():
+                    sums[k] = sums.get(k, 0.0) + float(v.detach())
+                n_batches += 1
+            row = {"epoch": epoch, **{f"train_{k}": v / max(1, n_batches) for k, v in sums.items()}}
+            row |= _evaluate(head, cfg, val, cfg.seed)
+            row["seconds"] = round(time.time() - started, 1)
+            curves.log(row)
+            if row["val_loss"] < best:
+                best, best_epoch = row["val_loss"], epoch
+                save_risk_head(head, run)
+            if progress is not None:
+                progress(epoch, cfg.max_epochs)
+            if epoch - best_epoch >= cfg.patience:
+                break
+    finally:
+        curves.close()
+    return load_risk_head(run)
+
+
+def save_risk_head(head: RiskHead, run_dir: str | Path) -> None:
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    tmp = run / ".risk_head.safetensors.tmp"
+    save_file({k: v.contiguous() for k, v in head.state_dict().items()}, str(tmp))
+    tmp.replace(run / "risk_head.safetensors")
+    meta = {"config": config_to_dict(head.config), "temperature": float(head.temperature)}
+    atomic_write_text(run / "risk_head.json", json.dumps(meta, indent=2) + "\n")
+
+
+def load_risk_head(run_dir: str | Path, policy_fingerprint: str | None = None) -> RiskHead:
+    """Load a saved risk head; with ``policy_fingerprint``, refuse one made for another policy."""
+    run = Path(run_dir)
+    meta_path, weights_path = run / "risk_head.json", run / "risk_head.safetensors"
+    for path in (meta_path, weights_path):
+        if not path.exists():
+            raise FileNotFoundError(f"{run} holds no risk head ({path.name} missing)")
+    try:
+        meta = json.loads(meta_path.read_text())
+        cfg = config_from_dict(RiskHeadConfig, meta["config"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{meta_path} is corrupt or not a risk-head config ({err})") from err
+    if policy_fingerprint is not None and cfg.policy_fingerprint != policy_fingerprint:
+        raise ValueError(
+            f"{run} is a risk head for policy {cfg.policy_fingerprint or '(unknown)'}, "
+            f"not for this policy ({policy_fingerprint})"
+        )
+    head = RiskHead(cfg)
+    try:
+        state = load_file(str(weights_path))
+    except (SafetensorError, OSError) as err:
+        raise ValueError(f"{weights_path} is corrupt or truncated ({err})") from err
+    try:
+        head.load_state_dict(state)
+    except RuntimeError as err:
+        raise ValueError(f"{weights_path} does not match {meta_path}: {err}") from err
+    return head.eval()

@@ -1,0 +1,230 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from vlashield.risk import (
+    GateConfig,
+    HysteresisGate,
+    RiskHead,
+    RiskHeadConfig,
+    TemperatureScaler,
+    window_indices,
+)
+from vlashield.risk.conformal import FunctionalConformalBand, episode_detection
+from vlashield.risk.gate import gate_trace
+from vlashield.risk.losses import nt_xent_loss, ttf_loss
+from vlashield.risk.metrics import ece, weighted_auc
+from vlashield.risk.training import load_risk_head, save_risk_head
+
+
+def test_nt_xent_matches_hand_computation():
+    z = torch.tensor([[1.0, 0.0], [0.8, 0.6], [0.0, 1.0]])
+    labels = torch.tensor([0, 0, 1])
+    tau = 0.5
+    u = z / z.norm(dim=1, keepdim=True)
+    s = (u @ u.T).numpy() / tau
+    # Anchors 0 and 1 have one positive each (each other); anchor 2 has none and is skipped.
+    l0 = -np.log(np.exp(s[0, 1]) / (np.exp(s[0, 1]) + np.exp(s[0, 2])))
+    l1 = -np.log(np.exp(s[1, 0]) / (np.exp(s[1, 0]) + np.exp(s[1, 2])))
+    assert float(nt_xent_loss(z, labels, tau)) == pytest.approx((l0 + l1) / 2, rel=1e-5)
+    # Pulling the positives together lowers the loss.
+    closer = torch.tensor([[1.0, 0.0], [0.99, 0.14], [0.0, 1.0]])
+    assert nt_xent_loss(closer, labels, tau) < nt_xent_loss(z, labels, tau)
+    assert float(nt_xent_loss(z, torch.tensor([0, 1, 2]), tau)) == 0.0  # no positives at all
+
+
+def test_ttf_loss_ignores_masked_steps():
+    pred = torch.tensor([np.log1p(10.0), 5.0, np.log1p(3.0)], requires_grad=True)
+    ttf = torch.tensor([10.0, float("nan"), 0.0])
+    loss = ttf_loss(pred, ttf)
+    d = np.log1p(3.0)  # step 2: predicted log(1 + 3) against log(1 + 0); Huber is |d| - 0.5 for |d| > 1
+    assert float(loss.detach()) == pytest.approx((0.0 + d - 0.5) / 2, rel=1e-5)
+    loss.backward()
+    assert pred.grad[1] == 0.0 and torch.isfinite(pred.grad).all()
+    all_masked = ttf_loss(pred, torch.full((3,), float("nan")))
+    assert float(all_masked.detach()) == 0.0 and all_masked.requires_grad
+
+
+def test_ece_and_weighted_auc_against_hand_cases():
+    p = np.array([0.1, 0.1, 0.9, 0.9])
+    y = np.array([0, 1, 1, 1])
+    # bin of 0.1: confidence 0.1, frequency 0.5; bin of 0.9: 0.9 vs 1.0; each holds half the steps.
+    assert ece(p, y, bins=15) == pytest.approx(0.5 * 0.4 + 0.5 * 0.1)
+    score = np.array([0.9, 0.8, 0.1, 0.7, 0.2, 0.3])
+    y = np.array([1, 1, 1, 0, 0, 0])
+    ftype = np.array([2, 2, 5, 0, 0, 0])
+    # type 2: both positives above every negative (AUC 1); type 5: below every negative (AUC 0).
+    assert weighted_auc(score, y, ftype) == pytest.approx((2 * 1.0 + 1 * 0.0) / 3)
+
+
+def test_temperature_scaling_fixes_overconfidence():
+    rng = np.random.default_rng(0)
+    true_logit = rng.normal(0, 1.5, 20_000)
+    y = (rng.random(20_000) < 1 / (1 + np.exp(-true_logit))).astype(float)
+    logits = 4.0 * true_logit  # overconfident by a factor of 4
+    scaler = TemperatureScaler().fit(logits[:10_000], y[:10_000])
+    assert scaler.temperature_ == pytest.approx(4.0, rel=0.1)
+    test_logits, test_y = logits[10_000:], y[10_000:]
+    assert scaler.nll(test_logits, test_y, scaler.temperature_) < scaler.nll(test_logits, test_y)
+    assert ece(scaler.predict_proba(test_logits), test_y) < ece(1 / (1 + np.exp(-test_logits)), test_y)
+    with pytest.raises(ValueError, match="finite"):
+        scaler.fit(np.array([0.0, np.nan]), np.array([0, 1]))
+
+
+def test_windows_at_episode_start_are_edge_padded():
+    starts = np.array([0, 0, 0, 3, 3, 3, 3])
+    np.testing.assert_array_equal(
+        window_indices(np.array([0, 2, 3, 6]), starts, 3), [[0, 0, 0], [0, 1, 2], [3, 3, 3], [4, 5, 6]]
+    )
+
+
+def small_head(**kw):
+    torch.manual_seed(0)
+    cfg = RiskHeadConfig(sites={"a": 6, "b": 4}, window=5, channels=16, z_dim=8, heads=2, **kw)
+    return RiskHead(cfg).eval()
+
+
+def test_risk_head_shapes_and_start_of_episode_window():
+    head = small_head()
+    first = {"a": torch.randn(1, 6), "b": torch.randn(1, 4)}
+    window = {k: v[:, None].expand(1, 5, -1).clone() for k, v in first.items()}  # step 0, edge-padded
+    out = head(window)
+    assert out["logit"].shape == (1,) and out["log_ttf"].shape == (1,) and out["z"].shape == (1, 8)
+    batch = {k: torch.randn(3, 5, v.shape[-1]) for k, v in first.items()}
+    assert torch.all((head.risk(batch) > 0) & (head.risk(batch) < 1))
+
+
+def test_risk_head_refuses_mismatched_inputs():
+    head = small_head()
+    good = {"a": torch.randn(2, 5, 6), "b": torch.randn(2, 5, 4)}
+    with pytest.raises(ValueError, match=r"reads sites \['a', 'b'\]"):
+        head({"a": good["a"], "c": good["b"]})
+    with pytest.raises(ValueError, match=r"site b: expected windows \(B, 5, 4\)"):
+        head({"a": good["a"], "b": torch.randn(2, 5, 7)})
+    bad = good["a"].clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        head({"a": bad, "b": good["b"]})
+
+
+def test_saved_head_round_trips_and_refuses_other_policy_or_corruption(tmp_path):
+    head = small_head(policy_fingerprint="abc")
+    head.temperature.fill_(1.7)
+    save_risk_head(head, tmp_path)
+    loaded = load_risk_head(tmp_path, policy_fingerprint="abc")
+    x = {"a": torch.randn(2, 5, 6), "b": torch.randn(2, 5, 4)}
+    torch.testing.assert_close(loaded.risk(x), head.risk(x))
+    with pytest.raises(ValueError, match="risk head for policy abc, not for this policy"):
+        load_risk_head(tmp_path, policy_fingerprint="other")
+    weights = tmp_path / "risk_head.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    with pytest.raises(ValueError, match="corrupt or truncated"):
+        load_risk_head(tmp_path)
+    (tmp_path / "risk_head.json").write_text("{not json")
+    with pytest.raises(ValueError, match="risk_head.json is corrupt"):
+        load_risk_head(tmp_path)
+
+
+def test_hysteresis_gate_enters_high_and_exits_after_k_low_steps():
+    p = np.array([0.2, 0.95, 0.6, 0.4, 0.6, 0.4, 0.4, 0.4, 0.1, 0.92])
+    active = gate_trace(p, GateConfig(delta_high=0.9, delta_low=0.5, exit_steps=3))
+    # enters at 1; 0.6 keeps it; 0.4 counts 1, 0.6 resets; three 0.4s exit at step 7; re-enters at 9.
+    np.testing.assert_array_equal(active, [0, 1, 1, 1, 1, 1, 1, 0, 0, 1])
+    with pytest.raises(ValueError, match="delta_low <= delta_high"):
+        HysteresisGate(GateConfig(delta_high=0.5, delta_low=0.6))
+    with pytest.raises(ValueError, match="finite"):
+        HysteresisGate(GateConfig()).step(float("nan"))
+
+
+def test_conformal_band_bounds_false_alarms_on_exchangeable_successes():
+    rng = np.random.default_rng(0)
+    traces = [rng.normal(0, 1, rng.integers(30, 60)).cumsum() * 0.1 for _ in range(400)]
+    band = FunctionalConformalBand(alpha=0.1, horizon=60).fit(traces[:200])
+    held_out = np.array([band.first_alarm(t) for t in traces[200:]])
+    assert (held_out >= 0).mean() <= 0.15  # <= alpha up to sampling error
+    rising = np.linspace(0, 10, 60)
+    assert 0 <= band.first_alarm(rising) < 60
+    res = episode_detection(
+        np.array([5, -1, 20, 3]), np.array([True, True, True, False]), np.array([10, 50, 15, -1])
+    )
+    assert res["tpr"] == pytest.approx(1 / 3) and res["fpr"] == 1.0 and res["lead_steps"] == 5
+
+
+def test_phase1_pipeline_on_planted_signal(tmp_path):
+    from vlashield.risk.phase1 import run_phase1
+    from vlashield.risk.training import RiskTrainConfig
+
+    from .conftest import write_synthetic_rollouts
+
+    ds = write_synthetic_rollouts(tmp_path / "data")
+    cfg = RiskTrainConfig(
+        head=RiskHeadConfig(window=4, channels=16, z_dim=16, heads=2), max_epochs=6, batch_size=128
+    )
+    m = run_phase1(ds, tmp_path / "run", cfg)
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    for key in (
+        "wauc",
+        "ap",
+        "ttf_pearson",
+        "silhouette",
+        "ece_before",
+        "ece_after",
+        "brier_before",
+        "brier_after",
+        "temperature",
+        "safe_mlp",
+        "safe_lstm",
+        "safe_auc",
+    ):
+        assert key in saved, key
+    assert m["wauc"] > 0.8 and m["safe_auc"] > 0.7  # the planted drift is readable
+    assert m["ttf_pearson"] > 0.3
+    assert m["injection_site"]["site"] in ("expert.layer.1", "expert.layer.5")
+    assert set(m["safe_mlp"]) >= {"auc", "tpr", "fpr", "balanced_accuracy", "detection_time"}
+    for fig in (
+        "figure2_probe_auc",
+        "figure3_lda",
+        "figure5_reliability",
+        "figure6_gate_sweep",
+        "training_curves",
+    ):
+        assert (tmp_path / "run" / f"{fig}.png").stat().st_size > 1000
+    assert "Injection site" in (tmp_path / "run" / "summary.md").read_text()
+    head = load_risk_head(tmp_path / "run", policy_fingerprint="synthetic00000000")
+    assert float(head.temperature) == pytest.approx(m["temperature"])
+
+
+def test_phase1_commands_and_their_errors(tmp_path, capsys):
+    from vlashield.cli.main import main
+
+    from .conftest import write_synthetic_rollouts
+
+    data = str(tmp_path / "data")
+    write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
+    run = str(tmp_path / "run")
+    assert main(["probe", data, "--out", run]) == 0
+    assert (
+        main(["train-risk", data, "--out", run, "--epochs", "2", "--window", "4", "--losses", "bce,ttf"]) == 0
+    )
+    assert main(["calibrate", data, "--run", run]) == 0
+    assert main(["sweep-gate", data, "--run", run]) == 0
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["losses"] == ["bce", "ttf"] and metrics["temperature"] > 0
+    assert {"injection_site", "probes", "gate_at_fpr", "wauc"} <= set(metrics)
+    sweep = json.loads((tmp_path / "run" / "gate_sweep.json").read_text())
+    assert all(r["delta_low"] <= r["delta_high"] for r in sweep) and len(sweep) > 50
+    capsys.readouterr()
+    # A risk head made for another policy's activations is refused by name.
+    meta_path = tmp_path / "run" / "risk_head.json"
+    meta = json.loads(meta_path.read_text())
+    meta["config"]["policy_fingerprint"] = "0123456789abcdef"
+    meta_path.write_text(json.dumps(meta))
+    assert main(["calibrate", data, "--run", run]) == 2
+    assert (
+        "risk head for policy 0123456789abcdef, not for this policy (synthetic00000000)"
+        in capsys.readouterr().err
+    )
+    assert main(["train-risk", data, "--out", run, "--losses", "bce,focal"]) == 2
+    assert "subset of ('bce', 'ttf', 'ntxent')" in capsys.readouterr().err
