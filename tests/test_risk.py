@@ -123,7 +123,7 @@ def test_saved_head_round_trips_and_refuses_other_policy_or_corruption(tmp_path)
     with pytest.raises(ValueError, match="corrupt or truncated"):
         load_risk_head(tmp_path)
     (tmp_path / "risk_head.json").write_text("{not json")
-    with pytest.raises(ValueError, match="risk_head.json is corrupt"):
+    with pytest.raises(ValueError, match=r"risk_head\.json is corrupt"):
         load_risk_head(tmp_path)
 
 
