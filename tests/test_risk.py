@@ -228,3 +228,41 @@ def test_phase1_commands_and_their_errors(tmp_path, capsys):
     )
     assert main(["train-risk", data, "--out", run, "--losses", "bce,focal"]) == 2
     assert "subset of ('bce', 'ttf', 'ntxent')" in capsys.readouterr().err
+
+
+def test_step_data_refuses_nan_activations_and_ragged_arrays():
+    from vlashield.risk.data import StepData
+
+    acts = np.zeros((4, 3), dtype=np.float32)
+    acts[2, 1] = np.nan
+    fields = dict(
+        y=np.zeros(4, np.int8),
+        ttf=np.full(4, np.nan, np.float32),
+        failure_type=np.zeros(4, np.int8),
+        episode=np.zeros(4, np.int32),
+        step=np.arange(4, dtype=np.int32),
+        episodes=[{}],
+    )
+    with pytest.raises(
+        ValueError, match=r"activations of expert\.layer\.3 hold non-finite values in 1 steps"
+    ):
+        StepData(acts={"expert.layer.3": acts}, **fields)
+    with pytest.raises(ValueError, match="has 3 steps, labels have 4"):
+        StepData(acts={"expert.layer.3": np.zeros((3, 3), np.float32)}, **fields)
+
+
+def test_asking_for_tensorboard_without_it_says_what_to_install(tmp_path, monkeypatch):
+    import builtins
+
+    from vlashield.risk.training import _Curves
+
+    real_import = builtins.__import__
+
+    def no_tensorboard(name, *args, **kw):
+        if name.startswith("torch.utils.tensorboard"):
+            raise ImportError("no tensorboard")
+        return real_import(name, *args, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", no_tensorboard)
+    with pytest.raises(RuntimeError, match="pip install tensorboard"):
+        _Curves(tmp_path, "tensorboard", {})
