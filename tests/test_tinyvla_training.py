@@ -82,3 +82,15 @@ def test_resume_after_crash_matches_uninterrupted(demos, tmp_path, monkeypatch):
     b = load_file(str(tmp_path / "resumed" / "final" / "model.safetensors"))
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+
+
+def test_fine_tuning_starts_from_the_given_policy(demos, tmp_path):
+    import dataclasses
+
+    first = T.train(config(demos, 4), tmp_path / "first")
+    start = TinyVLAPolicy.from_pretrained(first)
+    cfg = dataclasses.replace(config(demos, 0), init=str(first))
+    tuned = TinyVLAPolicy.from_pretrained(T.train(cfg, tmp_path / "tuned"))  # 0 steps: the weights as given
+    assert tuned.config == start.config  # state statistics come from the initial policy, not refitted
+    for key, value in start.model.state_dict().items():
+        torch.testing.assert_close(tuned.model.state_dict()[key], value, rtol=0, atol=0)

@@ -26,6 +26,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     train.add_argument("--lr", type=float, default=5e-4)
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    train.add_argument("--init", default="", help="TinyVLA folder to fine-tune from (weights and config)")
     train.set_defaults(run=run_train)
 
     ev = sub.add_parser(
@@ -61,6 +62,7 @@ def run_train(args: argparse.Namespace) -> int:
         lr=args.lr,
         seed=args.seed,
         threads=args.threads,
+        init=args.init,
     )
     with progress_bar() as bar:
         job = bar.add_task("training", total=cfg.steps)

@@ -45,6 +45,7 @@ class TrainConfig:
     checkpoint_every: int = 500
     log_every: int = 50  # steps between rows of train_log.csv (smoothed loss)
     threads: int = 2
+    init: str = ""  # a TinyVLA folder to fine-tune from: its weights and its config (state statistics too)
     policy: TinyVLAConfig = field(default_factory=TinyVLAConfig)
 
 
@@ -153,8 +154,11 @@ def train(
         cfg = config_from_dict(TrainConfig, json.loads(config_path.read_text()))
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
+    initial = TinyVLAPolicy.from_pretrained(cfg.init) if cfg.init else None
+    if initial is not None and not config_path.exists():
+        cfg = dataclasses.replace(cfg, policy=initial.config)
     data = load_demos(cfg.data, cfg.policy)
-    if not config_path.exists():
+    if not config_path.exists() and initial is None:
         mean, std = data.states.mean(0), data.states.std(0) + 1e-3
         cfg = dataclasses.replace(
             cfg,
@@ -162,12 +166,15 @@ def train(
                 cfg.policy, state_mean=tuple(map(float, mean)), state_std=tuple(map(float, std))
             ),
         )
+    if not config_path.exists():
         atomic_write_text(config_path, json.dumps(config_to_dict(cfg), indent=2) + "\n")
     model = TinyVLA(cfg.policy).train()
     processor = TinyVLAProcessor(cfg.policy)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     step = _load_checkpoint(run, model, opt, gen)
+    if step == 0 and initial is not None:
+        model.load_state_dict(initial.model.state_dict())
     log = run / "train_log.csv"
     if step == 0:
         atomic_write_text(log, "step,loss,lr,seconds\n")
