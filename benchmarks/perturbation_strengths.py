@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from vlashield.config import atomic_write_text
 from vlashield.envs.perturbations import VARIANTS
@@ -19,8 +20,8 @@ from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
 GRID = {
     "action_noise": (0.2, 0.4, 0.6),
     "joint_noise": (0.002, 0.005, 0.01),
-    "image_blur": (1.0, 1.5, 2.0),
-    "camera_shift": (5.0, 10.0, 15.0),
+    "image_blur": (1.0, 2.0, 4.0, 6.0, 8.0),
+    "camera_shift": (5.0, 10.0, 15.0, 20.0),
 }
 
 
@@ -34,7 +35,9 @@ def main() -> None:
     parser.add_argument("--families", default=",".join(GRID))
     parser.add_argument("--out", default="benchmarks/results/perturbation_strengths.json")
     args = parser.parse_args()
-    table: dict[str, dict[str, dict]] = {}
+    previous = Path(args.out)
+    # Families not asked for this time keep their earlier measurements (same file, same seeds).
+    table: dict[str, dict[str, dict]] = json.loads(previous.read_text())["grid"] if previous.exists() else {}
     for family in args.families.split(","):
         table[family] = {}
         for strength in GRID[family]:

@@ -27,11 +27,11 @@ __all__ = ["RiskHead", "RiskHeadConfig"]
 class RiskHeadConfig:
     sites: dict[str, int] = field(default_factory=dict)  # captured site -> width, in input order
     window: int = 16  # W steps of history (activations change once per action chunk, every 4 steps)
-    channels: int = 128  # C: per-site token width
+    channels: int = 64  # C: per-site token width
     z_dim: int = 256
     heads: int = 4
     attention_layers: int = 1
-    dropout: float = 0.1
+    dropout: float = 0.3
     horizon: int = 30  # H of the labels the head was trained on (steps)
     policy_fingerprint: str = ""  # the policy whose activations it reads
 

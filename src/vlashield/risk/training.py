@@ -40,7 +40,7 @@ class RiskTrainConfig:
     ntxent_temperature: float = 0.1
     batch_size: int = 256
     lr: float = 1e-3
-    weight_decay: float = 1e-4
+    weight_decay: float = 0.05
     max_epochs: int = 30
     patience: int = 5  # epochs without a lower validation loss before stopping
     seed: int = 0
