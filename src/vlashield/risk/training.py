@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import time
 from collections.abc import Callable
@@ -146,10 +147,11 @@ class _Curves:
 
     def log(self, row: dict[str, float]) -> None:
         self.rows.append(row)
-        with self.path.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            w.writeheader()
-            w.writerows(self.rows)
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=list(row))
+        writer.writeheader()
+        writer.writerows(self.rows)
+        atomic_write_text(self.path, text.getvalue())
         if self.writer is not None and hasattr(self.writer, "add_scalar"):
             for k, v in row.items():
                 if k != "epoch":
