@@ -266,3 +266,16 @@ def test_asking_for_tensorboard_without_it_says_what_to_install(tmp_path, monkey
     monkeypatch.setattr(builtins, "__import__", no_tensorboard)
     with pytest.raises(RuntimeError, match="pip install tensorboard"):
         _Curves(tmp_path, "tensorboard", {})
+
+
+def test_split_order_does_not_depend_on_which_shard_holds_an_episode(tmp_path):
+    from vlashield.risk.data import load_split
+
+    from .conftest import write_synthetic_rollouts
+
+    ds = write_synthetic_rollouts(tmp_path / "data", n_episodes=12)
+    first = load_split(ds, "train")
+    ds.episodes = ds.episodes[::-1]  # as if other workers had collected them in another order
+    again = load_split(ds, "train")
+    np.testing.assert_array_equal(first.acts["expert.layer.1"], again.acts["expert.layer.1"])
+    np.testing.assert_array_equal(first.y, again.y)

@@ -76,6 +76,8 @@ class StepData:
 def load_split(dataset: RolloutDataset, split: str, sites: Sequence[str] | None = None) -> StepData:
     """Load split ``train``/``val``/``test`` (or ``all``) of ``dataset`` for ``sites`` (default: all)."""
     episodes = dataset.episodes if split == "all" else dataset.split_episodes(split)
+    # A fixed order (by episode id), whichever worker's shard holds an episode: same data, same batches.
+    episodes = sorted(episodes, key=lambda e: (e["task"], e["variant"], int(e["seed"])))
     if not episodes:
         raise ValueError(f"{dataset.path}: split {split!r} has no episodes")
     sites = list(sites or dataset.sites)

@@ -218,6 +218,8 @@ def train_risk_head(
             if progress is not None:
                 progress(epoch, cfg.max_epochs)
             if epoch - best_epoch >= cfg.patience:
+                if progress is not None:
+                    progress(epoch, epoch)  # early stop: the bar ends full
                 break
     finally:
         curves.close()
