@@ -279,3 +279,14 @@ def test_split_order_does_not_depend_on_which_shard_holds_an_episode(tmp_path):
     again = load_split(ds, "train")
     np.testing.assert_array_equal(first.acts["expert.layer.1"], again.acts["expert.layer.1"])
     np.testing.assert_array_equal(first.y, again.y)
+
+
+def test_too_small_for_phase1_names_the_short_split(tmp_path):
+    from vlashield.risk.phase1 import too_small_for_phase1
+
+    from .conftest import write_synthetic_rollouts
+
+    ds = write_synthetic_rollouts(tmp_path / "data")
+    assert too_small_for_phase1(ds) is None  # 30 / 15 / 15 episodes, both outcomes in val and test
+    ds.split((0.96, 0.02, 0.02))  # one episode each in val and test
+    assert "split has" in too_small_for_phase1(ds) and "needs >= 2 and >= 1" in too_small_for_phase1(ds)

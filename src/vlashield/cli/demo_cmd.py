@@ -41,7 +41,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from vlashield.cli.policy_cmd import eval_table
     from vlashield.config import save_config
     from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
-    from vlashield.risk.phase1 import run_phase1
+    from vlashield.risk.phase1 import run_phase1, too_small_for_phase1
     from vlashield.rollout.check import CheckConfig, run_check
     from vlashield.rollout.collect import PRESETS, collect
     from vlashield.rollout.dataset import RolloutDataset
@@ -80,6 +80,10 @@ def run_demo(args: argparse.Namespace) -> int:
     console.print(
         f"[bold]Stage 4/4: Phase 1 (probes, risk head, calibration, gate, baselines)[/bold] -> {phase1_dir}"
     )
+    reason = too_small_for_phase1(dataset)
+    if reason is not None:
+        console.print(f"Phase 1 skipped: the {args.preset} collection is too small: {reason}")
+        return 0
     with_progress(
         "risk head epochs",
         lambda progress: run_phase1(

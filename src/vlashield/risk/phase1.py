@@ -271,6 +271,23 @@ def table3_markdown(table: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def too_small_for_phase1(dataset: RolloutDataset) -> str | None:
+    """Why ``dataset``'s splits cannot support Phase 1, or None: val and test each need a failed and two
+    successful episodes (AUCs need both classes; the conformal bands need successes to calibrate on)."""
+    splits = dataset.splits()
+    if splits is None:
+        return "it has no splits (vla-shield dataset split)"
+    outcome = {e["id"]: e["success"] for e in dataset.episodes}
+    for name in ("val", "test"):
+        wins = sum(outcome[i] for i in splits[name])
+        losses = len(splits[name]) - wins
+        if wins < 2 or losses < 1:
+            return (
+                f"its {name} split has {wins} successful and {losses} failed episodes (needs >= 2 and >= 1)"
+            )
+    return None
+
+
 def run_phase1(
     dataset: RolloutDataset,
     run: str | Path,
