@@ -140,3 +140,16 @@ def test_store_rejects_mismatched_steps(tmp_path):
         store.append({"a": np.zeros((3, 2), np.float32), "b": np.zeros(2)}, {"name": "y"})
     with pytest.raises(ValueError, match="store has"):
         store.append({"a": np.zeros((3, 5), np.float32)}, {"name": "y"})
+
+
+def test_atomic_writes_get_the_usual_permissions_and_leave_no_temporary_file(tmp_path):
+    import os
+    import stat
+
+    from vlashield.config import atomic_write_text
+
+    umask = os.umask(0)
+    os.umask(umask)
+    atomic_write_text(tmp_path / "a.json", "{}")
+    assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o666 & ~umask  # not mkstemp's 0600
+    assert [p.name for p in tmp_path.iterdir()] == ["a.json"]
