@@ -17,8 +17,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from vlashield.config import atomic_write_text
+from vlashield.config import atomic_write_text, config_to_dict
 from vlashield.risk.phase1 import run_ablation, run_phase1, table3_markdown
+from vlashield.rollout.collect import PRESETS
 from vlashield.rollout.dataset import RolloutDataset
 
 TARGETS = {
@@ -45,7 +46,10 @@ def main() -> None:
         table = run_ablation(dataset, run / "ablation", progress=lambda s: print(f"Run {s}", flush=True))
         seconds = time.time() - started
     result = {
-        "dataset": str(args.data),
+        # The collection by what it is, not where it lies: the preset its config matches, and the policy.
+        "dataset_preset": next(
+            (n for n, c in PRESETS.items() if config_to_dict(c) == dataset.manifest["config"]), "custom"
+        ),
         "policy_fingerprint": dataset.manifest["policy_fingerprint"],
         "episodes": len(dataset.episodes),
         "seconds": round(seconds, 1),
