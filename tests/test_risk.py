@@ -12,10 +12,10 @@ from vlashield.risk import (
     TemperatureScaler,
     window_indices,
 )
-from vlashield.risk.conformal import FunctionalConformalBand, episode_detection
+from vlashield.risk.conformal import FunctionalConformalBand
 from vlashield.risk.gate import gate_trace
 from vlashield.risk.losses import nt_xent_loss, ttf_loss
-from vlashield.risk.metrics import ece, weighted_auc
+from vlashield.risk.metrics import ece, episode_detection, weighted_auc
 from vlashield.risk.training import load_risk_head, save_risk_head
 
 

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["FunctionalConformalBand", "episode_detection"]
+__all__ = ["FunctionalConformalBand"]
 
 
 class FunctionalConformalBand:
@@ -50,19 +50,3 @@ class FunctionalConformalBand:
         trace = np.asarray(trace, dtype=np.float64)[: self.horizon]
         above = trace > self.band_[: len(trace)]
         return int(np.argmax(above)) if above.any() else -1
-
-
-def episode_detection(first_alarm: np.ndarray, failed: np.ndarray, t_f: np.ndarray) -> dict[str, float]:
-    """Episode-level TPR, FPR, balanced accuracy, and detection time (median first-alarm step of detected
-    failures) and lead (median t_f - alarm), where a failure counts as detected if it alarms by t_f."""
-    alarmed = first_alarm >= 0
-    detected = failed & alarmed & (first_alarm <= t_f)
-    tpr = float(detected.sum() / failed.sum()) if failed.any() else float("nan")
-    fpr = float((alarmed & ~failed).sum() / (~failed).sum()) if (~failed).any() else float("nan")
-    return {
-        "tpr": tpr,
-        "fpr": fpr,
-        "balanced_accuracy": 0.5 * (tpr + 1.0 - fpr),
-        "detection_time": float(np.median(first_alarm[detected])) if detected.any() else float("nan"),
-        "lead_steps": float(np.median((t_f - first_alarm)[detected])) if detected.any() else float("nan"),
-    }

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vlashield.risk.metrics import episode_detection
+
 __all__ = ["GateConfig", "HysteresisGate", "best_at_fpr", "gate_trace", "sweep_gate"]
 
 
@@ -100,8 +102,7 @@ def sweep_gate(
             active[sl] = trace
             if trace.any():
                 first_alarm[e] = int(np.argmax(trace))
-        detected = failed & (first_alarm >= 0) & (first_alarm <= t_f)
-        lead = (t_f - first_alarm)[detected]
+        episodes = episode_detection(first_alarm, failed, t_f)
         pos, neg = y == 1, y == 0
         rows.append(
             {
@@ -111,9 +112,9 @@ def sweep_gate(
                 "step_tpr": _rate((active & pos).sum(), pos.sum()),
                 "step_fpr": _rate((active & neg).sum(), neg.sum()),
                 "step_precision": _rate((active & pos).sum(), active.sum()),
-                "episode_tpr": _rate(detected.sum(), failed.sum()),
-                "episode_fpr": _rate(((first_alarm >= 0) & ~failed).sum(), (~failed).sum()),
-                "median_lead_steps": float(np.median(lead)) if len(lead) else float("nan"),
+                "episode_tpr": episodes["tpr"],
+                "episode_fpr": episodes["fpr"],
+                "median_lead_steps": episodes["lead_steps"],
             }
         )
     return rows

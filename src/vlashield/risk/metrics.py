@@ -20,6 +20,7 @@ from vlashield.rollout.labels import FAILURE_TYPES
 __all__ = [
     "brier",
     "ece",
+    "episode_detection",
     "per_type_auc",
     "reliability",
     "score_metrics",
@@ -101,4 +102,20 @@ def score_metrics(score: np.ndarray, y: np.ndarray, failure_type: np.ndarray) ->
         "wauc": weighted_auc(score, y, failure_type),
         "ap": float(average_precision_score(y, score)) if both else float("nan"),
         "auc_by_type": per_type_auc(score, y, failure_type),
+    }
+
+
+def episode_detection(first_alarm: np.ndarray, failed: np.ndarray, t_f: np.ndarray) -> dict[str, float]:
+    """Episode-level TPR, FPR, balanced accuracy, and detection time (median first-alarm step of detected
+    failures) and lead (median t_f - alarm), where a failure counts as detected if it alarms by t_f."""
+    alarmed = first_alarm >= 0
+    detected = failed & alarmed & (first_alarm <= t_f)
+    tpr = float(detected.sum() / failed.sum()) if failed.any() else float("nan")
+    fpr = float((alarmed & ~failed).sum() / (~failed).sum()) if (~failed).any() else float("nan")
+    return {
+        "tpr": tpr,
+        "fpr": fpr,
+        "balanced_accuracy": 0.5 * (tpr + 1.0 - fpr),
+        "detection_time": float(np.median(first_alarm[detected])) if detected.any() else float("nan"),
+        "lead_steps": float(np.median((t_f - first_alarm)[detected])) if detected.any() else float("nan"),
     }

@@ -22,10 +22,18 @@ from vlashield.config import atomic_write_text, config_to_dict
 from vlashield.risk import plots
 from vlashield.risk.baselines import SafeDetector
 from vlashield.risk.calibration import TemperatureScaler
-from vlashield.risk.conformal import FunctionalConformalBand, episode_detection
+from vlashield.risk.conformal import FunctionalConformalBand
 from vlashield.risk.data import StepData, load_split
 from vlashield.risk.gate import best_at_fpr, sweep_gate
-from vlashield.risk.metrics import brier, ece, reliability, score_metrics, silhouette, ttf_pearson
+from vlashield.risk.metrics import (
+    brier,
+    ece,
+    episode_detection,
+    reliability,
+    score_metrics,
+    silhouette,
+    ttf_pearson,
+)
 from vlashield.risk.model import RiskHead
 from vlashield.risk.probes import choose_injection_site, lda_projection, probe_layers
 from vlashield.risk.training import RiskTrainConfig, load_risk_head, predict, save_risk_head, train_risk_head
