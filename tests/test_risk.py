@@ -290,3 +290,16 @@ def test_too_small_for_phase1_names_the_short_split(tmp_path):
     assert too_small_for_phase1(ds) is None  # 30 / 15 / 15 episodes, both outcomes in val and test
     ds.split((0.96, 0.02, 0.02))  # one episode each in val and test
     assert "split has" in too_small_for_phase1(ds) and "needs >= 2 and >= 1" in too_small_for_phase1(ds)
+
+
+def test_phase1_stages_share_one_read_of_each_split_until_it_changes(tmp_path):
+    from vlashield.risk.phase1 import _splits
+
+    from .conftest import write_synthetic_rollouts
+
+    ds = write_synthetic_rollouts(tmp_path / "data")
+    (first,) = _splits(ds, "train")
+    assert _splits(ds, "val", "train")[1] is first
+    ds.split((0.6, 0.2, 0.2), seed=1)  # a new split is read afresh
+    (again,) = _splits(ds, "train")
+    assert again is not first and len(again.episodes) != len(first.episodes)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -84,8 +85,21 @@ def update_metrics(run: str | Path, updates: dict[str, Any]) -> dict[str, Any]:
     return metrics
 
 
+# Splits read so far, per dataset object and split membership: the stages of one run (and the four
+# ablation runs) read each split from disk once. Keyed by the episode ids, so a re-split is re-read.
+_LOADED: weakref.WeakKeyDictionary[RolloutDataset, dict[tuple, StepData]] = weakref.WeakKeyDictionary()
+
+
 def _splits(dataset: RolloutDataset, *names: str) -> list[StepData]:
-    return [load_split(dataset, name) for name in names]
+    splits = dataset.splits() or {}
+    cache = _LOADED.setdefault(dataset, {})
+    out = []
+    for name in names:
+        key = (name, tuple(splits.get(name, ())))
+        if key not in cache:
+            cache[key] = load_split(dataset, name)
+        out.append(cache[key])
+    return out
 
 
 def run_probe(dataset: RolloutDataset, run: str | Path) -> dict[str, Any]:
