@@ -65,10 +65,13 @@ class SafeDetector:
         )
         self.model_: nn.Module | None = None
 
-    def _sequences(self, data: StepData) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def _features(self, data: StepData) -> np.ndarray:
         if self.site not in data.acts:
             raise ValueError(f"SAFE baseline reads site {self.site!r}; data holds {list(data.acts)}")
-        x = (data.acts[self.site] - self.mean_) / self.std_
+        return data.acts[self.site]
+
+    def _sequences(self, data: StepData) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        x = (self._features(data) - self.mean_) / self.std_
         return [
             (torch.from_numpy(x[sl]), torch.from_numpy(data.y[sl].astype(np.float32)))
             for sl in data.episode_slices()
@@ -84,9 +87,7 @@ class SafeDetector:
     def fit(self, train: StepData, val: StepData) -> SafeDetector:
         torch.manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
-        if self.site not in train.acts:
-            raise ValueError(f"SAFE baseline reads site {self.site!r}; data holds {list(train.acts)}")
-        acts = train.acts[self.site]
+        acts = self._features(train)
         self.mean_, self.std_ = acts.mean(0), np.maximum(acts.std(0), 1e-4)
         width = acts.shape[1]
         model = (_MLP if self.kind == "mlp" else _LSTM)(width, self.hidden)

@@ -52,19 +52,22 @@ class StepData:
     def sites(self) -> dict[str, int]:
         return {site: arr.shape[1] for site, arr in self.acts.items()}
 
+    def _bounds(self) -> np.ndarray:
+        """(E + 1,) first step of each episode, then N."""
+        return np.r_[0, np.flatnonzero(np.diff(self.episode)) + 1, len(self.episode)]
+
     @property
     def starts(self) -> np.ndarray:
         """(N,) index of the first step of each step's episode."""
-        first = np.r_[0, np.flatnonzero(np.diff(self.episode)) + 1]
-        return np.repeat(first, np.diff(np.r_[first, len(self.episode)]))
+        bounds = self._bounds()
+        return np.repeat(bounds[:-1], np.diff(bounds))
 
     def type_names(self) -> np.ndarray:
         return np.asarray(FAILURE_TYPES)[self.failure_type]
 
     def episode_slices(self) -> list[slice]:
         """One slice per episode, in order."""
-        first = np.r_[0, np.flatnonzero(np.diff(self.episode)) + 1, len(self.episode)]
-        return [slice(a, b) for a, b in itertools.pairwise(first)]
+        return [slice(a, b) for a, b in itertools.pairwise(self._bounds())]
 
     def episode_outcomes(self) -> tuple[np.ndarray, np.ndarray]:
         """(E,) failed (bool) and t_f (int, -1 for successes) per episode, in order."""

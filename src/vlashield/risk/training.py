@@ -127,7 +127,7 @@ class _Curves:
     """Training curves: always CSV in the run folder; also TensorBoard or W&B (offline) when asked."""
 
     def __init__(self, run: Path, kind: str, config: dict):
-        self.path = run / "train_log.csv"
+        self.path, self.kind = run / "train_log.csv", kind
         self.rows: list[dict[str, float]] = []
         self.writer = None
         if kind == "tensorboard":
@@ -152,16 +152,18 @@ class _Curves:
         writer.writeheader()
         writer.writerows(self.rows)
         atomic_write_text(self.path, text.getvalue())
-        if self.writer is not None and hasattr(self.writer, "add_scalar"):
+        if self.kind == "tensorboard":
             for k, v in row.items():
                 if k != "epoch":
                     self.writer.add_scalar(k, v, int(row["epoch"]))
-        elif self.writer is not None:
+        elif self.kind == "wandb":
             self.writer.log(row)
 
     def close(self) -> None:
-        if self.writer is not None:
-            (self.writer.close if hasattr(self.writer, "close") else self.writer.finish)()
+        if self.kind == "tensorboard":
+            self.writer.close()
+        elif self.kind == "wandb":
+            self.writer.finish()
 
 
 def train_risk_head(
