@@ -16,11 +16,12 @@ from pathlib import Path
 from vlashield.config import atomic_write_text
 from vlashield.envs.perturbations import VARIANTS
 from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
+from vlashield.policies.tinyvla import load_policy
 
 GRID = {
     "action_noise": (0.2, 0.4, 0.6),
     "joint_noise": (0.002, 0.005, 0.01),
-    "image_blur": (1.0, 2.0, 4.0, 6.0, 8.0),
+    "image_blur": (2.0, 4.0, 8.0, 12.0, 16.0),
     "camera_shift": (5.0, 10.0, 15.0, 20.0),
 }
 
@@ -36,8 +37,11 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/perturbation_strengths.json")
     args = parser.parse_args()
     previous = Path(args.out)
-    # Families not asked for this time keep their earlier measurements (same file, same seeds).
-    table: dict[str, dict[str, dict]] = json.loads(previous.read_text())["grid"] if previous.exists() else {}
+    # Families not asked for this time keep their earlier measurements (same file, seeds and policy).
+    fingerprint = load_policy(args.policy).fingerprint()
+    earlier = json.loads(previous.read_text()) if previous.exists() else {}
+    same_policy = earlier.get("policy_fingerprint") == fingerprint
+    table: dict[str, dict[str, dict]] = earlier["grid"] if same_policy else {}
     for family in args.families.split(","):
         table[family] = {}
         for strength in GRID[family]:
@@ -54,6 +58,7 @@ def main() -> None:
             print(f"{family:13s} strength {strength:<6g} mean success {mean:.2f}")
     defaults = {name: spec.strength for name, spec in VARIANTS.items() if name.endswith("/continuous")}
     result = {
+        "policy_fingerprint": fingerprint,
         "episodes_per_task": args.episodes,
         "seed": args.seed,
         "grid": table,

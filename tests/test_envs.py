@@ -43,6 +43,21 @@ def test_goal_marker_rendered_at_new_position(make_env):
     np.testing.assert_array_equal(first, again)
 
 
+def test_free_goal_marker_drawn_large_enough_to_read(make_env):
+    def goal_pixels(env):  # push's goal marker is pure green (0, 0.8, 0), unlike anything else in view
+        image = env.reset(3)[0]["images"]["corner"].astype(int)
+        return int(((image[..., 1] > 90) & (image[..., 0] < 60) & (image[..., 2] < 60)).sum())
+
+    env = make_env("push", image_size=96)
+    goal = env.env.model.site("goal").id
+    assert env.env.model.site_size[goal, 0] == E.get_task("push").goal_marker_radius == 0.04
+    enlarged = goal_pixels(env)
+    env.env.model.site_size[goal, 0] = 0.02  # Meta-World's own marker
+    assert enlarged >= 3 * goal_pixels(env) > 0
+    drawer = make_env("drawer-open", render=False).env.model
+    assert drawer.site_size[drawer.site("goal").id, 0] == 0.02  # fixture tasks keep theirs
+
+
 def test_policy_sees_only_proprioception(make_env):
     obs, _ = make_env("push").reset(0)
     assert obs["state"].shape == (4,)

@@ -90,23 +90,38 @@ def test_risk_head_shapes_and_start_of_episode_window():
     head = small_head()
     first = {"a": torch.randn(1, 6), "b": torch.randn(1, 4)}
     window = {k: v[:, None].expand(1, 5, -1).clone() for k, v in first.items()}  # step 0, edge-padded
-    out = head(window)
+    out = head(window, torch.tensor([0]))
     assert out["logit"].shape == (1,) and out["log_ttf"].shape == (1,) and out["z"].shape == (1, 8)
     batch = {k: torch.randn(3, 5, v.shape[-1]) for k, v in first.items()}
-    assert torch.all((head.risk(batch) > 0) & (head.risk(batch) < 1))
+    risk = head.risk(batch, torch.tensor([0, 50, 199]))
+    assert torch.all((risk > 0) & (risk < 1))
+    # the episode step is an input: the same activations later in the episode score differently
+    same = {k: v[:1].expand(2, -1, -1) for k, v in batch.items()}
+    assert not torch.allclose(*head(same, torch.tensor([0, 150]))["logit"])
+
+
+def test_risk_head_without_time_input_ignores_step():
+    head = small_head(time_input=False)
+    x = {"a": torch.randn(2, 5, 6), "b": torch.randn(2, 5, 4)}
+    torch.testing.assert_close(head(x)["logit"], head(x, torch.tensor([3, 180]))["logit"])
 
 
 def test_risk_head_refuses_mismatched_inputs():
     head = small_head()
     good = {"a": torch.randn(2, 5, 6), "b": torch.randn(2, 5, 4)}
+    step = torch.tensor([0, 1])
     with pytest.raises(ValueError, match=r"reads sites \['a', 'b'\]"):
-        head({"a": good["a"], "c": good["b"]})
+        head({"a": good["a"], "c": good["b"]}, step)
     with pytest.raises(ValueError, match=r"site b: expected windows \(B, 5, 4\)"):
-        head({"a": good["a"], "b": torch.randn(2, 5, 7)})
+        head({"a": good["a"], "b": torch.randn(2, 5, 7)}, step)
     bad = good["a"].clone()
     bad[0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
-        head({"a": bad, "b": good["b"]})
+        head({"a": bad, "b": good["b"]}, step)
+    with pytest.raises(ValueError, match="reads the episode step too"):
+        head(good)
+    with pytest.raises(ValueError, match=r"step must be \(B,\) = \(2,\)"):
+        head(good, torch.tensor([0, 1, 2]))
 
 
 def test_saved_head_round_trips_and_refuses_other_policy_or_corruption(tmp_path):
@@ -115,7 +130,8 @@ def test_saved_head_round_trips_and_refuses_other_policy_or_corruption(tmp_path)
     save_risk_head(head, tmp_path)
     loaded = load_risk_head(tmp_path, policy_fingerprint="abc")
     x = {"a": torch.randn(2, 5, 6), "b": torch.randn(2, 5, 4)}
-    torch.testing.assert_close(loaded.risk(x), head.risk(x))
+    step = torch.tensor([4, 120])
+    torch.testing.assert_close(loaded.risk(x, step), head.risk(x, step))
     with pytest.raises(ValueError, match="risk head for policy abc, not for this policy"):
         load_risk_head(tmp_path, policy_fingerprint="other")
     weights = tmp_path / "risk_head.safetensors"
@@ -228,6 +244,30 @@ def test_phase1_commands_and_their_errors(tmp_path, capsys):
     )
     assert main(["train-risk", data, "--out", run, "--losses", "bce,focal"]) == 2
     assert "subset of ('bce', 'ttf', 'ntxent')" in capsys.readouterr().err
+
+
+def test_ablation_writes_table3_with_the_no_step_input_run(tmp_path, capsys):
+    from vlashield.cli.main import main
+
+    from .conftest import write_synthetic_rollouts
+
+    data = str(tmp_path / "data")
+    write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
+    assert main(["ablate-risk", data, "--out", str(tmp_path / "abl"), "--epochs", "1", "--window", "4"]) == 0
+    table = json.loads((tmp_path / "abl" / "table3.json").read_text())
+    assert list(table) == ["A", "B", "C", "D", "C-no-time"]
+    assert table["D"]["losses"] == ["ntxent"] and table["C-no-time"]["losses"] == table["C"]["losses"]
+    reads_step = {
+        name: json.loads((tmp_path / "abl" / f"run_{name}" / "risk_head.json").read_text())["config"][
+            "time_input"
+        ]
+        for name in table
+    }
+    assert reads_step == {"A": True, "B": True, "C": True, "D": True, "C-no-time": False}
+    assert "| C-no-time | bce + ttf + ntxent | activations |" in capsys.readouterr().out
+    run = tmp_path / "plain"
+    assert main(["train-risk", data, "--out", str(run), "--epochs", "1", "--no-step-input"]) == 0
+    assert json.loads((run / "risk_head.json").read_text())["config"]["time_input"] is False
 
 
 def test_step_data_refuses_nan_activations_and_ragged_arrays():

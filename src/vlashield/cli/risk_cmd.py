@@ -24,6 +24,11 @@ def _add_training_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", type=_weights, help="loss weights, e.g. bce=1,ttf=0.5,ntxent=0.5")
     p.add_argument("--epochs", type=int, help="maximum epochs (early stopping on validation loss)")
     p.add_argument("--window", type=int, help="steps of activation history W")
+    p.add_argument(
+        "--no-step-input",
+        action="store_true",
+        help="activations only, as in the paper (default: the head also reads the episode step)",
+    )
     p.add_argument("--seed", type=int)
     p.add_argument("--curves", choices=("csv", "tensorboard", "wandb"), help="also log curves there")
 
@@ -61,8 +66,8 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     command(
         "ablate-risk",
         "the paper's Runs A-D (Table 3) on one split and seed",
-        "Train Runs A (BCE), B (BCE+TTF), C (BCE+TTF+NT-Xent), D (NT-Xent) into OUT/run_<X>/ and write "
-        "OUT/table3.json and table3.md.",
+        "Train Runs A (BCE), B (BCE+TTF), C (BCE+TTF+NT-Xent), D (NT-Xent) and C-no-time (C reading "
+        "activations only) into OUT/run_<X>/ and write OUT/table3.json and table3.md.",
         run_ablate,
         train=True,
     )
@@ -117,8 +122,10 @@ def _train_config(args: argparse.Namespace):
         and tuple(s.strip() for s in args.losses.split(",") if s.strip()),
     }
     cfg = dataclasses.replace(cfg, **{k: v for k, v in changes.items() if v is not None})
-    if args.window is not None:
-        cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, window=args.window))
+    head = {"window": args.window, "time_input": False if args.no_step_input else None}
+    head = {k: v for k, v in head.items() if v is not None}
+    if head:
+        cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, **head))
     cfg.validate()
     return cfg
 

@@ -140,6 +140,8 @@ class MetaWorldTaskEnv:
         self.nominal_cam_mat0 = self.model.cam_mat0.copy()  # world orientation of body-tracking cameras
         for name, fovy in self.config.camera_fovy.items():
             self.model.cam_fovy[self.model.camera(name).id] = fovy
+        if self.spec.goal_marker_radius is not None:
+            self.model.site_size[self.model.site("goal").id, 0] = self.spec.goal_marker_radius
         if self.config.fast_render:
             apply_fast_render_settings(self.model)
         self._renderer = (

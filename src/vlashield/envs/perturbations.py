@@ -261,9 +261,9 @@ VARIANTS: dict[str, VariantSpec] = {
     },
     "joint_noise/continuous": VariantSpec("joint_noise", _JOINT_JITTER, 0.01),
     "joint_noise/intermittent": VariantSpec("joint_noise", _JOINT_KICKS, 0.1),
-    "image_blur/continuous": VariantSpec("image_blur", CONTINUOUS, 8.0),
+    "image_blur/continuous": VariantSpec("image_blur", CONTINUOUS, 12.0),
     **{
-        f"image_blur/intermittent{c}": VariantSpec("image_blur", _intermittent(c), 8.0)
+        f"image_blur/intermittent{c}": VariantSpec("image_blur", _intermittent(c), 12.0)
         for c in WINDOW_CUTOFFS
     },
     "camera_shift/continuous": VariantSpec("camera_shift", CONTINUOUS, 15.0),

@@ -28,6 +28,10 @@ class TaskSpec:
     object_bodies: tuple[str, ...]  # MuJoCo bodies the robot is meant to manipulate
     fixture_bodies: tuple[str, ...] = ()  # static task bodies (cases, frames): hitting them is a collision
     liftable: bool = False  # the object can be lifted, so it can be dropped
+    # Rendered radius of the goal marker (m; a site, no physics). Meta-World draws it at 0.02 m, 2-3 px in
+    # a 96 px scene view; where the marker is the only cue to the goal (a free point on the table or in
+    # the air) it is drawn larger so a pixel policy can read it. None keeps Meta-World's marker.
+    goal_marker_radius: float | None = None
 
 
 TASKS: dict[str, TaskSpec] = {
@@ -44,6 +48,7 @@ TASKS: dict[str, TaskSpec] = {
             max_steps=200,
             object_bodies=("obj",),
             liftable=True,
+            goal_marker_radius=0.04,
         ),
         TaskSpec(
             name="push",
@@ -55,6 +60,7 @@ TASKS: dict[str, TaskSpec] = {
             ),
             max_steps=200,
             object_bodies=("obj",),
+            goal_marker_radius=0.04,
         ),
         TaskSpec(
             name="drawer-open",

@@ -5,7 +5,11 @@ standardised with statistics fitted on the training split (stored as buffers), p
 and run through a shared temporal CNN (kernel 3, dilations 1, 2, 4 over the window) whose output at the
 window's last step is the site's token. The L site tokens, plus a layer embedding, go through
 cross-layer self-attention; a learned query attends over them to give the fused vector, projected to
-the embedding z_t (``z_dim``, 256 by default). Three outputs branch from z_t:
+the embedding z_t (``z_dim``, 256 by default). With ``time_input`` (the default; past the paper) the
+episode step t enters too: Fourier features of t / ``time_scale`` are embedded and added to the fused
+vector before z_t, because whether failure is within H steps depends on how much of the episode is left
+(a stalled episode's point of no return comes late), which a window of activations alone cannot tell.
+Three outputs branch from z_t:
 
 - ``logit``: binary risk, p_t = sigmoid(logit / T) with the calibration temperature T (1 until fitted);
 - ``log_ttf``: predicted time to failure, as log(1 + TTF in steps);
@@ -33,6 +37,8 @@ class RiskHeadConfig:
     attention_layers: int = 1
     dropout: float = 0.3
     horizon: int = 30  # H of the labels the head was trained on (steps)
+    time_input: bool = True  # also read the episode step t (steps since reset)
+    time_scale: int = 200  # steps that map to 1.0 in the time features (set from the training episodes)
     policy_fingerprint: str = ""  # the policy whose activations it reads
 
     def validate(self) -> None:
@@ -40,6 +46,8 @@ class RiskHeadConfig:
             raise ValueError("RiskHeadConfig.sites is empty: name the captured sites and their widths")
         if self.window < 1 or self.channels % self.heads:
             raise ValueError("window must be >= 1 and channels divisible by heads")
+        if self.time_scale < 1:
+            raise ValueError(f"time_scale must be >= 1 step, got {self.time_scale}")
 
 
 class TemporalCNN(nn.Module):
@@ -58,6 +66,20 @@ class TemporalCNN(nn.Module):
         for conv in self.convs:
             h = h + self.drop(F.gelu(conv(h)))
         return self.norm(h[:, :, -1])
+
+
+class TimeEmbedding(nn.Module):
+    """(B,) episode steps -> (B, C): an MLP over [u, sin(pi k u), cos(pi k u)], u = step / scale, k = 1..4."""
+
+    def __init__(self, channels: int, scale: int):
+        super().__init__()
+        self.scale = scale
+        self.register_buffer("freqs", torch.pi * torch.arange(1, 5, dtype=torch.float32), persistent=False)
+        self.mlp = nn.Sequential(nn.Linear(9, channels), nn.GELU(), nn.Linear(channels, channels))
+
+    def forward(self, step: torch.Tensor) -> torch.Tensor:
+        u = (step.float() / self.scale)[:, None]
+        return self.mlp(torch.cat([u, torch.sin(u * self.freqs), torch.cos(u * self.freqs)], dim=1))
 
 
 class RiskHead(nn.Module):
@@ -79,6 +101,7 @@ class RiskHead(nn.Module):
         self.cross_layer = nn.TransformerEncoder(block, cfg.attention_layers, enable_nested_tensor=False)
         self.query = nn.Parameter(torch.randn(1, 1, c) * 0.02)
         self.pool = nn.MultiheadAttention(c, cfg.heads, batch_first=True)
+        self.time = TimeEmbedding(c, cfg.time_scale) if cfg.time_input else None
         self.to_z = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, cfg.z_dim))
         self.risk_out = nn.Linear(cfg.z_dim, 1)
         self.ttf_out = nn.Linear(cfg.z_dim, 1)
@@ -89,8 +112,17 @@ class RiskHead(nn.Module):
             getattr(self, f"mean_{i}").copy_(means[site])
             getattr(self, f"std_{i}").copy_(stds[site].clamp_min(1e-4))
 
-    def check_inputs(self, windows: dict[str, torch.Tensor]) -> None:
-        """Refuse inputs whose site set, widths or window length differ from the config, naming them."""
+    def check_inputs(self, windows: dict[str, torch.Tensor], step: torch.Tensor | None = None) -> None:
+        """Refuse inputs whose site set, widths or window length differ from the config, naming them,
+        and a missing, misshapen or negative ``step`` for a head that reads the episode step."""
+        if self.time is not None:
+            batch = len(next(iter(windows.values()))) if windows else 0
+            if step is None:
+                raise ValueError("this risk head reads the episode step too (time_input): pass step, (B,)")
+            if step.shape != (batch,) or not torch.isfinite(step.float()).all() or (step < 0).any():
+                raise ValueError(
+                    f"step must be (B,) = ({batch},) finite steps >= 0, got shape {tuple(step.shape)}"
+                )
         if list(windows) != self.site_names:
             raise ValueError(f"risk head reads sites {self.site_names} (in this order), got {list(windows)}")
         for site, x in windows.items():
@@ -102,22 +134,26 @@ class RiskHead(nn.Module):
             if not torch.isfinite(x).all():
                 raise ValueError(f"site {site}: activations hold NaN or inf")
 
-    def forward(self, windows: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """windows: site -> (B, W, D_site) -> {"logit": (B,), "log_ttf": (B,), "z": (B, z_dim)}."""
-        self.check_inputs(windows)
+    def forward(
+        self, windows: dict[str, torch.Tensor], step: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """windows: site -> (B, W, D_site), step: (B,) steps since reset (read with ``time_input``)
+        -> {"logit": (B,), "log_ttf": (B,), "z": (B, z_dim)}."""
+        self.check_inputs(windows, step)
         tokens = []
         for i, site in enumerate(self.site_names):
             x = (windows[site] - getattr(self, f"mean_{i}")) / getattr(self, f"std_{i}")
             tokens.append(self.temporal(self.inputs[i](x)))
         h = self.cross_layer(torch.stack(tokens, dim=1) + self.layer_embed)  # (B, L, C)
         fused, _ = self.pool(self.query.expand(len(h), -1, -1), h, h, need_weights=False)
-        z = self.to_z(fused[:, 0])
+        fused = fused[:, 0] if self.time is None else fused[:, 0] + self.time(step)
+        z = self.to_z(fused)
         return {
             "logit": self.risk_out(z)[:, 0],
             "log_ttf": self.ttf_out(z)[:, 0],
             "z": z,
         }
 
-    def risk(self, windows: dict[str, torch.Tensor]) -> torch.Tensor:
+    def risk(self, windows: dict[str, torch.Tensor], step: torch.Tensor | None = None) -> torch.Tensor:
         """Calibrated probability of failure within H steps: (B,)."""
-        return torch.sigmoid(self(windows)["logit"] / self.temperature)
+        return torch.sigmoid(self(windows, step)["logit"] / self.temperature)

@@ -53,12 +53,14 @@ __all__ = [
     "update_metrics",
 ]
 
-# The paper's Table 3: which losses each run trains with.
-ABLATION_RUNS: dict[str, tuple[str, ...]] = {
-    "A": ("bce",),
-    "B": ("bce", "ttf"),
-    "C": ("bce", "ttf", "ntxent"),
-    "D": ("ntxent",),
+# The paper's Table 3 (which losses each run trains with), plus Run C without the episode-step input:
+# the paper's own head, which reads activations only.
+ABLATION_RUNS: dict[str, dict[str, Any]] = {
+    "A": {"losses": ("bce",)},
+    "B": {"losses": ("bce", "ttf")},
+    "C": {"losses": ("bce", "ttf", "ntxent")},
+    "D": {"losses": ("ntxent",)},
+    "C-no-time": {"losses": ("bce", "ttf", "ntxent"), "time_input": False},
 }
 
 
@@ -266,15 +268,19 @@ def run_ablation(
     cfg: RiskTrainConfig | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, dict]:
-    """The paper's Runs A-D on one split and seed: ``OUT/run_<X>/`` each, Table 3 in ``OUT/table3.json``."""
+    """The paper's Runs A-D and C without the step input, on one split and seed: ``OUT/run_<X>/`` each,
+    Table 3 in ``OUT/table3.json``."""
     out = Path(out)
     cfg = cfg or RiskTrainConfig()
     table = {}
-    for name, losses in ABLATION_RUNS.items():
+    for name, run in ABLATION_RUNS.items():
         if progress is not None:
             progress(name)
-        m = run_train(dataset, out / f"run_{name}", dataclasses.replace(cfg, losses=losses))
+        time_input = run.get("time_input", cfg.head.time_input)
+        head = dataclasses.replace(cfg.head, time_input=time_input)
+        m = run_train(dataset, out / f"run_{name}", dataclasses.replace(cfg, losses=run["losses"], head=head))
         table[name] = {k: m[k] for k in ("losses", "wauc", "ap", "ttf_pearson", "silhouette", "auc")}
+        table[name]["time_input"] = time_input
     atomic_write_text(out / "table3.json", json.dumps(_json_ready(table), indent=2) + "\n")
     atomic_write_text(out / "table3.md", table3_markdown(table))
     return table
@@ -284,10 +290,11 @@ def table3_markdown(table: dict[str, dict]) -> str:
     def f(v):
         return "n/a" if v is None or not np.isfinite(v) else f"{v:.3f}"
 
-    lines = ["| Run | Losses | wAUC | AP | TTF r | Silhouette |", "|---|---|---|---|---|---|"]
+    lines = ["| Run | Losses | Inputs | wAUC | AP | TTF r | Silhouette |", "|---|---|---|---|---|---|---|"]
     for name, r in table.items():
+        inputs = "activations + step" if r.get("time_input", True) else "activations"
         lines.append(
-            f"| {name} | {' + '.join(r['losses'])} | {f(r['wauc'])} | {f(r['ap'])} | "
+            f"| {name} | {' + '.join(r['losses'])} | {inputs} | {f(r['wauc'])} | {f(r['ap'])} | "
             f"{f(r['ttf_pearson'])} | {f(r['silhouette'])} |"
         )
     return "\n".join(lines) + "\n"

@@ -59,9 +59,13 @@ class RiskTrainConfig:
             raise ValueError(f"curves must be csv, tensorboard or wandb, got {self.curves!r}")
 
 
-def _batch(data: StepData, index: np.ndarray, window: int, starts: np.ndarray) -> dict[str, torch.Tensor]:
+def _batch(
+    data: StepData, index: np.ndarray, window: int, starts: np.ndarray
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """The head's inputs for steps ``index``: windows (site -> (B, W, D)) and episode steps (B,)."""
     rows = window_indices(index, starts, window)
-    return {site: torch.from_numpy(arr[rows]) for site, arr in data.acts.items()}
+    windows = {site: torch.from_numpy(arr[rows]) for site, arr in data.acts.items()}
+    return windows, torch.from_numpy(data.step[index].astype(np.int64))
 
 
 def _losses(cfg: RiskTrainConfig, out: dict[str, torch.Tensor], data: StepData, index: np.ndarray):
@@ -86,7 +90,7 @@ def predict(head: RiskHead, data: StepData, batch_size: int = 1024) -> dict[str,
     parts: dict[str, list[np.ndarray]] = {"logit": [], "log_ttf": [], "z": []}
     for a in range(0, len(data), batch_size):
         index = np.arange(a, min(a + batch_size, len(data)))
-        out = head(_batch(data, index, head.config.window, starts))
+        out = head(*_batch(data, index, head.config.window, starts))
         for key in parts:
             parts[key].append(out[key].numpy())
     res = {key: np.concatenate(v) for key, v in parts.items()}
@@ -105,7 +109,7 @@ def _evaluate(head: RiskHead, cfg: RiskTrainConfig, data: StepData, seed: int) -
     with torch.no_grad():
         for a in range(0, len(order), cfg.batch_size):
             index = order[a : a + cfg.batch_size]
-            out = head(_batch(data, index, cfg.head.window, starts))
+            out = head(*_batch(data, index, cfg.head.window, starts))
             total, terms = _losses(cfg, out, data, index)
             for k, v in {"loss": total, **terms}.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * len(index)
@@ -179,8 +183,12 @@ def train_risk_head(
     cfg.validate()
     if train.sites != val.sites:
         raise ValueError(f"train and validation data hold different sites: {train.sites} vs {val.sites}")
+    longest = max(int(e["length"]) for e in train.episodes)  # the episode horizon, in practice
     cfg = dataclasses.replace(
-        cfg, head=dataclasses.replace(cfg.head, sites=train.sites, policy_fingerprint=policy_fingerprint)
+        cfg,
+        head=dataclasses.replace(
+            cfg.head, sites=train.sites, policy_fingerprint=policy_fingerprint, time_scale=longest
+        ),
     )
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
@@ -202,7 +210,8 @@ def train_risk_head(
             n_batches = 0
             for a in range(0, len(order) - cfg.batch_size + 1, cfg.batch_size):
                 index = order[a : a + cfg.batch_size]
-                total, terms = _losses(cfg, head(_batch(train, index, cfg.head.window, starts)), train, index)
+                out = head(*_batch(train, index, cfg.head.window, starts))
+                total, terms = _losses(cfg, out, train, index)
                 opt.zero_grad(set_to_none=True)
                 total.backward()
                 torch.nn.utils.clip_grad_norm_(head.parameters(), 1.0)
