@@ -85,7 +85,7 @@ def sweep_gate(
     episode_slices: Sequence[slice],
     failed: np.ndarray,
     t_f: np.ndarray,
-    delta_high: Sequence[float] = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95),
+    delta_high: Sequence[float] = tuple(round(0.3 + 0.05 * i, 2) for i in range(14)),  # 0.30 .. 0.95
     delta_low: Sequence[float] = (0.2, 0.35, 0.5, 0.65, 0.8),
     exit_steps: Sequence[int] = (1, 3, 5),
 ) -> list[dict]:

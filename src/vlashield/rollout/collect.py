@@ -50,7 +50,7 @@ class CollectConfig:
 
     policy: str = "pretrained"  # a TinyVLA folder, or "pretrained" for the shipped weights
     tasks: tuple[str, ...] = DEFAULT_TASKS
-    variants: dict[str, int] = field(default_factory=lambda: _mix(nominal=4, each=2))
+    variants: dict[str, int] = field(default_factory=lambda: _mix(nominal=8, each=4))
     seed: int = 1_000_000  # far from demonstration and evaluation seeds
     sites: tuple[str, ...] = ()  # () = the policy's default capture sites
     read_step: int | str = "mean"  # which denoising step's activations (see policies.sites)
@@ -84,7 +84,9 @@ PRESETS: dict[str, CollectConfig] = {
     "smoke": CollectConfig(
         tasks=("button-press", "pick-place"), variants={"nominal": 1, "action_noise/intermittent50": 1}
     ),
-    # the main job: 26 episodes per task (4 nominal + 2 of each of the 11 variants), a few minutes here
+    # the main job: 52 episodes per task (8 nominal + 4 of each of the 11 variants), ~6 minutes here; split
+    # 180 / 40 / 40, so the test split holds ~12 failures (at half this size it held 6, too few to set a
+    # gate threshold at episode FPR <= 0.1 or to measure calibration)
     "quick": CollectConfig(),
     # the paper's scale, ~5,000 episodes (100 nominal + 82 of each variant per task), for a cluster
     "paper": CollectConfig(variants=_mix(nominal=100, each=82)),
