@@ -122,10 +122,10 @@ def _train_config(args: argparse.Namespace):
         and tuple(s.strip() for s in args.losses.split(",") if s.strip()),
     }
     cfg = dataclasses.replace(cfg, **{k: v for k, v in changes.items() if v is not None})
-    head = {"window": args.window, "time_input": False if args.no_step_input else None}
-    head = {k: v for k, v in head.items() if v is not None}
-    if head:
-        cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, **head))
+    head_changes = {"window": args.window, "time_input": False if args.no_step_input else None}
+    head_changes = {k: v for k, v in head_changes.items() if v is not None}
+    if head_changes:
+        cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, **head_changes))
     cfg.validate()
     return cfg
 
