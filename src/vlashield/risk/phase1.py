@@ -292,7 +292,7 @@ def table3_markdown(table: dict[str, dict]) -> str:
 
     lines = ["| Run | Losses | Inputs | wAUC | AP | TTF r | Silhouette |", "|---|---|---|---|---|---|---|"]
     for name, r in table.items():
-        inputs = "activations + step" if r.get("time_input", True) else "activations"
+        inputs = "activations + step" if r["time_input"] else "activations"
         lines.append(
             f"| {name} | {' + '.join(r['losses'])} | {inputs} | {f(r['wauc'])} | {f(r['ap'])} | "
             f"{f(r['ttf_pearson'])} | {f(r['silhouette'])} |"
