@@ -208,6 +208,11 @@ def test_phase1_pipeline_on_planted_signal(tmp_path):
     ):
         assert (tmp_path / "run" / f"{fig}.png").stat().st_size > 1000
     assert "Injection site" in (tmp_path / "run" / "summary.md").read_text()
+    chosen = m["gate_chosen_on_val"]  # the deployable operating point: picked on val, reported on test
+    assert chosen["val"]["episode_fpr"] <= 0.1
+    assert [chosen["test"][k] for k in ("delta_high", "delta_low", "exit_steps")] == [
+        chosen["val"][k] for k in ("delta_high", "delta_low", "exit_steps")
+    ]
     head = load_risk_head(tmp_path / "run", policy_fingerprint="synthetic00000000")
     assert float(head.temperature) == pytest.approx(m["temperature"])
 
@@ -343,3 +348,28 @@ def test_phase1_stages_share_one_read_of_each_split_until_it_changes(tmp_path):
     ds.split((0.6, 0.2, 0.2), seed=1)  # a new split is read afresh
     (again,) = _splits(ds, "train")
     assert again is not first and len(again.episodes) != len(first.episodes)
+
+
+def test_training_keeps_the_averaged_weights_of_the_lowest_validation_bce(tmp_path):
+    import csv
+
+    from vlashield.risk.phase1 import _splits
+    from vlashield.risk.training import RiskTrainConfig, _evaluate, train_risk_head
+
+    from .conftest import write_synthetic_rollouts
+
+    train, val = _splits(write_synthetic_rollouts(tmp_path / "data"), "train", "val")
+    head_cfg = RiskHeadConfig(window=4, channels=16, z_dim=16, heads=2)
+    logs = {}
+    for decay in (0.0, 0.9):
+        cfg = RiskTrainConfig(head=head_cfg, max_epochs=4, patience=4, batch_size=128, ema_decay=decay)
+        run = tmp_path / f"run{decay}"
+        head = train_risk_head(cfg, train, val, run)
+        with (run / "train_log.csv").open() as f:
+            logs[decay] = [float(r["val_bce"]) for r in csv.DictReader(f)]
+        # the saved weights are the judged ones (the average, when on) of the epoch with the lowest val BCE
+        assert _evaluate(head, cfg, val, cfg.seed)["val_bce"] == pytest.approx(min(logs[decay]), rel=1e-4)
+    assert logs[0.0] != logs[0.9]  # the average is what was judged
+    assert RiskTrainConfig(losses=("ntxent",)).selected_on == "val_loss"  # Run D has no BCE
+    with pytest.raises(ValueError, match="ema_decay"):
+        RiskTrainConfig(ema_decay=1.0).validate()

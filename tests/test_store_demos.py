@@ -146,10 +146,16 @@ def test_atomic_writes_get_the_usual_permissions_and_leave_no_temporary_file(tmp
     import os
     import stat
 
-    from vlashield.config import atomic_write_text
+    import torch
+    from safetensors.torch import load_file
+
+    from vlashield.config import atomic_write_text, save_tensors
 
     umask = os.umask(0)
     os.umask(umask)
     atomic_write_text(tmp_path / "a.json", "{}")
-    assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o666 & ~umask  # not mkstemp's 0600
-    assert [p.name for p in tmp_path.iterdir()] == ["a.json"]
+    save_tensors(tmp_path / "w.safetensors", {"x": torch.arange(6.0).reshape(2, 3).t()})  # not contiguous
+    for name in ("a.json", "w.safetensors"):  # not mkstemp's or safetensors' owner-only 0600
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o666 & ~umask, name
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "w.safetensors"]
+    assert torch.equal(load_file(str(tmp_path / "w.safetensors"))["x"], torch.arange(6.0).reshape(2, 3).t())

@@ -18,7 +18,15 @@ from typing import Any, TypeVar
 
 import yaml
 
-__all__ = ["atomic_write_text", "config_from_dict", "config_to_dict", "load_config", "save_config"]
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "config_from_dict",
+    "config_to_dict",
+    "load_config",
+    "save_config",
+    "save_tensors",
+]
 
 T = TypeVar("T")
 
@@ -56,8 +64,8 @@ _UMASK = os.umask(0)  # read once, at import (single-threaded), and put back at 
 os.umask(_UMASK)
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and an atomic rename.
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and an atomic rename.
 
     The file gets the usual permissions (0666 less the umask), not mkstemp's owner-only 0600.
     """
@@ -66,14 +74,27 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         os.fchmod(fd, 0o666 & ~_UMASK)
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """:func:`atomic_write_bytes` of ``text`` in UTF-8."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def save_tensors(path: str | os.PathLike, tensors: dict[str, Any]) -> None:
+    """Save named torch tensors as a safetensors file, atomically and with the usual permissions
+    (safetensors' own ``save_file`` writes in place, owner-only)."""
+    from safetensors.torch import save  # torch is heavy; only writers of weights need it
+
+    atomic_write_bytes(path, save({k: v.contiguous() for k, v in tensors.items()}))
 
 
 def save_config(config: Any, path: str | os.PathLike) -> None:

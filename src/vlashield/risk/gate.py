@@ -24,7 +24,13 @@ import numpy as np
 
 from vlashield.risk.metrics import episode_detection
 
-__all__ = ["GateConfig", "HysteresisGate", "best_at_fpr", "gate_trace", "sweep_gate"]
+__all__ = ["DELTA_HIGH_GRID", "GateConfig", "HysteresisGate", "best_at_fpr", "gate_trace", "sweep_gate"]
+
+# Entry thresholds swept: 0.30 .. 0.90 in 0.05, then 0.91 .. 0.99 in 0.01. Calibrated risk piles up near
+# 1 (a third of all steps fall in the top ECE bin), so that is where one more false alarm is decided.
+DELTA_HIGH_GRID = tuple(round(0.3 + 0.05 * i, 2) for i in range(13)) + tuple(
+    round(0.91 + 0.01 * i, 2) for i in range(9)
+)
 
 
 @dataclass(frozen=True)
@@ -85,7 +91,7 @@ def sweep_gate(
     episode_slices: Sequence[slice],
     failed: np.ndarray,
     t_f: np.ndarray,
-    delta_high: Sequence[float] = tuple(round(0.3 + 0.05 * i, 2) for i in range(14)),  # 0.30 .. 0.95
+    delta_high: Sequence[float] = DELTA_HIGH_GRID,
     delta_low: Sequence[float] = (0.2, 0.35, 0.5, 0.65, 0.8),
     exit_steps: Sequence[int] = (1, 3, 5),
 ) -> list[dict]:

@@ -198,22 +198,32 @@ def run_calibrate(dataset: RolloutDataset, run: str | Path) -> dict[str, Any]:
     return update_metrics(run, figures)
 
 
+def _sweep(head: RiskHead, data: StepData) -> list[dict]:
+    p = predict(head, data)["p"]
+    failed, t_f = data.episode_outcomes()
+    return sweep_gate(p, data.y, data.episode_slices(), failed, t_f)
+
+
 def run_sweep(dataset: RolloutDataset, run: str | Path, max_fpr: float = 0.1) -> dict[str, Any]:
-    """Open-loop hysteresis-gate sweep on test with calibrated risk (Fig. 6, ``gate_sweep.json``)."""
+    """Open-loop hysteresis-gate sweep on test with calibrated risk (Fig. 6, ``gate_sweep.json``): the
+    best setting at episode FPR <= ``max_fpr`` read off the test sweep, and the one a deployment would
+    take, chosen the same way on val, with its test figures."""
     run = Path(run)
     head = _load(run, dataset)
-    (test,) = _splits(dataset, "test")
-    p = predict(head, test)["p"]
-    failed, t_f = test.episode_outcomes()
-    rows = sweep_gate(p, test.y, test.episode_slices(), failed, t_f)
+    val, test = _splits(dataset, "val", "test")
+    rows = _sweep(head, test)
     atomic_write_text(run / "gate_sweep.json", json.dumps(_json_ready(rows), indent=2) + "\n")
     plots.plot_gate_sweep(rows, run / "figure6_gate_sweep.png")
     best = best_at_fpr(rows, max_fpr)
+    chosen = best_at_fpr(_sweep(head, val), max_fpr)
+    keys = ("delta_high", "delta_low", "exit_steps")
+    on_test = chosen and next(r for r in rows if all(r[k] == chosen[k] for k in keys))
     return update_metrics(
         run,
         {
             "gate_at_fpr": {"max_episode_fpr": max_fpr, "setting": best},
             "median_lead_steps": None if best is None else best["median_lead_steps"],
+            "gate_chosen_on_val": {"max_episode_fpr": max_fpr, "val": chosen, "test": on_test},
         },
     )
 
@@ -353,6 +363,7 @@ def summary_markdown(m: dict[str, Any]) -> str:
         return "n/a" if v is None else f"{v:.3f}"
 
     gate = (m.get("gate_at_fpr") or {}).get("setting") or {}
+    chosen = (m.get("gate_chosen_on_val") or {}).get("test") or {}
     lines = [
         "# Phase 1 summary",
         "",
@@ -370,6 +381,13 @@ def summary_markdown(m: dict[str, Any]) -> str:
             f"median lead {gate['median_lead_steps']} steps."
             if gate
             else "no setting reaches it."
+        ),
+        "- Gate chosen on val at the same FPR, on test: "
+        + (
+            f"delta_high {chosen['delta_high']}: episode TPR {chosen['episode_tpr']:.2f}, "
+            f"FPR {chosen['episode_fpr']:.2f}, median lead {chosen['median_lead_steps']} steps."
+            if chosen
+            else "no setting reaches it on val."
         ),
         f"- SAFE-style baselines on `{m.get('safe_site')}`: MLP AUC {f('auc', m.get('safe_mlp', {}))}, "
         f"LSTM AUC {f('auc', m.get('safe_lstm', {}))}; risk head margin {f('auc_margin_over_safe')}.",

@@ -2,8 +2,11 @@
 
 A run folder holds ``risk_head.safetensors`` (weights, standardisation, temperature), ``risk_head.json``
 (the :class:`RiskHeadConfig`: sites, widths, window, policy fingerprint), ``train_config.json`` and
-``train_log.csv`` (epoch, train and validation loss per term, validation AUC, seconds). The checkpoint
-is the epoch with the lowest validation loss; files are replaced atomically.
+``train_log.csv`` (epoch, train and validation loss per term, validation AUC, seconds). The weights
+judged and kept are an exponential moving average of the trained ones (``ema_decay`` per batch), which
+settles the epoch-to-epoch swings of a head fitted on a few hundred episodes; the checkpoint is the
+epoch with the lowest validation BCE (total validation loss for a run without BCE), files are replaced
+atomically.
 """
 
 from __future__ import annotations
@@ -20,10 +23,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from sklearn.metrics import roc_auc_score
 
-from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
+from vlashield.config import atomic_write_text, config_from_dict, config_to_dict, save_tensors
 from vlashield.risk.data import StepData, window_indices
 from vlashield.risk.losses import bce_loss, nt_xent_loss, ttf_loss
 from vlashield.risk.model import RiskHead, RiskHeadConfig
@@ -43,7 +46,8 @@ class RiskTrainConfig:
     lr: float = 1e-3
     weight_decay: float = 0.05
     max_epochs: int = 30
-    patience: int = 5  # epochs without a lower validation loss before stopping
+    patience: int = 5  # epochs without a better checkpoint (see ``selected_on``) before stopping
+    ema_decay: float = 0.995  # per-batch moving average of the weights, the ones judged and kept; 0: off
     seed: int = 0
     threads: int = 1
     curves: str = "csv"  # "csv", or also "tensorboard" / "wandb" (offline), if installed
@@ -55,8 +59,16 @@ class RiskTrainConfig:
         missing = [name for name in self.losses if name not in self.weights]
         if missing:
             raise ValueError(f"no weight for loss(es) {missing}; weights: {self.weights}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.curves not in ("csv", "tensorboard", "wandb"):
             raise ValueError(f"curves must be csv, tensorboard or wandb, got {self.curves!r}")
+
+    @property
+    def selected_on(self) -> str:
+        """The validation figure that picks the checkpoint: the risk loss the gate will threshold
+        (``val_bce``), or the total loss for a run trained without BCE (Run D)."""
+        return "val_bce" if "bce" in self.losses else "val_loss"
 
 
 def _batch(
@@ -202,6 +214,11 @@ def train_risk_head(
     starts = train.starts
     curves = _Curves(run, cfg.curves, config_to_dict(cfg))
     best, best_epoch, started = float("inf"), -1, time.time()
+    averaged = None
+    if cfg.ema_decay:
+        ema_fn = torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema_decay)
+        averaged = torch.optim.swa_utils.AveragedModel(head, multi_avg_fn=ema_fn)
+    judged = head if averaged is None else averaged.module
     try:
         for epoch in range(1, cfg.max_epochs + 1):
             head.train()
@@ -216,16 +233,18 @@ def train_risk_head(
                 total.backward()
                 torch.nn.utils.clip_grad_norm_(head.parameters(), 1.0)
                 opt.step()
+                if averaged is not None:
+                    averaged.update_parameters(head)
                 for k, v in {"loss": total, **terms}.items():
                     sums[k] = sums.get(k, 0.0) + float(v.detach())
                 n_batches += 1
             row = {"epoch": epoch, **{f"train_{k}": v / max(1, n_batches) for k, v in sums.items()}}
-            row |= _evaluate(head, cfg, val, cfg.seed)
+            row |= _evaluate(judged, cfg, val, cfg.seed)
             row["seconds"] = round(time.time() - started, 1)
             curves.log(row)
-            if row["val_loss"] < best:
-                best, best_epoch = row["val_loss"], epoch
-                save_risk_head(head, run)
+            if row[cfg.selected_on] < best:
+                best, best_epoch = row[cfg.selected_on], epoch
+                save_risk_head(judged, run)
             if progress is not None:
                 progress(epoch, cfg.max_epochs)
             if epoch - best_epoch >= cfg.patience:
@@ -240,9 +259,7 @@ def train_risk_head(
 def save_risk_head(head: RiskHead, run_dir: str | Path) -> None:
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
-    tmp = run / ".risk_head.safetensors.tmp"
-    save_file({k: v.contiguous() for k, v in head.state_dict().items()}, str(tmp))
-    tmp.replace(run / "risk_head.safetensors")
+    save_tensors(run / "risk_head.safetensors", head.state_dict())
     meta = {"config": config_to_dict(head.config), "temperature": float(head.temperature)}
     atomic_write_text(run / "risk_head.json", json.dumps(meta, indent=2) + "\n")
 

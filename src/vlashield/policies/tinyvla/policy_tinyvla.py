@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
-from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
+from vlashield.config import atomic_write_text, config_from_dict, config_to_dict, save_tensors
 from vlashield.policies.hooked import HookedPolicy
 from vlashield.policies.sites import HookPoint, SiteSpec
 from vlashield.policies.tinyvla.configuration_tinyvla import TinyVLAConfig
@@ -80,9 +80,7 @@ class TinyVLAPolicy(HookedPolicy):
     def save_pretrained(self, path: str | Path) -> None:
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        tmp = path / ".model.safetensors.tmp"
-        save_file({k: v.contiguous() for k, v in self.model.state_dict().items()}, str(tmp))
-        tmp.replace(path / "model.safetensors")
+        save_tensors(path / "model.safetensors", self.model.state_dict())
         atomic_write_text(path / "config.json", json.dumps(config_to_dict(self.config), indent=2) + "\n")
 
     @classmethod

@@ -20,9 +20,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 import zarr
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
-from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
+from vlashield.config import atomic_write_text, config_from_dict, config_to_dict, save_tensors
 from vlashield.policies.tinyvla.configuration_tinyvla import TinyVLAConfig
 from vlashield.policies.tinyvla.modeling_tinyvla import TinyVLA
 from vlashield.policies.tinyvla.policy_tinyvla import TinyVLAPolicy
@@ -115,9 +115,7 @@ def _save_checkpoint(run: Path, model: TinyVLA, opt: torch.optim.Optimizer, step
         f"{i}.{k}": v for i, s in opt_state["state"].items() for k, v in s.items() if torch.is_tensor(v)
     }
     for name, data in (("model", model.state_dict()), ("optimizer", tensors)):
-        tmp = ckpt / f".{name}.safetensors.tmp"
-        save_file({k: v.contiguous() for k, v in data.items()}, str(tmp))
-        tmp.replace(ckpt / f"{name}.safetensors")
+        save_tensors(ckpt / f"{name}.safetensors", data)
     trainer = {
         "step": step,
         "param_groups": opt_state["param_groups"],
