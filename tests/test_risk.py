@@ -236,7 +236,8 @@ def test_phase1_commands_and_their_errors(tmp_path, capsys):
     assert {"injection_site", "probes", "gate_at_fpr", "wauc"} <= set(metrics)
     sweep = json.loads((tmp_path / "run" / "gate_sweep.json").read_text())
     assert all(r["delta_low"] <= r["delta_high"] for r in sweep) and len(sweep) > 50
-    capsys.readouterr()
+    assert {0.9, 0.95, 0.99} <= {r["delta_high"] for r in sweep}  # 0.01 steps where calibrated risk piles up
+    assert "gate chosen on val, on test" in capsys.readouterr().out
     # A risk head made for another policy's activations is refused by name.
     meta_path = tmp_path / "run" / "risk_head.json"
     meta = json.loads(meta_path.read_text())

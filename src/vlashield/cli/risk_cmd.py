@@ -22,7 +22,7 @@ def _weights(value: str) -> dict[str, float]:
 def _add_training_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="a RiskTrainConfig as YAML or JSON (options below override it)")
     p.add_argument("--weights", type=_weights, help="loss weights, e.g. bce=1,ttf=0.5,ntxent=0.5")
-    p.add_argument("--epochs", type=int, help="maximum epochs (early stopping on validation loss)")
+    p.add_argument("--epochs", type=int, help="maximum epochs (early stopping on validation BCE)")
     p.add_argument("--window", type=int, help="steps of activation history W")
     p.add_argument(
         "--no-step-input",
@@ -181,9 +181,16 @@ def run_sweep(args: argparse.Namespace) -> int:
     from vlashield.risk.phase1 import run_sweep as sweep
 
     m = sweep(_dataset(args.data), args.run_dir)
-    best = m["gate_at_fpr"]["setting"]
+    best, chosen = m["gate_at_fpr"]["setting"], m["gate_chosen_on_val"]["test"]
     out.print(
-        f"best gate at episode FPR <= 0.1: {best}" if best else "no gate setting reaches episode FPR <= 0.1"
+        f"best gate at episode FPR <= 0.1 on test: {best}"
+        if best
+        else "no gate setting reaches episode FPR <= 0.1 on test"
+    )
+    out.print(
+        f"gate chosen on val, on test: {chosen}"
+        if chosen
+        else "no gate setting reaches episode FPR <= 0.1 on val"
     )
     return 0
 

@@ -213,11 +213,12 @@ def run_sweep(dataset: RolloutDataset, run: str | Path, max_fpr: float = 0.1) ->
     val, test = _splits(dataset, "val", "test")
     rows = _sweep(head, test)
     atomic_write_text(run / "gate_sweep.json", json.dumps(_json_ready(rows), indent=2) + "\n")
-    plots.plot_gate_sweep(rows, run / "figure6_gate_sweep.png")
     best = best_at_fpr(rows, max_fpr)
     chosen = best_at_fpr(_sweep(head, val), max_fpr)
     keys = ("delta_high", "delta_low", "exit_steps")
     on_test = chosen and next(r for r in rows if all(r[k] == chosen[k] for k in keys))
+    marked = {"best on test": best, "chosen on val": on_test}
+    plots.plot_gate_sweep(rows, run / "figure6_gate_sweep.png", max_fpr, marked)
     return update_metrics(
         run,
         {

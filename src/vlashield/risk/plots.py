@@ -66,18 +66,38 @@ def plot_reliability(before: dict, after: dict, path: Path, ece_before: float, e
     return _save(fig, path)
 
 
-def plot_gate_sweep(rows: list[dict], path: Path) -> Path:
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 4))
+def plot_gate_sweep(
+    rows: list[dict], path: Path, max_fpr: float | None = None, marked: dict[str, dict | None] | None = None
+) -> Path:
+    """Episode TPR and median lead against episode FPR, one point per setting coloured by delta_high
+    (delta_low and K do not move the first alarm); a dashed line at ``max_fpr`` and the ``marked``
+    settings (label -> sweep row) drawn over them."""
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
     fpr = np.array([r["episode_fpr"] for r in rows])
-    tpr = np.array([r["episode_tpr"] for r in rows])
-    lead = np.array([r["median_lead_steps"] for r in rows])
-    sc = a1.scatter(fpr, tpr, c=[r["delta_high"] for r in rows], cmap="viridis", s=14)
-    a1.set_xlabel("episode FPR (successes that alarm)")
-    a1.set_ylabel("episode TPR (failures detected by t_f)")
-    fig.colorbar(sc, ax=a1, label="delta_high")
-    a2.scatter(fpr, lead, c=[r["exit_steps"] for r in rows], cmap="plasma", s=14)
-    a2.set_xlabel("episode FPR")
-    a2.set_ylabel("median lead time (steps before t_f)")
+    dh = [r["delta_high"] for r in rows]
+    for ax, key, label in (
+        (axes[0], "episode_tpr", "episode TPR (failures detected by t_f)"),
+        (axes[1], "median_lead_steps", "median lead time (steps before t_f)"),
+    ):
+        sc = ax.scatter(fpr, [r[key] for r in rows], c=dh, cmap="viridis", s=14)
+        for (name, row), marker in zip((marked or {}).items(), ("*", "D")):
+            if row is not None:
+                ax.scatter(
+                    row["episode_fpr"],
+                    row[key],
+                    marker=marker,
+                    s=120,
+                    facecolor="none",
+                    edgecolor="red",
+                    label=f"{name} (delta_high {row['delta_high']})",
+                )
+        if max_fpr is not None:
+            ax.axvline(max_fpr, color="grey", linestyle="--", linewidth=1)
+        ax.set_xlabel("episode FPR (successes that alarm)")
+        ax.set_ylabel(label)
+    if marked:
+        axes[0].legend(fontsize=7, loc="lower right")
+    fig.colorbar(sc, ax=axes[1], label="delta_high")
     return _save(fig, path)
 
 
