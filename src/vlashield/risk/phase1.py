@@ -284,12 +284,14 @@ def run_ablation(
     out = Path(out)
     cfg = cfg or RiskTrainConfig()
     table = {}
-    for name, run in ABLATION_RUNS.items():
+    for name, spec in ABLATION_RUNS.items():
         if progress is not None:
             progress(name)
-        time_input = run.get("time_input", cfg.head.time_input)
-        head = dataclasses.replace(cfg.head, time_input=time_input)
-        m = run_train(dataset, out / f"run_{name}", dataclasses.replace(cfg, losses=run["losses"], head=head))
+        time_input = spec.get("time_input", cfg.head.time_input)
+        run_cfg = dataclasses.replace(
+            cfg, losses=spec["losses"], head=dataclasses.replace(cfg.head, time_input=time_input)
+        )
+        m = run_train(dataset, out / f"run_{name}", run_cfg)
         table[name] = {k: m[k] for k in ("losses", "wauc", "ap", "ttf_pearson", "silhouette", "auc")}
         table[name]["time_input"] = time_input
     atomic_write_text(out / "table3.json", json.dumps(_json_ready(table), indent=2) + "\n")

@@ -84,7 +84,7 @@ PRESETS: dict[str, CollectConfig] = {
     "smoke": CollectConfig(
         tasks=("button-press", "pick-place"), variants={"nominal": 1, "action_noise/intermittent50": 1}
     ),
-    # the main job: 52 episodes per task (8 nominal + 4 of each of the 11 variants), ~6 minutes here; split
+    # the main job: 52 episodes per task (8 nominal + 4 of each of the 11 variants), ~4.5 minutes here; split
     # 180 / 40 / 40, so the test split holds ~12 failures (at half this size it held 6, too few to set a
     # gate threshold at episode FPR <= 0.1 or to measure calibration)
     "quick": CollectConfig(),
