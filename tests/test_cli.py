@@ -63,13 +63,10 @@ def test_env_check_json_report():
     report = json.loads(proc.stdout)
     assert report["renderer"] in ("egl", "osmesa")
     assert report["steps_per_s"]["push"] > 0
-    assert set(report["expert_success"]) == {
-        "nominal",
-        "action_noise",
-        "joint_noise",
-        "image_blur",
-        "camera_shift",
-    }
+    from vlashield.rollout.check import CHECK_VARIANTS
+
+    assert list(report["expert_success"]) == list(CHECK_VARIANTS)
+    assert "joint_noise/intermittent" in CHECK_VARIANTS
     cell = report["expert_success"]["nominal"]["push"]
     assert cell["n"] == 2 and 0 <= cell["ci95"][0] <= cell["success_rate"] <= cell["ci95"][1] <= 1
 

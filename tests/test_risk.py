@@ -233,11 +233,20 @@ def test_phase1_commands_and_their_errors(tmp_path, capsys):
     assert main(["sweep-gate", data, "--run", run]) == 0
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["losses"] == ["bce", "ttf"] and metrics["temperature"] > 0
-    assert {"injection_site", "probes", "gate_at_fpr", "wauc"} <= set(metrics)
+    assert {"injection_site", "probes", "gate_chosen_on_val", "gate_best_on_test_sweep", "wauc"} <= set(
+        metrics
+    )
+    assert {"auc_time_matched", "auc_prefailure", "wauc_types_mean", "ttf_pearson_prefailure"} <= set(metrics)
     sweep = json.loads((tmp_path / "run" / "gate_sweep.json").read_text())
     assert all(r["delta_low"] <= r["delta_high"] for r in sweep) and len(sweep) > 50
     assert {0.9, 0.95, 0.99} <= {r["delta_high"] for r in sweep}  # 0.01 steps where calibrated risk piles up
     assert "gate chosen on val, on test" in capsys.readouterr().out
+    assert main(["baselines", data, "--run", run]) == 0
+    assert main(["intervals", data, "--run", run, "--resamples", "20"]) == 0
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    stat = metrics["intervals"]["margin_over_safe_lstm.auc_time_matched"]
+    assert np.isfinite(stat["value"]) and stat["ci95"][0] <= stat["ci95"][1]
+    assert "risk_head.auc_time_matched" in capsys.readouterr().out
     # A risk head made for another policy's activations is refused by name.
     meta_path = tmp_path / "run" / "risk_head.json"
     meta = json.loads(meta_path.read_text())

@@ -9,6 +9,8 @@ from rich.table import Table
 
 from vlashield.cli.common import out, with_progress
 
+PRESET_NAMES = ("smoke", "quick", "eval", "paper")  # rollout.collect.PRESETS (tested), not imported here
+
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
     col = commands.add_parser(
@@ -19,7 +21,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     )
     source = col.add_mutually_exclusive_group(required=True)
     source.add_argument("--config", help="a CollectConfig as YAML or JSON")
-    source.add_argument("--preset", choices=("smoke", "quick", "paper"), help="a built-in collection size")
+    source.add_argument("--preset", choices=PRESET_NAMES, help="a built-in collection size")
     col.add_argument("--out", required=True, help="dataset folder")
     col.add_argument("--policy", help="override the config's policy folder")
     col.add_argument("--workers", type=int, default=2, help="Ray workers (0: in-process, no Ray)")

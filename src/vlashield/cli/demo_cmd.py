@@ -4,7 +4,7 @@ Stages so far:
 1. benchmark check: renderer, speed, scripted-expert success under every perturbation family;
 2. policy check: the shipped TinyVLA's closed-loop success per task, nominal and per family;
 3. collection: the ``quick`` preset of labelled, perturbed episodes with six-site activations (Ray
-   workers), split by episode into train/val/test;
+   workers), split by layout into train/val/test;
 4. Phase 1: linear probes and the injection layer, the risk head, calibration, the gate sweep and the
    SAFE-style baselines, all on the held-out test split (RUN/phase1/summary.md).
 Later stages (correction, shield, paired evaluation, report) append here.
@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from vlashield.cli.collect_cmd import PRESET_NAMES
 from vlashield.cli.common import console, out, with_progress, write_json
 
 
@@ -29,9 +30,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     demo.add_argument("--expert-episodes", type=int, default=10, help="expert episodes per task and family")
     demo.add_argument("--policy-episodes", type=int, default=10, help="policy episodes per task and family")
     demo.add_argument("--workers", type=int, default=2, help="worker processes for closed-loop episodes")
-    demo.add_argument(
-        "--preset", default="quick", choices=("smoke", "quick", "paper"), help="collection size"
-    )
+    demo.add_argument("--preset", default="quick", choices=PRESET_NAMES, help="collection size")
     demo.set_defaults(run=run_demo)
 
 

@@ -1,6 +1,7 @@
-"""Phase 1 commands: ``probe``, ``train-risk``, ``ablate-risk``, ``calibrate``, ``sweep-gate``,
-``baselines`` and ``phase1`` (all of them in order). Each reads a split rollout dataset and writes into a
-run folder: artifacts, PNG figures and ``RUN/metrics.json`` (docs/risk.md)."""
+"""Phase 1 commands: ``probe``, ``train-risk``, ``select-risk``, ``ablate-risk``, ``calibrate``,
+``sweep-gate``, ``baselines``, ``intervals`` and ``phase1`` (all of them in order). Each reads a split
+rollout dataset and writes into a run folder: artifacts, PNG figures and ``RUN/metrics.json``
+(docs/risk.md)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,11 @@ def _add_training_options(p: argparse.ArgumentParser) -> None:
         "--no-step-input",
         action="store_true",
         help="activations only, as in the paper (default: the head also reads the episode step)",
+    )
+    p.add_argument(
+        "--post-failure-weight",
+        type=float,
+        help="loss weight of steps after the failure point t_f (0 masks them; default 1)",
     )
     p.add_argument("--seed", type=int)
     p.add_argument("--curves", choices=("csv", "tensorboard", "wandb"), help="also log curves there")
@@ -64,6 +70,14 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     )
     tr.add_argument("--losses", help="comma-separated subset of bce,ttf,ntxent")
     command(
+        "select-risk",
+        "train the head variants and keep the best on val (auc_time_matched)",
+        "Train the risk-head variants (post-failure steps masked or not, step input or not) into "
+        "OUT/<variant>/ and write OUT/selection.json with the one whose validation auc_time_matched is best.",
+        run_select,
+        train=True,
+    )
+    command(
         "ablate-risk",
         "the paper's Runs A-D (Table 3) on one split and seed",
         "Train Runs A (BCE), B (BCE+TTF), C (BCE+TTF+NT-Xent), D (NT-Xent) and C-no-time (C reading "
@@ -81,21 +95,32 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     command(
         "sweep-gate",
         "open-loop hysteresis-gate sweep: TPR/FPR/precision and lead time (Figure 6)",
-        "Sweep delta_high, delta_low and K over the test split's calibrated risk traces.",
+        "Sweep delta_high, delta_low and K over calibrated risk traces; the operating point is chosen on "
+        "val and reported on test (the test sweep is a figure only).",
         run_sweep,
         run_is_input=True,
     )
     command(
         "baselines",
-        "SAFE-style last-layer MLP/LSTM with functional conformal bands",
-        "SAFE-style baselines on the deepest captured site, and the risk head, through the same "
-        "conformal bands (FPR <= alpha on successful rollouts).",
+        "trivial scores, SAFE-style MLP/LSTM and a linear probe, tuned like the head, with conformal bands",
+        "The clock and (task, variant, step) scores, SAFE-style baselines on the deepest captured site and a "
+        "linear probe, each tuned on val with the head's inputs, and the risk head, through the same split "
+        "conformal bands (FPR <= alpha on successful rollouts); test predictions to predictions.parquet.",
         run_baselines,
         run_is_input=True,
     )
+    iv = command(
+        "intervals",
+        "bootstrap intervals over test episodes for every model, margin and calibration figure",
+        "Resample test episodes (stratified by outcome) and put 95% intervals on auc_time_matched, "
+        "auc_prefailure, the head's margins over each baseline, ECE and Brier.",
+        run_intervals,
+        run_is_input=True,
+    )
+    iv.add_argument("--resamples", type=int, default=1000)
     command(
         "phase1",
-        "probe, train-risk, calibrate, sweep-gate and baselines into one run folder",
+        "probe, train-risk, calibrate, sweep-gate, baselines and intervals into one run folder",
         "All of Phase 1 and 1b in order, then RUN/summary.md.",
         run_phase1,
         train=True,
@@ -118,6 +143,7 @@ def _train_config(args: argparse.Namespace):
         "max_epochs": args.epochs,
         "seed": args.seed,
         "curves": args.curves,
+        "post_failure_weight": args.post_failure_weight,
         "losses": getattr(args, "losses", None)
         and tuple(s.strip() for s in args.losses.split(",") if s.strip()),
     }
@@ -155,7 +181,17 @@ def run_train(args: argparse.Namespace) -> int:
     m = with_progress(
         "risk head epochs", lambda progress: train(_dataset(args.data), args.out, cfg, progress)
     )
-    _report(m, ("wauc", "auc", "ap", "ttf_pearson", "silhouette", "epochs"), args.out)
+    _report(m, ("auc_time_matched", "auc_prefailure", "auc", "ttf_pearson_prefailure", "epochs"), args.out)
+    return 0
+
+
+def run_select(args: argparse.Namespace) -> int:
+    from vlashield.risk.phase1 import run_selection
+
+    result = run_selection(_dataset(args.data), args.out, _train_config(args))
+    for name, row in result["variants"].items():
+        out.print(f"{name:28s} val auc_time_matched {row['val_auc_time_matched']:.3f}")
+    out.print(f"chosen on val: {result['chosen']}; wrote {args.out}/selection.json")
     return 0
 
 
@@ -181,17 +217,13 @@ def run_sweep(args: argparse.Namespace) -> int:
     from vlashield.risk.phase1 import run_sweep as sweep
 
     m = sweep(_dataset(args.data), args.run_dir)
-    best, chosen = m["gate_at_fpr"]["setting"], m["gate_chosen_on_val"]["test"]
-    out.print(
-        f"best gate at episode FPR <= 0.1 on test: {best}"
-        if best
-        else "no gate setting reaches episode FPR <= 0.1 on test"
-    )
+    chosen, best = m["gate_chosen_on_val"]["test"], m["gate_best_on_test_sweep"]["setting"]
     out.print(
         f"gate chosen on val, on test: {chosen}"
         if chosen
         else "no gate setting reaches episode FPR <= 0.1 on val"
     )
+    out.print(f"(figure only: best on the test sweep itself: {best})")
     return 0
 
 
@@ -199,9 +231,24 @@ def run_baselines(args: argparse.Namespace) -> int:
     from vlashield.risk.phase1 import run_baselines as baselines
 
     m = baselines(_dataset(args.data), args.run_dir)
-    for name in ("safe_mlp", "safe_lstm", "risk_head_conformal"):
+    for name in ("clock", "context", "safe_mlp", "safe_lstm", "linear_probe", "risk_head_conformal"):
         if name in m:
-            _report(m[name], ("auc", "tpr", "fpr", "balanced_accuracy", "detection_time"), args.run_dir)
+            out.print(f"[bold]{name}")
+            _report(m[name], ("auc_time_matched", "auc", "tpr", "fpr", "lead_steps"), args.run_dir)
+    return 0
+
+
+def run_intervals(args: argparse.Namespace) -> int:
+    from vlashield.risk.phase1 import run_intervals as intervals
+
+    m = with_progress(
+        "bootstrap resamples",
+        lambda progress: intervals(_dataset(args.data), args.run_dir, args.resamples, progress=progress),
+    )
+    for key, stat in m["intervals"].items():
+        if key.endswith("auc_time_matched") or key.startswith("ece"):
+            out.print(f"{key:45s} {stat['value']:.3f} [{stat['ci95'][0]:.3f}, {stat['ci95'][1]:.3f}]")
+    out.print(f"wrote {args.run_dir}/metrics.json")
     return 0
 
 
@@ -212,5 +259,5 @@ def run_phase1(args: argparse.Namespace) -> int:
         _dataset(args.data), args.out, _train_config(args), lambda name: console.print(f"[bold]{name}")
     )
     out.print((Path(args.out) / "summary.md").read_text())
-    _report(m, ("wauc", "ece_after", "safe_auc", "median_lead_steps"), args.out)
+    _report(m, ("auc_time_matched", "ece_after", "median_lead_steps"), args.out)
     return 0

@@ -242,25 +242,46 @@ FAMILIES: dict[str, type[Perturbation]] = {
 
 @dataclass(frozen=True)
 class VariantSpec:
-    """A named variant: its family, schedule and default strength (tuned on the learned policy)."""
+    """A named variant: its family, schedule and default strength, with per-task overrides where one
+    strength cannot serve every task (tuned on the learned policy and the scripted expert)."""
 
     family: str
     schedule: Schedule
     strength: float
+    task_strengths: tuple[tuple[str, float], ...] = ()  # (task, strength) overrides
+
+    def strength_for(self, task: str | None) -> float:
+        return dict(self.task_strengths).get(task, self.strength)
 
 
+_PUSH_ACTION_NOISE = (("push", 0.2),)
 _JOINT_JITTER = Schedule(start=10)  # small per-step jitter from step 10 on
 _JOINT_KICKS = Schedule(start=20, stop=100, period=25, on=1)  # kicks at steps 20, 45, 70, 95
 # The eleven variants of Table 1 plus nominal. Strengths: docs/benchmark.md records how they were tuned.
 VARIANTS: dict[str, VariantSpec] = {
     "nominal": VariantSpec("nominal", CONTINUOUS, 0.0),
-    "action_noise/continuous": VariantSpec("action_noise", CONTINUOUS, 0.3),
+    # push: sigma 0.3 leaves the scripted expert at 0.7, so push gets 0.2 (expert 1.0)
+    "action_noise/continuous": VariantSpec("action_noise", CONTINUOUS, 0.3, _PUSH_ACTION_NOISE),
     **{
-        f"action_noise/intermittent{c}": VariantSpec("action_noise", _intermittent(c), 0.3)
+        f"action_noise/intermittent{c}": VariantSpec(
+            "action_noise", _intermittent(c), 0.3, _PUSH_ACTION_NOISE
+        )
         for c in WINDOW_CUTOFFS
     },
-    "joint_noise/continuous": VariantSpec("joint_noise", _JOINT_JITTER, 0.01),
-    "joint_noise/intermittent": VariantSpec("joint_noise", _JOINT_KICKS, 0.1),
+    # Joint noise defeats the scripted expert on the small-object tasks at strengths the learned policy
+    # shrugs off (docs/benchmark.md): per-task strengths keep the expert at >= 0.8 everywhere.
+    "joint_noise/continuous": VariantSpec(
+        "joint_noise",
+        _JOINT_JITTER,
+        0.01,
+        task_strengths=(("pick-place", 0.0015), ("push", 0.002), ("button-press", 0.005)),
+    ),
+    "joint_noise/intermittent": VariantSpec(
+        "joint_noise",
+        _JOINT_KICKS,
+        0.2,
+        task_strengths=(("pick-place", 0.01), ("push", 0.005), ("door-open", 0.03)),
+    ),
     "image_blur/continuous": VariantSpec("image_blur", CONTINUOUS, 12.0),
     **{
         f"image_blur/intermittent{c}": VariantSpec("image_blur", _intermittent(c), 12.0)
@@ -270,8 +291,9 @@ VARIANTS: dict[str, VariantSpec] = {
 }
 
 
-def make_variant(name: str, strength: float | None = None) -> Perturbation:
-    """Build a named variant (``"action_noise/continuous"``); ``strength`` overrides its default.
+def make_variant(name: str, strength: float | None = None, task: str | None = None) -> Perturbation:
+    """Build a named variant (``"action_noise/continuous"``) at its default strength for ``task`` (the
+    variant's own default when ``task`` is None or has no override); ``strength`` overrides both.
 
     A bare family name (``"image_blur"``) means its continuous variant.
     """
@@ -281,7 +303,7 @@ def make_variant(name: str, strength: float | None = None) -> Perturbation:
         raise ValueError(f"unknown perturbation variant {name!r}; valid variants: {', '.join(VARIANTS)}")
     spec = VARIANTS[name]
     return FAMILIES[spec.family](
-        strength=spec.strength if strength is None else strength, schedule=spec.schedule, name=name
+        strength=spec.strength_for(task) if strength is None else strength, schedule=spec.schedule, name=name
     )
 
 

@@ -59,7 +59,7 @@ def run_cell(
     policy = _load(policy_path)
     cfg = policy.config
     env_cfg = EnvConfig(task=task, cameras=cfg.cameras, image_size=cfg.image_size)
-    env = PerturbedEnv(MetaWorldTaskEnv(env_cfg), make_variant(family, strength))
+    env = PerturbedEnv(MetaWorldTaskEnv(env_cfg), make_variant(family, strength, task))
     try:
         return [run_episode(env, policy, seed).success for seed in seeds]
     finally:

@@ -69,6 +69,16 @@ class StepData:
         """One slice per episode, in order."""
         return [slice(a, b) for a, b in itertools.pairwise(self._bounds())]
 
+    def per_step(self, key: str) -> np.ndarray:
+        """(N,) an episode-row field (``t_f``, ``task``, ``variant``, ...) repeated for each step."""
+        return np.asarray([e[key] for e in self.episodes])[self.episode]
+
+    def loss_weights(self, post_failure_weight: float) -> np.ndarray:
+        """(N,) float32 per-step loss weights: 1, or ``post_failure_weight`` for steps after their
+        episode's failure point t_f (the aftermath, where nothing can be prevented any more)."""
+        t_f = self.per_step("t_f")
+        return np.where((t_f >= 0) & (self.step > t_f), post_failure_weight, 1.0).astype(np.float32)
+
     def episode_outcomes(self) -> tuple[np.ndarray, np.ndarray]:
         """(E,) failed (bool) and t_f (int, -1 for successes) per episode, in order."""
         failed = np.array([not e["success"] for e in self.episodes])

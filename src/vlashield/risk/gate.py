@@ -8,10 +8,10 @@ over stored risk traces.
 Sweep metrics, per gate setting, over held-out episodes:
 
 - per step: TPR = P(active | y = 1), FPR = P(active | y = 0), precision = P(y = 1 | active);
-- per episode: an episode *alarms* if the gate ever enters; a failed episode is *detected* if it alarms at
-  or before its failure time t_f. ``episode_tpr`` = detected / failed episodes, ``episode_fpr`` =
-  alarming successful episodes / successful episodes; lead time = t_f - (first alarm step), in steps,
-  over detected episodes.
+- per episode: an episode *alarms* if the gate ever enters; a failed episode is *detected* if it first
+  alarms at or before its failure time t_f (a later alarm is too late to act on). ``episode_tpr`` =
+  detected / failed episodes, ``episode_fpr`` = alarming successful episodes / successful episodes, each
+  with its Wilson 95% interval; lead time = t_f - (first alarm step), in steps, over detected episodes.
 """
 
 from __future__ import annotations
@@ -120,6 +120,8 @@ def sweep_gate(
                 "step_precision": _rate((active & pos).sum(), active.sum()),
                 "episode_tpr": episodes["tpr"],
                 "episode_fpr": episodes["fpr"],
+                "episode_tpr_ci95": episodes["tpr_ci95"],
+                "episode_fpr_ci95": episodes["fpr_ci95"],
                 "median_lead_steps": episodes["lead_steps"],
             }
         )

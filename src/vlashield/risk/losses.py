@@ -8,21 +8,29 @@ import torch.nn.functional as F
 __all__ = ["bce_loss", "nt_xent_loss", "ttf_loss"]
 
 
-def bce_loss(logit: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Mean binary cross-entropy of logits (B,) against labels y (B,) in {0, 1}."""
-    return F.binary_cross_entropy_with_logits(logit, y.float())
+def bce_loss(logit: torch.Tensor, y: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Binary cross-entropy of logits (B,) against labels y (B,) in {0, 1}, averaged with per-step
+    weights (B,) when given (sum w_i l_i / sum w_i; 0 when every weight is 0)."""
+    loss = F.binary_cross_entropy_with_logits(logit, y.float(), reduction="none")
+    if weight is None:
+        return loss.mean()
+    return (loss * weight).sum() / weight.sum().clamp_min(1e-9)
 
 
-def ttf_loss(log_ttf: torch.Tensor, ttf: torch.Tensor) -> torch.Tensor:
-    """Huber loss between predicted log(1 + TTF) and the truth, over steps with a finite TTF only.
+def ttf_loss(log_ttf: torch.Tensor, ttf: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Huber loss between predicted log(1 + TTF) and the truth, over steps with a finite TTF only,
+    averaged with per-step weights (B,) when given.
 
     ttf (B,) in steps, NaN where masked (steps of successful episodes). Returns 0 when every step is masked
     (so a batch without failures contributes no gradient rather than NaN).
     """
     keep = torch.isfinite(ttf)
+    w = torch.ones_like(log_ttf) if weight is None else weight
+    keep = keep & (w > 0)
     if not keep.any():
         return log_ttf.sum() * 0.0
-    return F.smooth_l1_loss(log_ttf[keep], torch.log1p(ttf[keep]))
+    loss = F.smooth_l1_loss(log_ttf[keep], torch.log1p(ttf[keep]), reduction="none")
+    return (loss * w[keep]).sum() / w[keep].sum()
 
 
 def nt_xent_loss(z: torch.Tensor, labels: torch.Tensor, temperature: float = 0.1) -> torch.Tensor:

@@ -1,9 +1,13 @@
-"""Phase 1 and 1b end to end, one function per command: probe, train, calibrate, sweep, baselines, ablate.
+"""Phase 1 and 1b end to end, one function per command: probe, train, calibrate, sweep, baselines,
+intervals, ablate, select.
 
 Every function reads a split rollout dataset (``vla-shield dataset split``), writes its artifacts into a
-run folder, and merges its figures into ``RUN/metrics.json`` (keys: docs/risk.md). Everything reported
-is computed on the **test** split; the validation split early-stops training, fits the temperature,
-chooses the injection layer and calibrates the conformal bands.
+run folder, and merges its figures into ``RUN/metrics.json`` (keys: docs/risk.md). **Every choice is made
+on the validation split** - the checkpoint, the temperature, the injection site, the best probe site,
+each baseline's setting from its grid, the head variant (:func:`run_selection`), the conformal bands and
+the gate's operating point - and the **test** split only reports, once, for the chosen setting (the
+test-split gate sweep is kept as a figure, labelled as such). Test predictions of every model are stored
+(``predictions.parquet``) and :func:`run_intervals` puts bootstrap intervals on them.
 """
 
 from __future__ import annotations
@@ -19,38 +23,56 @@ from typing import Any
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
-from vlashield.config import atomic_write_text, config_to_dict
+from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
 from vlashield.risk import plots
-from vlashield.risk.baselines import SafeDetector
+from vlashield.risk.baselines import (
+    BASELINE_GRIDS,
+    ClockBaseline,
+    ContextBaseline,
+    LinearProbeDetector,
+    safe_factory,
+    tune,
+    val_auc_time_matched,
+)
 from vlashield.risk.calibration import TemperatureScaler
 from vlashield.risk.conformal import FunctionalConformalBand
 from vlashield.risk.data import StepData, load_split
 from vlashield.risk.gate import best_at_fpr, sweep_gate
+from vlashield.risk.intervals import episode_bootstrap
 from vlashield.risk.metrics import (
     brier,
     ece,
     episode_detection,
+    fast_auc,
+    prefailure_mask,
     reliability,
     score_metrics,
+    shield_metrics,
     silhouette,
+    time_matched,
     ttf_pearson,
 )
 from vlashield.risk.model import RiskHead
+from vlashield.risk.predictions import read_predictions, write_predictions
 from vlashield.risk.probes import choose_injection_site, lda_projection, probe_layers
 from vlashield.risk.training import RiskTrainConfig, load_risk_head, predict, save_risk_head, train_risk_head
 from vlashield.rollout.dataset import RolloutDataset
 
 __all__ = [
     "ABLATION_RUNS",
+    "HEAD_VARIANTS",
     "evaluate_head",
     "run_ablation",
     "run_baselines",
     "run_calibrate",
+    "run_intervals",
     "run_phase1",
     "run_probe",
+    "run_selection",
     "run_sweep",
     "run_train",
     "update_metrics",
+    "with_variant",
 ]
 
 # The paper's Table 3 (which losses each run trains with), plus Run C without the episode-step input:
@@ -61,6 +83,15 @@ ABLATION_RUNS: dict[str, dict[str, Any]] = {
     "C": {"losses": ("bce", "ttf", "ntxent")},
     "D": {"losses": ("ntxent",)},
     "C-no-time": {"losses": ("bce", "ttf", "ntxent"), "time_input": False},
+}
+
+# The head variants judged on validation by auc_time_matched (:func:`run_selection`): whether the loss
+# sees the steps after failure, and whether the head reads the episode step.
+HEAD_VARIANTS: dict[str, dict[str, Any]] = {
+    "all-steps": {"post_failure_weight": 1.0, "time_input": True},
+    "mask-post-failure": {"post_failure_weight": 0.0, "time_input": True},
+    "all-steps-no-step": {"post_failure_weight": 1.0, "time_input": False},
+    "mask-post-failure-no-step": {"post_failure_weight": 0.0, "time_input": False},
 }
 
 
@@ -113,22 +144,36 @@ def run_probe(dataset: RolloutDataset, run: str | Path) -> dict[str, Any]:
     plots.plot_probe_auc(probes, run / "figure2_probe_auc.png")
     lda = lda_projection(test, choice["site"])
     plots.plot_lda(lda["coords"], lda["labels"], choice["site"], run / "figure3_lda.png")
-    best_probe = max(probes, key=lambda s: probes[s]["test"]["all"])
+    best_probe = max(probes, key=lambda s: np.nan_to_num(probes[s]["val"]["all"], nan=-1.0))
     return update_metrics(
         run,
         {
             "probes": probes,
             "injection_site": choice,
-            "probe_best": {"site": best_probe, "wauc": probes[best_probe]["test"]["all"]},
+            "probe_best": {
+                "site": best_probe,
+                "chosen_on": "val",
+                "val_wauc": probes[best_probe]["val"]["all"],
+                "wauc": probes[best_probe]["test"]["all"],
+            },
         },
     )
 
 
+def _shield_metrics(score: np.ndarray, data: StepData) -> dict[str, Any]:
+    return shield_metrics(score, data.y, data.failure_type, data.step, data.per_step("t_f"), data.episode)
+
+
 def evaluate_head(head: RiskHead, data: StepData) -> dict[str, Any]:
-    """Test metrics of a risk head: auc, wauc, ap, per-type AUC, ttf_pearson, silhouette of z_t."""
+    """Metrics of a risk head on ``data``: over all steps auc, wauc, ap, per-type AUC, ttf_pearson,
+    silhouette of z_t; on pre-failure steps the shield metrics (metrics.shield_metrics) and
+    ``ttf_pearson_prefailure``."""
     out = predict(head, data)
     metrics = score_metrics(out["logit"], data.y, data.failure_type)
+    metrics |= _shield_metrics(out["logit"], data)
+    pre = prefailure_mask(data.step, data.per_step("t_f"))
     metrics["ttf_pearson"] = ttf_pearson(out["ttf"], data.ttf)
+    metrics["ttf_pearson_prefailure"] = ttf_pearson(out["ttf"][pre], data.ttf[pre])
     metrics["silhouette"] = silhouette(out["z"], data.failure_type)
     return metrics
 
@@ -158,7 +203,10 @@ def run_train(
             "dataset": str(dataset.path),
             "policy_fingerprint": dataset.manifest["policy_fingerprint"],
             "losses": list(cfg.losses),
+            "post_failure_weight": cfg.post_failure_weight,
+            "time_input": cfg.head.time_input,
             "epochs": len(rows),
+            "val_auc_time_matched": val_auc_time_matched(predict(head, val)["logit"], val),
             **metrics,
         },
     )
@@ -179,6 +227,7 @@ def run_calibrate(dataset: RolloutDataset, run: str | Path) -> dict[str, Any]:
     p_before, p_after = 1 / (1 + np.exp(-logits)), scaler.predict_proba(logits)
     head.temperature.fill_(scaler.temperature_)
     save_risk_head(head, run)
+    pre = prefailure_mask(test.step, test.per_step("t_f"))
     figures = {
         "temperature": scaler.temperature_,
         "ece_before": ece(p_before, test.y),
@@ -187,6 +236,9 @@ def run_calibrate(dataset: RolloutDataset, run: str | Path) -> dict[str, Any]:
         "brier_after": brier(p_after, test.y),
         "nll_before": TemperatureScaler.nll(logits, test.y),
         "nll_after": TemperatureScaler.nll(logits, test.y, scaler.temperature_),
+        "ece_before_prefailure": ece(p_before[pre], test.y[pre]),
+        "ece_after_prefailure": ece(p_after[pre], test.y[pre]),
+        "brier_after_prefailure": brier(p_after[pre], test.y[pre]),
     }
     plots.plot_reliability(
         reliability(p_before, test.y),
@@ -205,26 +257,30 @@ def _sweep(head: RiskHead, data: StepData) -> list[dict]:
 
 
 def run_sweep(dataset: RolloutDataset, run: str | Path, max_fpr: float = 0.1) -> dict[str, Any]:
-    """Open-loop hysteresis-gate sweep on test with calibrated risk (Fig. 6, ``gate_sweep.json``): the
-    best setting at episode FPR <= ``max_fpr`` read off the test sweep, and the one a deployment would
-    take, chosen the same way on val, with its test figures."""
+    """Open-loop hysteresis-gate sweep with calibrated risk (Fig. 6, ``gate_sweep.json`` on test,
+    ``gate_sweep_val.json`` on val). The operating point is the best setting at episode FPR <=
+    ``max_fpr`` **on val**; its test row is the reported figure (``gate_chosen_on_val``,
+    ``median_lead_steps``). The best setting read off the test sweep is kept for the figure only
+    (``gate_best_on_test_sweep``): it is selected on the episodes it reports."""
     run = Path(run)
     head = _load(run, dataset)
     val, test = _splits(dataset, "val", "test")
-    rows = _sweep(head, test)
+    rows, val_rows = _sweep(head, test), _sweep(head, val)
     atomic_write_text(run / "gate_sweep.json", json.dumps(_json_ready(rows), indent=2) + "\n")
+    atomic_write_text(run / "gate_sweep_val.json", json.dumps(_json_ready(val_rows), indent=2) + "\n")
     best = best_at_fpr(rows, max_fpr)
-    chosen = best_at_fpr(_sweep(head, val), max_fpr)
+    chosen = best_at_fpr(val_rows, max_fpr)
     keys = ("delta_high", "delta_low", "exit_steps")
     on_test = chosen and next(r for r in rows if all(r[k] == chosen[k] for k in keys))
-    marked = {"best on test": best, "chosen on val": on_test}
-    plots.plot_gate_sweep(rows, run / "figure6_gate_sweep.png", max_fpr, marked)
+    marked = {"chosen on val": on_test, "best on the test sweep (figure only)": best}
+    title = "test-split sweep (the operating point is chosen on val)"
+    plots.plot_gate_sweep(rows, run / "figure6_gate_sweep.png", max_fpr, marked, title)
     return update_metrics(
         run,
         {
-            "gate_at_fpr": {"max_episode_fpr": max_fpr, "setting": best},
-            "median_lead_steps": None if best is None else best["median_lead_steps"],
             "gate_chosen_on_val": {"max_episode_fpr": max_fpr, "val": chosen, "test": on_test},
+            "median_lead_steps": None if not on_test else on_test["median_lead_steps"],
+            "gate_best_on_test_sweep": {"max_episode_fpr": max_fpr, "setting": best},
         },
     )
 
@@ -243,27 +299,54 @@ def _conformal(scores: dict[str, np.ndarray], val: StepData, test: StepData, alp
     horizon = max(int(e["length"]) for e in [*val.episodes, *test.episodes])
     failed_val, _ = val.episode_outcomes()
     successes = [scores["val"][sl] for sl, f in zip(val.episode_slices(), failed_val) if not f]
-    if len(successes) < 2:
+    if len(successes) < 4:
         keys = ("tpr", "fpr", "balanced_accuracy", "detection_time", "lead_steps")
-        note = f"conformal band not fitted: {len(successes)} successful validation rollout(s), need 2"
+        note = f"conformal band not fitted: {len(successes)} successful validation rollout(s), need 4"
         return res | dict.fromkeys(keys, float("nan")) | {"note": note}
     band = FunctionalConformalBand(alpha, horizon).fit(successes)
     first = np.array([band.first_alarm(scores["test"][sl]) for sl in test.episode_slices()])
-    return res | episode_detection(first, failed, t_f)
+    return res | episode_detection(first, failed, t_f) | {"guarantee_holds": bool(band.exact_)}
 
 
-def run_baselines(
-    dataset: RolloutDataset, run: str | Path, alpha: float = 0.1, seed: int = 0
-) -> dict[str, Any]:
-    """SAFE-style MLP and LSTM on the deepest site, and the risk head, through the same conformal bands."""
+def _run_config(run: Path) -> RiskTrainConfig:
+    """The run's risk-head training config (defaults when the run has none yet)."""
+    path = run / "train_config.json"
+    return (
+        config_from_dict(RiskTrainConfig, json.loads(path.read_text()))
+        if path.exists()
+        else RiskTrainConfig()
+    )
+
+
+def run_baselines(dataset: RolloutDataset, run: str | Path, alpha: float = 0.1) -> dict[str, Any]:
+    """Trivial scores (clock, context), SAFE-style MLP and LSTM on the deepest site and a linear probe on
+    the best val probe site, each tuned on val over its grid, with the head's inputs, loss weights, EMA
+    and seed (baselines module doc); the risk head beside them through the same conformal bands. Test
+    scores go to ``predictions.parquet``."""
     run = Path(run)
     train, val, test = _splits(dataset, "train", "val", "test")
+    cfg = _run_config(run)
     site = list(dataset.sites)[-1]
-    results: dict[str, Any] = {"safe_site": site}
-    for kind in ("mlp", "lstm"):
-        detector = SafeDetector(kind, site, seed=seed).fit(train, val)
+    metrics = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").exists() else {}
+    probe_site = metrics.get("probe_best", {}).get("site", site)
+    like_head = {"time_input": cfg.head.time_input, "post_failure_weight": cfg.post_failure_weight}
+    grids = {
+        "safe_mlp": safe_factory("mlp", site, ema_decay=cfg.ema_decay, seed=cfg.seed, **like_head),
+        "safe_lstm": safe_factory("lstm", site, ema_decay=cfg.ema_decay, seed=cfg.seed, **like_head),
+        "linear_probe": lambda **s: LinearProbeDetector(probe_site, **like_head, **s),
+    }
+    detectors = {
+        "clock": ClockBaseline().fit(train, val),
+        "context": ContextBaseline(cfg.seed).fit(train, val),
+    }
+    results: dict[str, Any] = {"safe_site": site, "probe_site": probe_site, "baseline_tuning": {}}
+    for name, make in grids.items():
+        detectors[name], results["baseline_tuning"][name] = tune(make, BASELINE_GRIDS[name], train, val)
+    for name, detector in detectors.items():
         scores = {"val": detector.score(val), "test": detector.score(test)}
-        results[f"safe_{kind}"] = _conformal(scores, val, test, alpha)
+        write_predictions(run, name, test, scores["test"])
+        results[name] = _conformal(scores, val, test, alpha) | _shield_metrics(scores["test"], test)
+        results[name]["val_auc_time_matched"] = val_auc_time_matched(scores["val"], val)
     results["safe_auc"] = max(results["safe_mlp"]["auc"], results["safe_lstm"]["auc"])
     if (run / "risk_head.safetensors").exists():
         head = _load(run, dataset)
@@ -271,6 +354,89 @@ def run_baselines(
         results["risk_head_conformal"] = _conformal(scores, val, test, alpha)
         results["auc_margin_over_safe"] = results["risk_head_conformal"]["auc"] - results["safe_auc"]
     return update_metrics(run, results)
+
+
+BASELINES = ("clock", "context", "safe_mlp", "safe_lstm", "linear_probe")
+LEARNED = ("safe_mlp", "safe_lstm", "linear_probe")  # the like-for-like detectors on activations
+
+
+def run_intervals(
+    dataset: RolloutDataset,
+    run: str | Path,
+    n_resamples: int = 1000,
+    seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Bootstrap intervals over test episodes (stratified by outcome) for every model's
+    ``auc_time_matched`` and ``auc_prefailure``, the head's margin over each baseline on both, and the
+    head's ECE and Brier on all and on pre-failure steps; stores the head's test predictions first.
+    Writes ``intervals`` into metrics.json: {statistic: {value, ci95, std}}."""
+    run = Path(run)
+    (test,) = _splits(dataset, "test")
+    out = predict(_load(run, dataset), test)
+    write_predictions(run, "risk_head", test, out["logit"], out["p"])
+    preds = read_predictions(run)
+    head = preds["risk_head"]
+    y, step, pre = head["y"], head["step"], prefailure_mask(head["step"], head["t_f"])
+    others = [m for m in BASELINES if m in preds]
+
+    def statistic(index: np.ndarray) -> dict[str, float]:
+        i = index[pre[index]]
+        stats = {}
+        for model, cols in preds.items():
+            stats[f"{model}.auc_time_matched"] = time_matched(cols["score"][i], y[i], step[i], with_ap=False)[
+                "auc"
+            ]
+            stats[f"{model}.auc_prefailure"] = fast_auc(y[i], cols["score"][i])
+        for model in others:
+            for key in ("auc_time_matched", "auc_prefailure"):
+                stats[f"margin_over_{model}.{key}"] = stats[f"risk_head.{key}"] - stats[f"{model}.{key}"]
+        for name, sel in (("all", index), ("prefailure", i)):
+            stats[f"ece_after.{name}"] = ece(head["p"][sel], y[sel])
+            stats[f"brier_after.{name}"] = brier(head["p"][sel], y[sel])
+        return stats
+
+    failed = np.array([not e["success"] for e in test.episodes])
+    boot = episode_bootstrap(statistic, test.episode_slices(), failed, n_resamples, seed, progress=progress)
+    learned = [m for m in LEARNED if m in preds]
+    best = max(learned, key=lambda m: boot[f"{m}.auc_time_matched"]["value"]) if learned else None
+    return update_metrics(
+        run,
+        {
+            "intervals": boot,
+            "intervals_config": {"n_resamples": n_resamples, "seed": seed, "unit": "test episode"},
+            "best_learned_baseline": best,
+        },
+    )
+
+
+def run_selection(
+    dataset: RolloutDataset,
+    out: str | Path,
+    cfg: RiskTrainConfig | None = None,
+    variants: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """Train every head variant (default :data:`HEAD_VARIANTS`) into ``OUT/<name>/`` and keep the one with
+    the best **validation** ``auc_time_matched``; ``OUT/selection.json`` has every variant's figure and the
+    winner, whose config is returned under ``config``."""
+    out = Path(out)
+    cfg = cfg or RiskTrainConfig()
+    table = {}
+    for name, spec in (variants or HEAD_VARIANTS).items():
+        variant_cfg = with_variant(cfg, spec)
+        m = run_train(dataset, out / name, variant_cfg)
+        table[name] = {"spec": spec, "val_auc_time_matched": m["val_auc_time_matched"], "epochs": m["epochs"]}
+    chosen = max(table, key=lambda k: np.nan_to_num(table[k]["val_auc_time_matched"], nan=-1.0))
+    result = {"variants": table, "chosen": chosen, "chosen_on": "val auc_time_matched"}
+    atomic_write_text(out / "selection.json", json.dumps(_json_ready(result), indent=2) + "\n")
+    return result | {"config": with_variant(cfg, table[chosen]["spec"])}
+
+
+def with_variant(cfg: RiskTrainConfig, spec: dict[str, Any]) -> RiskTrainConfig:
+    """``cfg`` with a variant's ``time_input`` (a head field) and training fields applied."""
+    head_changes = {k: v for k, v in spec.items() if k == "time_input"}
+    train_changes = {k: v for k, v in spec.items() if k != "time_input"}
+    return dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, **head_changes), **train_changes)
 
 
 def run_ablation(
@@ -287,13 +453,10 @@ def run_ablation(
     for name, spec in ABLATION_RUNS.items():
         if progress is not None:
             progress(name)
-        time_input = spec.get("time_input", cfg.head.time_input)
-        run_cfg = dataclasses.replace(
-            cfg, losses=spec["losses"], head=dataclasses.replace(cfg.head, time_input=time_input)
-        )
+        run_cfg = with_variant(cfg, spec)
         m = run_train(dataset, out / f"run_{name}", run_cfg)
-        table[name] = {k: m[k] for k in ("losses", "wauc", "ap", "ttf_pearson", "silhouette", "auc")}
-        table[name]["time_input"] = time_input
+        keys = ("losses", "time_input", "auc_time_matched", "auc_prefailure", "wauc", "ap", "ttf_pearson")
+        table[name] = {k: m[k] for k in (*keys, "ttf_pearson_prefailure", "silhouette", "auc")}
     atomic_write_text(out / "table3.json", json.dumps(_json_ready(table), indent=2) + "\n")
     atomic_write_text(out / "table3.md", table3_markdown(table))
     return table
@@ -303,12 +466,17 @@ def table3_markdown(table: dict[str, dict]) -> str:
     def f(v):
         return "n/a" if v is None or not np.isfinite(v) else f"{v:.3f}"
 
-    lines = ["| Run | Losses | Inputs | wAUC | AP | TTF r | Silhouette |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| Run | Losses | Inputs | AUC time-matched | AUC pre-failure | AUC all steps | AP all steps | "
+        "TTF r pre-failure | Silhouette |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, r in table.items():
         inputs = "activations + step" if r["time_input"] else "activations"
         lines.append(
-            f"| {name} | {' + '.join(r['losses'])} | {inputs} | {f(r['wauc'])} | {f(r['ap'])} | "
-            f"{f(r['ttf_pearson'])} | {f(r['silhouette'])} |"
+            f"| {name} | {' + '.join(r['losses'])} | {inputs} | {f(r['auc_time_matched'])} | "
+            f"{f(r['auc_prefailure'])} | {f(r['auc'])} | {f(r['ap'])} | {f(r['ttf_pearson_prefailure'])} | "
+            f"{f(r['silhouette'])} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -336,8 +504,9 @@ def run_phase1(
     cfg: RiskTrainConfig | None = None,
     progress: Callable[[str], None] | None = None,
     epoch_progress: Callable[[int, int], None] | None = None,
+    n_resamples: int = 1000,
 ) -> dict[str, Any]:
-    """Probe, train, calibrate, sweep and baselines into one run folder, then ``summary.md``.
+    """Probe, train, calibrate, sweep, baselines and intervals into one run folder, then ``summary.md``.
 
     ``progress(stage name)`` is called as each stage starts, ``epoch_progress(epoch, max)`` during training.
     """
@@ -347,6 +516,7 @@ def run_phase1(
         ("calibration", lambda: run_calibrate(dataset, run)),
         ("gate sweep", lambda: run_sweep(dataset, run)),
         ("baselines", lambda: run_baselines(dataset, run)),
+        ("intervals", lambda: run_intervals(dataset, run, n_resamples)),
     ]
     metrics: dict[str, Any] = {}
     for name, step in steps:
@@ -358,45 +528,67 @@ def run_phase1(
     return metrics
 
 
+def _with_ci(m: dict[str, Any], key: str) -> str:
+    """``value [lo, hi]`` of a bootstrapped statistic, or n/a."""
+    stat = m.get("intervals", {}).get(key)
+    if not stat or stat["value"] is None:
+        return "n/a"
+    lo, hi = stat["ci95"]
+    return f"{stat['value']:.3f} [{lo:.3f}, {hi:.3f}]" if lo is not None else f"{stat['value']:.3f}"
+
+
+def _rate_with_ci(row: dict[str, Any], key: str) -> str:
+    lo, hi = row[f"{key}_ci95"]
+    return f"{row[key]:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
 def summary_markdown(m: dict[str, Any]) -> str:
-    """A short human summary of a Phase 1 run's metrics.json."""
+    """A short human summary of a Phase 1 run's metrics.json: the shield's figures first (pre-failure
+    steps, with 95% bootstrap intervals over test episodes), then the all-step figures for reference."""
 
     def f(key, src=m):
         v = src.get(key)
         return "n/a" if v is None else f"{v:.3f}"
 
-    gate = (m.get("gate_at_fpr") or {}).get("setting") or {}
     chosen = (m.get("gate_chosen_on_val") or {}).get("test") or {}
+    baselines = "; ".join(
+        f"{b} {_with_ci(m, f'{b}.auc_time_matched')} "
+        f"(margin {_with_ci(m, f'margin_over_{b}.auc_time_matched')})"
+        for b in BASELINES
+        if b in m
+    )
+    head = (
+        f"- Risk head ({' + '.join(m.get('losses', []))}; post-failure weight "
+        f"{m.get('post_failure_weight')}; step input {m.get('time_input')}): "
+        f"**AUC time-matched {_with_ci(m, 'risk_head.auc_time_matched')}**, "
+        f"AUC pre-failure {_with_ci(m, 'risk_head.auc_prefailure')}, mean over failure types "
+        f"{f('wauc_types_mean')}, AP time-matched {f('ap_time_matched')}; TTF r pre-failure "
+        f"{f('ttf_pearson_prefailure')}."
+    )
+    gate = (
+        f"delta_high {chosen['delta_high']}, delta_low {chosen['delta_low']}, K {chosen['exit_steps']}: "
+        f"episode TPR {_rate_with_ci(chosen, 'episode_tpr')}, FPR {_rate_with_ci(chosen, 'episode_fpr')}, "
+        f"median lead {chosen['median_lead_steps']} steps before t_f."
+        if chosen
+        else "no setting reaches it on val."
+    )
     lines = [
         "# Phase 1 summary",
         "",
-        f"Dataset `{m.get('dataset')}` (policy {m.get('policy_fingerprint')}); figures on the test split.",
+        f"Dataset `{m.get('dataset')}` (policy {m.get('policy_fingerprint')}). Every choice on the "
+        "validation split; figures on the test split, [95% bootstrap interval over test episodes].",
         "",
         f"- Injection site: **{m['injection_site']['site']}** - {m['injection_site']['reason']}.",
-        f"- Risk head ({' + '.join(m.get('losses', []))}): wAUC {f('wauc')}, AUC {f('auc')}, AP {f('ap')}, "
-        f"TTF r {f('ttf_pearson')}, silhouette {f('silhouette')}.",
-        f"- Calibration: T = {f('temperature')}; ECE {f('ece_before')} -> {f('ece_after')}; "
-        f"Brier {f('brier_before')} -> {f('brier_after')}.",
-        f"- Gate at episode FPR <= {m.get('gate_at_fpr', {}).get('max_episode_fpr')}: "
-        + (
-            f"delta_high {gate['delta_high']}, delta_low {gate['delta_low']}, K {gate['exit_steps']}: "
-            f"episode TPR {gate['episode_tpr']:.2f}, FPR {gate['episode_fpr']:.2f}, "
-            f"median lead {gate['median_lead_steps']} steps."
-            if gate
-            else "no setting reaches it."
-        ),
-        "- Gate chosen on val at the same FPR, on test: "
-        + (
-            f"delta_high {chosen['delta_high']}: episode TPR {chosen['episode_tpr']:.2f}, "
-            f"FPR {chosen['episode_fpr']:.2f}, median lead {chosen['median_lead_steps']} steps."
-            if chosen
-            else "no setting reaches it on val."
-        ),
-        f"- SAFE-style baselines on `{m.get('safe_site')}`: MLP AUC {f('auc', m.get('safe_mlp', {}))}, "
-        f"LSTM AUC {f('auc', m.get('safe_lstm', {}))}; risk head margin {f('auc_margin_over_safe')}.",
-        f"- Best single-layer linear probe: {m['probe_best']['site']} wAUC {f('wauc', m['probe_best'])}.",
+        head,
+        f"- Baselines, AUC time-matched (the head's margin over each): {baselines}.",
+        f"- Calibration: T = {f('temperature')}; ECE after {_with_ci(m, 'ece_after.all')} on all steps, "
+        f"{_with_ci(m, 'ece_after.prefailure')} on pre-failure steps; Brier {f('brier_after')}.",
+        f"- Gate chosen on val at episode FPR <= 0.1, on test: {gate}",
+        "- All steps, for reference (they reward detecting failures after t_f, and the clock): "
+        f"AUC {f('auc')}, AP {f('ap')}; the clock alone {f('auc', m.get('clock', {}))}.",
         "",
-        "Figures: figure2_probe_auc.png, figure3_lda.png, figure5_reliability.png, figure6_gate_sweep.png, "
-        "training_curves.png.",
+        "Figures: figure2_probe_auc.png, figure3_lda.png, figure5_reliability.png, figure6_gate_sweep.png "
+        "(the test sweep, a figure only), training_curves.png. Per-step test predictions of every model: "
+        "predictions.parquet.",
     ]
     return "\n".join(lines) + "\n"

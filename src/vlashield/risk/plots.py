@@ -67,7 +67,11 @@ def plot_reliability(before: dict, after: dict, path: Path, ece_before: float, e
 
 
 def plot_gate_sweep(
-    rows: list[dict], path: Path, max_fpr: float | None = None, marked: dict[str, dict | None] | None = None
+    rows: list[dict],
+    path: Path,
+    max_fpr: float | None = None,
+    marked: dict[str, dict | None] | None = None,
+    title: str | None = None,
 ) -> Path:
     """Episode TPR and median lead against episode FPR, one point per setting coloured by delta_high
     (delta_low and K do not move the first alarm); a dashed line at ``max_fpr`` and the ``marked``
@@ -97,6 +101,8 @@ def plot_gate_sweep(
         ax.set_ylabel(label)
     if marked:
         axes[0].legend(fontsize=7, loc="lower right")
+    if title:
+        fig.suptitle(title, fontsize=9)
     fig.colorbar(sc, ax=axes[1], label="delta_high")
     return _save(fig, path)
 

@@ -48,6 +48,9 @@ class RiskTrainConfig:
     max_epochs: int = 30
     patience: int = 5  # epochs without a better checkpoint (see ``selected_on``) before stopping
     ema_decay: float = 0.995  # per-batch moving average of the weights, the ones judged and kept; 0: off
+    # loss weight of steps after the failure point t_f (BCE and TTF): 1 trains on the aftermath as on
+    # the steps before it, 0 masks it out, so the head learns what precedes failure, not what follows
+    post_failure_weight: float = 1.0
     seed: int = 0
     threads: int = 1
     curves: str = "csv"  # "csv", or also "tensorboard" / "wandb" (offline), if installed
@@ -61,6 +64,8 @@ class RiskTrainConfig:
             raise ValueError(f"no weight for loss(es) {missing}; weights: {self.weights}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if not 0.0 <= self.post_failure_weight <= 1.0:
+            raise ValueError(f"post_failure_weight must be in [0, 1], got {self.post_failure_weight}")
         if self.curves not in ("csv", "tensorboard", "wandb"):
             raise ValueError(f"curves must be csv, tensorboard or wandb, got {self.curves!r}")
 
@@ -80,13 +85,16 @@ def _batch(
     return windows, torch.from_numpy(data.step[index].astype(np.int64))
 
 
-def _losses(cfg: RiskTrainConfig, out: dict[str, torch.Tensor], data: StepData, index: np.ndarray):
+def _losses(
+    cfg: RiskTrainConfig, out: dict[str, torch.Tensor], data: StepData, index: np.ndarray, weights: np.ndarray
+):
     y = torch.from_numpy(data.y[index])
+    w = torch.from_numpy(weights[index])
     terms = {}
     if "bce" in cfg.losses:
-        terms["bce"] = bce_loss(out["logit"], y)
+        terms["bce"] = bce_loss(out["logit"], y, w)
     if "ttf" in cfg.losses:
-        terms["ttf"] = ttf_loss(out["log_ttf"], torch.from_numpy(data.ttf[index]))
+        terms["ttf"] = ttf_loss(out["log_ttf"], torch.from_numpy(data.ttf[index]), w)
     if "ntxent" in cfg.losses:
         labels = torch.from_numpy(data.failure_type[index].astype(np.int64))
         terms["ntxent"] = nt_xent_loss(out["z"], labels, cfg.ntxent_temperature)
@@ -115,6 +123,7 @@ def _evaluate(head: RiskHead, cfg: RiskTrainConfig, data: StepData, seed: int) -
     """Validation loss (per term, over fixed seeded batches) and AUC of the risk logit."""
     head.eval()
     starts = data.starts
+    weights = data.loss_weights(cfg.post_failure_weight)
     order = np.random.default_rng(seed).permutation(len(data))
     sums: dict[str, float] = {}
     logits = []
@@ -122,7 +131,7 @@ def _evaluate(head: RiskHead, cfg: RiskTrainConfig, data: StepData, seed: int) -
         for a in range(0, len(order), cfg.batch_size):
             index = order[a : a + cfg.batch_size]
             out = head(*_batch(data, index, cfg.head.window, starts))
-            total, terms = _losses(cfg, out, data, index)
+            total, terms = _losses(cfg, out, data, index, weights)
             for k, v in {"loss": total, **terms}.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * len(index)
             logits.append(out["logit"].numpy())
@@ -212,6 +221,7 @@ def train_risk_head(
     head.set_standardisation(*_standardisation(train))
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     starts = train.starts
+    weights = train.loss_weights(cfg.post_failure_weight)
     curves = _Curves(run, cfg.curves, config_to_dict(cfg))
     best, best_epoch, started = float("inf"), -1, time.time()
     averaged = None
@@ -228,7 +238,7 @@ def train_risk_head(
             for a in range(0, len(order) - cfg.batch_size + 1, cfg.batch_size):
                 index = order[a : a + cfg.batch_size]
                 out = head(*_batch(train, index, cfg.head.window, starts))
-                total, terms = _losses(cfg, out, train, index)
+                total, terms = _losses(cfg, out, train, index, weights)
                 opt.zero_grad(set_to_none=True)
                 total.backward()
                 torch.nn.utils.clip_grad_norm_(head.parameters(), 1.0)

@@ -1,8 +1,10 @@
 """The benchmark check: renderer in use, rendering speed per task, scripted-expert success per task
-under nominal conditions and under each perturbation family at its default strength.
+under nominal conditions and under each physically distinct perturbation variant at its default strength.
 
 The scripted expert reads the privileged state, not pixels, so vision-upstream families (blur, camera)
-leave it untouched by construction; its rows show which perturbations do physical damage.
+leave it untouched by construction; its rows show which perturbations do physical damage. A variant that
+defeats even the expert (success < 0.8) makes failures no controller could avoid, which tell nothing
+about a shield: the defaults are tuned so that it does not (docs/benchmark.md).
 """
 
 from __future__ import annotations
@@ -15,20 +17,31 @@ from typing import Any
 
 from vlashield.envs import GL_BACKEND
 from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
-from vlashield.envs.perturbations import FAMILIES, PerturbedEnv, make_variant
+from vlashield.envs.perturbations import PerturbedEnv, make_variant
 from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.evaluation.stats import SuccessRate
 from vlashield.policies.scripted import ScriptedExpert
 from vlashield.rollout.episode import run_episode
 
-__all__ = ["CheckConfig", "measure_steps_per_s", "run_check"]
+__all__ = ["CHECK_VARIANTS", "CheckConfig", "expert_success", "measure_steps_per_s", "run_check"]
+
+# Nominal, each family's continuous variant, and the joint kicks (the one windowed variant with its own
+# strength); the other windowed variants are weaker schedules of a continuous one.
+CHECK_VARIANTS = (
+    "nominal",
+    "action_noise/continuous",
+    "joint_noise/continuous",
+    "joint_noise/intermittent",
+    "image_blur/continuous",
+    "camera_shift/continuous",
+)
 
 
 @dataclass
 class CheckConfig:
     tasks: tuple[str, ...] = DEFAULT_TASKS
-    families: tuple[str, ...] = tuple(FAMILIES)
-    episodes: int = 10  # seeded expert episodes per (task, family)
+    variants: tuple[str, ...] = CHECK_VARIANTS
+    episodes: int = 10  # seeded expert episodes per (task, variant)
     seed: int = 10_000  # episodes use seeds seed, seed+1, ...
     speed_steps: int = 300  # rendered control steps timed per task
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -53,10 +66,31 @@ def measure_steps_per_s(env_cfg: EnvConfig, steps: int, seed: int = 0) -> float:
     return done / elapsed
 
 
+def expert_success(
+    variant: str,
+    episodes: int,
+    seed: int,
+    strength: float | None = None,
+    tasks: tuple[str, ...] = DEFAULT_TASKS,
+) -> dict[str, dict]:
+    """{task: success rate dict} of the scripted expert under ``variant`` (seeds ``seed, seed+1, ...``).
+
+    The expert is state-based: these runs render no pixels (image hooks then see no images)."""
+    out = {}
+    for task in tasks:
+        state_env = MetaWorldTaskEnv(EnvConfig(task=task, render=False))
+        env = PerturbedEnv(state_env, make_variant(variant, strength, task))
+        expert = ScriptedExpert(task)
+        wins = sum(run_episode(env, expert, seed + i).success for i in range(episodes))
+        out[task] = SuccessRate(wins, episodes).to_dict()
+        state_env.close()
+    return out
+
+
 def run_check(cfg: CheckConfig, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Run the check; returns the JSON report (keys ``renderer``, ``steps_per_s``, ``expert_success``).
 
-    ``progress(done, total)`` is called after every (task, family) cell.
+    ``progress(done, total)`` is called after every (task, variant) cell.
     """
     report: dict[str, Any] = {
         "renderer": GL_BACKEND,
@@ -64,7 +98,7 @@ def run_check(cfg: CheckConfig, progress: Callable[[int, int], None] | None = No
         "cameras": list(cfg.env.cameras),
         "fast_render": cfg.env.fast_render,
         "steps_per_s": {},
-        "expert_success": {family: {} for family in cfg.families},
+        "expert_success": {variant: {} for variant in cfg.variants},
         "episodes": cfg.episodes,
         "seed": cfg.seed,
     }
@@ -72,15 +106,11 @@ def run_check(cfg: CheckConfig, progress: Callable[[int, int], None] | None = No
     for task in cfg.tasks:
         env_cfg = dataclasses.replace(cfg.env, task=task)
         report["steps_per_s"][task] = measure_steps_per_s(env_cfg, cfg.speed_steps)
-        # The expert is state-based: success runs need no pixels (image hooks then see no images).
-        state_env = MetaWorldTaskEnv(dataclasses.replace(env_cfg, render=False))
-        expert = ScriptedExpert(task)
-        for family in cfg.families:
-            env = PerturbedEnv(state_env, make_variant(family))
-            wins = sum(run_episode(env, expert, cfg.seed + i).success for i in range(cfg.episodes))
-            report["expert_success"][family][task] = SuccessRate(wins, cfg.episodes).to_dict()
+        for variant in cfg.variants:
+            report["expert_success"][variant] |= expert_success(
+                variant, cfg.episodes, cfg.seed, tasks=(task,)
+            )
             cells += 1
             if progress is not None:
-                progress(cells, len(cfg.tasks) * len(cfg.families))
-        state_env.close()
+                progress(cells, len(cfg.tasks) * len(cfg.variants))
     return report

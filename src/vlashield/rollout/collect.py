@@ -1,9 +1,13 @@
 """Rollout collection with activation capture: the paper's Phase 1-2 dataset on the embedded benchmark.
 
-Every episode is one (task, variant, seed) triple. For each task, variant v gets ``variants[v]`` episodes
-with seeds ``seed, seed+1, ...``: the same seeds, hence the same layouts, for every variant, so nominal and
-perturbed episodes come in matched sets. Episodes are independent and run as Ray tasks on actors (one
-torch thread each), locally by default or on a cluster (``ray_address``); ``workers=0`` runs in-process.
+Every episode is one (task, variant, seed) triple, and a seed fixes the layout. With ``layouts="distinct"``
+(the presets) every episode of a task has a seed of its own: variant v gets ``variants[v]`` consecutive
+seeds after those of the variants before it, so a task has as many layouts as episodes. With
+``layouts="matched"`` variant v gets seeds ``seed, seed+1, ...``: the same layouts for every variant, so
+nominal and perturbed episodes come in matched sets. Splits keep a layout in one split either way
+(:meth:`RolloutDataset.split` groups by (task, seed)). Episodes are independent and run as Ray tasks on
+actors (one torch thread each), locally by default or on a cluster (``ray_address``); ``workers=0`` runs
+in-process.
 
 Each actor writes its own shard, ``DIR/shards/shard-<i>/`` (an :class:`EpisodeStore`), so there is no
 central writer; the driver only receives one summary row per episode. On a cluster DIR must be on a
@@ -52,6 +56,7 @@ class CollectConfig:
     tasks: tuple[str, ...] = DEFAULT_TASKS
     variants: dict[str, int] = field(default_factory=lambda: _mix(nominal=8, each=4))
     seed: int = 1_000_000  # far from demonstration and evaluation seeds
+    layouts: str = "distinct"  # "distinct": one layout (seed) per episode; "matched": shared by variants
     sites: tuple[str, ...] = ()  # () = the policy's default capture sites
     read_step: int | str = "mean"  # which denoising step's activations (see policies.sites)
     keep_images: bool = False  # images dominate size: keep them only for videos
@@ -66,17 +71,21 @@ class CollectConfig:
             raise ValueError(f"unknown variants {unknown}; valid: {list(VARIANTS)}")
         if any(n < 0 for n in self.variants.values()):
             raise ValueError("episode counts per variant must be >= 0")
+        if self.layouts not in ("distinct", "matched"):
+            raise ValueError(f"layouts must be 'distinct' or 'matched', got {self.layouts!r}")
         if self.activation_dtype not in ("float16", "float32"):
             raise ValueError(f"activation_dtype must be float16 or float32, got {self.activation_dtype!r}")
 
     def episodes(self) -> list[tuple[str, str, int]]:
-        """Every (task, variant, seed) of the collection, in a fixed order."""
-        return [
-            (task, variant, self.seed + i)
-            for task in self.tasks
-            for variant, n in self.variants.items()
-            for i in range(n)
-        ]
+        """Every (task, variant, seed) of the collection, in a fixed order (seeds: module doc)."""
+        out = []
+        for task in self.tasks:
+            first = self.seed
+            for variant, n in self.variants.items():
+                out += [(task, variant, first + i) for i in range(n)]
+                if self.layouts == "distinct":
+                    first += n
+        return out
 
 
 PRESETS: dict[str, CollectConfig] = {
@@ -88,6 +97,10 @@ PRESETS: dict[str, CollectConfig] = {
     # 180 / 40 / 40, so the test split holds ~12 failures (at half this size it held 6, too few to set a
     # gate threshold at episode FPR <= 0.1 or to measure calibration)
     "quick": CollectConfig(),
+    # the headline figures (benchmarks/risk_quality.py): 158 episodes per task (4 nominal + 14 of each
+    # variant), 790 layouts, seeds from 3,000,000, disjoint from every seed used to train the policy, tune
+    # strengths or collect ``quick``; split 45 / 20 / 35 % for >= 150 test episodes and >= 60 failures
+    "eval": CollectConfig(variants=_mix(nominal=4, each=14), seed=3_000_000),
     # the paper's scale, ~5,000 episodes (100 nominal + 82 of each variant per task), for a cluster
     "paper": CollectConfig(variants=_mix(nominal=100, each=82)),
 }
@@ -127,7 +140,7 @@ class EpisodeCollector:
         from vlashield.rollout.replay import label_trajectory
 
         started = time.time()
-        env = PerturbedEnv(self._env(task), make_variant(variant))
+        env = PerturbedEnv(self._env(task), make_variant(variant, task=task))
         acts: dict[str, list[np.ndarray]] = {site: [] for site in self.sites}
         fresh: list[bool] = []
         with self.policy.read(self.sites, self.cfg.read_step) as capture:

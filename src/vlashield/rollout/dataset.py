@@ -108,21 +108,29 @@ class RolloutDataset:
     def split(
         self, fractions: tuple[float, float, float] = (0.7, 0.15, 0.15), seed: int = 0
     ) -> dict[str, list[str]]:
-        """Episode-level train/val/test split, stratified by task; saved to ``splits.json``."""
+        """Train/val/test split by layout, stratified by task; saved to ``splits.json``.
+
+        The unit is a layout, (task, seed): every episode of a layout (its nominal and perturbed runs,
+        where a collection matches them) lands in one split, so no test layout was seen in training.
+        Within a task, layouts are shuffled and dealt to test, then val, until each holds its fraction
+        of the task's episodes; the rest are train."""
         if len(fractions) != 3 or any(f < 0 for f in fractions) or not np.isclose(sum(fractions), 1.0):
             raise ValueError(f"fractions must be three non-negative numbers summing to 1, got {fractions}")
         rng = np.random.default_rng(seed)
-        groups = defaultdict(list)
+        layouts: dict[str, dict[int, list[str]]] = defaultdict(lambda: defaultdict(list))
         for e in self.episodes:
-            groups[e["task"]].append(e["id"])
+            layouts[e["task"]][int(e["seed"])].append(e["id"])
         out: dict[str, list[str]] = {name: [] for name in SPLITS}
-        for key in sorted(groups):
-            ids = sorted(groups[key])
-            rng.shuffle(ids)
-            n_val, n_test = (round(f * len(ids)) for f in fractions[1:])
-            out["test"] += ids[:n_test]
-            out["val"] += ids[n_test : n_test + n_val]
-            out["train"] += ids[n_test + n_val :]
+        for task in sorted(layouts):
+            groups = [sorted(layouts[task][s]) for s in sorted(layouts[task])]
+            order = rng.permutation(len(groups))
+            total = sum(len(g) for g in groups)
+            wanted = {"test": round(fractions[2] * total), "val": round(fractions[1] * total)}
+            for i in order:
+                name = next((k for k in ("test", "val") if wanted[k] > 0), "train")
+                out[name] += groups[i]
+                if name != "train":
+                    wanted[name] -= len(groups[i])
         atomic_write_text(
             self.path / "splits.json",
             json.dumps({"fractions": list(fractions), "seed": seed, **out}, indent=2) + "\n",
