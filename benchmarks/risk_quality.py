@@ -11,7 +11,8 @@ by layout 45 / 20 / 35 % (seed 0) unless it already has splits. Stages, every ch
    baselines (clock, (task, variant, step), SAFE MLP / LSTM and a linear probe, each tuned on val over
    its grid with the head's inputs, and retrained at the seed), bootstrap intervals over test episodes.
 3. **Runs A-D** (Table 3) at seed 0 with the chosen variant's inputs and loss weights (Run C is seed 0's
-   head of stage 2, C-no-time the stage-1 variant that differs from the chosen one by the step input).
+   head of stage 2, and the Table 3 run that flips C's step input is the stage-1 variant that differs
+   from the chosen one by the step input alone).
 
 Targets (the issue's): auc_time_matched >= 0.92 and >= 0.10 above the (task, variant, step) baseline;
 margin over the best like-for-like learned baseline >= 0.02 with its interval above 0; ECE after
@@ -203,15 +204,17 @@ def main() -> None:
                     config_to_dict(with_variant(cfg, spec)),
                 )
                 for name, spec in ABLATION_RUNS.items()
-                if name in ("A", "B", "D")  # C and C-no-time are trained already (module doc)
+                if name in ("A", "B", "D")  # C and the flipped-step run are trained already (module doc)
             }
         results = _run_all(pool, jobs, "phase 1")
-        no_step = next(
+        extra = next(n for n in ABLATION_RUNS if n not in ("A", "B", "C", "D"))
+        flipped = next(
             n
             for n, spec in HEAD_VARIANTS.items()
-            if not spec["time_input"] and spec["post_failure_weight"] == cfg.post_failure_weight
+            if spec["time_input"] != cfg.head.time_input
+            and spec["post_failure_weight"] == cfg.post_failure_weight
         )
-        results["run_C"], results["run_C-no-time"] = results["seed_0"], selection[no_step]
+        results["run_C"], results[f"run_{extra}"] = results["seed_0"], selection[flipped]
     seeds = [results[f"seed_{s}"] for s in range(args.seeds)]
     rows = [seed_row(m) for m in seeds]
     table3 = {}

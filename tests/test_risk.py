@@ -82,6 +82,7 @@ def test_windows_at_episode_start_are_edge_padded():
 
 def small_head(**kw):
     torch.manual_seed(0)
+    kw = {"time_input": True, **kw}  # the step-reading head, unless a test asks otherwise
     cfg = RiskHeadConfig(sites={"a": 6, "b": 4}, window=5, channels=16, z_dim=8, heads=2, **kw)
     return RiskHead(cfg).eval()
 
@@ -261,7 +262,7 @@ def test_phase1_commands_and_their_errors(tmp_path, capsys):
     assert "subset of ('bce', 'ttf', 'ntxent')" in capsys.readouterr().err
 
 
-def test_ablation_writes_table3_with_the_no_step_input_run(tmp_path, capsys):
+def test_ablation_writes_table3_with_the_step_input_run(tmp_path, capsys):
     from vlashield.cli.main import main
 
     from .conftest import write_synthetic_rollouts
@@ -270,19 +271,19 @@ def test_ablation_writes_table3_with_the_no_step_input_run(tmp_path, capsys):
     write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
     assert main(["ablate-risk", data, "--out", str(tmp_path / "abl"), "--epochs", "1", "--window", "4"]) == 0
     table = json.loads((tmp_path / "abl" / "table3.json").read_text())
-    assert list(table) == ["A", "B", "C", "D", "C-no-time"]
-    assert table["D"]["losses"] == ["ntxent"] and table["C-no-time"]["losses"] == table["C"]["losses"]
+    assert list(table) == ["A", "B", "C", "D", "C+step"]
+    assert table["D"]["losses"] == ["ntxent"] and table["C+step"]["losses"] == table["C"]["losses"]
     reads_step = {
         name: json.loads((tmp_path / "abl" / f"run_{name}" / "risk_head.json").read_text())["config"][
             "time_input"
         ]
         for name in table
     }
-    assert reads_step == {"A": True, "B": True, "C": True, "D": True, "C-no-time": False}
-    assert "| C-no-time | bce + ttf + ntxent | activations |" in capsys.readouterr().out
+    assert reads_step == {"A": False, "B": False, "C": False, "D": False, "C+step": True}
+    assert "| C+step | bce + ttf + ntxent | activations + step |" in capsys.readouterr().out
     run = tmp_path / "plain"
-    assert main(["train-risk", data, "--out", str(run), "--epochs", "1", "--no-step-input"]) == 0
-    assert json.loads((run / "risk_head.json").read_text())["config"]["time_input"] is False
+    assert main(["train-risk", data, "--out", str(run), "--epochs", "1", "--step-input"]) == 0
+    assert json.loads((run / "risk_head.json").read_text())["config"]["time_input"] is True
 
 
 def test_step_data_refuses_nan_activations_and_ragged_arrays():

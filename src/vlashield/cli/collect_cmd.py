@@ -42,8 +42,8 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     info.set_defaults(run=run_info)
     split = sub.add_parser(
         "split",
-        help="episode-level train/val/test split stored in the dataset",
-        description="Write DIR/splits.json: episode-level, stratified by task.",
+        help="train/val/test split by layout, stored in the dataset",
+        description="Write DIR/splits.json: every layout (task, seed) in one split, stratified by task.",
     )
     split.add_argument("dir")
     split.add_argument("--fractions", default="0.7,0.15,0.15", help="train,val,test")

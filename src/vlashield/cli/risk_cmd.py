@@ -26,9 +26,9 @@ def _add_training_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, help="maximum epochs (early stopping on validation BCE)")
     p.add_argument("--window", type=int, help="steps of activation history W")
     p.add_argument(
-        "--no-step-input",
-        action="store_true",
-        help="activations only, as in the paper (default: the head also reads the episode step)",
+        "--step-input",
+        action=argparse.BooleanOptionalAction,
+        help="also read the episode step (default: activations only, as in the paper; chosen on val)",
     )
     p.add_argument(
         "--post-failure-weight",
@@ -80,8 +80,8 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     command(
         "ablate-risk",
         "the paper's Runs A-D (Table 3) on one split and seed",
-        "Train Runs A (BCE), B (BCE+TTF), C (BCE+TTF+NT-Xent), D (NT-Xent) and C-no-time (C reading "
-        "activations only) into OUT/run_<X>/ and write OUT/table3.json and table3.md.",
+        "Train Runs A (BCE), B (BCE+TTF), C (BCE+TTF+NT-Xent), D (NT-Xent) and C+step (C reading "
+        "the episode step too) into OUT/run_<X>/ and write OUT/table3.json and table3.md.",
         run_ablate,
         train=True,
     )
@@ -148,7 +148,7 @@ def _train_config(args: argparse.Namespace):
         and tuple(s.strip() for s in args.losses.split(",") if s.strip()),
     }
     cfg = dataclasses.replace(cfg, **{k: v for k, v in changes.items() if v is not None})
-    head_changes = {"window": args.window, "time_input": False if args.no_step_input else None}
+    head_changes = {"window": args.window, "time_input": args.step_input}
     head_changes = {k: v for k, v in head_changes.items() if v is not None}
     if head_changes:
         cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, **head_changes))

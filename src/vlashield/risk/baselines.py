@@ -108,8 +108,8 @@ class SafeConfig:
     site: str = ""  # the one site it reads
     hidden: int = 128
     lr: float = 1e-3
-    time_input: bool = True  # also read the episode step (as the risk head does)
-    post_failure_weight: float = 1.0  # loss weight of steps after t_f (as the risk head)
+    time_input: bool = False  # also read the episode step (as the risk head does when it does)
+    post_failure_weight: float = 0.0  # loss weight of steps after t_f (as the risk head)
     epochs: int = 40
     patience: int = 5  # epochs without a lower validation BCE before stopping
     ema_decay: float = 0.995  # per-batch moving average of the weights (as the risk head); 0: off
@@ -231,7 +231,7 @@ class LinearProbeDetector:
 
     name = "linear_probe"
 
-    def __init__(self, site: str, C: float = 0.1, time_input: bool = True, post_failure_weight: float = 1.0):
+    def __init__(self, site: str, C: float = 0.1, time_input: bool = False, post_failure_weight: float = 0.0):
         self.site, self.C, self.time_input, self.post_failure_weight = (
             site,
             C,

@@ -5,10 +5,10 @@ standardised with statistics fitted on the training split (stored as buffers), p
 and run through a shared temporal CNN (kernel 3, dilations 1, 2, 4 over the window) whose output at the
 window's last step is the site's token. The L site tokens, plus a layer embedding, go through
 cross-layer self-attention; a learned query attends over them to give the fused vector, projected to
-the embedding z_t (``z_dim``, 256 by default). With ``time_input`` (the default; past the paper) the
-episode step t enters too: Fourier features of t / ``time_scale`` are embedded and added to the fused
-vector before z_t, because whether failure is within H steps depends on how much of the episode is left
-(a stalled episode's point of no return comes late), which a window of activations alone cannot tell.
+the embedding z_t (``z_dim``, 256 by default). With ``time_input`` (past the paper; off by default, as chosen
+on validation: README) the episode step t enters too: Fourier features of t / ``time_scale`` are
+embedded and added to the fused vector before z_t, since whether failure is within H steps depends on
+how much of the episode is left (a stalled episode's point of no return comes late).
 Three outputs branch from z_t:
 
 - ``logit``: binary risk, p_t = sigmoid(logit / T) with the calibration temperature T (1 until fitted);
@@ -37,7 +37,7 @@ class RiskHeadConfig:
     attention_layers: int = 1
     dropout: float = 0.3
     horizon: int = 30  # H of the labels the head was trained on (steps)
-    time_input: bool = True  # also read the episode step t (steps since reset)
+    time_input: bool = False  # also read the episode step t (steps since reset); off: chosen on val
     time_scale: int = 200  # steps that map to 1.0 in the time features (set from the training episodes)
     policy_fingerprint: str = ""  # the policy whose activations it reads
 

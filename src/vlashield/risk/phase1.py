@@ -75,14 +75,14 @@ __all__ = [
     "with_variant",
 ]
 
-# The paper's Table 3 (which losses each run trains with), plus Run C without the episode-step input:
-# the paper's own head, which reads activations only.
+# The paper's Table 3 (which losses each run trains with; the default head reads activations only, as
+# the paper's), plus Run C with the episode step as an extra input.
 ABLATION_RUNS: dict[str, dict[str, Any]] = {
     "A": {"losses": ("bce",)},
     "B": {"losses": ("bce", "ttf")},
     "C": {"losses": ("bce", "ttf", "ntxent")},
     "D": {"losses": ("ntxent",)},
-    "C-no-time": {"losses": ("bce", "ttf", "ntxent"), "time_input": False},
+    "C+step": {"losses": ("bce", "ttf", "ntxent"), "time_input": True},
 }
 
 # The head variants judged on validation by auc_time_matched (:func:`run_selection`): whether the loss
@@ -445,7 +445,7 @@ def run_ablation(
     cfg: RiskTrainConfig | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, dict]:
-    """The paper's Runs A-D and C without the step input, on one split and seed: ``OUT/run_<X>/`` each,
+    """The paper's Runs A-D and C with the step input, on one split and seed: ``OUT/run_<X>/`` each,
     Table 3 in ``OUT/table3.json``."""
     out = Path(out)
     cfg = cfg or RiskTrainConfig()

@@ -1,4 +1,4 @@
-"""Reading a collected rollout dataset: episodes across shards, step arrays, summary, episode-level splits."""
+"""Reading a collected rollout dataset: episodes across shards, step arrays, summary, splits by layout."""
 
 from __future__ import annotations
 
