@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
-from vlashield.risk.phase1 import ABLATION_RUNS, HEAD_VARIANTS, table3_markdown, with_variant
+from vlashield.risk.phase1 import ABLATION_RUNS, BASELINES, HEAD_VARIANTS, table3_markdown, with_variant
 from vlashield.risk.training import RiskTrainConfig
 from vlashield.rollout.collect import PRESETS
 from vlashield.rollout.dataset import RolloutDataset
@@ -86,14 +86,8 @@ def seed_row(m: dict) -> dict[str, Any]:
         "gate_episode_tpr": {"value": gate.get("episode_tpr"), "ci95": gate.get("episode_tpr_ci95")},
         "gate_median_lead_steps": {"value": gate.get("median_lead_steps"), "ci95": None},
         "gate_setting": {k: gate.get(k) for k in ("delta_high", "delta_low", "exit_steps")},
-        "baselines": {
-            b: _ci(m, f"{b}.auc_time_matched")
-            for b in ("clock", "context", "safe_mlp", "safe_lstm", "linear_probe")
-        },
-        "margins": {
-            b: _ci(m, f"margin_over_{b}.auc_time_matched")
-            for b in ("clock", "context", "safe_mlp", "safe_lstm", "linear_probe")
-        },
+        "baselines": {b: _ci(m, f"{b}.auc_time_matched") for b in BASELINES},
+        "margins": {b: _ci(m, f"margin_over_{b}.auc_time_matched") for b in BASELINES},
         "wauc_types_mean": m.get("wauc_types_mean"),
         "by_type": m.get("by_type"),
         "ttf_pearson_prefailure": m.get("ttf_pearson_prefailure"),

@@ -82,6 +82,7 @@ def run_list(args: argparse.Namespace) -> int:
         variants.add_column(col)
     for name, spec in VARIANTS.items():
         stage = FAMILIES[spec.family].stage or "-"
-        variants.add_row(name, stage, f"{spec.strength:g}", str(spec.schedule))
+        per_task = "".join(f", {task} {value:g}" for task, value in spec.task_strengths)
+        variants.add_row(name, stage, f"{spec.strength:g}{per_task}", str(spec.schedule))
     out.print(tasks, variants)
     return 0

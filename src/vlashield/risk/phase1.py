@@ -85,6 +85,10 @@ ABLATION_RUNS: dict[str, dict[str, Any]] = {
     "C+step": {"losses": ("bce", "ttf", "ntxent"), "time_input": True},
 }
 
+# The baselines every run trains (risk.baselines), and those of them that read activations.
+BASELINES = ("clock", "context", "safe_mlp", "safe_lstm", "linear_probe")
+LEARNED = ("safe_mlp", "safe_lstm", "linear_probe")
+
 # The head variants judged on validation by auc_time_matched (:func:`run_selection`): whether the loss
 # sees the steps after failure, and whether the head reads the episode step.
 HEAD_VARIANTS: dict[str, dict[str, Any]] = {
@@ -354,10 +358,6 @@ def run_baselines(dataset: RolloutDataset, run: str | Path, alpha: float = 0.1) 
         results["risk_head_conformal"] = _conformal(scores, val, test, alpha)
         results["auc_margin_over_safe"] = results["risk_head_conformal"]["auc"] - results["safe_auc"]
     return update_metrics(run, results)
-
-
-BASELINES = ("clock", "context", "safe_mlp", "safe_lstm", "linear_probe")
-LEARNED = ("safe_mlp", "safe_lstm", "linear_probe")  # the like-for-like detectors on activations
 
 
 def run_intervals(
