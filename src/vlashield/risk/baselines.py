@@ -215,7 +215,6 @@ class SafeDetector:
                     break
         judged.load_state_dict(best_state)
         self.model_ = judged.eval()
-        self.val_bce_ = best
         return self
 
     @torch.no_grad()
