@@ -39,7 +39,7 @@ from sklearn.preprocessing import StandardScaler
 from torch import nn
 
 from vlashield.risk.data import StepData
-from vlashield.risk.metrics import shield_metrics
+from vlashield.risk.metrics import prefailure_mask, time_matched
 
 __all__ = [
     "BASELINE_GRIDS",
@@ -269,9 +269,9 @@ BASELINE_GRIDS: dict[str, list[dict[str, Any]]] = {
 
 
 def val_auc_time_matched(score: np.ndarray, val: StepData) -> float:
-    return shield_metrics(score, val.y, val.failure_type, val.step, val.per_step("t_f"), val.episode)[
-        "auc_time_matched"
-    ]
+    """``auc_time_matched`` of ``score`` (N,) on ``val``'s pre-failure steps (metrics module doc)."""
+    keep = prefailure_mask(val.step, val.per_step("t_f"))
+    return time_matched(score[keep], val.y[keep], val.step[keep], with_ap=False)["auc"]
 
 
 def tune(
