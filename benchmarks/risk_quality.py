@@ -1,13 +1,14 @@
 """Phase 1 quality on the ``eval`` preset's held-out test episodes, at 3 training seeds, with intervals.
 
     python benchmarks/risk_quality.py --data EVAL_DIR [--seeds 3] [--workers 2] [--run DIR] [--no-ablation]
+        [--fresh-test FRESH_DIR] [--variant NAME]
 
 EVAL_DIR is an ``eval`` collection (``vla-shield collect --preset eval --out EVAL_DIR``); it is split
 by layout 45 / 20 / 35 % (seed 0) unless it already has splits. Stages, every choice on validation:
 
 1. **Head variant** at seed 0 (``run_selection``): post-failure steps in the loss or masked out, the
    episode step as an input or not; the variant with the best validation ``auc_time_matched`` is kept.
-2. **Phase 1 at every seed** with that variant: probes, head, temperature, gate (chosen on val),
+2. **Phase 1 at every seed** with that variant: probes, head, calibration map, gate (chosen on val),
    baselines (clock, (task, variant, step), SAFE MLP / LSTM and a linear probe, each tuned on val over
    its grid with the head's inputs, and retrained at the seed), bootstrap intervals over test episodes.
 3. **Runs A-D** (Table 3) at seed 0 with the chosen variant's inputs and loss weights (Run C is seed 0's
@@ -20,6 +21,12 @@ calibration <= 0.03 on all and on pre-failure steps; the val-chosen gate's test 
 median lead >= 15 steps before t_f. A target is **met** when it holds at every seed *with its interval*
 (the 95% lower bound above a ``>=`` target, the upper bound below a ``<=`` one); ``point_met_at_every_seed``
 says whether the point estimates alone hold. Jobs run in ``--workers`` processes (one torch thread each).
+
+``--fresh-test FRESH_DIR`` re-measures on episodes nobody has looked at: EVAL_DIR's train and val splits
+stay, and the test split becomes every episode of FRESH_DIR (another collection of the same policy and
+sites, with seeds of its own; :func:`~vlashield.rollout.dataset.with_fresh_test`). ``--variant NAME``
+skips stage 1 and uses a head variant that stage 1 chose before on the same train and val splits (it
+implies ``--no-ablation``, whose flipped-step run comes from stage 1).
 """
 
 from __future__ import annotations
@@ -38,7 +45,7 @@ from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
 from vlashield.risk.phase1 import ABLATION_RUNS, BASELINES, HEAD_VARIANTS, table3_markdown, with_variant
 from vlashield.risk.training import RiskTrainConfig
 from vlashield.rollout.collect import PRESETS
-from vlashield.rollout.dataset import RolloutDataset
+from vlashield.rollout.dataset import RolloutDataset, with_fresh_test
 
 FRACTIONS = (0.45, 0.2, 0.35)
 
@@ -93,6 +100,7 @@ def seed_row(m: dict) -> dict[str, Any]:
         "ttf_pearson_prefailure": m.get("ttf_pearson_prefailure"),
         "auc_all_steps": m.get("auc"),
         "clock_auc_all_steps": m.get("clock", {}).get("auc"),
+        "calibration": m.get("calibration"),
         "temperature": m.get("temperature"),
         "injection_site": m.get("injection_site", {}).get("site"),
         "probe_best": m.get("probe_best"),
@@ -148,10 +156,20 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--no-ablation", action="store_true", help="skip Runs A-D")
+    parser.add_argument("--fresh-test", help="test on every episode of this collection instead")
+    parser.add_argument(
+        "--variant", choices=sorted(HEAD_VARIANTS), help="skip stage 1: use this head variant"
+    )
     args = parser.parse_args()
+    args.no_ablation = args.no_ablation or args.variant is not None
     dataset = RolloutDataset(args.data)
     if dataset.splits() is None:
         dataset.split(FRACTIONS, seed=0)
+    tmp = tempfile.TemporaryDirectory()
+    run = Path(args.run or tmp.name)
+    if args.fresh_test:
+        dataset = with_fresh_test(dataset, RolloutDataset(args.fresh_test), run / "data")
+        args.data = str(dataset.path)
     test = set(dataset.splits()["test"])
     test_rows = [e for e in dataset.episodes if e["id"] in test]
     print(
@@ -161,23 +179,25 @@ def main() -> None:
     started = time.time()
     base = RiskTrainConfig()
     context = multiprocessing.get_context("spawn")
-    with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(args.workers, mp_context=context) as pool:
-        run = Path(args.run or tmp)
-        jobs = {
-            name: (
-                "train",
-                args.data,
-                str(run / "selection" / name),
-                config_to_dict(with_variant(base, spec)),
-            )
-            for name, spec in HEAD_VARIANTS.items()
-        }
-        selection = _run_all(pool, jobs, "selection")
-        table = {
-            n: {"spec": HEAD_VARIANTS[n], "val_auc_time_matched": m["val_auc_time_matched"]}
-            for n, m in selection.items()
-        }
-        chosen = max(table, key=lambda n: table[n]["val_auc_time_matched"])
+    with tmp, ProcessPoolExecutor(args.workers, mp_context=context) as pool:
+        if args.variant:
+            table, chosen = None, args.variant
+        else:
+            jobs = {
+                name: (
+                    "train",
+                    args.data,
+                    str(run / "selection" / name),
+                    config_to_dict(with_variant(base, spec)),
+                )
+                for name, spec in HEAD_VARIANTS.items()
+            }
+            selection = _run_all(pool, jobs, "selection")
+            table = {
+                n: {"spec": HEAD_VARIANTS[n], "val_auc_time_matched": m["val_auc_time_matched"]}
+                for n, m in selection.items()
+            }
+            chosen = max(table, key=lambda n: table[n]["val_auc_time_matched"])
         cfg = with_variant(base, HEAD_VARIANTS[chosen])
         print(f"chosen on val: {chosen}", flush=True)
         jobs = {
@@ -201,6 +221,8 @@ def main() -> None:
                 if name in ("A", "B", "D")  # C and the flipped-step run are trained already (module doc)
             }
         results = _run_all(pool, jobs, "phase 1")
+    table3 = {}
+    if not args.no_ablation:
         extra = next(n for n in ABLATION_RUNS if n not in ("A", "B", "C", "D"))
         flipped = next(
             n
@@ -209,14 +231,11 @@ def main() -> None:
             and spec["post_failure_weight"] == cfg.post_failure_weight
         )
         results["run_C"], results[f"run_{extra}"] = results["seed_0"], selection[flipped]
-    seeds = [results[f"seed_{s}"] for s in range(args.seeds)]
-    rows = [seed_row(m) for m in seeds]
-    table3 = {}
-    if not args.no_ablation:
         keys = ("losses", "time_input", "auc_time_matched", "auc_prefailure", "wauc", "ap", "ttf_pearson")
         for name in ABLATION_RUNS:
             m = results[f"run_{name}"]
             table3[name] = {k: m[k] for k in (*keys, "ttf_pearson_prefailure", "silhouette", "auc")}
+    rows = [seed_row(results[f"seed_{s}"]) for s in range(args.seeds)]
     result = {
         "dataset_preset": next(
             (n for n, c in PRESETS.items() if config_to_dict(c) == dataset.manifest["config"]), "custom"
@@ -226,7 +245,12 @@ def main() -> None:
         "split": {k: len(v) for k, v in dataset.splits().items()},
         "test_failures": sum(not e["success"] for e in test_rows),
         "seconds": round(time.time() - started, 1),
-        "selection": {"variants": table, "chosen": chosen, "chosen_on": "val auc_time_matched at seed 0"},
+        "test_from": dataset.manifest.get("test_from", "the collection's own test split"),
+        "selection": {
+            "variants": table,
+            "chosen": chosen,
+            "chosen_on": "given (--variant)" if args.variant else "val auc_time_matched at seed 0",
+        },
         "seeds": rows,
         "targets": judge(rows),
         "table3": table3,

@@ -63,7 +63,7 @@ def rollout_actions(env, seed, actions):
 
 
 def write_synthetic_rollouts(
-    path, n_episodes=60, sites=("expert.layer.1", "expert.layer.5"), width=12, seed=0
+    path, n_episodes=60, sites=("expert.layer.1", "expert.layer.5"), width=12, seed=0, first_seed=0
 ):
     """A split rollout dataset with planted signal and no simulation: failed episodes' activations drift
     along one direction from t_f - 40 on (stronger in the later site), so risk is learnable but noisy."""
@@ -103,7 +103,7 @@ def write_synthetic_rollouts(
             "task": "push",
             "variant": "nominal",
             "family": "nominal",
-            "seed": i,
+            "seed": first_seed + i,
             "instruction": "push",
             "success": not failed,
             "failure_type": ftype.value,

@@ -12,6 +12,7 @@ from vlashield.risk import (
     TemperatureScaler,
     window_indices,
 )
+from vlashield.risk.calibration import IsotonicCalibrator, calibrator_from_dict, choose_calibrator
 from vlashield.risk.conformal import FunctionalConformalBand
 from vlashield.risk.gate import gate_trace
 from vlashield.risk.losses import nt_xent_loss, ttf_loss
@@ -73,6 +74,24 @@ def test_temperature_scaling_fixes_overconfidence():
         scaler.fit(np.array([0.0, np.nan]), np.array([0, 1]))
 
 
+def test_isotonic_fixes_a_miscalibration_no_temperature_can_and_is_chosen_for_it():
+    rng = np.random.default_rng(1)
+    logit = rng.normal(0, 2, 20_000)
+    true_p = np.where(logit > 0, 0.9, 0.3)  # a step: no sigmoid(logit / T) follows it
+    y = (rng.random(20_000) < true_p).astype(float)
+    episode = np.repeat(np.arange(200), 100)
+    chosen, cv_ece = choose_calibrator(logit[:10_000], y[:10_000], episode[:10_000])
+    assert chosen.method == "isotonic" and cv_ece["isotonic"] < cv_ece["temperature"]
+    assert ece(chosen.predict_proba(logit[10_000:]), y[10_000:]) < 0.03
+    restored = calibrator_from_dict(json.loads(json.dumps(chosen.to_dict())))
+    np.testing.assert_array_equal(restored.predict_proba(logit), chosen.predict_proba(logit))
+    assert np.all(np.diff(chosen.predict_proba(np.sort(logit))) >= 0)  # order kept: AUC unchanged
+    with pytest.raises(ValueError, match="non-decreasing"):
+        calibrator_from_dict({"method": "isotonic", "logit_knots": [1.0, 0.0], "p_knots": [0.1, 0.2]})
+    with pytest.raises(ValueError, match=">= 4 episodes"):
+        choose_calibrator(logit[:10], y[:10], episode[:10])
+
+
 def test_windows_at_episode_start_are_edge_padded():
     starts = np.array([0, 0, 0, 3, 3, 3, 3])
     np.testing.assert_array_equal(
@@ -95,7 +114,7 @@ def test_risk_head_shapes_and_start_of_episode_window():
     assert out["logit"].shape == (1,) and out["log_ttf"].shape == (1,) and out["z"].shape == (1, 8)
     batch = {k: torch.randn(3, 5, v.shape[-1]) for k, v in first.items()}
     risk = head.risk(batch, torch.tensor([0, 50, 199]))
-    assert torch.all((risk > 0) & (risk < 1))
+    assert risk.shape == (3,) and np.all((risk > 0) & (risk < 1))
     # the episode step is an input: the same activations later in the episode score differently
     same = {k: v[:1].expand(2, -1, -1) for k, v in batch.items()}
     assert not torch.allclose(*head(same, torch.tensor([0, 150]))["logit"])
@@ -127,21 +146,41 @@ def test_risk_head_refuses_mismatched_inputs():
 
 def test_saved_head_round_trips_and_refuses_other_policy_or_corruption(tmp_path):
     head = small_head(policy_fingerprint="abc")
-    head.temperature.fill_(1.7)
+    head.calibration = IsotonicCalibrator().fit(np.linspace(-3, 3, 50), np.arange(50) % 3 == 0)
     save_risk_head(head, tmp_path)
     loaded = load_risk_head(tmp_path, policy_fingerprint="abc")
     x = {"a": torch.randn(2, 5, 6), "b": torch.randn(2, 5, 4)}
     step = torch.tensor([4, 120])
-    torch.testing.assert_close(loaded.risk(x, step), head.risk(x, step))
+    np.testing.assert_allclose(loaded.risk(x, step), head.risk(x, step))
+    assert loaded.calibration.method == "isotonic"
     with pytest.raises(ValueError, match="risk head for policy abc, not for this policy"):
         load_risk_head(tmp_path, policy_fingerprint="other")
     weights = tmp_path / "risk_head.safetensors"
     weights.write_bytes(weights.read_bytes()[:100])
     with pytest.raises(ValueError, match="corrupt or truncated"):
         load_risk_head(tmp_path)
+    meta = json.loads((tmp_path / "risk_head.json").read_text())
+    meta["calibration"] = {"method": "platt"}
+    (tmp_path / "risk_head.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="unknown calibration 'platt'"):
+        load_risk_head(tmp_path)
     (tmp_path / "risk_head.json").write_text("{not json")
     with pytest.raises(ValueError, match=r"risk_head\.json is corrupt"):
         load_risk_head(tmp_path)
+
+
+def test_gate_choice_bounds_the_false_alarm_rate_where_validation_can():
+    from vlashield.risk.gate import best_at_fpr, bound_reachable
+
+    assert not bound_reachable(34, 0.1) and bound_reachable(35, 0.1)
+    # 100 successes: 8 false alarms pass the point rule (0.08) but not the bound (Wilson upper 0.15)
+    rows = [
+        {"episode_fpr": 0.08, "episode_fpr_ci95": [0.04, 0.15], "episode_tpr": 0.7, "median_lead_steps": 20},
+        {"episode_fpr": 0.01, "episode_fpr_ci95": [0.002, 0.054], "episode_tpr": 0.5, "median_lead_steps": 9},
+    ]
+    assert best_at_fpr(rows, 0.1)["episode_tpr"] == 0.7
+    assert best_at_fpr(rows, 0.1, bound=True)["episode_tpr"] == 0.5
+    assert best_at_fpr(rows, 0.005, bound=True) is None
 
 
 def test_hysteresis_gate_enters_high_and_exits_after_k_low_steps():
@@ -215,7 +254,8 @@ def test_phase1_pipeline_on_planted_signal(tmp_path):
         chosen["val"][k] for k in ("delta_high", "delta_low", "exit_steps")
     ]
     head = load_risk_head(tmp_path / "run", policy_fingerprint="synthetic00000000")
-    assert float(head.temperature) == pytest.approx(m["temperature"])
+    assert head.calibration.method == m["calibration"]["method"]
+    assert set(m["calibration"]["val_ece_cross_fitted"]) == {"temperature", "isotonic"}
 
 
 def test_phase1_commands_and_their_errors(tmp_path, capsys):

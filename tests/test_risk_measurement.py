@@ -159,6 +159,34 @@ def test_split_keeps_every_layout_in_one_split(tmp_path):
     assert sorted(len(v) for v in splits.values()) == [10, 10, 20]
 
 
+def test_a_fresh_test_view_keeps_train_and_val_and_tests_on_every_fresh_episode(tmp_path):
+    from vlashield.risk.data import load_split
+    from vlashield.rollout.dataset import RolloutDataset, with_fresh_test
+    from vlashield.rollout.store import StoreError
+
+    from .conftest import write_synthetic_rollouts
+
+    base = write_synthetic_rollouts(tmp_path / "base", n_episodes=40)
+    fresh = write_synthetic_rollouts(tmp_path / "fresh", n_episodes=12, seed=1, first_seed=1000)
+    view = with_fresh_test(base, fresh, tmp_path / "view")
+    for name in ("train", "val"):
+        assert view.splits()[name] == base.splits()[name]
+    assert sorted(view.splits()["test"]) == sorted(e["id"] for e in fresh.episodes)
+    test = load_split(view, "test")
+    assert len(test.episodes) == 12
+    np.testing.assert_array_equal(
+        test.y, np.concatenate([fresh.episode_steps(e, "y") for e in fresh.episodes])
+    )
+    assert json.loads((tmp_path / "view" / "dataset.json").read_text())["test_from"].endswith("fresh")
+    twin = write_synthetic_rollouts(tmp_path / "twin", n_episodes=12, seed=2)  # seeds 0-11, as in base
+    with pytest.raises(StoreError, match="shares 12 episodes"):
+        with_fresh_test(base, twin, tmp_path / "v2")
+    manifest = json.loads((tmp_path / "fresh" / "dataset.json").read_text())
+    (tmp_path / "fresh" / "dataset.json").write_text(json.dumps(manifest | {"policy_fingerprint": "other"}))
+    with pytest.raises(StoreError, match="another policy"):
+        with_fresh_test(base, RolloutDataset(tmp_path / "fresh"), tmp_path / "v3")
+
+
 def test_predictions_round_trip_and_refuse_a_corrupt_file(tmp_path):
     from vlashield.risk.data import load_split
     from vlashield.risk.predictions import read_predictions, write_predictions
@@ -201,6 +229,7 @@ def _chosen(m: dict) -> dict:
     return {
         "injection": m["injection_site"]["site"],
         "probe_best": m["probe_best"]["site"],
+        "calibration": m["calibration"]["method"],
         "temperature": round(m["temperature"], 6),
         "gate": {k: gate[k] for k in ("delta_high", "delta_low", "exit_steps")},
         "tuning": {k: [r["setting"] for r in v] for k, v in m["baseline_tuning"].items()},

@@ -87,8 +87,9 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     )
     command(
         "calibrate",
-        "temperature scaling on val; ECE and Brier before/after (Figure 5)",
-        "Fit the risk head's temperature on the validation split and store it with the head.",
+        "calibration map chosen on val; ECE and Brier before/after (Figure 5)",
+        "Choose the risk head's calibration map (temperature or isotonic, by cross-fitted ECE) on the "
+        "validation steps it is trained on, fit it there and store it with the head.",
         run_calibrate,
         run_is_input=True,
     )

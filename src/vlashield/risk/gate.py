@@ -22,9 +22,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vlashield.evaluation.stats import wilson_interval
 from vlashield.risk.metrics import episode_detection
 
-__all__ = ["DELTA_HIGH_GRID", "GateConfig", "HysteresisGate", "best_at_fpr", "gate_trace", "sweep_gate"]
+__all__ = [
+    "DELTA_HIGH_GRID",
+    "GateConfig",
+    "HysteresisGate",
+    "best_at_fpr",
+    "bound_reachable",
+    "gate_trace",
+    "sweep_gate",
+]
 
 # Entry thresholds swept: 0.30 .. 0.90 in 0.05, then 0.91 .. 0.99 in 0.01. Calibrated risk piles up near
 # 1 (a third of all steps fall in the top ECE bin), so that is where one more false alarm is decided.
@@ -128,9 +137,20 @@ def sweep_gate(
     return rows
 
 
-def best_at_fpr(rows: list[dict], max_fpr: float = 0.1) -> dict | None:
-    """The setting with the best episode TPR (then longest lead) among those with episode FPR <= max_fpr."""
-    ok = [r for r in rows if r["episode_fpr"] <= max_fpr and np.isfinite(r["episode_tpr"])]
+def best_at_fpr(rows: list[dict], max_fpr: float = 0.1, bound: bool = False) -> dict | None:
+    """The setting with the best episode TPR (then longest lead) among those with episode FPR <= max_fpr,
+    or, with ``bound``, among those whose FPR's Wilson 95% upper bound is <= max_fpr."""
+
+    def fpr(r: dict) -> float:
+        return r["episode_fpr_ci95"][1] if bound else r["episode_fpr"]
+
+    ok = [r for r in rows if fpr(r) <= max_fpr and np.isfinite(r["episode_tpr"])]
     if not ok:
         return None
     return max(ok, key=lambda r: (r["episode_tpr"], np.nan_to_num(r["median_lead_steps"], nan=-1.0)))
+
+
+def bound_reachable(n_successes: int, max_fpr: float) -> bool:
+    """Whether ``n_successes`` episodes can bound the FPR: zero false alarms put the Wilson 95% upper
+    bound at or below ``max_fpr`` (at 0.1 that takes >= 35 successes)."""
+    return wilson_interval(0, n_successes)[1] <= max_fpr

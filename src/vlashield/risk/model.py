@@ -11,7 +11,8 @@ embedded and added to the fused vector before z_t, since whether failure is with
 how much of the episode is left (a stalled episode's point of no return comes late).
 Three outputs branch from z_t:
 
-- ``logit``: binary risk, p_t = sigmoid(logit / T) with the calibration temperature T (1 until fitted);
+- ``logit``: binary risk; p_t is the head's calibration map (``calibration``, fitted on validation and
+  stored in ``risk_head.json``: ``vlashield.risk.calibration``) applied to it, sigmoid(logit) until fitted;
 - ``log_ttf``: predicted time to failure, as log(1 + TTF in steps);
 - ``z``: the embedding itself, trained with the supervised NT-Xent loss (positives: same failure type).
 """
@@ -20,9 +21,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from vlashield.risk.calibration import IsotonicCalibrator, TemperatureScaler
 
 __all__ = ["RiskHead", "RiskHeadConfig"]
 
@@ -105,7 +109,7 @@ class RiskHead(nn.Module):
         self.to_z = nn.Sequential(nn.LayerNorm(c), nn.Linear(c, cfg.z_dim))
         self.risk_out = nn.Linear(cfg.z_dim, 1)
         self.ttf_out = nn.Linear(cfg.z_dim, 1)
-        self.register_buffer("temperature", torch.ones(()))
+        self.calibration: TemperatureScaler | IsotonicCalibrator | None = None  # logit -> p_t
 
     def set_standardisation(self, means: dict[str, torch.Tensor], stds: dict[str, torch.Tensor]) -> None:
         for i, site in enumerate(self.site_names):
@@ -154,6 +158,13 @@ class RiskHead(nn.Module):
             "z": z,
         }
 
-    def risk(self, windows: dict[str, torch.Tensor], step: torch.Tensor | None = None) -> torch.Tensor:
+    def calibrated(self, logit: np.ndarray) -> np.ndarray:
+        """p_t (N,) from logits (N,): the calibration map, or sigmoid(logit) before one is fitted."""
+        if self.calibration is None:
+            return 1.0 / (1.0 + np.exp(-np.asarray(logit, dtype=np.float64)))
+        return self.calibration.predict_proba(logit)
+
+    def risk(self, windows: dict[str, torch.Tensor], step: torch.Tensor | None = None) -> np.ndarray:
         """Calibrated probability of failure within H steps: (B,)."""
-        return torch.sigmoid(self(windows, step)["logit"] / self.temperature)
+        with torch.no_grad():
+            return self.calibrated(self(windows, step)["logit"].double().numpy())

@@ -3,7 +3,7 @@ intervals, ablate, select.
 
 Every function reads a split rollout dataset (``vla-shield dataset split``), writes its artifacts into a
 run folder, and merges its figures into ``RUN/metrics.json`` (keys: docs/risk.md). **Every choice is made
-on the validation split** - the checkpoint, the temperature, the injection site, the best probe site,
+on the validation split** - the checkpoint, the calibration map, the injection site, the best probe site,
 each baseline's setting from its grid, the head variant (:func:`run_selection`), the conformal bands and
 the gate's operating point - and the **test** split only reports, once, for the chosen setting (the
 test-split gate sweep is kept as a figure, labelled as such). Test predictions of every model are stored
@@ -34,10 +34,10 @@ from vlashield.risk.baselines import (
     tune,
     val_auc_time_matched,
 )
-from vlashield.risk.calibration import TemperatureScaler
+from vlashield.risk.calibration import TemperatureScaler, choose_calibrator
 from vlashield.risk.conformal import FunctionalConformalBand
 from vlashield.risk.data import StepData, load_split
-from vlashield.risk.gate import best_at_fpr, sweep_gate
+from vlashield.risk.gate import best_at_fpr, bound_reachable, sweep_gate
 from vlashield.risk.intervals import episode_bootstrap
 from vlashield.risk.metrics import (
     brier,
@@ -221,25 +221,38 @@ def _load(run: Path, dataset: RolloutDataset) -> RiskHead:
 
 
 def run_calibrate(dataset: RolloutDataset, run: str | Path) -> dict[str, Any]:
-    """Temperature scaling on val; ECE (15 bins) and Brier on test before and after (Fig. 5)."""
+    """The calibration map, chosen and fitted on the validation steps the head is trained on (those with
+    loss weight > 0: all steps, or only those up to t_f when ``post_failure_weight`` is 0); ECE (15 bins)
+    and Brier on test before (sigmoid of the logit) and after, on all and on pre-failure steps (Fig. 5).
+
+    A map of a score that does not know t_f cannot be calibrated both on all steps and on the steps up
+    to t_f unless the score puts every post-failure step above the pre-failure ones, so it is fitted where
+    the head was: for a head trained up to t_f, where the shield can still act."""
     run = Path(run)
     head = _load(run, dataset)
-    head.temperature.fill_(1.0)
+    head.calibration = None
     val, test = _splits(dataset, "val", "test")
-    scaler = TemperatureScaler().fit(predict(head, val)["logit"], val.y)
+    trained_on = val.loss_weights(_run_config(run).post_failure_weight) > 0
+    val_logits = predict(head, val)["logit"][trained_on]
+    head.calibration, cv_ece = choose_calibrator(
+        val_logits, val.y[trained_on], val.per_step("id")[trained_on]
+    )
     logits = predict(head, test)["logit"]
-    p_before, p_after = 1 / (1 + np.exp(-logits)), scaler.predict_proba(logits)
-    head.temperature.fill_(scaler.temperature_)
+    p_before, p_after = 1 / (1 + np.exp(-logits)), head.calibrated(logits)
     save_risk_head(head, run)
     pre = prefailure_mask(test.step, test.per_step("t_f"))
     figures = {
-        "temperature": scaler.temperature_,
+        "calibration": {
+            "method": head.calibration.method,
+            "fitted_on": "val steps with loss weight > 0",
+            "val_steps": int(trained_on.sum()),
+            "val_ece_cross_fitted": cv_ece,
+        },
+        "temperature": TemperatureScaler().fit(val_logits, val.y[trained_on]).temperature_,
         "ece_before": ece(p_before, test.y),
         "ece_after": ece(p_after, test.y),
         "brier_before": brier(p_before, test.y),
         "brier_after": brier(p_after, test.y),
-        "nll_before": TemperatureScaler.nll(logits, test.y),
-        "nll_after": TemperatureScaler.nll(logits, test.y, scaler.temperature_),
         "ece_before_prefailure": ece(p_before[pre], test.y[pre]),
         "ece_after_prefailure": ece(p_after[pre], test.y[pre]),
         "brier_after_prefailure": brier(p_after[pre], test.y[pre]),
@@ -262,9 +275,11 @@ def _sweep(head: RiskHead, data: StepData) -> list[dict]:
 
 def run_sweep(dataset: RolloutDataset, run: str | Path, max_fpr: float = 0.1) -> dict[str, Any]:
     """Open-loop hysteresis-gate sweep with calibrated risk (Fig. 6, ``gate_sweep.json`` on test,
-    ``gate_sweep_val.json`` on val). The operating point is the best setting at episode FPR <=
-    ``max_fpr`` **on val**; its test row is the reported figure (``gate_chosen_on_val``,
-    ``median_lead_steps``). The best setting read off the test sweep is kept for the figure only
+    ``gate_sweep_val.json`` on val). The operating point is the best setting **on val** whose episode
+    FPR's Wilson 95% upper bound is <= ``max_fpr`` (so that the limit still holds on new episodes), or
+    whose point FPR is, where val holds too few successes for any bound to get there (``fpr_rule``);
+    its test row is the reported figure (``gate_chosen_on_val``, ``median_lead_steps``). The best
+    setting read off the test sweep by the same rule is kept for the figure only
     (``gate_best_on_test_sweep``): it is selected on the episodes it reports."""
     run = Path(run)
     head = _load(run, dataset)
@@ -272,19 +287,23 @@ def run_sweep(dataset: RolloutDataset, run: str | Path, max_fpr: float = 0.1) ->
     rows, val_rows = _sweep(head, test), _sweep(head, val)
     atomic_write_text(run / "gate_sweep.json", json.dumps(_json_ready(rows), indent=2) + "\n")
     atomic_write_text(run / "gate_sweep_val.json", json.dumps(_json_ready(val_rows), indent=2) + "\n")
-    best = best_at_fpr(rows, max_fpr)
-    chosen = best_at_fpr(val_rows, max_fpr)
+    val_successes = int((~val.episode_outcomes()[0]).sum())
+    bound = bound_reachable(val_successes, max_fpr)
+    fpr_rule = "wilson upper bound" if bound else f"point estimate (val has {val_successes} successes)"
+    best = best_at_fpr(rows, max_fpr, bound)
+    chosen = best_at_fpr(val_rows, max_fpr, bound)
     keys = ("delta_high", "delta_low", "exit_steps")
     on_test = chosen and next(r for r in rows if all(r[k] == chosen[k] for k in keys))
     marked = {"chosen on val": on_test, "best on the test sweep (figure only)": best}
     title = "test-split sweep (the operating point is chosen on val)"
     plots.plot_gate_sweep(rows, run / "figure6_gate_sweep.png", max_fpr, marked, title)
+    limit = {"max_episode_fpr": max_fpr, "fpr_rule": fpr_rule}
     return update_metrics(
         run,
         {
-            "gate_chosen_on_val": {"max_episode_fpr": max_fpr, "val": chosen, "test": on_test},
+            "gate_chosen_on_val": limit | {"val": chosen, "test": on_test},
             "median_lead_steps": None if not on_test else on_test["median_lead_steps"],
-            "gate_best_on_test_sweep": {"max_episode_fpr": max_fpr, "setting": best},
+            "gate_best_on_test_sweep": limit | {"setting": best},
         },
     )
 
@@ -565,6 +584,8 @@ def summary_markdown(m: dict[str, Any]) -> str:
         f"{f('wauc_types_mean')}, AP time-matched {f('ap_time_matched')}; TTF r pre-failure "
         f"{f('ttf_pearson_prefailure')}."
     )
+    rule = (m.get("gate_chosen_on_val") or {}).get("fpr_rule")
+    calibration = (m.get("calibration") or {}).get("method")
     gate = (
         f"delta_high {chosen['delta_high']}, delta_low {chosen['delta_low']}, K {chosen['exit_steps']}: "
         f"episode TPR {_rate_with_ci(chosen, 'episode_tpr')}, FPR {_rate_with_ci(chosen, 'episode_fpr')}, "
@@ -581,9 +602,10 @@ def summary_markdown(m: dict[str, Any]) -> str:
         f"- Injection site: **{m['injection_site']['site']}** - {m['injection_site']['reason']}.",
         head,
         f"- Baselines, AUC time-matched (the head's margin over each): {baselines}.",
-        f"- Calibration: T = {f('temperature')}; ECE after {_with_ci(m, 'ece_after.all')} on all steps, "
+        f"- Calibration: {calibration} map, chosen and fitted on the val steps "
+        f"the head is trained on; ECE after {_with_ci(m, 'ece_after.all')} on all steps, "
         f"{_with_ci(m, 'ece_after.prefailure')} on pre-failure steps; Brier {f('brier_after')}.",
-        f"- Gate chosen on val at episode FPR <= 0.1, on test: {gate}",
+        f"- Gate chosen on val at episode FPR <= 0.1 ({rule}), on test: {gate}",
         "- All steps, for reference (they reward detecting failures after t_f, and the clock): "
         f"AUC {f('auc')}, AP {f('ap')}; the clock alone {f('auc', m.get('clock', {}))}.",
         "",

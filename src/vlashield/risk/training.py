@@ -1,7 +1,8 @@
 """Training the risk head on a rollout dataset's train split, early-stopped on its validation split.
 
-A run folder holds ``risk_head.safetensors`` (weights, standardisation, temperature), ``risk_head.json``
-(the :class:`RiskHeadConfig`: sites, widths, window, policy fingerprint), ``train_config.json`` and
+A run folder holds ``risk_head.safetensors`` (weights, standardisation), ``risk_head.json`` (the
+:class:`RiskHeadConfig`: sites, widths, window, policy fingerprint; and the calibration map once
+``calibrate`` has fitted one, null before), ``train_config.json`` and
 ``train_log.csv`` (epoch, train and validation loss per term, validation AUC, seconds). The weights
 judged and kept are an exponential moving average of the trained ones (``ema_decay`` per batch), which
 settles the epoch-to-epoch swings of a head fitted on a few hundred episodes; the checkpoint is the
@@ -27,6 +28,7 @@ from safetensors.torch import load_file
 from sklearn.metrics import roc_auc_score
 
 from vlashield.config import atomic_write_text, config_from_dict, config_to_dict, save_tensors
+from vlashield.risk.calibration import calibrator_from_dict
 from vlashield.risk.data import StepData, window_indices
 from vlashield.risk.losses import bce_loss, nt_xent_loss, ttf_loss
 from vlashield.risk.model import RiskHead, RiskHeadConfig
@@ -114,7 +116,7 @@ def predict(head: RiskHead, data: StepData, batch_size: int = 1024) -> dict[str,
         for key in parts:
             parts[key].append(out[key].numpy())
     res = {key: np.concatenate(v) for key, v in parts.items()}
-    res["p"] = 1.0 / (1.0 + np.exp(-res["logit"] / float(head.temperature)))
+    res["p"] = head.calibrated(res["logit"])
     res["ttf"] = np.expm1(np.maximum(res.pop("log_ttf"), 0.0))
     return res
 
@@ -270,7 +272,8 @@ def save_risk_head(head: RiskHead, run_dir: str | Path) -> None:
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
     save_tensors(run / "risk_head.safetensors", head.state_dict())
-    meta = {"config": config_to_dict(head.config), "temperature": float(head.temperature)}
+    calibration = None if head.calibration is None else head.calibration.to_dict()
+    meta = {"config": config_to_dict(head.config), "calibration": calibration}
     atomic_write_text(run / "risk_head.json", json.dumps(meta, indent=2) + "\n")
 
 
@@ -284,6 +287,7 @@ def load_risk_head(run_dir: str | Path, policy_fingerprint: str | None = None) -
     try:
         meta = json.loads(meta_path.read_text())
         cfg = config_from_dict(RiskHeadConfig, meta["config"])
+        calibration = None if meta.get("calibration") is None else calibrator_from_dict(meta["calibration"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{meta_path} is corrupt or not a risk-head config ({err})") from err
     if policy_fingerprint is not None and cfg.policy_fingerprint != policy_fingerprint:
@@ -300,4 +304,5 @@ def load_risk_head(run_dir: str | Path, policy_fingerprint: str | None = None) -
         head.load_state_dict(state)
     except RuntimeError as err:
         raise ValueError(f"{weights_path} does not match {meta_path}: {err}") from err
+    head.calibration = calibration
     return head.eval()

@@ -13,7 +13,7 @@ from vlashield.config import atomic_write_text
 from vlashield.rollout.collect import DATASET_SCHEMA, open_shards
 from vlashield.rollout.store import StoreError
 
-__all__ = ["RolloutDataset", "episode_id"]
+__all__ = ["RolloutDataset", "episode_id", "with_fresh_test"]
 
 SPLITS = ("train", "val", "test")
 
@@ -150,3 +150,35 @@ class RolloutDataset:
             raise StoreError(f"{self.path} has no splits yet: run `vla-shield dataset split {self.path}`")
         wanted = set(splits[name])
         return [e for e in self.episodes if e["id"] in wanted]
+
+
+def with_fresh_test(base: RolloutDataset, fresh: RolloutDataset, out: str | Path) -> RolloutDataset:
+    """A dataset at ``out`` whose train and val splits are ``base``'s and whose test split is every
+    episode of ``fresh``, read through links to both datasets' shards (nothing is copied).
+
+    For re-measuring on episodes nobody has looked at, after a method was changed with ``base``'s test
+    figures seen. Refuses datasets of different policies or sites, a ``base`` without splits and a
+    ``fresh`` that shares an episode with ``base``."""
+    out = Path(out)
+    if (
+        base.manifest["policy_fingerprint"] != fresh.manifest["policy_fingerprint"]
+        or base.sites != fresh.sites
+    ):
+        raise StoreError(f"{fresh.path} was collected with another policy or other sites than {base.path}")
+    splits = base.splits()
+    if splits is None:
+        raise StoreError(f"{base.path} has no splits yet: run `vla-shield dataset split {base.path}`")
+    shared = {e["id"] for e in base.episodes} & {e["id"] for e in fresh.episodes}
+    if shared:
+        raise StoreError(f"{fresh.path} shares {len(shared)} episodes with {base.path}, e.g. {min(shared)}")
+    (out / "shards").mkdir(parents=True, exist_ok=True)
+    for i, shard in enumerate([*base.shards, *fresh.shards]):
+        link = out / "shards" / f"shard-{i:03d}"
+        if not link.is_symlink():
+            link.symlink_to(shard.path.resolve(), target_is_directory=True)
+    manifest = base.manifest | {"test_from": str(fresh.path.resolve())}
+    atomic_write_text(out / "dataset.json", json.dumps(manifest, indent=2) + "\n")
+    test = [e["id"] for e in fresh.episodes]
+    view = {"fractions": None, "seed": None, "train": splits["train"], "val": splits["val"], "test": test}
+    atomic_write_text(out / "splits.json", json.dumps(view, indent=2) + "\n")
+    return RolloutDataset(out)
