@@ -215,3 +215,28 @@ def test_generic_adapter_with_split_read_and_write_points():
         HookedPolicy(
             model, {"bad": SiteSpec("bad", HookPoint("layers.9"), None, 8, True)}, predict, n_action_steps=1
         )
+
+
+def test_chunk_jacobian_matches_finite_differences_and_leaves_acting_unchanged(policy):
+    obs = observation(4)
+    policy.reset(5)
+    with policy.read(["expert.layer.3"]) as capture:
+        jacobian = policy.chunk_jacobian(obs, "expert.layer.3")
+        chunk = policy.predict_action_chunk(obs)
+        assert len(capture.records) == 1  # the Jacobian's passes left no reads behind
+    policy.reset(5)
+    np.testing.assert_array_equal(chunk, policy.predict_action_chunk(obs))  # same noise as without it
+    assert jacobian.shape == (chunk.size, 32)
+    direction = torch.randn(32, generator=torch.Generator().manual_seed(1)).double()
+    eps = 1e-3
+    moved = []
+    for sign in (1, -1):
+        policy.reset(5)
+        with policy.write("expert.layer.3", (sign * eps * direction).float()):
+            moved.append(policy.predict_action_chunk(obs).ravel())
+    finite = (moved[0] - moved[1]) / (2 * eps)
+    np.testing.assert_allclose(jacobian @ direction.numpy(), finite, atol=2e-3, rtol=0.05)
+    assert policy.queued == 0
+    policy.reset(5)
+    policy.select_action(obs)
+    assert policy.queued == policy.n_action_steps - 1

@@ -155,14 +155,14 @@ def test_saved_head_round_trips_and_refuses_other_policy_or_corruption(tmp_path)
     assert loaded.calibration.method == "isotonic"
     with pytest.raises(ValueError, match="risk head for policy abc, not for this policy"):
         load_risk_head(tmp_path, policy_fingerprint="other")
-    weights = tmp_path / "risk_head.safetensors"
-    weights.write_bytes(weights.read_bytes()[:100])
-    with pytest.raises(ValueError, match="corrupt or truncated"):
-        load_risk_head(tmp_path)
     meta = json.loads((tmp_path / "risk_head.json").read_text())
     meta["calibration"] = {"method": "platt"}
     (tmp_path / "risk_head.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="unknown calibration 'platt'"):
+        load_risk_head(tmp_path)
+    weights = tmp_path / "risk_head.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    with pytest.raises(ValueError, match="corrupt or truncated"):
         load_risk_head(tmp_path)
     (tmp_path / "risk_head.json").write_text("{not json")
     with pytest.raises(ValueError, match=r"risk_head\.json is corrupt"):

@@ -23,7 +23,9 @@ __all__ = [
     "atomic_write_text",
     "config_from_dict",
     "config_to_dict",
+    "load_artifact",
     "load_config",
+    "save_artifact",
     "save_config",
     "save_tensors",
 ]
@@ -113,3 +115,37 @@ def load_config(cls: type[T], path: str | os.PathLike) -> T:
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping of {cls.__name__} fields, got {type(data).__name__}")
     return config_from_dict(cls, data)
+
+
+def save_artifact(
+    folder: str | os.PathLike, stem: str, tensors: dict[str, Any], meta: dict[str, Any]
+) -> None:
+    """``folder/stem.safetensors`` (named tensors) and ``folder/stem.json`` (``meta``), each atomic."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_tensors(folder / f"{stem}.safetensors", tensors)
+    atomic_write_text(folder / f"{stem}.json", json.dumps(meta, indent=2) + "\n")
+
+
+def load_artifact(folder: str | os.PathLike, stem: str, what: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The (tensors, meta) :func:`save_artifact` wrote, with errors naming a missing, corrupt or truncated
+    file (``what`` names the artifact in them, e.g. "risk head"). Never unpickles anything."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    meta_path, weights_path = folder / f"{stem}.json", folder / f"{stem}.safetensors"
+    for path in (meta_path, weights_path):
+        if not path.exists():
+            raise FileNotFoundError(f"{folder} holds no {what} ({path.name} missing)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{meta_path} is corrupt ({err})") from err
+    if not isinstance(meta, dict):
+        raise ValueError(f"{meta_path} is corrupt (not a JSON object)")
+    try:
+        tensors = load_file(str(weights_path))
+    except (SafetensorError, OSError) as err:
+        raise ValueError(f"{weights_path} is corrupt or truncated ({err})") from err
+    return tensors, meta

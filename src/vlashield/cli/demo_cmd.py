@@ -6,8 +6,10 @@ Stages so far:
 3. collection: the ``quick`` preset of labelled, perturbed episodes with six-site activations (Ray
    workers), split by layout into train/val/test;
 4. Phase 1: linear probes and the injection layer, the risk head, calibration, the gate sweep and the
-   SAFE-style baselines, all on the held-out test split (RUN/phase1/summary.md).
-Later stages (correction, shield, paired evaluation, report) append here.
+   SAFE-style baselines, all on the held-out test split (RUN/phase1/summary.md);
+5. Phase 2 so far: the PCA subspace and conceptors at the injection site (Figure 4) and its potent /
+   null split from the frozen policy's Jacobians on held-out episodes (RUN/phase1/corrector/).
+Later stages (residual flow, shield, paired evaluation, report) append here.
 """
 
 from __future__ import annotations
@@ -39,7 +41,9 @@ def run_demo(args: argparse.Namespace) -> int:
     from vlashield.cli.env_cmd import check_table
     from vlashield.cli.policy_cmd import eval_table
     from vlashield.config import save_config
+    from vlashield.correction.phase2 import run_fit_subspace, run_potent
     from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
+    from vlashield.policies.tinyvla import load_policy
     from vlashield.risk.phase1 import run_phase1, too_small_for_phase1
     from vlashield.rollout.check import CheckConfig, run_check
     from vlashield.rollout.collect import PRESETS, collect
@@ -48,14 +52,14 @@ def run_demo(args: argparse.Namespace) -> int:
     run_dir = Path(args.out)
     check_cfg = CheckConfig(episodes=args.expert_episodes)
     save_config(check_cfg, run_dir / "env_check.config.json")
-    console.print(f"[bold]Stage 1/4: benchmark check[/bold] -> {run_dir / 'env_check.json'}")
+    console.print(f"[bold]Stage 1/5: benchmark check[/bold] -> {run_dir / 'env_check.json'}")
     report = with_progress("benchmark check", lambda progress: run_check(check_cfg, progress=progress))
     write_json(run_dir / "env_check.json", report)
     out.print(check_table(report))
 
     eval_cfg = PolicyEvalConfig(episodes=args.policy_episodes, workers=args.workers)
     save_config(eval_cfg, run_dir / "policy_eval.config.json")
-    console.print(f"[bold]Stage 2/4: policy check (shipped TinyVLA)[/bold] -> {run_dir / 'policy_eval.json'}")
+    console.print(f"[bold]Stage 2/5: policy check (shipped TinyVLA)[/bold] -> {run_dir / 'policy_eval.json'}")
     policy_report = with_progress(
         "policy episodes", lambda progress: evaluate_policy(eval_cfg, progress=progress)
     )
@@ -64,7 +68,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     data_dir = run_dir / "dataset"
     collect_cfg = PRESETS[args.preset]
-    console.print(f"[bold]Stage 3/4: collection ({args.preset} preset)[/bold] -> {data_dir}")
+    console.print(f"[bold]Stage 3/5: collection ({args.preset} preset)[/bold] -> {data_dir}")
     with_progress(
         "episodes", lambda progress: collect(collect_cfg, data_dir, workers=args.workers, progress=progress)
     )
@@ -77,7 +81,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     phase1_dir = run_dir / "phase1"
     console.print(
-        f"[bold]Stage 4/4: Phase 1 (probes, risk head, calibration, gate, baselines)[/bold] -> {phase1_dir}"
+        f"[bold]Stage 4/5: Phase 1 (probes, risk head, calibration, gate, baselines)[/bold] -> {phase1_dir}"
     )
     reason = too_small_for_phase1(dataset)
     if reason is not None:
@@ -90,4 +94,20 @@ def run_demo(args: argparse.Namespace) -> int:
         ),
     )
     out.print((phase1_dir / "summary.md").read_text())
+
+    console.print(
+        f"[bold]Stage 5/5: Phase 2 (subspace, conceptors, potent / null split)[/bold] -> {phase1_dir}"
+    )
+    subspace = run_fit_subspace(dataset, phase1_dir)["subspace"]
+    potent = with_progress(
+        "held-out episodes",
+        lambda progress: run_potent(dataset, phase1_dir, load_policy(), per_task=1, progress=progress),
+    )["potent"]
+    out.print(
+        f"{subspace['site']}: {subspace['n_components']} components explain "
+        f"{subspace['explained_variance']:.3f} of the variance; conceptor quotas "
+        + ", ".join(f"{n} {q:.2f}" for n, q in subspace["quota"].items())
+        + f"; potent rank {potent['rank']} of {potent['width']}, holding "
+        f"{potent['variance_fraction_site']:.2f} of the site's variance"
+    )
     return 0

@@ -90,6 +90,30 @@ class HookedPolicy:
             raise FloatingPointError("policy produced non-finite actions")
         return actions
 
+    @property
+    def queued(self) -> int:
+        """Actions left in the queue: 0 means the next ``select_action`` computes a new chunk."""
+        return len(self._queue)
+
+    def chunk_jacobian(self, obs: dict[str, Any], site: str) -> np.ndarray:
+        """d chunk / d delta: ``(chunk_size * action_dim, D)``, for a delta (D,) added to ``site`` at every
+        token and denoising step, at the noise the next chunk will be drawn with (the generator is left
+        where it was, so acting afterwards is unchanged)."""
+        width = self.hooks.spec(site).width
+        batch = self._preprocess(obs)
+        state = self._generator.get_state()
+
+        def chunk_of(delta: torch.Tensor) -> torch.Tensor:
+            with self.hooks.write(site, delta):
+                self.hooks.start_chunk()
+                return self._predict_chunk(batch, torch.Generator().set_state(state)).flatten()
+
+        try:
+            jacobian = torch.autograd.functional.jacobian(chunk_of, torch.zeros(width), vectorize=True)
+        finally:
+            self.hooks.discard_chunk()
+        return jacobian.double().numpy()
+
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         """The next action; a new chunk is computed only when the queue is empty."""
         self.new_chunk = not self._queue

@@ -133,6 +133,11 @@ class SiteHooks:
     def start_chunk(self) -> None:
         self._firings = {}
 
+    def discard_chunk(self) -> None:
+        """Forget the reads of a chunk that was computed but not acted on (e.g. for a Jacobian)."""
+        for capture in self._captures:
+            capture._pending = {}
+
     def finish_chunk(self) -> None:
         for capture in self._captures:
             capture._finish_chunk()

@@ -62,6 +62,7 @@ __all__ = [
     "ABLATION_RUNS",
     "HEAD_VARIANTS",
     "evaluate_head",
+    "read_metrics",
     "run_ablation",
     "run_baselines",
     "run_calibrate",
@@ -120,6 +121,15 @@ def update_metrics(run: str | Path, updates: dict[str, Any]) -> dict[str, Any]:
     metrics.update(_json_ready(updates))
     atomic_write_text(path, json.dumps(metrics, indent=2) + "\n")
     return metrics
+
+
+def read_metrics(run: str | Path, key: str, made_by: str) -> Any:
+    """``RUN/metrics.json[key]``, or an error saying which command writes it."""
+    path = Path(run) / "metrics.json"
+    metrics = json.loads(path.read_text()) if path.exists() else {}
+    if key not in metrics:
+        raise ValueError(f"{path} has no {key!r} yet: run `{made_by}` on this run folder first")
+    return metrics[key]
 
 
 # Splits read so far, per dataset object and split membership: the stages of one run (and the four

@@ -11,10 +11,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-__all__ = ["plot_gate_sweep", "plot_lda", "plot_probe_auc", "plot_reliability", "plot_training"]
+__all__ = [
+    "plot_gate_sweep",
+    "plot_lda",
+    "plot_probe_auc",
+    "plot_reliability",
+    "plot_training",
+    "save_figure",
+]
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -36,7 +43,7 @@ def plot_probe_auc(probes: dict[str, dict], path: Path, split: str = "test") -> 
     ax.set_ylim(0.4, 1.0)
     ax.axhline(0.5, color="grey", lw=0.5)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_lda(coords: np.ndarray, labels: np.ndarray, site: str, path: Path) -> Path:
@@ -49,7 +56,7 @@ def plot_lda(coords: np.ndarray, labels: np.ndarray, site: str, path: Path) -> P
             ax.scatter(pts[:, 0], pts[:, 1], s=4, alpha=0.5, label=name)
     ax.set_title(f"LDA of {site} by failure type")
     ax.legend(fontsize=8, markerscale=3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_reliability(before: dict, after: dict, path: Path, ece_before: float, ece_after: float) -> Path:
@@ -63,7 +70,7 @@ def plot_reliability(before: dict, after: dict, path: Path, ece_before: float, e
     ax.set_xlabel("predicted risk")
     ax.set_ylabel("observed frequency of failure within H")
     ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_gate_sweep(
@@ -104,7 +111,7 @@ def plot_gate_sweep(
     if title:
         fig.suptitle(title, fontsize=9)
     fig.colorbar(sc, ax=axes[1], label="delta_high")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_training(rows: list[dict], path: Path) -> Path:
@@ -116,4 +123,4 @@ def plot_training(rows: list[dict], path: Path) -> Path:
     ax.set_xlabel("epoch")
     ax.set_ylabel("loss")
     ax.legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -23,11 +23,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file
 from sklearn.metrics import roc_auc_score
 
-from vlashield.config import atomic_write_text, config_from_dict, config_to_dict, save_tensors
+from vlashield.config import (
+    atomic_write_text,
+    config_from_dict,
+    config_to_dict,
+    load_artifact,
+    save_artifact,
+)
 from vlashield.risk.calibration import calibrator_from_dict
 from vlashield.risk.data import StepData, window_indices
 from vlashield.risk.losses import bce_loss, nt_xent_loss, ttf_loss
@@ -269,27 +273,20 @@ def train_risk_head(
 
 
 def save_risk_head(head: RiskHead, run_dir: str | Path) -> None:
-    run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
-    save_tensors(run / "risk_head.safetensors", head.state_dict())
     calibration = None if head.calibration is None else head.calibration.to_dict()
     meta = {"config": config_to_dict(head.config), "calibration": calibration}
-    atomic_write_text(run / "risk_head.json", json.dumps(meta, indent=2) + "\n")
+    save_artifact(run_dir, "risk_head", head.state_dict(), meta)
 
 
 def load_risk_head(run_dir: str | Path, policy_fingerprint: str | None = None) -> RiskHead:
     """Load a saved risk head; with ``policy_fingerprint``, refuse one made for another policy."""
     run = Path(run_dir)
-    meta_path, weights_path = run / "risk_head.json", run / "risk_head.safetensors"
-    for path in (meta_path, weights_path):
-        if not path.exists():
-            raise FileNotFoundError(f"{run} holds no risk head ({path.name} missing)")
+    state, meta = load_artifact(run, "risk_head", "risk head")
     try:
-        meta = json.loads(meta_path.read_text())
         cfg = config_from_dict(RiskHeadConfig, meta["config"])
         calibration = None if meta.get("calibration") is None else calibrator_from_dict(meta["calibration"])
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
-        raise ValueError(f"{meta_path} is corrupt or not a risk-head config ({err})") from err
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{run / 'risk_head.json'} is corrupt or not a risk-head config ({err})") from err
     if policy_fingerprint is not None and cfg.policy_fingerprint != policy_fingerprint:
         raise ValueError(
             f"{run} is a risk head for policy {cfg.policy_fingerprint or '(unknown)'}, "
@@ -297,12 +294,8 @@ def load_risk_head(run_dir: str | Path, policy_fingerprint: str | None = None) -
         )
     head = RiskHead(cfg)
     try:
-        state = load_file(str(weights_path))
-    except (SafetensorError, OSError) as err:
-        raise ValueError(f"{weights_path} is corrupt or truncated ({err})") from err
-    try:
         head.load_state_dict(state)
     except RuntimeError as err:
-        raise ValueError(f"{weights_path} does not match {meta_path}: {err}") from err
+        raise ValueError(f"{run}: risk_head.safetensors does not match risk_head.json: {err}") from err
     head.calibration = calibration
     return head.eval()

@@ -124,13 +124,10 @@ class EpisodeCollector:
         self._replayers = {task: CounterfactualReplayer(task) for task in cfg.tasks}
 
     def _env(self, task: str):
-        from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
+        from vlashield.rollout.episode import observed_env
 
         if task not in self._envs:
-            pc = self.policy.config
-            self._envs[task] = MetaWorldTaskEnv(
-                EnvConfig(task=task, cameras=pc.cameras, image_size=pc.image_size)
-            )
+            self._envs[task] = observed_env(task, self.policy)
         return self._envs[task]
 
     def run(self, task: str, variant: str, seed: int) -> dict[str, Any]:

@@ -12,7 +12,7 @@ from vlashield.envs.metaworld_env import EnvSnapshot, PhysicsSignals
 from vlashield.envs.perturbations import PerturbedEnv
 from vlashield.policies.base import Policy
 
-__all__ = ["Trajectory", "run_episode"]
+__all__ = ["Trajectory", "observed_env", "run_episode"]
 
 
 @dataclass
@@ -45,6 +45,14 @@ class Trajectory:
     def signal(self, name: str) -> np.ndarray:
         """One physics signal over the episode, stacked: ``(T, ...)``."""
         return np.array([getattr(s, name) for s in self.signals])
+
+
+def observed_env(task: str, policy: Any):
+    """The task's environment rendered the way ``policy`` sees it (its cameras and image size)."""
+    from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
+
+    cfg = policy.config
+    return MetaWorldTaskEnv(EnvConfig(task=task, cameras=cfg.cameras, image_size=cfg.image_size))
 
 
 def run_episode(

@@ -168,9 +168,9 @@ class TinyVLA(nn.Module):
         velocity = self.expert(context, state, x_t, t)
         return F.mse_loss(velocity, noise - actions)
 
-    @torch.no_grad()
     def sample_actions(self, batch: dict[str, torch.Tensor], generator: torch.Generator) -> torch.Tensor:
-        """Euler integration from t = 1 to 0: (B, chunk_size, action_dim)."""
+        """Euler integration from t = 1 to 0: (B, chunk_size, action_dim). Differentiable (callers that
+        only act wrap it in ``torch.no_grad``; the potent/null split takes gradients through it)."""
         cfg = self.config
         context = self.embed_prefix(batch["images"], batch["tokens"])
         b = context.shape[0]

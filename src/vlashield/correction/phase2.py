@@ -1,0 +1,199 @@
+"""Phase 2 stages, one function per command, reading a split rollout dataset and a Phase 1 run folder.
+
+``run_fit_subspace`` (``vla-shield fit-subspace``), on the **training** episodes only:
+
+1. the PCA subspace U_k of the correction site (default: the injection site Phase 1 chose);
+2. conceptors in U_k coordinates per behavioural class and failure type, at one aperture (given, or
+   Jaeger's rule on the site's training states), saved with the subspace as ``RUN/corrector/``;
+3. Figure 4: conceptor quota by captured layer and class, each layer's activations z-scored with its
+   training statistics and its aperture chosen by the same rule, every class cut to the same number of
+   steps; and the eigenvalue spectra of the site's conceptors.
+
+Which steps make a class's states: ``success`` and ``recovery`` are every step of the episodes of that
+behaviour (never perturbed and succeeded; perturbed and succeeded); ``failure`` and ``type.<f>`` are the
+steps of failed episodes (of type f) within H of their failure point and not after it (y = 1, t <= t_f):
+the states heading into failure that a correction could still act on. A class with fewer than
+``MIN_STEPS`` such steps gets no conceptor (listed under ``skipped``).
+
+``run_potent`` (``vla-shield potent``) runs the frozen policy on held-out (validation) episodes,
+re-played from their seeds, and records the Jacobian of the action chunk with respect to the site at
+every third new chunk (:mod:`vlashield.correction.potent`); the potent basis is added to the corrector
+and the fractions of the site's and of U_k's training variance that lie in it go to ``potent``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlashield.correction import plots
+from vlashield.correction.conceptors import Conceptor, choose_aperture
+from vlashield.correction.configuration_correction import CorrectionConfig
+from vlashield.correction.corrector import Corrector
+from vlashield.correction.potent import JacobianRecorder, potent_basis, variance_fraction
+from vlashield.correction.subspace import PCASubspace
+from vlashield.risk.data import StepData, load_split
+from vlashield.risk.phase1 import read_metrics, update_metrics
+from vlashield.rollout.dataset import RolloutDataset
+from vlashield.rollout.labels import FAILURE_TYPES
+
+__all__ = ["class_masks", "held_out_episodes", "run_fit_subspace", "run_potent"]
+
+MIN_STEPS = 10
+
+
+def class_masks(data: StepData) -> dict[str, np.ndarray]:
+    """(N,) boolean step masks of the conceptor classes (module doc), in a fixed order."""
+    behaviour = data.per_step("behaviour")
+    t_f = data.per_step("t_f")
+    heading = (data.y == 1) & (t_f >= 0) & (data.step <= t_f)
+    masks = {"success": behaviour == "success", "recovery": behaviour == "recovery", "failure": heading}
+    for code, name in enumerate(FAILURE_TYPES):
+        if name != "none":
+            masks[f"type.{name}"] = heading & (data.failure_type == code)
+    return masks
+
+
+def _conceptors(states: np.ndarray, masks: dict[str, np.ndarray], aperture: float) -> dict[str, Conceptor]:
+    return {n: Conceptor(aperture).fit(states[m]) for n, m in masks.items() if m.sum() >= MIN_STEPS}
+
+
+def _equal_size(masks: dict[str, np.ndarray], seed: int = 0) -> tuple[dict[str, np.ndarray], int]:
+    """Every class with >= MIN_STEPS steps cut to the same number of steps (the smallest class's),
+    drawn at random: a correlation matrix estimated from fewer steps has a more spread spectrum and a
+    lower quota, so unequal class sizes alone would order the quotas."""
+    rng = np.random.default_rng(seed)
+    kept = {n: np.flatnonzero(m) for n, m in masks.items() if m.sum() >= MIN_STEPS}
+    size = min(len(i) for i in kept.values())
+    out = {}
+    for name, rows in kept.items():
+        mask = np.zeros_like(masks[name])
+        mask[rng.choice(rows, size, replace=False)] = True
+        out[name] = mask
+    return out, size
+
+
+def _layer_quotas(data: StepData, masks: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Figure 4's figures: per captured site, its aperture and each class's quota at equal class sizes."""
+    equal, size = _equal_size(masks)
+    out: dict[str, Any] = {"steps_per_class": size, "layers": {}}
+    for site, h in data.acts.items():
+        z = (h - h.mean(0)) / np.maximum(h.std(0), 1e-4)
+        aperture = choose_aperture(z)
+        quotas = {n: c.quota_ for n, c in _conceptors(z, equal, aperture).items()}
+        out["layers"][site] = {"aperture": aperture, "quota": quotas}
+    return out
+
+
+def run_fit_subspace(
+    dataset: RolloutDataset, run: str | Path, cfg: CorrectionConfig | None = None
+) -> dict[str, Any]:
+    """Fit and save the corrector's subspace and conceptors; Figure 4; metrics under ``subspace`` and
+    ``conceptor_quota``."""
+    cfg = cfg or CorrectionConfig()
+    cfg.validate()
+    run = Path(run)
+    site = cfg.site or read_metrics(run, "injection_site", "vla-shield probe")["site"]
+    if site not in dataset.sites:
+        raise ValueError(f"{dataset.path} holds no activations of {site!r}; it has {list(dataset.sites)}")
+    train = load_split(dataset, "train")
+    masks = class_masks(train)
+    subspace = PCASubspace(cfg.n_components).fit(train.acts[site])
+    states = subspace.project(train.acts[site])
+    aperture = cfg.aperture or choose_aperture(states)
+    conceptors = _conceptors(states, masks, aperture)
+    corrector = Corrector(
+        cfg,
+        site,
+        dataset.manifest["policy_fingerprint"],
+        subspace,
+        aperture,
+        {n: c.C_ for n, c in conceptors.items()},
+    )
+    corrector.save_pretrained(run / "corrector")
+    layers = _layer_quotas(train, masks)
+    plots.plot_conceptor_quota(
+        layers["layers"], layers["steps_per_class"], run / "figure4_conceptor_quota.png"
+    )
+    plots.plot_spectra(
+        {n: c.eigenvalues_ for n, c in conceptors.items()}, site, run / "conceptor_spectra.png"
+    )
+    return update_metrics(
+        run,
+        {
+            "subspace": {
+                "site": site,
+                "n_components": cfg.n_components,
+                "explained_variance": float(subspace.explained_variance_ratio_.sum()),
+                "aperture": aperture,
+                "aperture_rule": "given" if cfg.aperture else "Jaeger 2014 (max d|C|^2 / d log aperture)",
+                "train_steps": {n: int(m.sum()) for n, m in masks.items()},
+                "quota": {n: c.quota_ for n, c in conceptors.items()},
+                "skipped": sorted(set(masks) - set(conceptors)),
+            },
+            "conceptor_quota": layers,
+        },
+    )
+
+
+def held_out_episodes(dataset: RolloutDataset, per_task: int, seed: int = 0) -> list[dict[str, Any]]:
+    """``per_task`` validation episodes of every task, drawn at random (seeded), in task order."""
+    val = dataset.split_episodes("val")
+    rng = np.random.default_rng(seed)
+    out = []
+    for task in sorted({e["task"] for e in val}):
+        rows = sorted((e for e in val if e["task"] == task), key=lambda e: e["id"])
+        out += [rows[i] for i in sorted(rng.choice(len(rows), min(per_task, len(rows)), replace=False))]
+    return out
+
+
+def run_potent(
+    dataset: RolloutDataset,
+    run: str | Path,
+    policy: Any,
+    per_task: int = 2,
+    energy: float = 0.99,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The potent / null split at the corrector's site over held-out states; metrics under ``potent``."""
+    from vlashield.envs.perturbations import PerturbedEnv, make_variant
+    from vlashield.rollout.episode import observed_env, run_episode
+
+    run = Path(run)
+    if policy.fingerprint() != dataset.manifest["policy_fingerprint"]:
+        raise ValueError(f"{dataset.path} was collected with another policy than the one given")
+    widths = {name: spec.width for name, spec in policy.sites.items()}
+    corrector = Corrector.from_pretrained(run / "corrector", dataset.manifest["policy_fingerprint"], widths)
+    site = corrector.site
+    recorder = JacobianRecorder(policy, site)
+    episodes = held_out_episodes(dataset, per_task)
+    for i, e in enumerate(episodes):
+        env = PerturbedEnv(observed_env(e["task"], policy), make_variant(e["variant"], task=e["task"]))
+        run_episode(env, recorder, int(e["seed"]))
+        if progress is not None:
+            progress(i + 1, len(episodes))
+    basis, eigenvalues = potent_basis(recorder.jacobians, energy)
+    cov = np.cov(load_split(dataset, "train", sites=[site]).acts[site].T)
+    u = corrector.subspace.basis_
+    corrector.potent_basis = basis
+    corrector.save_pretrained(run / "corrector")
+    plots.plot_potent_spectrum(eigenvalues, basis.shape[1], site, run / "potent_spectrum.png")
+    return update_metrics(
+        run,
+        {
+            "potent": {
+                "site": site,
+                "energy": energy,
+                "rank": basis.shape[1],
+                "width": len(cov),
+                "states": len(recorder.jacobians),
+                "episodes": [e["id"] for e in episodes],
+                "eigenvalues": eigenvalues,
+                "variance_fraction_site": variance_fraction(basis, cov),
+                "variance_fraction_subspace": variance_fraction(basis, u @ (u.T @ cov @ u) @ u.T),
+            }
+        },
+    )

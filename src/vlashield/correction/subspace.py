@@ -1,0 +1,68 @@
+"""The PCA subspace U_k of a site's activations, where corrections live (the paper's §3.6).
+
+``PCASubspace(k).fit(H)`` on activations H (N, D) of the training episodes: ``mean_`` (D,), ``basis_``
+(D, k) with orthonormal columns (U_k, the top-k principal directions), ``explained_variance_ratio_``
+(k,). ``project(H) = (H - mean) U_k`` (N, k) gives subspace coordinates; ``lift(a) = a U_k^T`` (N, D)
+turns a correction in those coordinates into a change of the site's activation (no mean: a
+correction is a displacement); ``reconstruct(H)`` = mean + lift(project(H)). Fitted with scikit-learn's
+PCA (full SVD, deterministic).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from sklearn.decomposition import PCA
+
+__all__ = ["PCASubspace"]
+
+
+class PCASubspace:
+    def __init__(self, n_components: int = 48):
+        if n_components < 1:
+            raise ValueError(f"n_components must be >= 1, got {n_components}")
+        self.n_components = n_components
+        self.mean_: np.ndarray | None = None
+        self.basis_: np.ndarray | None = None
+        self.explained_variance_ratio_: np.ndarray | None = None
+
+    @staticmethod
+    def _check(h: np.ndarray, width: int | None = None, name: str = "activations") -> np.ndarray:
+        h = np.asarray(h, dtype=np.float64)
+        if h.ndim != 2 or (width is not None and h.shape[1] != width):
+            want = "(N, D)" if width is None else f"(N, {width})"
+            raise ValueError(f"{name} must be {want}, got shape {h.shape}")
+        if not np.isfinite(h).all():
+            raise ValueError(f"{name} hold NaN or inf")
+        return h
+
+    def fit(self, h: np.ndarray) -> PCASubspace:
+        h = self._check(h)
+        if self.n_components > min(h.shape):
+            raise ValueError(f"{self.n_components} components need as many steps and dims, got {h.shape}")
+        pca = PCA(self.n_components, svd_solver="full").fit(h)
+        self.mean_ = pca.mean_
+        self.basis_ = pca.components_.T
+        self.explained_variance_ratio_ = pca.explained_variance_ratio_
+        return self
+
+    def _fitted(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.basis_ is None:
+            raise RuntimeError("PCASubspace is not fitted: call fit(H) first")
+        return self.mean_, self.basis_
+
+    @property
+    def width(self) -> int:
+        return len(self._fitted()[0])
+
+    def project(self, h: np.ndarray) -> np.ndarray:
+        """Activations (N, D) -> subspace coordinates (N, k)."""
+        mean, basis = self._fitted()
+        return (self._check(h, len(mean)) - mean) @ basis
+
+    def lift(self, a: np.ndarray) -> np.ndarray:
+        """Subspace displacements (N, k) -> activation displacements (N, D)."""
+        _, basis = self._fitted()
+        return self._check(a, basis.shape[1], "subspace coordinates") @ basis.T
+
+    def reconstruct(self, h: np.ndarray) -> np.ndarray:
+        return self._fitted()[0] + self.lift(self.project(h))
