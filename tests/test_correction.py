@@ -225,3 +225,74 @@ def test_potent_split_on_a_policy_and_its_corrector(tmp_path, tiny_policy_dir):
     next(other.model.parameters()).data += 1.0  # another policy
     with pytest.raises(ValueError, match="another policy"):
         run_potent(ds, run, other)
+
+
+def test_flow_sampling_is_deterministic_given_a_seed_and_learns_a_conditional_target():
+    import torch
+
+    from vlashield.correction.modeling_correction import ResidualFlow
+
+    torch.manual_seed(0)
+    cond = torch.randn(512, 3)
+    target = cond @ torch.tensor([[1.0, 0.0], [0.0, 2.0], [0.5, -1.0]])  # x1 = A c
+    flow = ResidualFlow(2, 3, hidden=64, layers=2, noise_scale=0.0)
+    opt = torch.optim.Adam(flow.parameters(), lr=3e-3)
+    with torch.no_grad():
+        first = float(flow.loss(target, cond, torch.Generator().manual_seed(1)))
+    for _ in range(600):
+        loss = flow.loss(target, cond)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        assert float(flow.loss(target, cond, torch.Generator().manual_seed(1))) < 0.05 * first
+    x = flow.sample(cond[:64], torch.Generator().manual_seed(3), steps=8, method="midpoint")
+    assert float(((x - target[:64]) ** 2).mean()) < 0.05 * float((target**2).mean())
+    noisy = ResidualFlow(2, 3, noise_scale=1.0)
+    a = noisy.sample(cond[:5], torch.Generator().manual_seed(9))
+    b = noisy.sample(cond[:5], torch.Generator().manual_seed(9))
+    assert torch.equal(a, b) and not torch.equal(a, noisy.sample(cond[:5], torch.Generator().manual_seed(10)))
+    with pytest.raises(ValueError, match=r"cond must be \(B, 3\)"):
+        flow.sample(torch.zeros(2, 4), torch.Generator())
+    with pytest.raises(ValueError, match="NaN"):
+        flow.loss(target[:1], torch.full((1, 3), float("nan")))
+
+
+def test_lifted_residual_is_bounded_and_lifts_to_the_site_width():
+    from vlashield.correction.training import bounded
+
+    corrector = _corrector(width=10, k=3)
+    a = np.array([[30.0, 0.0, 0.0], [0.01, 0.0, 0.0]])
+    delta = bounded(corrector.subspace.lift(a), max_norm=2.0)
+    assert delta.shape == (2, 10)
+    norms = np.linalg.norm(delta, axis=1)
+    assert norms[0] == pytest.approx(2.0) and norms[1] == pytest.approx(0.01)  # only the long one is cut
+
+
+def test_train_flow_stage_writes_every_role_and_loads_back(tmp_path):
+    from vlashield.correction.phase2 import run_fit_subspace, run_train_flow
+    from vlashield.correction.training import ROLES, FlowConfig, load_flow
+    from vlashield.risk.model import RiskHeadConfig
+    from vlashield.risk.phase1 import run_train
+    from vlashield.risk.training import RiskTrainConfig
+
+    from .conftest import write_synthetic_rollouts
+
+    ds = write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
+    run = tmp_path / "run"
+    head_cfg = RiskTrainConfig(head=RiskHeadConfig(window=4, channels=16, z_dim=16, heads=2), max_epochs=2)
+    run_train(ds, run, head_cfg)
+    (run / "metrics.json").write_text(json.dumps({"injection_site": {"site": "expert.layer.5"}}))
+    run_fit_subspace(ds, run, CorrectionConfig(n_components=4))
+    m = run_train_flow(ds, run, FlowConfig(hidden=32, layers=2, max_epochs=3))["flows"]
+    assert set(m) == set(ROLES)
+    for role in ROLES:
+        figures = m[role]
+        assert figures["residual_norm"] <= figures["max_norm"] + 1e-9 and 0 <= figures["nonzero_frac"] <= 1
+        conditioner, flow, meta = load_flow(run / "corrector", role)
+        assert conditioner.role == role
+        assert meta["site"] == "expert.layer.5" and flow.dim == 4
+    weights = run / "corrector" / "flow_gaussian.safetensors"
+    weights.write_bytes(weights.read_bytes()[:64])
+    with pytest.raises(ValueError, match="corrupt or truncated"):
+        load_flow(run / "corrector", "gaussian")

@@ -1,12 +1,12 @@
-"""Phase 2 commands: ``fit-subspace`` and ``potent``. Each reads a split rollout dataset and a Phase 1 run
-folder, and writes into that folder: the corrector (``RUN/corrector/``), PNG figures and ``RUN/metrics.json``
-(docs/correction.md)."""
+"""Phase 2 commands: ``fit-subspace``, ``potent`` and ``train-flow``. Each reads a split rollout dataset
+and a Phase 1 run folder, and writes into that folder: the corrector (``RUN/corrector/``), PNG figures
+and ``RUN/metrics.json`` (docs/correction.md)."""
 
 from __future__ import annotations
 
 import argparse
 
-from vlashield.cli.common import out, with_progress
+from vlashield.cli.common import out, progress_bar, with_progress
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
@@ -35,6 +35,25 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", default="pretrained", help="policy folder (default: the shipped TinyVLA)")
     p.add_argument("--per-task", type=int, default=2, help="held-out episodes per task (default 2)")
     p.set_defaults(run=run_potent)
+    p = commands.add_parser(
+        "train-flow",
+        help="the flow-matching residual and its controls (Table 4)",
+        description="Train the conditional flow-matching residual f(z_t, c) on the corrector's training "
+        "states (conceptor targets), and the Gaussian and own-encoder controls, early-stopped on val; "
+        "saved as RUN/corrector/flow_<role>.",
+    )
+    p.add_argument("data", help="split rollout dataset the corrector was fitted on")
+    p.add_argument("--run", dest="run_dir", required=True, help="run folder with the risk head and corrector")
+    p.add_argument(
+        "--target",
+        default="all",
+        choices=("all", "conceptor", "gaussian", "own_encoder"),
+        help="which role to train (default: the method and both controls)",
+    )
+    p.add_argument("--epochs", type=int, default=60, help="maximum epochs (early stopping on val loss)")
+    p.add_argument("--max-norm", type=float, help="bound on |U_k f| (default: 95th pct of train targets)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(run=run_train_flow)
 
 
 def run_fit_subspace(args: argparse.Namespace) -> int:
@@ -72,4 +91,34 @@ def run_potent(args: argparse.Namespace) -> int:
         f"and {m['variance_fraction_subspace']:.3f} of U_k's"
     )
     out.print(f"wrote {args.run_dir}/corrector/ and {args.run_dir}/metrics.json")
+    return 0
+
+
+def flow_table(flows: dict[str, dict]) -> str:
+    """Table 4 as text: one row per role."""
+    keys = ("val_loss", "residual_norm", "mean_residual_norm", "direction_cosine", "nonzero_frac")
+    lines = ["role          " + "  ".join(f"{k:>18s}" for k in keys)]
+    for role, f in flows.items():
+        lines.append(f"{role:13s} " + "  ".join(f"{f[k]:18.3f}" for k in keys))
+    return "\n".join(lines)
+
+
+def run_train_flow(args: argparse.Namespace) -> int:
+    from vlashield.correction.phase2 import run_train_flow as train
+    from vlashield.correction.training import ROLES, FlowConfig
+    from vlashield.rollout.dataset import RolloutDataset
+
+    cfg = FlowConfig(max_epochs=args.epochs, max_norm=args.max_norm, seed=args.seed)
+    roles = ROLES if args.target == "all" else (args.target,)
+    with progress_bar() as bar:
+        jobs = {role: bar.add_task(f"flow: {role}", total=cfg.max_epochs) for role in roles}
+        m = train(
+            RolloutDataset(args.data),
+            args.run_dir,
+            cfg,
+            roles,
+            progress=lambda role, done, total: bar.update(jobs[role], completed=done, total=total),
+        )
+    out.print(flow_table({r: m["flows"][r] for r in roles}))
+    out.print(f"wrote {args.run_dir}/corrector/flow_<role>.* and {args.run_dir}/metrics.json")
     return 0

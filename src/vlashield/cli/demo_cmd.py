@@ -7,9 +7,10 @@ Stages so far:
    workers), split by layout into train/val/test;
 4. Phase 1: linear probes and the injection layer, the risk head, calibration, the gate sweep and the
    SAFE-style baselines, all on the held-out test split (RUN/phase1/summary.md);
-5. Phase 2 so far: the PCA subspace and conceptors at the injection site (Figure 4) and its potent /
-   null split from the frozen policy's Jacobians on held-out episodes (RUN/phase1/corrector/).
-Later stages (residual flow, shield, paired evaluation, report) append here.
+5. Phase 2 so far: the PCA subspace and conceptors at the injection site (Figure 4), the residual flow
+   and its two controls (Table 4), and the site's potent / null split from the frozen policy's
+   Jacobians on held-out episodes (RUN/phase1/corrector/).
+Later stages (the rescue test, shield, paired evaluation, report) append here.
 """
 
 from __future__ import annotations
@@ -38,10 +39,11 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
 
 def run_demo(args: argparse.Namespace) -> int:
     from vlashield.cli.collect_cmd import dataset_table
+    from vlashield.cli.correction_cmd import flow_table
     from vlashield.cli.env_cmd import check_table
     from vlashield.cli.policy_cmd import eval_table
     from vlashield.config import save_config
-    from vlashield.correction.phase2 import run_fit_subspace, run_potent
+    from vlashield.correction.phase2 import run_fit_subspace, run_potent, run_train_flow
     from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
     from vlashield.policies.tinyvla import load_policy
     from vlashield.risk.phase1 import run_phase1, too_small_for_phase1
@@ -96,9 +98,11 @@ def run_demo(args: argparse.Namespace) -> int:
     out.print((phase1_dir / "summary.md").read_text())
 
     console.print(
-        f"[bold]Stage 5/5: Phase 2 (subspace, conceptors, potent / null split)[/bold] -> {phase1_dir}"
+        "[bold]Stage 5/5: Phase 2 (subspace, conceptors, residual flow, potent / null split)[/bold] -> "
+        f"{phase1_dir}"
     )
     subspace = run_fit_subspace(dataset, phase1_dir)["subspace"]
+    flows = run_train_flow(dataset, phase1_dir)["flows"]
     potent = with_progress(
         "held-out episodes",
         lambda progress: run_potent(dataset, phase1_dir, load_policy(), per_task=1, progress=progress),
@@ -110,4 +114,5 @@ def run_demo(args: argparse.Namespace) -> int:
         + f"; potent rank {potent['rank']} of {potent['width']}, holding "
         f"{potent['variance_fraction_site']:.2f} of the site's variance"
     )
+    out.print(flow_table(flows))
     return 0

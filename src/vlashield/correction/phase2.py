@@ -9,11 +9,11 @@
    training statistics and its aperture chosen by the same rule, every class cut to the same number of
    steps; and the eigenvalue spectra of the site's conceptors.
 
-Which steps make a class's states: ``success`` and ``recovery`` are every step of the episodes of that
-behaviour (never perturbed and succeeded; perturbed and succeeded); ``failure`` and ``type.<f>`` are the
-steps of failed episodes (of type f) within H of their failure point and not after it (y = 1, t <= t_f):
-the states heading into failure that a correction could still act on. A class with fewer than
-``MIN_STEPS`` such steps gets no conceptor (listed under ``skipped``).
+The classes' steps are :mod:`vlashield.correction.classes`'; a class with too few gets no conceptor
+(listed under ``skipped``).
+
+``run_train_flow`` (``vla-shield train-flow``) trains the residual flow and its controls on the
+corrector's training states, conditioned on the run's risk head (:mod:`vlashield.correction.training`).
 
 ``run_potent`` (``vla-shield potent``) runs the frozen policy on held-out (validation) episodes,
 re-played from their seeds, and records the Jacobian of the action chunk with respect to the site at
@@ -23,38 +23,29 @@ and the fractions of the site's and of U_k's training variance that lie in it go
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from vlashield.config import config_to_dict
 from vlashield.correction import plots
+from vlashield.correction.classes import MIN_STEPS, class_masks
 from vlashield.correction.conceptors import Conceptor, choose_aperture
 from vlashield.correction.configuration_correction import CorrectionConfig
 from vlashield.correction.corrector import Corrector
 from vlashield.correction.potent import JacobianRecorder, potent_basis, variance_fraction
 from vlashield.correction.subspace import PCASubspace
+from vlashield.correction.training import ROLES, FlowConfig, flow_states, save_flow, train_flow
 from vlashield.risk.data import StepData, load_split
 from vlashield.risk.phase1 import read_metrics, update_metrics
+from vlashield.risk.training import load_risk_head, predict
 from vlashield.rollout.dataset import RolloutDataset
-from vlashield.rollout.labels import FAILURE_TYPES
 
-__all__ = ["class_masks", "held_out_episodes", "run_fit_subspace", "run_potent"]
-
-MIN_STEPS = 10
-
-
-def class_masks(data: StepData) -> dict[str, np.ndarray]:
-    """(N,) boolean step masks of the conceptor classes (module doc), in a fixed order."""
-    behaviour = data.per_step("behaviour")
-    t_f = data.per_step("t_f")
-    heading = (data.y == 1) & (t_f >= 0) & (data.step <= t_f)
-    masks = {"success": behaviour == "success", "recovery": behaviour == "recovery", "failure": heading}
-    for code, name in enumerate(FAILURE_TYPES):
-        if name != "none":
-            masks[f"type.{name}"] = heading & (data.failure_type == code)
-    return masks
+__all__ = ["held_out_episodes", "run_fit_subspace", "run_potent", "run_train_flow"]
 
 
 def _conceptors(states: np.ndarray, masks: dict[str, np.ndarray], aperture: float) -> dict[str, Conceptor]:
@@ -197,3 +188,49 @@ def run_potent(
             }
         },
     )
+
+
+def run_train_flow(
+    dataset: RolloutDataset,
+    run: str | Path,
+    cfg: FlowConfig | None = None,
+    roles: tuple[str, ...] = ROLES,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The residual flow and its controls (Table 4) on the corrector's training states, conditioned on
+    the run's risk head; each saved as ``RUN/corrector/flow_<role>``, figures under ``flows``."""
+    run = Path(run)
+    cfg = cfg or FlowConfig()
+    fingerprint = dataset.manifest["policy_fingerprint"]
+    corrector = Corrector.from_pretrained(run / "corrector", fingerprint, dataset.sites)
+    head = load_risk_head(run, fingerprint)
+    tasks = sorted({e["task"] for e in dataset.episodes})
+    states = {}
+    for split in ("train", "val"):
+        data = load_split(dataset, split)
+        states[split] = flow_states(data, predict(head, data)["z"], corrector, tasks, head.config.window)
+    path = run / "metrics.json"
+    flows = (json.loads(path.read_text()) if path.exists() else {}).get("flows", {})  # other roles kept
+    for role in roles:
+        role_cfg = dataclasses.replace(cfg, role=role)
+        report = None if progress is None else (lambda done, total, role=role: progress(role, done, total))
+        conditioner, flow, figures = train_flow(role_cfg, states["train"], states["val"], corrector, report)
+        dims = {
+            "k": flow.dim,
+            "cond_dim": flow.cond_dim,
+            "z_dim": states["train"].z.shape[1],
+            "n_types": len(set(states["train"].failure_type)),
+            "window": list(states["train"].window.shape[1:]),
+        }
+        meta = {
+            "config": config_to_dict(role_cfg),
+            "site": corrector.site,
+            "policy_fingerprint": fingerprint,
+            "tasks": tasks,
+            "failure_types": sorted(set(states["train"].failure_type)),
+            "dims": dims,
+            "figures": figures,
+        }
+        save_flow(run / "corrector", conditioner, flow, meta)
+        flows[role] = figures | {"train_states": len(states["train"].a)}
+    return update_metrics(run, {"flows": flows})

@@ -6,7 +6,8 @@ correction is
 
     t(a) = M_f a - a,    M_f = (C_success OR C_recovery) AND NOT C_f,
 
-the displacement from a to its image under the conceptor that keeps what successful and recovering
+(C_success or C_recovery alone where the training data holds only one of the two), the displacement
+from a to its image under the conceptor that keeps what successful and recovering
 states share and removes what states heading to failure of type f occupy. ``lift(t)`` is the change
 of the site's activation (D,). A state already inside the success/recovery region and outside C_f has
 M_f a ~ a and a target ~ 0.
@@ -24,13 +25,13 @@ __all__ = ["conceptor_targets", "target_maps"]
 
 
 def target_maps(conceptors: Mapping[str, np.ndarray], failure_types: list[str]) -> dict[str, np.ndarray]:
-    """M_f (k, k) for each failure type f in ``failure_types`` from the conceptors ``success``,
-    ``recovery`` and ``type.<f>`` of ``conceptors``."""
-    needed = ("success", "recovery", *(f"type.{f}" for f in failure_types))
-    missing = [n for n in needed if n not in conceptors]
-    if missing:
-        raise KeyError(f"residual targets need the conceptors {missing}")
-    good = conceptor_or(conceptors["success"], conceptors["recovery"])
+    """M_f (k, k) for each failure type f in ``failure_types`` from the conceptors ``success`` and
+    ``recovery`` (either alone where the training data had only one of the two classes) and ``type.<f>``."""
+    good_classes = [conceptors[n] for n in ("success", "recovery") if n in conceptors]
+    missing = [f"type.{f}" for f in failure_types if f"type.{f}" not in conceptors]
+    if missing or not good_classes:
+        raise KeyError(f"residual targets need the conceptors {missing or ['success or recovery']}")
+    good = good_classes[0] if len(good_classes) == 1 else conceptor_or(*good_classes)
     return {f: conceptor_and(good, conceptor_not(conceptors[f"type.{f}"])) for f in failure_types}
 
 
