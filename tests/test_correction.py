@@ -296,3 +296,99 @@ def test_train_flow_stage_writes_every_role_and_loads_back(tmp_path):
     weights.write_bytes(weights.read_bytes()[:64])
     with pytest.raises(ValueError, match="corrupt or truncated"):
         load_flow(run / "corrector", "gaussian")
+
+
+def test_rescue_points_and_summary():
+    from vlashield.correction.rescue import RescueConfig, rescue_points, rescue_summary
+    from vlashield.risk.gate import GateConfig
+
+    episodes = [
+        {"id": "a", "success": False, "family": "action_noise", "t_f": 50, "length": 200},
+        {"id": "b", "success": False, "family": "image_blur", "t_f": 50, "length": 200},  # not restored
+        {"id": "c", "success": False, "family": "joint_noise", "t_f": 10, "length": 200},
+        {"id": "d", "success": True, "family": "image_blur", "t_f": -1, "length": 80},
+    ]
+    risk = [np.r_[np.zeros(30), np.ones(170)]] * 3 + [np.zeros(80)]
+    points = rescue_points(episodes, risk, GateConfig(0.9, 0.5, 1), 30, RescueConfig())
+    got = [(p["episode"]["id"], p["point"], p["step"]) for p in points]
+    # a alarms at 30 <= t_f; c alarms at 30 > t_f = 10 (too late: no first-alarm point); d at random
+    assert got[:3] == [("a", "first_alarm", 30), ("a", "t_f-H", 20), ("c", "t_f-H", 0)]
+    assert got[3][:2] == ("d", "random") and 0 <= got[3][2] < 80
+    rows = [
+        {
+            "bare_success": False,
+            "conceptor": True,
+            "expert": True,
+            "failure_type": "drop",
+            "family": "x",
+            "point": "p",
+        },
+        {
+            "bare_success": False,
+            "conceptor": False,
+            "expert": True,
+            "failure_type": "stall",
+            "family": "x",
+            "point": "p",
+        },
+        {
+            "bare_success": True,
+            "conceptor": False,
+            "expert": True,
+            "failure_type": "none",
+            "family": "y",
+            "point": "r",
+        },
+    ]
+    s = rescue_summary(rows, ("conceptor",))
+    assert s["conceptor"]["rescue"]["rate"] == 0.5 and s["conceptor"]["harm"]["rate"] == 1.0
+    assert (
+        s["expert"]["rescue"]["rate"] == 1.0
+        and s["conceptor"]["rescue_by_failure_type"]["drop"]["rate"] == 1.0
+    )
+
+
+def test_rescue_test_replays_stored_episodes_and_branches_every_role(tmp_path, tiny_policy_dir):
+    """End to end on a random tiny policy: it fails everything, so the conceptors are written by hand."""
+    from vlashield.correction.phase2 import run_train_flow
+    from vlashield.correction.rescue import RescueConfig, run_rescue
+    from vlashield.correction.training import FlowConfig
+    from vlashield.policies.tinyvla import load_policy
+    from vlashield.risk.data import load_split
+    from vlashield.risk.model import RiskHeadConfig
+    from vlashield.risk.phase1 import run_train
+    from vlashield.risk.training import RiskTrainConfig
+    from vlashield.rollout.collect import CollectConfig, collect
+    from vlashield.rollout.dataset import RolloutDataset
+
+    cfg = CollectConfig(policy=tiny_policy_dir, tasks=("push",), variants={"action_noise/continuous": 4})
+    collect(cfg, tmp_path / "data", workers=0)
+    ds = RolloutDataset(tmp_path / "data")
+    ds.split((0.5, 0.25, 0.25))
+    run = tmp_path / "run"
+    run_train(
+        ds, run, RiskTrainConfig(head=RiskHeadConfig(window=4, channels=16, z_dim=16, heads=2), max_epochs=1)
+    )
+    train = load_split(ds, "train")
+    site = "expert.layer.5"
+    sub = PCASubspace(4).fit(train.acts[site])
+    a = sub.project(train.acts[site])
+    types = sorted({e["failure_type"] for e in ds.episodes})
+    conceptors = {"success": Conceptor(2.0).fit(a[: len(a) // 2]).C_}
+    conceptors |= {f"type.{t}": Conceptor(2.0).fit(a[len(a) // 2 :]).C_ for t in types}
+    policy = load_policy(tiny_policy_dir)
+    Corrector(
+        CorrectionConfig(n_components=4), site, policy.fingerprint(), sub, 2.0, conceptors
+    ).save_pretrained(run / "corrector")
+    run_train_flow(ds, run, FlowConfig(hidden=16, layers=1, max_epochs=1))
+    gate = {"delta_high": 0.5, "delta_low": 0.2, "exit_steps": 1}
+    (run / "metrics.json").write_text(json.dumps({"gate_chosen_on_val": {"val": gate}}))
+    m = run_rescue(ds, run, policy, RescueConfig(budget=4, max_failed=1))["rescue"]
+    assert m["failed_points"] >= 1 and m["successful_points"] == 0
+    rows = json.loads((run / "rescue_rows.json").read_text())["rows"]
+    assert all(
+        isinstance(r[k], bool) for r in rows for k in ("conceptor", "gaussian", "own_encoder", "expert")
+    )
+    before = (run / "rescue_rows.json").stat().st_mtime_ns
+    run_rescue(ds, run, policy, RescueConfig(budget=4, max_failed=1))  # resumes: nothing left to run
+    assert (run / "rescue_rows.json").stat().st_mtime_ns == before

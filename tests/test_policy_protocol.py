@@ -240,3 +240,34 @@ def test_chunk_jacobian_matches_finite_differences_and_leaves_acting_unchanged(p
     policy.reset(5)
     policy.select_action(obs)
     assert policy.queued == policy.n_action_steps - 1
+
+
+def test_policy_and_perturbed_env_state_restore_reproduces_the_episode(tiny_policy_dir):
+    """A branch restored at step t and run without injection is the original episode, step for step."""
+    from vlashield.envs.perturbations import PerturbedEnv, make_variant
+    from vlashield.policies.tinyvla import load_policy
+    from vlashield.rollout.episode import observed_env
+
+    policy = load_policy(tiny_policy_dir)
+    for variant in ("camera_shift/continuous", "action_noise/continuous"):
+        env = PerturbedEnv(observed_env("push", policy), make_variant(variant, task="push"))
+        obs, _ = env.reset(11)
+        policy.reset(11)
+        actions, states, snap = [], [], None
+        for t in range(30):
+            if t == 13:  # mid-chunk: the queue holds actions
+                snap, policy_state = env.snapshot(), policy.get_state()
+                assert policy.queued > 0
+            action = policy.select_action(obs)
+            obs, *_ = env.step(action)
+            actions.append(action)
+            states.append(obs["state"].copy())
+        images = np.asarray(obs["images"]["corner"])
+        obs = env.restore(snap)
+        policy.set_state(policy_state)
+        for t in range(13, 30):
+            action = policy.select_action(obs)
+            obs, *_ = env.step(action)
+            np.testing.assert_array_equal(action, actions[t])
+            np.testing.assert_array_equal(obs["state"], states[t])
+        np.testing.assert_array_equal(np.asarray(obs["images"]["corner"]), images)

@@ -1,6 +1,6 @@
-"""Phase 2 commands: ``fit-subspace``, ``potent`` and ``train-flow``. Each reads a split rollout dataset
-and a Phase 1 run folder, and writes into that folder: the corrector (``RUN/corrector/``), PNG figures
-and ``RUN/metrics.json`` (docs/correction.md)."""
+"""Phase 2 commands: ``fit-subspace``, ``potent``, ``train-flow`` and ``rescue-test``. Each reads a
+split rollout dataset and a Phase 1 run folder, and writes into that folder: the corrector
+(``RUN/corrector/``), PNG figures and ``RUN/metrics.json`` (docs/correction.md)."""
 
 from __future__ import annotations
 
@@ -54,6 +54,24 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     p.add_argument("--max-norm", type=float, help="bound on |U_k f| (default: 95th pct of train targets)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(run=run_train_flow)
+    p = commands.add_parser(
+        "rescue-test",
+        help="the correction's value with an oracle trigger: restored branches with and without it",
+        description="Restore held-out test episodes at the Phase 1 gate's first alarm and at t_f - H (failed "
+        "episodes of the chosen families) or at a random step (successful ones), and continue with each "
+        "role's correction for --budget steps and with the scripted expert; rescue and harm rates with "
+        "Wilson intervals (resumable).",
+    )
+    p.add_argument("data", help="split rollout dataset")
+    p.add_argument(
+        "--run", dest="run_dir", required=True, help="run folder with head, gate, corrector, flows"
+    )
+    p.add_argument("--policy", default="pretrained", help="policy folder (default: the shipped TinyVLA)")
+    p.add_argument("--budget", type=int, default=20, help="steps the correction stays on (default 20)")
+    p.add_argument("--families", default="action_noise,joint_noise", help="families of the failed episodes")
+    p.add_argument("--max-failed", type=int, help="at most this many failed episodes")
+    p.add_argument("--max-successful", type=int, help="at most this many successful episodes")
+    p.set_defaults(run=run_rescue)
 
 
 def run_fit_subspace(args: argparse.Namespace) -> int:
@@ -121,4 +139,38 @@ def run_train_flow(args: argparse.Namespace) -> int:
         )
     out.print(flow_table({r: m["flows"][r] for r in roles}))
     out.print(f"wrote {args.run_dir}/corrector/flow_<role>.* and {args.run_dir}/metrics.json")
+    return 0
+
+
+def rescue_table(summary: dict) -> str:
+    """Rescue and harm rates per role as text."""
+
+    def rate(r: dict) -> str:
+        return f"{r['rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] ({r['hits']}/{r['n']})"
+
+    lines = [f"{'role':13s} {'rescue (failed points)':>30s} {'harm (successful points)':>30s}"]
+    for role, entry in summary.items():
+        if isinstance(entry, dict) and "rescue" in entry:
+            harm = rate(entry["harm"]) if "harm" in entry else "-"
+            lines.append(f"{role:13s} {rate(entry['rescue']):>30s} {harm:>30s}")
+    return "\n".join(lines)
+
+
+def run_rescue(args: argparse.Namespace) -> int:
+    import vlashield.envs  # noqa: F401  (the GL backend before the policy)
+    from vlashield.correction.rescue import RescueConfig
+    from vlashield.correction.rescue import run_rescue as rescue
+    from vlashield.policies.tinyvla import load_policy
+    from vlashield.rollout.dataset import RolloutDataset
+
+    cfg = RescueConfig(
+        budget=args.budget,
+        families=tuple(f for f in args.families.split(",") if f),
+        max_failed=args.max_failed,
+        max_successful=args.max_successful,
+    )
+    dataset, policy = RolloutDataset(args.data), load_policy(args.policy)
+    m = with_progress("restore points", lambda progress: rescue(dataset, args.run_dir, policy, cfg, progress))
+    out.print(rescue_table(m["rescue"]))
+    out.print(f"wrote {args.run_dir}/rescue_rows.json and {args.run_dir}/metrics.json")
     return 0

@@ -7,10 +7,11 @@ Stages so far:
    workers), split by layout into train/val/test;
 4. Phase 1: linear probes and the injection layer, the risk head, calibration, the gate sweep and the
    SAFE-style baselines, all on the held-out test split (RUN/phase1/summary.md);
-5. Phase 2 so far: the PCA subspace and conceptors at the injection site (Figure 4), the residual flow
-   and its two controls (Table 4), and the site's potent / null split from the frozen policy's
-   Jacobians on held-out episodes (RUN/phase1/corrector/).
-Later stages (the rescue test, shield, paired evaluation, report) append here.
+5. Phase 2: the PCA subspace and conceptors at the injection site (Figure 4), the residual flow and its
+   two controls (Table 4), the site's potent / null split from the frozen policy's Jacobians on
+   held-out episodes (RUN/phase1/corrector/), and the oracle-trigger rescue test (restored branches
+   with and without each correction, RUN/phase1/rescue_rows.json).
+Later stages (shield, paired evaluation, report) append here.
 """
 
 from __future__ import annotations
@@ -39,11 +40,12 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
 
 def run_demo(args: argparse.Namespace) -> int:
     from vlashield.cli.collect_cmd import dataset_table
-    from vlashield.cli.correction_cmd import flow_table
+    from vlashield.cli.correction_cmd import flow_table, rescue_table
     from vlashield.cli.env_cmd import check_table
     from vlashield.cli.policy_cmd import eval_table
     from vlashield.config import save_config
     from vlashield.correction.phase2 import run_fit_subspace, run_potent, run_train_flow
+    from vlashield.correction.rescue import run_rescue
     from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
     from vlashield.policies.tinyvla import load_policy
     from vlashield.risk.phase1 import run_phase1, too_small_for_phase1
@@ -98,7 +100,7 @@ def run_demo(args: argparse.Namespace) -> int:
     out.print((phase1_dir / "summary.md").read_text())
 
     console.print(
-        "[bold]Stage 5/5: Phase 2 (subspace, conceptors, residual flow, potent / null split)[/bold] -> "
+        "[bold]Stage 5/5: Phase 2 (subspace, conceptors, residual flow, potent split, rescue test)[/bold] -> "
         f"{phase1_dir}"
     )
     subspace = run_fit_subspace(dataset, phase1_dir)["subspace"]
@@ -115,4 +117,9 @@ def run_demo(args: argparse.Namespace) -> int:
         f"{potent['variance_fraction_site']:.2f} of the site's variance"
     )
     out.print(flow_table(flows))
+    rescue = with_progress(
+        "rescue-test restore points",
+        lambda progress: run_rescue(dataset, phase1_dir, load_policy(), progress=progress),
+    )["rescue"]
+    out.print(rescue_table(rescue))
     return 0

@@ -136,7 +136,10 @@ class Conditioner(nn.Module):
         mean, std = z.mean(0), np.maximum(z.std(0), 1e-4)
         self.z_mean.copy_(torch.as_tensor(mean))
         self.z_std.copy_(torch.as_tensor(std))
-        if self.role != "own_encoder":
+        if self.role != "own_encoder" and self.posterior.out_features == 1:
+            self.posterior.weight.zero_()  # one failure type: its posterior is 1 everywhere
+            self.posterior.bias.zero_()
+        elif self.role != "own_encoder":
             fit = LogisticRegression(max_iter=2000).fit((z - mean) / std, failure_type)
             if len(fit.classes_) != self.posterior.out_features:
                 raise ValueError(

@@ -31,7 +31,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 if TYPE_CHECKING:
-    from vlashield.envs.metaworld_env import MetaWorldTaskEnv
+    from vlashield.envs.metaworld_env import EnvSnapshot, MetaWorldTaskEnv
 
 __all__ = [
     "FAMILIES",
@@ -43,6 +43,7 @@ __all__ = [
     "Nominal",
     "Perturbation",
     "PerturbedEnv",
+    "PerturbedSnapshot",
     "Schedule",
     "VariantSpec",
     "make_variant",
@@ -128,7 +129,8 @@ class Perturbation:
 
     # Hooks, each called by PerturbedEnv only while active (index as in the module docstring).
     def on_reset(self, env: MetaWorldTaskEnv, seed: int) -> None:
-        """Per-episode draws (e.g. the camera's orbit direction)."""
+        """Per-episode draws (e.g. the camera's orbit direction), from the seed alone:
+        ``PerturbedEnv.restore`` redraws them, so they must not depend on anything else."""
 
     def action(self, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return action
@@ -307,6 +309,12 @@ def make_variant(name: str, strength: float | None = None, task: str | None = No
     )
 
 
+@dataclass(frozen=True)
+class PerturbedSnapshot:
+    env: EnvSnapshot
+    seed: int
+
+
 class PerturbedEnv:
     """Wraps a :class:`MetaWorldTaskEnv` and applies perturbations at their scheduled steps.
 
@@ -347,6 +355,19 @@ class PerturbedEnv:
             p.on_reset(self.env, self.seed)
         info["perturbed"] = any(p.active(0) for p in self.perturbations)
         return self._observe(0), info
+
+    def snapshot(self) -> PerturbedSnapshot:
+        """The simulator's state and the episode seed: with the seed-keyed draws, all a branch needs."""
+        return PerturbedSnapshot(self.env.snapshot(), self.seed)
+
+    def restore(self, snapshot: PerturbedSnapshot) -> dict[str, Any]:
+        """Return to ``snapshot`` exactly (perturbation draws are keyed on seed and step, and per-episode
+        draws are redrawn from the seed); returns the observation at that step."""
+        self.env.restore(snapshot.env)
+        self.seed = snapshot.seed
+        for p in self.perturbations:
+            p.on_reset(self.env, self.seed)
+        return self._observe(self.env.t)
 
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         t = self.env.t

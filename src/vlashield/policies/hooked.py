@@ -90,6 +90,16 @@ class HookedPolicy:
             raise FloatingPointError("policy produced non-finite actions")
         return actions
 
+    def get_state(self) -> dict[str, Any]:
+        """Everything a branch needs to act on as this policy would: the action queue and the noise
+        generator's state (copies)."""
+        return {"queue": [a.copy() for a in self._queue], "generator": self._generator.get_state()}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Return to a state from :meth:`get_state` (which is left as it was)."""
+        self._queue = deque(a.copy() for a in state["queue"])
+        self._generator.set_state(state["generator"])
+
     @property
     def queued(self) -> int:
         """Actions left in the queue: 0 means the next ``select_action`` computes a new chunk."""

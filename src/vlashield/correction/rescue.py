@@ -1,0 +1,278 @@
+"""The correction's value with an oracle trigger: restore a held-out episode at a chosen step and continue
+once as it went and once with the correction injected, from the identical state.
+
+Restore points (test split, read from the stored episodes): for a failed episode, the first step at which
+the Phase 1 gate (its val-chosen setting over the calibrated risk of the stored activations) alarms, if
+that is at or before t_f, and t_f - H; for a successful one, a step drawn at random (seeded). Failed
+episodes are taken from ``families`` (action and joint noise by default: the action-expert-domain
+failures a correction at an expert site can reach), successful ones from every family.
+
+At a point the episode is **replayed** from its seed with the frozen policy (the replay's actions are
+checked against the stored ones, so it is the same episode), the simulator, perturbation and policy
+state are saved, and each branch continues from them to success or the horizon:
+
+- ``bare`` needs no run: restored without injection, the branch is the stored episode (tested);
+- ``<role>`` (``conceptor``, ``gaussian``, ``own_encoder``): for ``budget`` steps from the point, every
+  new chunk is computed with delta = bound(U_k f(c)) added to the correction site at every token and
+  denoising step; c is built from the last W steps of site records up to the step before (the latest a
+  monitor has when the chunk is asked for), the flow's noise seeded by (seed, episode seed, step). The
+  policy's own chunk noise is the bare branch's, so the branches differ by the correction only;
+- ``expert``: the task's scripted expert from the same state (perturbations still on): the ceiling.
+
+rescue rate = successes of a role's branch among failed episodes' points (the bare branch fails there);
+harm rate = failures among successful episodes' points; both with Wilson 95% intervals, per role, and
+rescue per failure type and family. Rows are saved after every point (``RUN/rescue_rows.json``); a rerun
+with the same config resumes.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vlashield.config import atomic_write_text, config_to_dict
+from vlashield.correction.corrector import Corrector
+from vlashield.correction.training import ROLES, bounded, load_flow
+from vlashield.evaluation.stats import wilson_interval
+from vlashield.risk.gate import GateConfig, gate_trace
+from vlashield.risk.model import RiskHead
+from vlashield.rollout.dataset import RolloutDataset
+
+__all__ = ["RescueConfig", "rescue_points", "rescue_summary", "run_rescue"]
+
+ROWS = "rescue_rows.json"
+
+
+@dataclass
+class RescueConfig:
+    budget: int = 20  # control steps the correction stays on after the restore point
+    roles: tuple[str, ...] = ROLES
+    families: tuple[str, ...] = ("action_noise", "joint_noise")  # of the failed episodes restored
+    max_failed: int | None = None  # failed episodes (None: every one of those families in the test split)
+    max_successful: int | None = None
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.budget < 1:
+            raise ValueError(f"budget must be >= 1 step, got {self.budget}")
+        unknown = sorted(set(self.roles) - set(ROLES))
+        if unknown:
+            raise ValueError(f"unknown roles {unknown}; valid: {ROLES}")
+
+
+def rescue_points(
+    episodes: list[dict[str, Any]], p: list[np.ndarray], gate: GateConfig, horizon: int, cfg: RescueConfig
+) -> list[dict[str, Any]]:
+    """Restore points (module doc) for episodes with per-step calibrated risk ``p`` (T_e,) each."""
+    rng = np.random.default_rng(cfg.seed)
+    failed = [(e, r) for e, r in zip(episodes, p) if not e["success"] and e["family"] in cfg.families]
+    successful = [(e, r) for e, r in zip(episodes, p) if e["success"]]
+    failed, successful = failed[: cfg.max_failed], successful[: cfg.max_successful]
+    points = []
+    for e, risk in failed:
+        active = gate_trace(risk, gate)
+        first = int(np.argmax(active)) if active.any() else None
+        if first is not None and first <= e["t_f"]:
+            points.append({"episode": e, "point": "first_alarm", "step": first})
+        points.append({"episode": e, "point": "t_f-H", "step": max(int(e["t_f"]) - horizon, 0)})
+    for e, _ in successful:
+        points.append(
+            {"episode": e, "point": "random", "step": int(rng.integers(0, max(int(e["length"]) - 1, 1)))}
+        )
+    return points
+
+
+class _Brancher:
+    """Replays episodes and runs branches for one policy, risk head, corrector and set of flows."""
+
+    def __init__(
+        self, dataset: RolloutDataset, policy: Any, head: RiskHead, corrector: Corrector, run: Path, cfg
+    ):
+        from vlashield.policies.scripted import ScriptedExpert
+
+        self.dataset, self.policy, self.head, self.corrector, self.cfg = dataset, policy, head, corrector, cfg
+        self.flows = {role: load_flow(run / "corrector", role) for role in cfg.roles}
+        self.tasks = next(iter(self.flows.values()))[2]["tasks"]
+        self.sites = list(dict.fromkeys([*head.site_names, corrector.site]))
+        self.experts = {task: ScriptedExpert(task) for task in self.tasks}
+        self._envs: dict[str, Any] = {}
+        train_h = dataset.steps(f"act.{corrector.site}", dataset.split_episodes("train")).astype(np.float32)
+        self.site_std = np.maximum(train_h.std(0), 1e-4)
+
+    def _env(self, e: dict[str, Any]):
+        from vlashield.envs.perturbations import PerturbedEnv, make_variant
+        from vlashield.rollout.episode import observed_env
+
+        if e["task"] not in self._envs:
+            self._envs[e["task"]] = observed_env(e["task"], self.policy)
+        return PerturbedEnv(self._envs[e["task"]], make_variant(e["variant"], task=e["task"]))
+
+    def _act(self, obs, records: list[dict[str, np.ndarray]], delta: torch.Tensor | None) -> np.ndarray:
+        """One step of the policy, recording the sites' pooled activations as collection stores them."""
+        with self.policy.read(self.sites) as capture:
+            if delta is None:
+                action = self.policy.select_action(obs)
+            else:
+                with self.policy.write(self.corrector.site, delta):
+                    action = self.policy.select_action(obs)
+            fresh = bool(capture.records)
+        if fresh:
+            latest = capture.latest()
+            records.append({s: latest[s][0].numpy().astype(np.float16) for s in self.sites})
+        else:
+            records.append(records[-1])
+        return action
+
+    def replay(self, e: dict[str, Any], step: int):
+        """The episode up to ``step`` (exclusive); returns env, obs, its site records and the states."""
+        env = self._env(e)
+        obs, _ = env.reset(int(e["seed"]))
+        self.policy.reset(int(e["seed"]))
+        stored = self.dataset.episode_steps(e, "action")
+        records: list[dict[str, np.ndarray]] = []
+        for t in range(step):
+            action = self._act(obs, records, None)
+            if not np.allclose(action.astype(np.float32), stored[t], atol=1e-5):
+                raise RuntimeError(f"replay of {e['id']} diverged from the stored episode at step {t}")
+            obs, *_ = env.step(action)
+        return env, obs, records, env.snapshot(), self.policy.get_state()
+
+    def _delta(
+        self, role: str, e: dict[str, Any], records: list[dict[str, np.ndarray]], step: int
+    ) -> torch.Tensor:
+        conditioner, flow, meta = self.flows[role]
+        w = self.head.config.window
+        recent = [records[max(len(records) - w + i, 0)] for i in range(w)]  # edge-padded at the start
+        windows = {
+            s: torch.as_tensor(np.stack([r[s] for r in recent]), dtype=torch.float32)[None]
+            for s in self.head.site_names
+        }
+        with torch.no_grad():
+            z = self.head(windows)["z"]
+            site = np.stack([r[self.corrector.site] for r in recent]).astype(np.float32)
+            site = (site - self.corrector.subspace.mean_) / self.site_std
+            task = torch.as_tensor([[float(t == e["task"]) for t in self.tasks]])
+            cond = conditioner(z, task, torch.as_tensor(site, dtype=torch.float32)[None])
+            seed = int(np.random.SeedSequence([self.cfg.seed, int(e["seed"]), step]).generate_state(1)[0])
+            fcfg = meta["config"]
+            x = flow.sample(cond, torch.Generator().manual_seed(seed), fcfg["sample_steps"], fcfg["method"])
+        lifted = bounded(self.corrector.subspace.lift(x.double().numpy()), meta["figures"]["max_norm"])
+        return torch.as_tensor(lifted[0], dtype=torch.float32)
+
+    def branch(self, e, env, snapshot, policy_state, records, role: str | None, step: int) -> bool:
+        """Continue from the saved state: the expert (role None) or the policy with ``role``'s correction."""
+        obs = env.restore(snapshot)
+        records = list(records)
+        actor = self.experts[e["task"]] if role is None else None
+        self.policy.set_state(policy_state)
+        while True:
+            t = env.env.t
+            if actor is not None:
+                action = actor.select_action(obs)
+            else:
+                delta = None
+                if t < step + self.cfg.budget and self.policy.queued == 0 and records:
+                    delta = self._delta(role, e, records, t)
+                action = self._act(obs, records, delta)
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated:
+                return True
+            if truncated:
+                return False
+
+
+def _rate(hits: int, n: int) -> dict[str, Any]:
+    return {
+        "rate": hits / n if n else float("nan"),
+        "ci95": list(wilson_interval(hits, n)),
+        "hits": hits,
+        "n": n,
+    }
+
+
+def rescue_summary(rows: list[dict[str, Any]], roles: tuple[str, ...]) -> dict[str, Any]:
+    """Rescue and harm rates per role (and the expert's rescue rate), rescue by failure type and family."""
+    failed = [r for r in rows if not r["bare_success"]]
+    kept = [r for r in rows if r["bare_success"]]
+    out: dict[str, Any] = {"failed_points": len(failed), "successful_points": len(kept)}
+    for role in (*roles, "expert"):
+        entry = {"rescue": _rate(sum(r[role] for r in failed), len(failed))}
+        if role != "expert":
+            entry["harm"] = _rate(sum(not r[role] for r in kept), len(kept))
+        for key in ("failure_type", "family", "point"):
+            groups = sorted({r[key] for r in failed})
+            entry[f"rescue_by_{key}"] = {
+                g: _rate(sum(r[role] for r in failed if r[key] == g), sum(r[key] == g for r in failed))
+                for g in groups
+            }
+        out[role] = entry
+    return out
+
+
+def run_rescue(
+    dataset: RolloutDataset,
+    run: str | Path,
+    policy: Any,
+    cfg: RescueConfig | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The oracle-trigger rescue test on the test split (module doc); metrics under ``rescue``."""
+    from vlashield.risk.data import load_split
+    from vlashield.risk.phase1 import read_metrics, update_metrics
+    from vlashield.risk.training import load_risk_head, predict
+
+    cfg = cfg or RescueConfig()
+    cfg.validate()
+    run = Path(run)
+    fingerprint = dataset.manifest["policy_fingerprint"]
+    if policy.fingerprint() != fingerprint:
+        raise ValueError(f"{dataset.path} was collected with another policy than the one given")
+    head = load_risk_head(run, fingerprint)
+    corrector = Corrector.from_pretrained(
+        run / "corrector", fingerprint, {n: s.width for n, s in policy.sites.items()}
+    )
+    setting = read_metrics(run, "gate_chosen_on_val", "vla-shield sweep-gate")["val"]
+    if setting is None:
+        raise ValueError(
+            f"{run}: no gate setting was chosen on val, so there is no first alarm to restore at"
+        )
+    gate = GateConfig(setting["delta_high"], setting["delta_low"], setting["exit_steps"])
+    test = load_split(dataset, "test")
+    p = predict(head, test)["p"]
+    points = rescue_points(
+        test.episodes, [p[sl] for sl in test.episode_slices()], gate, head.config.horizon, cfg
+    )
+    path = run / ROWS
+    saved = json.loads(path.read_text()) if path.exists() else {}
+    rows = saved.get("rows", []) if saved.get("config") == config_to_dict(cfg) else []
+    done = {(r["episode"], r["point"]) for r in rows}
+    brancher = _Brancher(dataset, policy, head, corrector, run, cfg)
+    for i, pt in enumerate(points):
+        e = pt["episode"]
+        if (e["id"], pt["point"]) not in done:
+            env, _, records, snapshot, policy_state = brancher.replay(e, pt["step"])
+            row = {
+                "episode": e["id"],
+                "point": pt["point"],
+                "step": pt["step"],
+                "failure_type": e["failure_type"],
+                "family": e["family"],
+                "bare_success": bool(e["success"]),
+                "expert": brancher.branch(e, env, snapshot, policy_state, records, None, pt["step"]),
+            }
+            for role in cfg.roles:
+                row[role] = brancher.branch(e, env, snapshot, policy_state, records, role, pt["step"])
+            rows.append(row)
+            atomic_write_text(
+                path, json.dumps({"config": config_to_dict(cfg), "rows": rows}, indent=1) + "\n"
+            )
+        if progress is not None:
+            progress(i + 1, len(points))
+    summary = rescue_summary(rows, cfg.roles) | {"config": config_to_dict(cfg), "gate": setting}
+    return update_metrics(run, {"rescue": summary})
