@@ -259,14 +259,18 @@ def test_flow_sampling_is_deterministic_given_a_seed_and_learns_a_conditional_ta
 
 
 def test_lifted_residual_is_bounded_and_lifts_to_the_site_width():
-    from vlashield.correction.training import bounded
-
     corrector = _corrector(width=10, k=3)
     a = np.array([[30.0, 0.0, 0.0], [0.01, 0.0, 0.0]])
-    delta = bounded(corrector.subspace.lift(a), max_norm=2.0)
+    delta = corrector.residual(a, max_norm=2.0)
     assert delta.shape == (2, 10)
     norms = np.linalg.norm(delta, axis=1)
     assert norms[0] == pytest.approx(2.0) and norms[1] == pytest.approx(0.01)  # only the long one is cut
+    with pytest.raises(ValueError, match="run `vla-shield potent` first"):
+        corrector.residual(a, 2.0, potent_only=True)
+    corrector.potent_basis = np.eye(10)[:, :2]  # the action reads the first two coordinates only
+    restricted = corrector.residual(a, max_norm=100.0, potent_only=True)
+    np.testing.assert_allclose(restricted[:, 2:], 0.0, atol=1e-12)
+    np.testing.assert_allclose(restricted[:, :2], corrector.subspace.lift(a)[:, :2])
 
 
 def test_train_flow_stage_writes_every_role_and_loads_back(tmp_path):
@@ -382,9 +386,13 @@ def test_rescue_test_replays_stored_episodes_and_branches_every_role(tmp_path, t
     ).save_pretrained(run / "corrector")
     run_train_flow(ds, run, FlowConfig(hidden=16, layers=1, max_epochs=1))
     gate = {"delta_high": 0.5, "delta_low": 0.2, "exit_steps": 1}
-    (run / "metrics.json").write_text(json.dumps({"gate_chosen_on_val": {"val": gate}}))
+    metrics = json.loads((run / "metrics.json").read_text())
+    (run / "metrics.json").write_text(json.dumps(metrics | {"gate_chosen_on_val": {"val": gate}}))
     m = run_rescue(ds, run, policy, RescueConfig(budget=4, max_failed=1))["rescue"]
     assert m["failed_points"] >= 1 and m["successful_points"] == 0
+    flows = json.loads((run / "metrics.json").read_text())["flows"]
+    assert {"rescue_rate", "harm_rate", "val_loss", "residual_norm", "nonzero_frac"} <= set(flows["conceptor"])
+    assert "Oracle-trigger rescue test" in (run / "summary.md").read_text()
     rows = json.loads((run / "rescue_rows.json").read_text())["rows"]
     assert all(
         isinstance(r[k], bool) for r in rows for k in ("conceptor", "gaussian", "own_encoder", "expert")

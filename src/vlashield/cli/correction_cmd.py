@@ -144,15 +144,13 @@ def run_train_flow(args: argparse.Namespace) -> int:
 
 def rescue_table(summary: dict) -> str:
     """Rescue and harm rates per role as text."""
-
-    def rate(r: dict) -> str:
-        return f"{r['rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] ({r['hits']}/{r['n']})"
+    from vlashield.correction.phase2 import format_rate
 
     lines = [f"{'role':13s} {'rescue (failed points)':>30s} {'harm (successful points)':>30s}"]
     for role, entry in summary.items():
         if isinstance(entry, dict) and "rescue" in entry:
-            harm = rate(entry["harm"]) if "harm" in entry else "-"
-            lines.append(f"{role:13s} {rate(entry['rescue']):>30s} {harm:>30s}")
+            harm = format_rate(entry["harm"]) if "harm" in entry else "-"
+            lines.append(f"{role:13s} {format_rate(entry['rescue']):>30s} {harm:>30s}")
     return "\n".join(lines)
 
 

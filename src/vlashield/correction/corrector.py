@@ -21,9 +21,15 @@ from vlashield.config import config_from_dict, config_to_dict, load_artifact, sa
 from vlashield.correction.configuration_correction import CorrectionConfig
 from vlashield.correction.subspace import PCASubspace
 
-__all__ = ["Corrector"]
+__all__ = ["Corrector", "bounded"]
 
 STEM = "corrector"
+
+
+def bounded(delta: np.ndarray, max_norm: float) -> np.ndarray:
+    """Rows of ``delta`` (N, D) scaled down to norm <= max_norm."""
+    norm = np.linalg.norm(delta, axis=1, keepdims=True)
+    return delta * np.minimum(1.0, max_norm / np.maximum(norm, 1e-12))
 
 
 class Corrector:
@@ -47,6 +53,18 @@ class Corrector:
     @property
     def width(self) -> int:
         return self.subspace.width
+
+    def residual(self, x: np.ndarray, max_norm: float, potent_only: bool = False) -> np.ndarray:
+        """Corrections x (N, k) in U_k coordinates -> changes of the site's activation (N, D): U_k x, with
+        ``potent_only`` projected on the potent space, then cut to norm <= ``max_norm``."""
+        lifted = self.subspace.lift(x)
+        if potent_only:
+            if self.potent_basis is None:
+                raise ValueError(
+                    "potent_only needs the corrector's potent basis: run `vla-shield potent` first"
+                )
+            lifted = lifted @ self.potent_basis @ self.potent_basis.T
+        return bounded(lifted, max_norm)
 
     def save_pretrained(self, path: str | Path) -> None:
         tensors = {

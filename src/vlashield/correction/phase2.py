@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.config import config_to_dict
+from vlashield.config import atomic_write_text, config_to_dict
 from vlashield.correction import plots
 from vlashield.correction.classes import MIN_STEPS, class_masks
 from vlashield.correction.conceptors import Conceptor, choose_aperture
@@ -45,7 +45,15 @@ from vlashield.risk.phase1 import read_metrics, update_metrics
 from vlashield.risk.training import load_risk_head, predict
 from vlashield.rollout.dataset import RolloutDataset
 
-__all__ = ["held_out_episodes", "run_fit_subspace", "run_potent", "run_train_flow"]
+__all__ = [
+    "format_rate",
+    "held_out_episodes",
+    "phase2_markdown",
+    "run_fit_subspace",
+    "run_potent",
+    "run_train_flow",
+    "write_phase2_summary",
+]
 
 
 def _conceptors(states: np.ndarray, masks: dict[str, np.ndarray], aperture: float) -> dict[str, Conceptor]:
@@ -112,7 +120,7 @@ def run_fit_subspace(
     plots.plot_spectra(
         {n: c.eigenvalues_ for n, c in conceptors.items()}, site, run / "conceptor_spectra.png"
     )
-    return update_metrics(
+    m = update_metrics(
         run,
         {
             "subspace": {
@@ -128,6 +136,8 @@ def run_fit_subspace(
             "conceptor_quota": layers,
         },
     )
+    write_phase2_summary(run, m)
+    return m
 
 
 def held_out_episodes(dataset: RolloutDataset, per_task: int, seed: int = 0) -> list[dict[str, Any]]:
@@ -172,7 +182,7 @@ def run_potent(
     corrector.potent_basis = basis
     corrector.save_pretrained(run / "corrector")
     plots.plot_potent_spectrum(eigenvalues, basis.shape[1], site, run / "potent_spectrum.png")
-    return update_metrics(
+    m = update_metrics(
         run,
         {
             "potent": {
@@ -188,6 +198,8 @@ def run_potent(
             }
         },
     )
+    write_phase2_summary(run, m)
+    return m
 
 
 def run_train_flow(
@@ -211,10 +223,13 @@ def run_train_flow(
         states[split] = flow_states(data, predict(head, data)["z"], corrector, tasks, head.config.window)
     path = run / "metrics.json"
     flows = (json.loads(path.read_text()) if path.exists() else {}).get("flows", {})  # other roles kept
+    norms: dict[str, np.ndarray] = {}
     for role in roles:
         role_cfg = dataclasses.replace(cfg, role=role)
         report = None if progress is None else (lambda done, total, role=role: progress(role, done, total))
-        conditioner, flow, figures = train_flow(role_cfg, states["train"], states["val"], corrector, report)
+        conditioner, flow, figures, norms[role] = train_flow(
+            role_cfg, states["train"], states["val"], corrector, report
+        )
         dims = {
             "k": flow.dim,
             "cond_dim": flow.cond_dim,
@@ -233,4 +248,62 @@ def run_train_flow(
         }
         save_flow(run / "corrector", conditioner, flow, meta)
         flows[role] = figures | {"train_states": len(states["train"].a)}
-    return update_metrics(run, {"flows": flows})
+    plots.plot_residual_norms(norms, states["val"], corrector, run / "flow_residual_norms.png")
+    m = update_metrics(run, {"flows": flows})
+    write_phase2_summary(run, m)
+    return m
+
+
+def format_rate(r: dict[str, Any]) -> str:
+    """A rate with its Wilson interval and counts, "n/a (0/0)" when nothing was counted."""
+    if not r["n"]:
+        return "n/a (0/0)"
+    return f"{r['rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] ({r['hits']}/{r['n']})"
+
+
+def phase2_markdown(m: dict[str, Any]) -> str:
+    """The Phase 2 section of ``summary.md``: subspace, potent split, Table 4, the rescue table."""
+    lines = ["## Phase 2", ""]
+    if "subspace" in m:
+        s = m["subspace"]
+        lines.append(
+            f"- Subspace at **{s['site']}**: {s['n_components']} components explain "
+            f"{s['explained_variance']:.3f} of the training variance; aperture {s['aperture']:.3g}; quotas "
+            + ", ".join(f"{n} {q:.2f}" for n, q in s["quota"].items())
+            + " (Figure 4: figure4_conceptor_quota.png)."
+        )
+    if "potent" in m:
+        p = m["potent"]
+        lines.append(
+            f"- Potent space: {p['rank']} of {p['width']} directions reach the action (99% of mean J^T J "
+            f"over {p['states']} held-out states), holding {p['variance_fraction_site']:.2f} of the site's "
+            "variance."
+        )
+    if "flows" in m:
+        lines += ["", "Table 4 (validation states heading into failure; norms in activation units):", ""]
+        lines += ["| role | val loss | residual norm | norm of the 8-sample mean | cosine with the target |"]
+        lines += ["|---|---|---|---|---|"]
+        for role, f in m["flows"].items():
+            lines.append(
+                f"| {role} | {f['val_loss']:.3f} | {f['residual_norm']:.2f} | "
+                f"{f['mean_residual_norm']:.2f} | {f['direction_cosine']:.2f} |"
+            )
+    if "rescue" in m:
+        r = m["rescue"]
+        budget = r["config"]["budget"]
+        lines += ["", f"Oracle-trigger rescue test (test split, correction on for {budget} steps):", ""]
+        lines += [
+            "| branch | rescue (failed episodes' points) | harm (successful episodes' points) |",
+            "|---|---|---|",
+        ]
+        for role in (*r["config"]["roles"], "expert"):
+            harm = format_rate(r[role]["harm"]) if "harm" in r[role] else "-"
+            lines.append(f"| {role} | {format_rate(r[role]['rescue'])} | {harm} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_phase2_summary(run: Path, m: dict[str, Any]) -> None:
+    """Replace the Phase 2 section of ``RUN/summary.md`` (the Phase 1 part, if any, is kept)."""
+    path = run / "summary.md"
+    before = path.read_text().split("\n## Phase 2\n")[0].rstrip("\n") + "\n\n" if path.exists() else ""
+    atomic_write_text(path, before + phase2_markdown(m))

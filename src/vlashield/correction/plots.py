@@ -8,7 +8,7 @@ import numpy as np
 
 from vlashield.risk.plots import plt, save_figure
 
-__all__ = ["plot_conceptor_quota", "plot_potent_spectrum", "plot_spectra"]
+__all__ = ["plot_conceptor_quota", "plot_potent_spectrum", "plot_residual_norms", "plot_spectra"]
 
 
 def plot_conceptor_quota(layers: dict[str, dict], steps_per_class: int, path: Path) -> Path:
@@ -58,4 +58,20 @@ def plot_potent_spectrum(eigenvalues: np.ndarray, rank: int, site: str, path: Pa
     fig.suptitle(
         f"Potent space of {site}: {rank} of {len(eigenvalues)} directions reach the action", fontsize=10
     )
+    return save_figure(fig, path)
+
+
+def plot_residual_norms(norms: dict[str, np.ndarray], val, corrector, path: Path) -> Path:
+    """Histograms of each role's bounded residual norm |U_k f| over validation states, with the
+    conceptor targets' norms for reference (activation units)."""
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    target = np.linalg.norm(corrector.subspace.lift(val.target), axis=1)
+    top = max([target.max(), *(n.max() for n in norms.values())])
+    bins = np.linspace(0, top, 40)
+    ax.hist(target, bins=bins, histtype="step", color="k", linestyle="--", label="conceptor target")
+    for role, n in norms.items():
+        ax.hist(n, bins=bins, histtype="step", label=role)
+    ax.set_xlabel("|U_k f| on validation states heading into failure (activation units)")
+    ax.set_ylabel("states")
+    ax.legend(fontsize=8)
     return save_figure(fig, path)

@@ -38,7 +38,7 @@ import torch
 
 from vlashield.config import atomic_write_text, config_to_dict
 from vlashield.correction.corrector import Corrector
-from vlashield.correction.training import ROLES, bounded, load_flow
+from vlashield.correction.training import ROLES, load_flow
 from vlashield.evaluation.stats import wilson_interval
 from vlashield.risk.gate import GateConfig, gate_trace
 from vlashield.risk.model import RiskHead
@@ -162,7 +162,7 @@ class _Brancher:
             seed = int(np.random.SeedSequence([self.cfg.seed, int(e["seed"]), step]).generate_state(1)[0])
             fcfg = meta["config"]
             x = flow.sample(cond, torch.Generator().manual_seed(seed), fcfg["sample_steps"], fcfg["method"])
-        lifted = bounded(self.corrector.subspace.lift(x.double().numpy()), meta["figures"]["max_norm"])
+        lifted = self.corrector.residual(x.double().numpy(), meta["figures"]["max_norm"], fcfg["potent_only"])
         return torch.as_tensor(lifted[0], dtype=torch.float32)
 
     def branch(self, e, env, snapshot, policy_state, records, role: str | None, step: int) -> bool:
@@ -223,6 +223,7 @@ def run_rescue(
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """The oracle-trigger rescue test on the test split (module doc); metrics under ``rescue``."""
+    from vlashield.correction.phase2 import write_phase2_summary
     from vlashield.risk.data import load_split
     from vlashield.risk.phase1 import read_metrics, update_metrics
     from vlashield.risk.training import load_risk_head, predict
@@ -275,4 +276,12 @@ def run_rescue(
         if progress is not None:
             progress(i + 1, len(points))
     summary = rescue_summary(rows, cfg.roles) | {"config": config_to_dict(cfg), "gate": setting}
-    return update_metrics(run, {"rescue": summary})
+    flows = read_metrics(run, "flows", "vla-shield train-flow")
+    for role in cfg.roles:
+        flows[role] |= {
+            "rescue_rate": summary[role]["rescue"]["rate"],
+            "harm_rate": summary[role]["harm"]["rate"],
+        }
+    m = update_metrics(run, {"rescue": summary, "flows": flows})
+    write_phase2_summary(run, m)
+    return m

@@ -47,7 +47,6 @@ __all__ = [
     "Conditioner",
     "FlowConfig",
     "FlowStates",
-    "bounded",
     "flow_states",
     "load_flow",
     "save_flow",
@@ -68,6 +67,7 @@ class FlowConfig:
     sample_steps: int = 10
     method: str = "euler"  # euler | midpoint
     max_norm: float | None = None  # bound on |U_k f| (activation units); None = 95th pct of train targets
+    potent_only: bool = False  # keep only the part of U_k f in the site's potent space (vla-shield potent)
     # Optimisation
     batch_size: int = 256
     lr: float = 1e-3
@@ -180,8 +180,9 @@ def train_flow(
     val: FlowStates,
     corrector: Corrector,
     progress: Callable[[int, int], None] | None = None,
-) -> tuple[nn.Module, ResidualFlow, dict[str, Any]]:
-    """Fit one role's flow (and conditioner); returns them with its validation figures (module doc)."""
+) -> tuple[Conditioner, ResidualFlow, dict[str, Any], np.ndarray]:
+    """Fit one role's flow (and conditioner); returns them with its validation figures (module doc) and
+    the bounded residual norms of its validation states (N,)."""
     cfg.validate()
     torch.manual_seed(cfg.seed)
     started = time.time()
@@ -230,24 +231,20 @@ def train_flow(
             break
     flow.load_state_dict(best_state[0])
     conditioner.load_state_dict(best_state[1])
-    figures = _figures(cfg, flow, conditioner, val, basis, max_norm)
+    figures, norms = _figures(cfg, flow, conditioner, val, corrector, max_norm)
     figures |= {
         "val_loss": best,
         "best_epoch": best_epoch,
         "max_norm": max_norm,
         "seconds": round(time.time() - started, 1),
     }
-    return conditioner, flow, figures
-
-
-def bounded(delta: np.ndarray, max_norm: float) -> np.ndarray:
-    """Rows of ``delta`` (N, D) scaled down to norm <= max_norm."""
-    norm = np.linalg.norm(delta, axis=1, keepdims=True)
-    return delta * np.minimum(1.0, max_norm / np.maximum(norm, 1e-12))
+    return conditioner, flow, figures, norms
 
 
 @torch.no_grad()
-def _figures(cfg, flow, conditioner, val: FlowStates, basis, max_norm) -> dict[str, float]:
+def _figures(
+    cfg, flow, conditioner, val: FlowStates, corrector: Corrector, max_norm
+) -> tuple[dict, np.ndarray]:
     cond = conditioner(*[torch.as_tensor(v, dtype=torch.float32) for v in (val.z, val.task, val.window)])
     draws = [
         flow.sample(cond, torch.Generator().manual_seed(cfg.seed + i), cfg.sample_steps, cfg.method)
@@ -255,12 +252,12 @@ def _figures(cfg, flow, conditioner, val: FlowStates, basis, max_norm) -> dict[s
         .numpy()
         for i in range(8)
     ]
-    lifted = [bounded(d @ basis.T, max_norm) for d in draws]
+    lifted = [corrector.residual(d, max_norm, cfg.potent_only) for d in draws]
     norms = np.linalg.norm(lifted[0], axis=1)
-    target = val.target @ basis.T
+    target = corrector.subspace.lift(val.target)
     target_norm = np.linalg.norm(target, axis=1)
     cosine = np.sum(lifted[0] * target, axis=1) / np.maximum(norms * target_norm, 1e-12)
-    return {
+    figures = {
         "residual_norm": float(norms.mean()),
         "mean_residual_norm": float(np.linalg.norm(np.mean(lifted, axis=0), axis=1).mean()),
         "target_norm": float(np.median(target_norm)),
@@ -268,6 +265,7 @@ def _figures(cfg, flow, conditioner, val: FlowStates, basis, max_norm) -> dict[s
         "direction_cosine": float(cosine.mean()),
         "val_states": len(val.a),
     }
+    return figures, norms
 
 
 def save_flow(folder: Path, conditioner: Conditioner, flow: ResidualFlow, meta: dict[str, Any]) -> None:
