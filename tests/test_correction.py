@@ -391,7 +391,8 @@ def test_rescue_test_replays_stored_episodes_and_branches_every_role(tmp_path, t
     m = run_rescue(ds, run, policy, RescueConfig(budget=4, max_failed=1))["rescue"]
     assert m["failed_points"] >= 1 and m["successful_points"] == 0
     flows = json.loads((run / "metrics.json").read_text())["flows"]
-    assert {"rescue_rate", "harm_rate", "val_loss", "residual_norm", "nonzero_frac"} <= set(flows["conceptor"])
+    keys = {"rescue_rate", "harm_rate", "val_loss", "residual_norm", "nonzero_frac"}
+    assert keys <= set(flows["conceptor"])
     assert "Oracle-trigger rescue test" in (run / "summary.md").read_text()
     rows = json.loads((run / "rescue_rows.json").read_text())["rows"]
     assert all(
