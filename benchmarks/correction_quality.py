@@ -9,7 +9,9 @@ own artifacts stay as they were. For each flow seed: ``fit-subspace`` then ``tra
 roles), timed together in this process (one torch thread); then one ``potent`` split (one held-out
 episode per task). Targets (issue 12): fitting subspace + conceptors + flow within 5 minutes; the
 conceptor residual's norm at least 10x both controls' (reported as the ratio per seed, per-sample and
-noise-free). The oracle-trigger rescue test is not built yet, so its targets are not measured here.
+noise-free). The oracle-trigger rescue test is not run here: the quick preset's test split holds one or
+two failed action- or joint-noise episodes, too few for a rate; run ``vla-shield rescue-test`` on a larger
+collection (README, docs/correction.md).
 """
 
 from __future__ import annotations
@@ -76,7 +78,7 @@ def main() -> None:
                 for r in rows
                 for c in ("gaussian", "own_encoder")
             ),
-            "rescue": "not measured: the oracle-trigger rescue test is not built yet",
+            "rescue": "not measured here: vla-shield rescue-test on a larger collection (docstring)",
         },
     }
     atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
