@@ -401,3 +401,19 @@ def test_rescue_test_replays_stored_episodes_and_branches_every_role(tmp_path, t
     before = (run / "rescue_rows.json").stat().st_mtime_ns
     run_rescue(ds, run, policy, RescueConfig(budget=4, max_failed=1))  # resumes: nothing left to run
     assert (run / "rescue_rows.json").stat().st_mtime_ns == before
+
+
+def test_fit_subspace_command_and_its_error(tmp_path, capsys):
+    from vlashield.cli.main import main
+
+    from .conftest import write_synthetic_rollouts
+
+    write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
+    data, run = str(tmp_path / "data"), tmp_path / "run"
+    assert main(["fit-subspace", data, "--run", str(run), "--components", "4"]) == 2
+    assert "run `vla-shield probe` on this run folder first" in capsys.readouterr().err
+    run.mkdir()
+    (run / "metrics.json").write_text(json.dumps({"injection_site": {"site": "expert.layer.1"}}))
+    assert main(["fit-subspace", data, "--run", str(run), "--components", "4"]) == 0
+    assert "site expert.layer.1: 4 components explain" in capsys.readouterr().out
+    assert "## Phase 2" in (run / "summary.md").read_text()

@@ -10,40 +10,48 @@ from vlashield.cli.common import out, progress_bar, with_progress
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
-    p = commands.add_parser(
+    def command(name: str, help: str, description: str, run, run_holds: str) -> argparse.ArgumentParser:
+        p = commands.add_parser(name, help=help, description=description)
+        p.add_argument("data", help="split rollout dataset (vla-shield collect, then dataset split)")
+        p.add_argument("--run", dest="run_dir", required=True, help=f"run folder holding {run_holds}")
+        p.set_defaults(run=run)
+        return p
+
+    def policy_option(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--policy", default="pretrained", help="policy folder (default: the shipped TinyVLA)")
+
+    p = command(
         "fit-subspace",
-        help="PCA subspace and conceptors at the correction site (Figure 4)",
-        description="Fit the PCA subspace U_k of the correction site (default: the injection site `probe` "
-        "chose) and conceptors per behavioural class and failure type on the training episodes; save "
-        "them as RUN/corrector/; Figure 4 (conceptor quota by layer and class) and the spectra.",
+        "PCA subspace and conceptors at the correction site (Figure 4)",
+        "Fit the PCA subspace U_k of the correction site (default: the injection site `probe` chose) and "
+        "conceptors per behavioural class and failure type on the training episodes; save them as "
+        "RUN/corrector/; Figure 4 (conceptor quota by layer and class) and the spectra.",
+        run_fit_subspace,
+        "a Phase 1 run (vla-shield phase1)",
     )
-    p.add_argument("data", help="split rollout dataset (vla-shield collect, then dataset split)")
-    p.add_argument("--run", dest="run_dir", required=True, help="Phase 1 run folder (vla-shield phase1)")
     p.add_argument("--site", help="correction site (default: the run's injection site)")
     p.add_argument("--components", type=int, default=48, help="subspace dimension k (default 48)")
     p.add_argument("--aperture", type=float, help="conceptor aperture (default: Jaeger's rule on train)")
-    p.set_defaults(run=run_fit_subspace)
-    p = commands.add_parser(
+    p = command(
         "potent",
-        help="potent / null split of the correction site (which directions reach the action)",
-        description="Run the frozen policy on held-out validation episodes from their seeds, take the "
-        "Jacobian of the action chunk with respect to the corrector's site, and add the potent basis "
-        "(99%% of mean J^T J) to RUN/corrector/; report how much of the site's variance lies in it.",
+        "potent / null split of the correction site (which directions reach the action)",
+        "Run the frozen policy on held-out validation episodes from their seeds, take the Jacobian of the "
+        "action chunk with respect to the corrector's site, and add the potent basis (99%% of mean J^T J) "
+        "to RUN/corrector/; report how much of the site's variance lies in it.",
+        run_potent,
+        "RUN/corrector/ (vla-shield fit-subspace)",
     )
-    p.add_argument("data", help="split rollout dataset the corrector was fitted on")
-    p.add_argument("--run", dest="run_dir", required=True, help="run folder holding RUN/corrector/")
-    p.add_argument("--policy", default="pretrained", help="policy folder (default: the shipped TinyVLA)")
+    policy_option(p)
     p.add_argument("--per-task", type=int, default=2, help="held-out episodes per task (default 2)")
-    p.set_defaults(run=run_potent)
-    p = commands.add_parser(
+    p = command(
         "train-flow",
-        help="the flow-matching residual and its controls (Table 4)",
-        description="Train the conditional flow-matching residual f(z_t, c) on the corrector's training "
-        "states (conceptor targets), and the Gaussian and own-encoder controls, early-stopped on val; "
-        "saved as RUN/corrector/flow_<role>.",
+        "the flow-matching residual and its controls (Table 4)",
+        "Train the conditional flow-matching residual f(z_t, c) on the corrector's training states "
+        "(conceptor targets), and the Gaussian and own-encoder controls, early-stopped on val; saved as "
+        "RUN/corrector/flow_<role>.",
+        run_train_flow,
+        "the risk head and RUN/corrector/",
     )
-    p.add_argument("data", help="split rollout dataset the corrector was fitted on")
-    p.add_argument("--run", dest="run_dir", required=True, help="run folder with the risk head and corrector")
     p.add_argument(
         "--target",
         default="all",
@@ -53,25 +61,21 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=60, help="maximum epochs (early stopping on val loss)")
     p.add_argument("--max-norm", type=float, help="bound on |U_k f| (default: 95th pct of train targets)")
     p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(run=run_train_flow)
-    p = commands.add_parser(
+    p = command(
         "rescue-test",
-        help="the correction's value with an oracle trigger: restored branches with and without it",
-        description="Restore held-out test episodes at the Phase 1 gate's first alarm and at t_f - H (failed "
-        "episodes of the chosen families) or at a random step (successful ones), and continue with each "
-        "role's correction for --budget steps and with the scripted expert; rescue and harm rates with "
-        "Wilson intervals (resumable).",
+        "the correction's value with an oracle trigger: restored branches with and without it",
+        "Restore held-out test episodes at the Phase 1 gate's first alarm and at t_f - H (failed episodes "
+        "of the chosen families) or at a random step (successful ones), and continue with each role's "
+        "correction for --budget steps and with the scripted expert; rescue and harm rates with Wilson "
+        "intervals (resumable).",
+        run_rescue,
+        "the risk head, its gate, RUN/corrector/ and the flows",
     )
-    p.add_argument("data", help="split rollout dataset")
-    p.add_argument(
-        "--run", dest="run_dir", required=True, help="run folder with head, gate, corrector, flows"
-    )
-    p.add_argument("--policy", default="pretrained", help="policy folder (default: the shipped TinyVLA)")
+    policy_option(p)
     p.add_argument("--budget", type=int, default=20, help="steps the correction stays on (default 20)")
     p.add_argument("--families", default="action_noise,joint_noise", help="families of the failed episodes")
     p.add_argument("--max-failed", type=int, help="at most this many failed episodes")
     p.add_argument("--max-successful", type=int, help="at most this many successful episodes")
-    p.set_defaults(run=run_rescue)
 
 
 def run_fit_subspace(args: argparse.Namespace) -> int:
