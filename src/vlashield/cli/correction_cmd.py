@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import argparse
 
-from vlashield.cli.common import out, progress_bar, with_progress
+from vlashield.cli.common import out, progress_bar, with_progress, write_json
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
@@ -76,6 +76,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     p.add_argument("--families", default="action_noise,joint_noise", help="families of the failed episodes")
     p.add_argument("--max-failed", type=int, help="at most this many failed episodes")
     p.add_argument("--max-successful", type=int, help="at most this many successful episodes")
+    p.add_argument("--out", help="also write the rescue summary to this JSON file")
 
 
 def run_fit_subspace(args: argparse.Namespace) -> int:
@@ -174,5 +175,7 @@ def run_rescue(args: argparse.Namespace) -> int:
     dataset, policy = RolloutDataset(args.data), load_policy(args.policy)
     m = with_progress("restore points", lambda progress: rescue(dataset, args.run_dir, policy, cfg, progress))
     out.print(rescue_table(m["rescue"]))
+    if args.out:
+        write_json(args.out, m["rescue"] | {"data": str(dataset.path), "run": str(args.run_dir)})
     out.print(f"wrote {args.run_dir}/rescue_rows.json and {args.run_dir}/metrics.json")
     return 0
