@@ -401,6 +401,9 @@ def test_rescue_test_replays_stored_episodes_and_branches_every_role(tmp_path, t
     before = (run / "rescue_rows.json").stat().st_mtime_ns
     run_rescue(ds, run, policy, RescueConfig(budget=4, max_failed=1))  # resumes: nothing left to run
     assert (run / "rescue_rows.json").stat().st_mtime_ns == before
+    run_train_flow(ds, run, FlowConfig(hidden=16, layers=1, max_epochs=1, seed=1), roles=("conceptor",))
+    run_rescue(ds, run, policy, RescueConfig(budget=4, max_failed=1))  # another flow: measured afresh
+    assert (run / "rescue_rows.json").stat().st_mtime_ns != before
 
 
 def test_fit_subspace_command_and_its_error(tmp_path, capsys):

@@ -217,10 +217,13 @@ def run_train_flow(
     corrector = Corrector.from_pretrained(run / "corrector", fingerprint, dataset.sites)
     head = load_risk_head(run, fingerprint)
     tasks = sorted({e["task"] for e in dataset.episodes})
-    states = {}
+    states, site_std = {}, None
     for split in ("train", "val"):
         data = load_split(dataset, split)
-        states[split] = flow_states(data, predict(head, data)["z"], corrector, tasks, head.config.window)
+        if site_std is None:  # the training split's, for both
+            site_std = np.maximum(data.acts[corrector.site].std(0), 1e-4)
+        z = predict(head, data)["z"]
+        states[split] = flow_states(data, z, corrector, tasks, head.config.window, site_std)
     path = run / "metrics.json"
     flows = (json.loads(path.read_text()) if path.exists() else {}).get("flows", {})  # other roles kept
     norms: dict[str, np.ndarray] = {}
@@ -244,6 +247,7 @@ def run_train_flow(
             "tasks": tasks,
             "failure_types": sorted(set(states["train"].failure_type)),
             "dims": dims,
+            "site_std": site_std.tolist(),
             "figures": figures,
         }
         save_flow(run / "corrector", conditioner, flow, meta)

@@ -22,11 +22,12 @@ state are saved, and each branch continues from them to success or the horizon:
 rescue rate = successes of a role's branch among failed episodes' points (the bare branch fails there);
 harm rate = failures among successful episodes' points; both with Wilson 95% intervals, per role, and
 rescue per failure type and family. Rows are saved after every point (``RUN/rescue_rows.json``); a rerun
-with the same config resumes.
+with the same config and the same flows resumes.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -102,8 +103,7 @@ class _Brancher:
         self.sites = list(dict.fromkeys([*head.site_names, corrector.site]))
         self.experts = {task: ScriptedExpert(task) for task in self.tasks}
         self._envs: dict[str, Any] = {}
-        train_h = dataset.steps(f"act.{corrector.site}", dataset.split_episodes("train")).astype(np.float32)
-        self.site_std = np.maximum(train_h.std(0), 1e-4)
+        self.site_std = np.asarray(next(iter(self.flows.values()))[2]["site_std"])  # as in training
 
     def _env(self, e: dict[str, Any]):
         from vlashield.envs.perturbations import PerturbedEnv, make_variant
@@ -250,8 +250,17 @@ def run_rescue(
         test.episodes, [p[sl] for sl in test.episode_slices()], gate, head.config.horizon, cfg
     )
     path = run / ROWS
+    # rows are reused only for the same config and the same flows (a retrained flow starts afresh)
+    made_with = config_to_dict(cfg) | {
+        "flows": {
+            role: hashlib.sha256((run / "corrector" / f"flow_{role}.safetensors").read_bytes()).hexdigest()[
+                :16
+            ]
+            for role in cfg.roles
+        }
+    }
     saved = json.loads(path.read_text()) if path.exists() else {}
-    rows = saved.get("rows", []) if saved.get("config") == config_to_dict(cfg) else []
+    rows = saved.get("rows", []) if saved.get("config") == made_with else []
     done = {(r["episode"], r["point"]) for r in rows}
     brancher = _Brancher(dataset, policy, head, corrector, run, cfg)
     for i, pt in enumerate(points):
@@ -270,9 +279,7 @@ def run_rescue(
             for role in cfg.roles:
                 row[role] = brancher.branch(e, env, snapshot, policy_state, records, role, pt["step"])
             rows.append(row)
-            atomic_write_text(
-                path, json.dumps({"config": config_to_dict(cfg), "rows": rows}, indent=1) + "\n"
-            )
+            atomic_write_text(path, json.dumps({"config": made_with, "rows": rows}, indent=1) + "\n")
         if progress is not None:
             progress(i + 1, len(points))
     summary = rescue_summary(rows, cfg.roles) | {"config": config_to_dict(cfg), "gate": setting}

@@ -98,9 +98,10 @@ class FlowStates:
 
 
 def flow_states(
-    data: StepData, z: np.ndarray, corrector: Corrector, tasks: list[str], window: int
+    data: StepData, z: np.ndarray, corrector: Corrector, tasks: list[str], window: int, site_std: np.ndarray
 ) -> FlowStates:
-    """The states heading into failure of ``data`` with their conceptor targets (module doc)."""
+    """The states heading into failure of ``data`` with their conceptor targets (module doc); windows
+    standardised with the subspace mean and ``site_std`` (D,), the training split's spread."""
     types = [f for f in FAILURE_TYPES if f"type.{f}" in corrector.conceptors]
     names = np.asarray(FAILURE_TYPES)[data.failure_type]
     rows = np.flatnonzero(class_masks(data)["failure"] & np.isin(names, types))
@@ -111,8 +112,7 @@ def flow_states(
     target = conceptor_targets(a, names[rows], target_maps(corrector.conceptors, types))
     task_of = data.per_step("task")[rows]
     task = (task_of[:, None] == np.asarray(tasks)[None]).astype(np.float32)
-    mean, std = corrector.subspace.mean_, np.maximum(h.std(0), 1e-4)
-    windows = (h[window_indices(rows, data.starts, window)] - mean) / std
+    windows = (h[window_indices(rows, data.starts, window)] - corrector.subspace.mean_) / site_std
     return FlowStates(a, names[rows], target, z[rows], task, windows.astype(np.float32))
 
 
