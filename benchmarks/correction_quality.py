@@ -41,7 +41,6 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/correction_quality.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    import vlashield.envs  # noqa: F401  (the GL backend before the policy: issue 13)
     from vlashield.policies.tinyvla import load_policy
 
     dataset = RolloutDataset(args.data)

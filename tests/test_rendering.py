@@ -52,3 +52,24 @@ def test_speed_measurement_renders_every_step(monkeypatch):
     )
     measure_steps_per_s(E.EnvConfig(task="push", image_size=48, cameras=("corner", "gripperPOV")), steps=7)
     assert len(calls) == 14  # one frame per camera per timed step (images are otherwise lazy)
+
+
+@pytest.mark.parametrize(
+    "first",
+    ["vlashield.policies.tinyvla", "vlashield.policies", "vlashield.correction.phase2", "vlashield.envs"],
+)
+def test_environments_render_whatever_vlashield_module_is_imported_first(first):
+    """A user's three lines may import the policy before the environments: rendering must still work."""
+    import os
+    import subprocess
+
+    code = (
+        f"import {first}\n"
+        "import numpy as np\n"
+        "from vlashield.envs import EnvConfig, MetaWorldTaskEnv\n"
+        "obs, _ = MetaWorldTaskEnv(EnvConfig(task='push')).reset(0)\n"
+        "assert np.asarray(obs['images']['corner']).std() > 0\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]

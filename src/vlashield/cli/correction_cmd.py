@@ -160,7 +160,6 @@ def rescue_table(summary: dict) -> str:
 
 
 def run_rescue(args: argparse.Namespace) -> int:
-    import vlashield.envs  # noqa: F401  (the GL backend before the policy)
     from vlashield.correction.rescue import RescueConfig
     from vlashield.correction.rescue import run_rescue as rescue
     from vlashield.policies.tinyvla import load_policy

@@ -6,9 +6,8 @@ import warnings
 from typing import Any
 
 import numpy as np
-from metaworld.policies import ENV_POLICY_MAP
 
-from vlashield.envs.tasks import get_task
+from vlashield.envs.tasks import get_task  # importing vlashield.envs picks the GL backend first
 
 __all__ = ["ScriptedExpert"]
 
@@ -17,6 +16,8 @@ class ScriptedExpert:
     """The hand-written Meta-World policy for ``task``; stateless, so ``reset`` does nothing."""
 
     def __init__(self, task: str):
+        from metaworld.policies import ENV_POLICY_MAP  # after vlashield.envs chose the GL backend
+
         self.task = get_task(task)
         self._expert = ENV_POLICY_MAP[self.task.env_name]()
 
