@@ -60,6 +60,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--epochs", type=int, default=60, help="maximum epochs (early stopping on val loss)")
     p.add_argument("--max-norm", type=float, help="bound on |U_k f| (default: 95th pct of train targets)")
+    p.add_argument("--potent-only", action="store_true", help="keep only the residual's potent part")
     p.add_argument("--seed", type=int, default=0)
     p = command(
         "rescue-test",
@@ -131,7 +132,9 @@ def run_train_flow(args: argparse.Namespace) -> int:
     from vlashield.correction.training import ROLES, FlowConfig
     from vlashield.rollout.dataset import RolloutDataset
 
-    cfg = FlowConfig(max_epochs=args.epochs, max_norm=args.max_norm, seed=args.seed)
+    cfg = FlowConfig(
+        max_epochs=args.epochs, max_norm=args.max_norm, potent_only=args.potent_only, seed=args.seed
+    )
     roles = ROLES if args.target == "all" else (args.target,)
     with progress_bar() as bar:
         jobs = {role: bar.add_task(f"flow: {role}", total=cfg.max_epochs) for role in roles}
