@@ -65,7 +65,7 @@ def main() -> None:
             print(f"seed {seed}: fitted in {seconds:.0f} s; norm ratios {ratios}", flush=True)
         potent = run_potent(dataset, run, load_policy(), per_task=1)["potent"]
     result = {
-        "data": str(dataset.path),
+        **dataset.provenance(),
         "episodes": {k: len(v) for k, v in dataset.splits().items()},
         "subspace": subspace,
         "seeds": rows,

@@ -44,7 +44,6 @@ from typing import Any
 from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
 from vlashield.risk.phase1 import ABLATION_RUNS, BASELINES, HEAD_VARIANTS, table3_markdown, with_variant
 from vlashield.risk.training import RiskTrainConfig
-from vlashield.rollout.collect import PRESETS
 from vlashield.rollout.dataset import RolloutDataset, with_fresh_test
 
 FRACTIONS = (0.45, 0.2, 0.35)
@@ -237,15 +236,12 @@ def main() -> None:
             table3[name] = {k: m[k] for k in (*keys, "ttf_pearson_prefailure", "silhouette", "auc")}
     rows = [seed_row(results[f"seed_{s}"]) for s in range(args.seeds)]
     result = {
-        "dataset_preset": next(
-            (n for n, c in PRESETS.items() if config_to_dict(c) == dataset.manifest["config"]), "custom"
-        ),
+        **dataset.provenance(),
         "policy_fingerprint": dataset.manifest["policy_fingerprint"],
         "episodes": len(dataset.episodes),
         "split": {k: len(v) for k, v in dataset.splits().items()},
         "test_failures": sum(not e["success"] for e in test_rows),
         "seconds": round(time.time() - started, 1),
-        "test_from": dataset.manifest.get("test_from", "the collection's own test split"),
         "selection": {
             "variants": table,
             "chosen": chosen,

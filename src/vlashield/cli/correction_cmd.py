@@ -178,6 +178,6 @@ def run_rescue(args: argparse.Namespace) -> int:
     m = with_progress("restore points", lambda progress: rescue(dataset, args.run_dir, policy, cfg, progress))
     out.print(rescue_table(m["rescue"]))
     if args.out:
-        write_json(args.out, m["rescue"] | {"data": str(dataset.path), "run": str(args.run_dir)})
+        write_json(args.out, m["rescue"] | dataset.provenance())
     out.print(f"wrote {args.run_dir}/rescue_rows.json and {args.run_dir}/metrics.json")
     return 0

@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.config import atomic_write_text
-from vlashield.rollout.collect import DATASET_SCHEMA, open_shards
+from vlashield.config import atomic_write_text, config_to_dict
+from vlashield.rollout.collect import DATASET_SCHEMA, PRESETS, open_shards
 from vlashield.rollout.store import StoreError
 
 __all__ = ["RolloutDataset", "episode_id", "with_fresh_test"]
@@ -53,6 +53,19 @@ class RolloutDataset:
     @property
     def sites(self) -> dict[str, int]:
         return self.manifest["sites"]
+
+    def provenance(self) -> dict[str, str]:
+        """What a result file records about the data, the same on every machine: the collection preset
+        (``custom`` for any other config) and, for a :func:`with_fresh_test` view, the name of the
+        collection its test split comes from."""
+        preset = next(
+            (n for n, c in PRESETS.items() if config_to_dict(c) == self.manifest["config"]), "custom"
+        )
+        test_from = self.manifest.get("test_from")
+        return {
+            "dataset_preset": preset,
+            "test_from": Path(test_from).name if test_from else "the collection's own test split",
+        }
 
     def episode_steps(self, episode: dict[str, Any], key: str) -> np.ndarray:
         return self.shards[episode["shard"]].episode_steps(episode["episode_index"], key)
