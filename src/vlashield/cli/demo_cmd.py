@@ -103,11 +103,12 @@ def run_demo(args: argparse.Namespace) -> int:
         "[bold]Stage 5/5: Phase 2 (subspace, conceptors, residual flow, potent split, rescue test)[/bold] -> "
         f"{phase1_dir}"
     )
+    policy = load_policy()
     subspace = run_fit_subspace(dataset, phase1_dir)["subspace"]
     flows = run_train_flow(dataset, phase1_dir)["flows"]
     potent = with_progress(
         "held-out episodes",
-        lambda progress: run_potent(dataset, phase1_dir, load_policy(), per_task=1, progress=progress),
+        lambda progress: run_potent(dataset, phase1_dir, policy, per_task=1, progress=progress),
     )["potent"]
     out.print(
         f"{subspace['site']}: {subspace['n_components']} components explain "
@@ -119,7 +120,7 @@ def run_demo(args: argparse.Namespace) -> int:
     out.print(flow_table(flows))
     rescue = with_progress(
         "rescue-test restore points",
-        lambda progress: run_rescue(dataset, phase1_dir, load_policy(), progress=progress),
+        lambda progress: run_rescue(dataset, phase1_dir, policy, progress=progress),
     )["rescue"]
     out.print(rescue_table(rescue))
     return 0

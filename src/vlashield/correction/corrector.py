@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -21,7 +22,7 @@ from vlashield.config import config_from_dict, config_to_dict, load_artifact, sa
 from vlashield.correction.configuration_correction import CorrectionConfig
 from vlashield.correction.subspace import PCASubspace
 
-__all__ = ["Corrector", "bounded"]
+__all__ = ["Corrector", "bounded", "open_corrector"]
 
 STEM = "corrector"
 
@@ -130,3 +131,12 @@ class Corrector:
                 shape = corrector.potent_basis.shape
                 raise ValueError(f"{path}: potent basis {shape} for a site {width} wide")
         return corrector
+
+
+def open_corrector(dataset: Any, run: str | Path, policy: Any | None = None) -> Corrector:
+    """``RUN/corrector/`` for the policy and sites ``dataset`` was collected with; with ``policy`` (the
+    one a stage will run), refuse it unless it is that policy."""
+    fingerprint = dataset.manifest["policy_fingerprint"]
+    if policy is not None and policy.fingerprint() != fingerprint:
+        raise ValueError(f"{dataset.path} was collected with another policy than the one given")
+    return Corrector.from_pretrained(Path(run) / "corrector", fingerprint, dataset.sites)

@@ -36,7 +36,7 @@ from vlashield.correction import plots
 from vlashield.correction.classes import MIN_STEPS, class_masks
 from vlashield.correction.conceptors import Conceptor, choose_aperture
 from vlashield.correction.configuration_correction import CorrectionConfig
-from vlashield.correction.corrector import Corrector
+from vlashield.correction.corrector import Corrector, open_corrector
 from vlashield.correction.potent import JacobianRecorder, potent_basis, variance_fraction
 from vlashield.correction.subspace import PCASubspace
 from vlashield.correction.training import ROLES, FlowConfig, flow_states, save_flow, train_flow
@@ -160,20 +160,16 @@ def run_potent(
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """The potent / null split at the corrector's site over held-out states; metrics under ``potent``."""
-    from vlashield.envs.perturbations import PerturbedEnv, make_variant
-    from vlashield.rollout.episode import observed_env, run_episode
+    from vlashield.rollout.episode import EpisodeEnvs, run_episode
 
     run = Path(run)
-    if policy.fingerprint() != dataset.manifest["policy_fingerprint"]:
-        raise ValueError(f"{dataset.path} was collected with another policy than the one given")
-    widths = {name: spec.width for name, spec in policy.sites.items()}
-    corrector = Corrector.from_pretrained(run / "corrector", dataset.manifest["policy_fingerprint"], widths)
+    corrector = open_corrector(dataset, run, policy)
     site = corrector.site
     recorder = JacobianRecorder(policy, site)
     episodes = held_out_episodes(dataset, per_task)
+    envs = EpisodeEnvs(policy)
     for i, e in enumerate(episodes):
-        env = PerturbedEnv(observed_env(e["task"], policy), make_variant(e["variant"], task=e["task"]))
-        run_episode(env, recorder, int(e["seed"]))
+        run_episode(envs(e["task"], e["variant"]), recorder, int(e["seed"]))
         if progress is not None:
             progress(i + 1, len(episodes))
     basis, eigenvalues = potent_basis(recorder.jacobians, energy)
@@ -214,7 +210,7 @@ def run_train_flow(
     run = Path(run)
     cfg = cfg or FlowConfig()
     fingerprint = dataset.manifest["policy_fingerprint"]
-    corrector = Corrector.from_pretrained(run / "corrector", fingerprint, dataset.sites)
+    corrector = open_corrector(dataset, run)
     head = load_risk_head(run, fingerprint)
     tasks = sorted({e["task"] for e in dataset.episodes})
     states, site_std = {}, None

@@ -38,9 +38,10 @@ import numpy as np
 import torch
 
 from vlashield.config import atomic_write_text, config_to_dict
-from vlashield.correction.corrector import Corrector
+from vlashield.correction.corrector import Corrector, open_corrector
 from vlashield.correction.training import ROLES, load_flow
 from vlashield.evaluation.stats import wilson_interval
+from vlashield.risk.data import window_indices
 from vlashield.risk.gate import GateConfig, gate_trace
 from vlashield.risk.model import RiskHead
 from vlashield.rollout.dataset import RolloutDataset
@@ -96,22 +97,15 @@ class _Brancher:
         self, dataset: RolloutDataset, policy: Any, head: RiskHead, corrector: Corrector, run: Path, cfg
     ):
         from vlashield.policies.scripted import ScriptedExpert
+        from vlashield.rollout.episode import EpisodeEnvs
 
         self.dataset, self.policy, self.head, self.corrector, self.cfg = dataset, policy, head, corrector, cfg
         self.flows = {role: load_flow(run / "corrector", role) for role in cfg.roles}
         self.tasks = next(iter(self.flows.values()))[2]["tasks"]
         self.sites = list(dict.fromkeys([*head.site_names, corrector.site]))
         self.experts = {task: ScriptedExpert(task) for task in self.tasks}
-        self._envs: dict[str, Any] = {}
+        self.envs = EpisodeEnvs(policy)
         self.site_std = np.asarray(next(iter(self.flows.values()))[2]["site_std"])  # as in training
-
-    def _env(self, e: dict[str, Any]):
-        from vlashield.envs.perturbations import PerturbedEnv, make_variant
-        from vlashield.rollout.episode import observed_env
-
-        if e["task"] not in self._envs:
-            self._envs[e["task"]] = observed_env(e["task"], self.policy)
-        return PerturbedEnv(self._envs[e["task"]], make_variant(e["variant"], task=e["task"]))
 
     def _act(self, obs, records: list[dict[str, np.ndarray]], delta: torch.Tensor | None) -> np.ndarray:
         """One step of the policy, recording the sites' pooled activations as collection stores them."""
@@ -131,7 +125,7 @@ class _Brancher:
 
     def replay(self, e: dict[str, Any], step: int):
         """The episode up to ``step`` (exclusive); returns env, obs, its site records and the states."""
-        env = self._env(e)
+        env = self.envs(e["task"], e["variant"])
         obs, _ = env.reset(int(e["seed"]))
         self.policy.reset(int(e["seed"]))
         stored = self.dataset.episode_steps(e, "action")
@@ -147,8 +141,11 @@ class _Brancher:
         self, role: str, e: dict[str, Any], records: list[dict[str, np.ndarray]], step: int
     ) -> torch.Tensor:
         conditioner, flow, meta = self.flows[role]
-        w = self.head.config.window
-        recent = [records[max(len(records) - w + i, 0)] for i in range(w)]  # edge-padded at the start
+        last = np.array([len(records) - 1])  # the window the head reads in training: edge-padded at step 0
+        recent = [
+            records[i]
+            for i in window_indices(last, np.zeros(len(records), dtype=int), self.head.config.window)[0]
+        ]
         windows = {
             s: torch.as_tensor(np.stack([r[s] for r in recent]), dtype=torch.float32)[None]
             for s in self.head.site_names
@@ -231,13 +228,8 @@ def run_rescue(
     cfg = cfg or RescueConfig()
     cfg.validate()
     run = Path(run)
-    fingerprint = dataset.manifest["policy_fingerprint"]
-    if policy.fingerprint() != fingerprint:
-        raise ValueError(f"{dataset.path} was collected with another policy than the one given")
-    head = load_risk_head(run, fingerprint)
-    corrector = Corrector.from_pretrained(
-        run / "corrector", fingerprint, {n: s.width for n, s in policy.sites.items()}
-    )
+    corrector = open_corrector(dataset, run, policy)
+    head = load_risk_head(run, dataset.manifest["policy_fingerprint"])
     setting = read_metrics(run, "gate_chosen_on_val", "vla-shield sweep-gate")["val"]
     if setting is None:
         raise ValueError(

@@ -186,8 +186,7 @@ def train_flow(
     cfg.validate()
     torch.manual_seed(cfg.seed)
     started = time.time()
-    basis = corrector.subspace.basis_
-    lifted_norm = np.linalg.norm(train.target @ basis.T, axis=1)
+    lifted_norm = np.linalg.norm(corrector.subspace.lift(train.target), axis=1)
     max_norm = cfg.max_norm or float(np.quantile(lifted_norm, 0.95))
     x1_train = _gaussian_like(train.target, cfg.seed) if cfg.role == "gaussian" else train.target
     x1_val = _gaussian_like(val.target, cfg.seed + 1) if cfg.role == "gaussian" else val.target

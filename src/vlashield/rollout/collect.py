@@ -113,6 +113,7 @@ class EpisodeCollector:
         import torch
 
         from vlashield.policies.tinyvla import load_policy
+        from vlashield.rollout.episode import EpisodeEnvs
         from vlashield.rollout.replay import CounterfactualReplayer
 
         torch.set_num_threads(1)
@@ -120,24 +121,16 @@ class EpisodeCollector:
         self.policy = load_policy(cfg.policy)
         self.sites = list(cfg.sites) or self.policy.capture_sites
         self.store = EpisodeStore(shard_dir, SHARD_SCHEMA, config_to_dict(cfg), allow_config_change=append)
-        self._envs: dict[str, Any] = {}
+        self._envs = EpisodeEnvs(self.policy)
         self._replayers = {task: CounterfactualReplayer(task) for task in cfg.tasks}
-
-    def _env(self, task: str):
-        from vlashield.rollout.episode import observed_env
-
-        if task not in self._envs:
-            self._envs[task] = observed_env(task, self.policy)
-        return self._envs[task]
 
     def run(self, task: str, variant: str, seed: int) -> dict[str, Any]:
         """Collect, label and commit one episode; returns its episode row."""
-        from vlashield.envs.perturbations import PerturbedEnv, make_variant
         from vlashield.rollout.episode import run_episode
         from vlashield.rollout.replay import label_trajectory
 
         started = time.time()
-        env = PerturbedEnv(self._env(task), make_variant(variant, task=task))
+        env = self._envs(task, variant)
         acts: dict[str, list[np.ndarray]] = {site: [] for site in self.sites}
         fresh: list[bool] = []
         with self.policy.read(self.sites, self.cfg.read_step) as capture:

@@ -9,10 +9,10 @@ from typing import Any
 import numpy as np
 
 from vlashield.envs.metaworld_env import EnvSnapshot, PhysicsSignals
-from vlashield.envs.perturbations import PerturbedEnv
+from vlashield.envs.perturbations import PerturbedEnv, make_variant
 from vlashield.policies.base import Policy
 
-__all__ = ["Trajectory", "observed_env", "run_episode"]
+__all__ = ["EpisodeEnvs", "Trajectory", "observed_env", "run_episode"]
 
 
 @dataclass
@@ -53,6 +53,20 @@ def observed_env(task: str, policy: Any):
 
     cfg = policy.config
     return MetaWorldTaskEnv(EnvConfig(task=task, cameras=cfg.cameras, image_size=cfg.image_size))
+
+
+class EpisodeEnvs:
+    """``envs(task, variant)``: the perturbed environment of an episode as ``policy`` sees it; one rendered
+    task environment per task, made on first use and reused by every later episode of that task."""
+
+    def __init__(self, policy: Any):
+        self.policy = policy
+        self._tasks: dict[str, Any] = {}
+
+    def __call__(self, task: str, variant: str) -> PerturbedEnv:
+        if task not in self._tasks:
+            self._tasks[task] = observed_env(task, self.policy)
+        return PerturbedEnv(self._tasks[task], make_variant(variant, task=task))
 
 
 def run_episode(
