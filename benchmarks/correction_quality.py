@@ -41,7 +41,7 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/correction_quality.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    from vlashield.policies.tinyvla import load_policy
+    from vlashield.policies.factory import load_policy
 
     dataset = RolloutDataset(args.data)
     rows = []

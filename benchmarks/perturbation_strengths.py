@@ -20,7 +20,7 @@ from pathlib import Path
 from vlashield.config import atomic_write_text
 from vlashield.envs.perturbations import VARIANTS
 from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
-from vlashield.policies.tinyvla import load_policy
+from vlashield.policies.factory import load_policy
 from vlashield.rollout.check import expert_success
 
 GRID = {

@@ -191,7 +191,7 @@ def test_potent_split_on_a_policy_and_its_corrector(tmp_path, tiny_policy_dir):
     from vlashield.correction.phase2 import held_out_episodes, run_fit_subspace, run_potent
     from vlashield.correction.potent import JacobianRecorder
     from vlashield.envs.perturbations import PerturbedEnv, make_variant
-    from vlashield.policies.tinyvla import load_policy
+    from vlashield.policies.factory import load_policy
     from vlashield.rollout.collect import CollectConfig, collect
     from vlashield.rollout.dataset import RolloutDataset
     from vlashield.rollout.episode import observed_env, run_episode
@@ -352,42 +352,19 @@ def test_rescue_points_and_summary():
     )
 
 
-def test_rescue_test_replays_stored_episodes_and_branches_every_role(tmp_path, tiny_policy_dir):
+def test_rescue_test_replays_stored_episodes_and_branches_every_role(tmp_path, tiny_run, tiny_policy_dir):
     """End to end on a random tiny policy: it fails everything, so the conceptors are written by hand."""
+    import shutil
+
     from vlashield.correction.phase2 import run_train_flow
     from vlashield.correction.rescue import RescueConfig, run_rescue
     from vlashield.correction.training import FlowConfig
-    from vlashield.policies.tinyvla import load_policy
-    from vlashield.risk.data import load_split
-    from vlashield.risk.model import RiskHeadConfig
-    from vlashield.risk.phase1 import run_train
-    from vlashield.risk.training import RiskTrainConfig
-    from vlashield.rollout.collect import CollectConfig, collect
-    from vlashield.rollout.dataset import RolloutDataset
+    from vlashield.policies.factory import load_policy
 
-    cfg = CollectConfig(policy=tiny_policy_dir, tasks=("push",), variants={"action_noise/continuous": 4})
-    collect(cfg, tmp_path / "data", workers=0)
-    ds = RolloutDataset(tmp_path / "data")
-    ds.split((0.5, 0.25, 0.25))
+    ds, shared = tiny_run
     run = tmp_path / "run"
-    run_train(
-        ds, run, RiskTrainConfig(head=RiskHeadConfig(window=4, channels=16, z_dim=16, heads=2), max_epochs=1)
-    )
-    train = load_split(ds, "train")
-    site = "expert.layer.5"
-    sub = PCASubspace(4).fit(train.acts[site])
-    a = sub.project(train.acts[site])
-    types = sorted({e["failure_type"] for e in ds.episodes})
-    conceptors = {"success": Conceptor(2.0).fit(a[: len(a) // 2]).C_}
-    conceptors |= {f"type.{t}": Conceptor(2.0).fit(a[len(a) // 2 :]).C_ for t in types}
+    shutil.copytree(shared, run)
     policy = load_policy(tiny_policy_dir)
-    Corrector(
-        CorrectionConfig(n_components=4), site, policy.fingerprint(), sub, 2.0, conceptors
-    ).save_pretrained(run / "corrector")
-    run_train_flow(ds, run, FlowConfig(hidden=16, layers=1, max_epochs=1))
-    gate = {"delta_high": 0.5, "delta_low": 0.2, "exit_steps": 1}
-    metrics = json.loads((run / "metrics.json").read_text())
-    (run / "metrics.json").write_text(json.dumps(metrics | {"gate_chosen_on_val": {"val": gate}}))
     m = run_rescue(ds, run, policy, RescueConfig(budget=4, max_failed=1))["rescue"]
     assert m["failed_points"] >= 1 and m["successful_points"] == 0
     flows = json.loads((run / "metrics.json").read_text())["flows"]

@@ -62,18 +62,18 @@ def test_read_step_selects_one_firing(policy):
 
 def test_zero_delta_is_bit_identical_and_nonzero_changes_actions(policy):
     policy.reset(3)
-    base = policy.predict_action_chunk(observation())
+    base = policy.predict_action_chunk(observation())[0]
     with policy.write("expert.layer.3", torch.zeros(32)):
         policy.reset(3)
-        same = policy.predict_action_chunk(observation())
+        same = policy.predict_action_chunk(observation())[0]
     np.testing.assert_array_equal(base, same)
     # (a constant vector would be invisible: every LayerNorm downstream subtracts the feature mean)
     with policy.write("expert.layer.3", torch.randn(32, generator=torch.Generator().manual_seed(0))):
         policy.reset(3)
-        moved = policy.predict_action_chunk(observation())
+        moved = policy.predict_action_chunk(observation())[0]
     assert np.abs(moved - base).max() > 1e-4
     policy.reset(3)
-    np.testing.assert_array_equal(policy.predict_action_chunk(observation()), base)  # hook removed
+    np.testing.assert_array_equal(policy.predict_action_chunk(observation())[0], base)  # hook removed
 
 
 def test_write_at_chosen_steps_and_callable(policy):
@@ -130,6 +130,58 @@ def test_action_queue_and_determinism(policy):
     assert chunk_flags == [i % n == 0 for i in range(6)]
 
 
+def test_chunk_noise_is_keyed_on_seed_and_step_so_flushing_keeps_runs_paired(policy):
+    obs = observation()
+    policy.reset(7)
+    plain = [policy.select_action(obs) for _ in range(6)]  # chunks at steps 0 and 4
+    policy.reset(7)
+    flushed = []
+    for t in range(6):
+        if t in (2, 4):
+            policy.flush()  # a new chunk at steps 2 and 4, no reseeding
+        flushed.append(policy.select_action(obs))
+        assert policy.new_chunk == (t in (0, 2, 4))
+    np.testing.assert_array_equal(np.array(flushed[:2]), np.array(plain[:2]))
+    assert np.abs(flushed[2] - plain[2]).max() > 1e-6  # step 2's chunk starts from step 2's noise
+    np.testing.assert_array_equal(flushed[4], plain[4])  # same seed and step: the same chunk
+    policy.reset(8)
+    assert np.abs(policy.select_action(obs) - plain[0]).max() > 1e-6  # another episode seed
+
+
+def test_candidate_chunks_share_one_prefix_and_candidate_zero_is_the_acted_chunk(policy):
+    obs = observation()
+    fired = []
+    handle = policy.model.connector.register_forward_hook(lambda *a: fired.append(1))
+    try:
+        policy.reset(5)
+        chunks = policy.predict_action_chunk(obs, num_samples=4)
+    finally:
+        handle.remove()
+    assert chunks.shape == (4, *policy.chunk_shape) and len(fired) == 1
+    assert min(np.abs(chunks[0] - chunks[i]).max() for i in (1, 2, 3)) > 1e-6
+    policy.reset(5)
+    np.testing.assert_array_equal(policy.predict_action_chunk(obs)[0], chunks[0])
+    np.testing.assert_array_equal(policy.select_action(obs), chunks[0][0])
+    noise = torch.zeros(2, *policy.chunk_shape)
+    explicit = policy.predict_action_chunk(obs, num_samples=2, noise=noise)
+    np.testing.assert_array_equal(explicit[0], explicit[1])
+    with pytest.raises(ValueError, match="noise must be"):
+        policy.predict_action_chunk(obs, num_samples=3, noise=noise)
+    policy.reset(5)
+    policy.enqueue(chunks[2])
+    np.testing.assert_array_equal(policy.select_action(obs), chunks[2][0])
+    assert policy.queued == policy.n_action_steps - 1 and policy.step == 1
+
+
+def test_load_policy_factory_names_its_kinds(tiny_policy_dir):
+    from vlashield.policies.factory import load_policy
+
+    a, b = load_policy(tiny_policy_dir), load_policy(f"tinyvla:{tiny_policy_dir}")
+    assert a.fingerprint() == b.fingerprint()
+    with pytest.raises(ValueError, match="unknown policy kind 'robot'"):
+        load_policy("robot:somewhere")
+
+
 def test_bad_observations_rejected(policy):
     obs = observation()
     del obs["images"]["gripperPOV"]
@@ -148,7 +200,7 @@ def test_save_load_roundtrip_and_corrupt_file(policy, tmp_path):
     policy.reset(2)
     loaded.reset(2)
     np.testing.assert_array_equal(
-        loaded.predict_action_chunk(observation()), policy.predict_action_chunk(observation())
+        loaded.predict_action_chunk(observation())[0], policy.predict_action_chunk(observation())[0]
     )
     data = (tmp_path / "p" / "model.safetensors").read_bytes()
     (tmp_path / "p" / "model.safetensors").write_bytes(data[: len(data) // 2])
@@ -198,22 +250,28 @@ def test_generic_adapter_with_split_read_and_write_points():
     }
     x = torch.randn(1, 8)  # (B, D): no token axis, so reads keep the tensor itself (cloned)
 
-    def predict(batch, generator):
-        return model(batch["x"])[:, None].expand(1, 4, 2)
+    def predict(batch, noise):
+        return model(batch["x"])[:, None].expand(len(noise), 4, 2)
 
-    policy = HookedPolicy(model, sites, predict, n_action_steps=2, preprocess=lambda obs: {"x": obs})
+    policy = HookedPolicy(
+        model, sites, predict, chunk_shape=(4, 2), n_action_steps=2, preprocess=lambda obs: {"x": obs}
+    )
     with policy.read(["expert.layer.0"]) as cap:
-        base = policy.predict_action_chunk(x)
+        base = policy.predict_action_chunk(x)[0]
     h0 = x + model.layers[0].mlp(model.layers[0].input_layernorm(x))
     torch.testing.assert_close(cap.latest()["expert.layer.0"], h0)
     delta = torch.randn(8)
     with policy.write("expert.layer.0", delta), policy.read(["expert.layer.0"]) as cap2:
         policy.predict_action_chunk(x)
     torch.testing.assert_close(cap2.latest()["expert.layer.0"], h0 + delta)
-    np.testing.assert_array_equal(policy.predict_action_chunk(x), base)
+    np.testing.assert_array_equal(policy.predict_action_chunk(x)[0], base)
     with pytest.raises(ValueError, match="does not exist"):
         HookedPolicy(
-            model, {"bad": SiteSpec("bad", HookPoint("layers.9"), None, 8, True)}, predict, n_action_steps=1
+            model,
+            {"bad": SiteSpec("bad", HookPoint("layers.9"), None, 8, True)},
+            predict,
+            chunk_shape=(4, 2),
+            n_action_steps=1,
         )
 
 
@@ -222,10 +280,10 @@ def test_chunk_jacobian_matches_finite_differences_and_leaves_acting_unchanged(p
     policy.reset(5)
     with policy.read(["expert.layer.3"]) as capture:
         jacobian = policy.chunk_jacobian(obs, "expert.layer.3")
-        chunk = policy.predict_action_chunk(obs)
+        chunk = policy.predict_action_chunk(obs)[0]
         assert len(capture.records) == 1  # the Jacobian's passes left no reads behind
     policy.reset(5)
-    np.testing.assert_array_equal(chunk, policy.predict_action_chunk(obs))  # same noise as without it
+    np.testing.assert_array_equal(chunk, policy.predict_action_chunk(obs)[0])  # same noise as without it
     assert jacobian.shape == (chunk.size, 32)
     direction = torch.randn(32, generator=torch.Generator().manual_seed(1)).double()
     eps = 1e-3
@@ -233,7 +291,7 @@ def test_chunk_jacobian_matches_finite_differences_and_leaves_acting_unchanged(p
     for sign in (1, -1):
         policy.reset(5)
         with policy.write("expert.layer.3", (sign * eps * direction).float()):
-            moved.append(policy.predict_action_chunk(obs).ravel())
+            moved.append(policy.predict_action_chunk(obs)[0].ravel())
     finite = (moved[0] - moved[1]) / (2 * eps)
     np.testing.assert_allclose(jacobian @ direction.numpy(), finite, atol=2e-3, rtol=0.05)
     assert policy.queued == 0
@@ -245,7 +303,7 @@ def test_chunk_jacobian_matches_finite_differences_and_leaves_acting_unchanged(p
 def test_policy_and_perturbed_env_state_restore_reproduces_the_episode(tiny_policy_dir):
     """A branch restored at step t and run without injection is the original episode, step for step."""
     from vlashield.envs.perturbations import PerturbedEnv, make_variant
-    from vlashield.policies.tinyvla import load_policy
+    from vlashield.policies.factory import load_policy
     from vlashield.rollout.episode import observed_env
 
     policy = load_policy(tiny_policy_dir)

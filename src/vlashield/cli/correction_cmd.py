@@ -101,7 +101,7 @@ def run_fit_subspace(args: argparse.Namespace) -> int:
 
 def run_potent(args: argparse.Namespace) -> int:
     from vlashield.correction.phase2 import run_potent as potent
-    from vlashield.policies.tinyvla import load_policy
+    from vlashield.policies.factory import load_policy
     from vlashield.rollout.dataset import RolloutDataset
 
     dataset, policy = RolloutDataset(args.data), load_policy(args.policy)
@@ -165,7 +165,7 @@ def rescue_table(summary: dict) -> str:
 def run_rescue(args: argparse.Namespace) -> int:
     from vlashield.correction.rescue import RescueConfig
     from vlashield.correction.rescue import run_rescue as rescue
-    from vlashield.policies.tinyvla import load_policy
+    from vlashield.policies.factory import load_policy
     from vlashield.rollout.dataset import RolloutDataset
 
     cfg = RescueConfig(

@@ -47,7 +47,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from vlashield.correction.phase2 import run_fit_subspace, run_potent, run_train_flow
     from vlashield.correction.rescue import run_rescue
     from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
-    from vlashield.policies.tinyvla import load_policy
+    from vlashield.policies.factory import load_policy
     from vlashield.risk.phase1 import run_phase1, too_small_for_phase1
     from vlashield.rollout.check import CheckConfig, run_check
     from vlashield.rollout.collect import PRESETS, collect

@@ -6,7 +6,16 @@ import argparse
 import sys
 
 from vlashield import __version__
-from vlashield.cli import collect_cmd, correction_cmd, demo_cmd, demos_cmd, env_cmd, policy_cmd, risk_cmd
+from vlashield.cli import (
+    collect_cmd,
+    correction_cmd,
+    demo_cmd,
+    demos_cmd,
+    env_cmd,
+    policy_cmd,
+    risk_cmd,
+    shield_cmd,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -16,7 +25,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"vla-shield {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (demo_cmd, env_cmd, demos_cmd, policy_cmd, collect_cmd, risk_cmd, correction_cmd):
+    for module in (
+        demo_cmd,
+        env_cmd,
+        demos_cmd,
+        policy_cmd,
+        collect_cmd,
+        risk_cmd,
+        correction_cmd,
+        shield_cmd,
+    ):
         module.add_parser(commands)
     return parser
 

@@ -39,11 +39,12 @@ import torch
 
 from vlashield.config import atomic_write_text, config_to_dict
 from vlashield.correction.corrector import Corrector, open_corrector
-from vlashield.correction.training import ROLES, load_flow
+from vlashield.correction.online import ResidualCorrection
+from vlashield.correction.training import ROLES
 from vlashield.evaluation.stats import wilson_interval
-from vlashield.risk.data import window_indices
 from vlashield.risk.gate import GateConfig, gate_trace
 from vlashield.risk.model import RiskHead
+from vlashield.risk.monitor import RiskMonitor
 from vlashield.rollout.dataset import RolloutDataset
 
 __all__ = ["RescueConfig", "rescue_points", "rescue_summary", "run_rescue"]
@@ -99,84 +100,76 @@ class _Brancher:
         from vlashield.policies.scripted import ScriptedExpert
         from vlashield.rollout.episode import EpisodeEnvs
 
-        self.dataset, self.policy, self.head, self.corrector, self.cfg = dataset, policy, head, corrector, cfg
-        self.flows = {role: load_flow(run / "corrector", role) for role in cfg.roles}
-        self.tasks = next(iter(self.flows.values()))[2]["tasks"]
-        self.sites = list(dict.fromkeys([*head.site_names, corrector.site]))
-        self.experts = {task: ScriptedExpert(task) for task in self.tasks}
+        self.dataset, self.policy, self.cfg = dataset, policy, cfg
+        self.corrections = {
+            role: ResidualCorrection(corrector, run / "corrector", role) for role in cfg.roles
+        }
+        self.site = corrector.site
+        dtype = dataset.manifest["config"].get("activation_dtype", "float16")
+        self.monitor = RiskMonitor(head, [corrector.site], dtype)
+        tasks = next(iter(self.corrections.values())).tasks
+        self.experts = {task: ScriptedExpert(task) for task in tasks}
         self.envs = EpisodeEnvs(policy)
-        self.site_std = np.asarray(next(iter(self.flows.values()))[2]["site_std"])  # as in training
+        self._record: dict[str, np.ndarray] | None = None
 
-    def _act(self, obs, records: list[dict[str, np.ndarray]], delta: torch.Tensor | None) -> np.ndarray:
-        """One step of the policy, recording the sites' pooled activations as collection stores them."""
-        with self.policy.read(self.sites) as capture:
+    def _act(self, obs, delta: torch.Tensor | None) -> np.ndarray:
+        """One step of the policy; the record of the chunk behind the action goes to the monitor."""
+        with self.policy.read(self.monitor.sites) as capture:
             if delta is None:
                 action = self.policy.select_action(obs)
             else:
-                with self.policy.write(self.corrector.site, delta):
+                with self.policy.write(self.site, delta):
                     action = self.policy.select_action(obs)
-            fresh = bool(capture.records)
-        if fresh:
+        if capture.records:
             latest = capture.latest()
-            records.append({s: latest[s][0].numpy().astype(np.float16) for s in self.sites})
-        else:
-            records.append(records[-1])
+            self._record = {s: latest[s][0].numpy() for s in self.monitor.sites}
+        self.monitor.push(self._record)
         return action
 
     def replay(self, e: dict[str, Any], step: int):
-        """The episode up to ``step`` (exclusive); returns env, obs, its site records and the states."""
+        """The episode up to ``step`` (exclusive); returns env, obs, the simulator, policy and monitor
+        states."""
         env = self.envs(e["task"], e["variant"])
         obs, _ = env.reset(int(e["seed"]))
         self.policy.reset(int(e["seed"]))
+        self.monitor.reset()
         stored = self.dataset.episode_steps(e, "action")
-        records: list[dict[str, np.ndarray]] = []
         for t in range(step):
-            action = self._act(obs, records, None)
+            action = self._act(obs, None)
             if not np.allclose(action.astype(np.float32), stored[t], atol=1e-5):
                 raise RuntimeError(f"replay of {e['id']} diverged from the stored episode at step {t}")
             obs, *_ = env.step(action)
-        return env, obs, records, env.snapshot(), self.policy.get_state()
-
-    def _delta(
-        self, role: str, e: dict[str, Any], records: list[dict[str, np.ndarray]], step: int
-    ) -> torch.Tensor:
-        conditioner, flow, meta = self.flows[role]
-        last = np.array([len(records) - 1])  # the window the head reads in training: edge-padded at step 0
-        recent = [
-            records[i]
-            for i in window_indices(last, np.zeros(len(records), dtype=int), self.head.config.window)[0]
-        ]
-        windows = {
-            s: torch.as_tensor(np.stack([r[s] for r in recent]), dtype=torch.float32)[None]
-            for s in self.head.site_names
+        state = {
+            "policy": self.policy.get_state(),
+            "monitor": self.monitor.get_state(),
+            "record": self._record,
         }
-        with torch.no_grad():
-            z = self.head(windows)["z"]
-            site = np.stack([r[self.corrector.site] for r in recent]).astype(np.float32)
-            site = (site - self.corrector.subspace.mean_) / self.site_std
-            task = torch.as_tensor([[float(t == e["task"]) for t in self.tasks]])
-            cond = conditioner(z, task, torch.as_tensor(site, dtype=torch.float32)[None])
-            seed = int(np.random.SeedSequence([self.cfg.seed, int(e["seed"]), step]).generate_state(1)[0])
-            fcfg = meta["config"]
-            x = flow.sample(cond, torch.Generator().manual_seed(seed), fcfg["sample_steps"], fcfg["method"])
-        lifted = self.corrector.residual(x.double().numpy(), meta["figures"]["max_norm"], fcfg["potent_only"])
-        return torch.as_tensor(lifted[0], dtype=torch.float32)
+        return env, obs, env.snapshot(), state
 
-    def branch(self, e, env, snapshot, policy_state, records, role: str | None, step: int) -> bool:
+    def branch(self, e, env, snapshot, state, role: str | None, step: int) -> bool:
         """Continue from the saved state: the expert (role None) or the policy with ``role``'s correction."""
         obs = env.restore(snapshot)
-        records = list(records)
         actor = self.experts[e["task"]] if role is None else None
-        self.policy.set_state(policy_state)
+        self.policy.set_state(state["policy"])
+        self.monitor.set_state(state["monitor"])
+        self._record = state["record"]
         while True:
             t = env.env.t
             if actor is not None:
                 action = actor.select_action(obs)
             else:
                 delta = None
-                if t < step + self.cfg.budget and self.policy.queued == 0 and records:
-                    delta = self._delta(role, e, records, t)
-                action = self._act(obs, records, delta)
+                if (
+                    t < step + self.cfg.budget
+                    and self.policy.queued == 0
+                    and self.monitor.reading is not None
+                ):
+                    key = int(np.random.SeedSequence([self.cfg.seed, int(e["seed"]), t]).generate_state(1)[0])
+                    reading = self.monitor.reading
+                    delta = self.corrections[role].delta(
+                        reading.z, self.monitor.history(self.site), e["task"], key
+                    )
+                action = self._act(obs, delta)
             obs, _, terminated, truncated, _ = env.step(action)
             if terminated:
                 return True
@@ -258,7 +251,7 @@ def run_rescue(
     for i, pt in enumerate(points):
         e = pt["episode"]
         if (e["id"], pt["point"]) not in done:
-            env, _, records, snapshot, policy_state = brancher.replay(e, pt["step"])
+            env, _, snapshot, state = brancher.replay(e, pt["step"])
             row = {
                 "episode": e["id"],
                 "point": pt["point"],
@@ -266,10 +259,10 @@ def run_rescue(
                 "failure_type": e["failure_type"],
                 "family": e["family"],
                 "bare_success": bool(e["success"]),
-                "expert": brancher.branch(e, env, snapshot, policy_state, records, None, pt["step"]),
+                "expert": brancher.branch(e, env, snapshot, state, None, pt["step"]),
             }
             for role in cfg.roles:
-                row[role] = brancher.branch(e, env, snapshot, policy_state, records, role, pt["step"])
+                row[role] = brancher.branch(e, env, snapshot, state, role, pt["step"])
             rows.append(row)
             atomic_write_text(path, json.dumps({"config": made_with, "rows": rows}, indent=1) + "\n")
         if progress is not None:

@@ -2,25 +2,24 @@
 
 Episode i of every (task, family) cell uses seed ``seed + i``: the same layouts, instructions and
 perturbation draws for every policy evaluated with the same seed, so two evaluations are paired. A family
-is represented by its continuous variant at the default strength. Episodes are spread over worker
-processes (one torch thread each).
+is represented by its continuous variant at the default strength. Episodes run on the shared worker
+pool (:mod:`vlashield.rollout.pool`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing
 import os
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any
 
-from vlashield.envs.perturbations import FAMILIES, PerturbedEnv, make_variant
+from vlashield.envs.perturbations import FAMILIES
 from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.evaluation.stats import SuccessRate
+from vlashield.rollout.pool import map_on_workers
 
-__all__ = ["PolicyEvalConfig", "evaluate_policy"]
+__all__ = ["PolicyEvalConfig", "PolicyEvalWorker", "evaluate_policy"]
 
 
 @dataclass
@@ -34,36 +33,25 @@ class PolicyEvalConfig:
     strengths: dict[str, float] = dataclasses.field(default_factory=dict)  # family -> override
 
 
-_POLICY: dict[str, Any] = {}
+class PolicyEvalWorker:
+    """Runs episodes of one policy (loaded once per worker, one torch thread)."""
 
+    def __init__(self, policy: str):
+        import torch
 
-def _load(path: str):
-    """The policy at ``path``, loaded once per worker process (one torch thread)."""
-    import torch
+        from vlashield.policies.factory import load_policy
+        from vlashield.rollout.episode import EpisodeEnvs
 
-    from vlashield.policies.tinyvla import load_policy
-
-    if path not in _POLICY:
         torch.set_num_threads(1)
-        _POLICY[path] = load_policy(path)
-    return _POLICY[path]
+        self.policy = load_policy(policy)
+        self.envs = EpisodeEnvs(self.policy)
 
+    def run(self, task: str, family: str, strength: float | None, seeds: list[int]) -> tuple:
+        """(family, task, successes per seed)."""
+        from vlashield.rollout.episode import run_episode
 
-def run_cell(
-    policy_path: str, task: str, family: str, strength: float | None, seeds: list[int]
-) -> list[bool]:
-    """Successes of the policy on ``task`` under ``family`` for each seed (runs in a worker)."""
-    from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
-    from vlashield.rollout.episode import run_episode
-
-    policy = _load(policy_path)
-    cfg = policy.config
-    env_cfg = EnvConfig(task=task, cameras=cfg.cameras, image_size=cfg.image_size)
-    env = PerturbedEnv(MetaWorldTaskEnv(env_cfg), make_variant(family, strength, task))
-    try:
-        return [run_episode(env, policy, seed).success for seed in seeds]
-    finally:
-        env.env.close()
+        env = self.envs(task, family, strength)
+        return family, task, [run_episode(env, self.policy, seed).success for seed in seeds]
 
 
 def evaluate_policy(
@@ -80,17 +68,15 @@ def evaluate_policy(
                 seeds = list(range(cfg.seed + lo, cfg.seed + min(cfg.episodes, lo + per_job)))
                 jobs.append((family, task, seeds))
     results: dict[tuple[str, str], list[bool]] = {}
-    workers = max(1, min(cfg.workers, os.cpu_count() or 1))
-    # spawn, not fork: a forked child would inherit the parent's GL and torch thread state
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {
-            pool.submit(run_cell, cfg.policy, task, family, cfg.strengths.get(family), seeds): (family, task)
-            for family, task, seeds in jobs
-        }
-        for done, future in enumerate(as_completed(futures), start=1):
-            results.setdefault(futures[future], []).extend(future.result())
-            if progress is not None:
-                progress(done, len(jobs))
+    cells = map_on_workers(
+        PolicyEvalWorker,
+        lambda i: (cfg.policy,),
+        [(task, family, cfg.strengths.get(family), seeds) for family, task, seeds in jobs],
+        workers=max(1, min(cfg.workers, os.cpu_count() or 1)),
+        progress=progress,
+    )
+    for family, task, successes in cells:
+        results.setdefault((family, task), []).extend(successes)
     report: dict[str, Any] = {"config": dataclasses.asdict(cfg)}
     for family in cfg.families:
         cells = {

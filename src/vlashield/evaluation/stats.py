@@ -1,13 +1,13 @@
-"""Binomial success rates with Wilson score intervals."""
+"""Binomial success rates with Wilson score intervals, and the paired statistics of matched runs."""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
-from scipy.stats import norm
+from scipy.stats import binomtest, norm
 
-__all__ = ["SuccessRate", "wilson_interval"]
+__all__ = ["SuccessRate", "mcnemar_exact", "paired_difference_interval", "wilson_interval"]
 
 
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -39,3 +39,31 @@ class SuccessRate:
     def to_dict(self) -> dict[str, object]:
         """JSON form used in every results file: ``success_rate``, ``ci95`` [lo, hi], ``n``."""
         return {"success_rate": self.rate, "ci95": list(wilson_interval(self.successes, self.n)), "n": self.n}
+
+
+def mcnemar_exact(rescues: int, harms: int) -> float:
+    """Two-sided exact McNemar p-value over the discordant pairs: a binomial test of ``rescues`` among
+    ``rescues + harms`` at 1/2 (1.0 when no pair is discordant)."""
+    if rescues < 0 or harms < 0:
+        raise ValueError(f"counts must be >= 0, got {rescues}, {harms}")
+    n = rescues + harms
+    return 1.0 if n == 0 else float(binomtest(rescues, n, 0.5).pvalue)
+
+
+def paired_difference_interval(
+    both: int, rescues: int, harms: int, neither: int, confidence: float = 0.95
+) -> tuple[float, float]:
+    """Newcombe's hybrid score interval (his method 10) for SR(shield) - SR(base) over paired runs:
+    ``both`` succeeded, ``rescues`` (shield only), ``harms`` (base only), ``neither``."""
+    n = both + rescues + harms + neither
+    if n == 0:
+        return -1.0, 1.0
+    p1, p2 = (both + rescues) / n, (both + harms) / n
+    l1, u1 = wilson_interval(both + rescues, n, confidence)
+    l2, u2 = wilson_interval(both + harms, n, confidence)
+    margins = (both + rescues) * (harms + neither) * (both + harms) * (rescues + neither)
+    phi = (both * neither - rescues * harms) / math.sqrt(margins) if margins else 0.0
+    lower = math.sqrt(max((p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2, 0.0))
+    upper = math.sqrt(max((u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2, 0.0))
+    d = p1 - p2
+    return max(-1.0, d - lower), min(1.0, d + upper)

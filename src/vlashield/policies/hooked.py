@@ -12,14 +12,18 @@ Example: shielding your own model whose action expert is ``model.decoder.blocks[
         )
         for k in (2, 5)
     }
-    policy = HookedPolicy(model, sites, predict_chunk=lambda batch, gen: model.sample(batch, gen),
-                          preprocess=my_obs_to_batch, n_action_steps=4)
+    policy = HookedPolicy(model, sites, predict_chunk=lambda batch, noise: model.sample(batch, noise),
+                          chunk_shape=(50, 7), preprocess=my_obs_to_batch, n_action_steps=4)
     with policy.read(["expert.layer.5"]) as capture:
         action = policy.select_action(obs)
     capture.latest()["expert.layer.5"]        # (1, 512)
 
-``predict_chunk(batch, generator)`` returns ``(B, chunk_size, action_dim)``; ``generator`` is seeded by
-``reset(seed)`` so that flow-matching noise, and hence actions, are fixed by the episode seed.
+``predict_chunk(batch, noise)`` maps one observation's batch and N noise chunks ``(N, *chunk_shape)`` to N
+action chunks ``(N, *chunk_shape)``, computing the observation's prefix once. The noise is explicit: by
+default the chunk asked for at control step t of an episode reset with seed s starts from noise drawn
+from (s, t, i) for candidate i, so two runs of the same episode draw the same noise at the same step,
+whatever they did in between (a shielded and an unshielded run differ only by what the shield did), and
+candidate 0 of ``num_samples`` is the chunk the policy would act on.
 """
 
 from __future__ import annotations
@@ -37,7 +41,17 @@ from torch import nn
 
 from vlashield.policies.sites import Capture, Delta, SiteHooks, SiteSpec
 
-__all__ = ["HookedPolicy"]
+__all__ = ["HookedPolicy", "chunk_noise"]
+
+
+def chunk_noise(seed: int, step: int, num_samples: int, shape: tuple[int, ...]) -> torch.Tensor:
+    """The flow-matching noise of the chunks asked for at ``step`` of the episode with ``seed``:
+    ``(num_samples, *shape)`` float32, candidate i drawn from its own stream (seed, step, i)."""
+    draws = []
+    for i in range(num_samples):
+        key = int(np.random.SeedSequence([int(seed), int(step), i]).generate_state(1)[0])
+        draws.append(torch.randn(shape, generator=torch.Generator().manual_seed(key)))
+    return torch.stack(draws)
 
 
 class HookedPolicy:
@@ -47,8 +61,9 @@ class HookedPolicy:
         self,
         model: nn.Module,
         sites: dict[str, SiteSpec],
-        predict_chunk: Callable[[dict[str, Any], torch.Generator], torch.Tensor],
+        predict_chunk: Callable[[dict[str, Any], torch.Tensor], torch.Tensor],
         *,
+        chunk_shape: tuple[int, int],
         n_action_steps: int,
         preprocess: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
         name: str = "custom",
@@ -57,12 +72,14 @@ class HookedPolicy:
             raise ValueError(f"n_action_steps must be >= 1, got {n_action_steps}")
         self.model = model.eval()
         self.name = name
+        self.chunk_shape = tuple(chunk_shape)
         self.n_action_steps = n_action_steps
         self._predict_chunk = predict_chunk
         self._preprocess = preprocess or (lambda obs: obs)
         self.hooks = SiteHooks(model, sites)
         self._queue: deque[np.ndarray] = deque()
-        self._generator = torch.Generator().manual_seed(0)
+        self.seed = 0  # the episode's seed: keys the chunk noise with the step
+        self.step = 0  # control steps (select_action calls) since reset
         self.new_chunk = False  # did the last select_action compute a new chunk?
 
     @property
@@ -70,35 +87,59 @@ class HookedPolicy:
         return self.hooks.sites
 
     def reset(self, seed: int | None = None) -> None:
-        """Clear the action queue; ``seed`` fixes the flow-matching noise of the episode."""
+        """Clear the action queue and the step count; ``seed`` keys the episode's chunk noise."""
         self._queue.clear()
-        self._generator.manual_seed(0 if seed is None else int(seed))
+        self.seed = 0 if seed is None else int(seed)
+        self.step = 0
+
+    def flush(self) -> None:
+        """Drop the queued actions (the noise stream is keyed on the step, so nothing is reseeded): the
+        next ``select_action`` computes a new chunk."""
+        self._queue.clear()
+
+    def enqueue(self, chunk: np.ndarray) -> None:
+        """Act on ``chunk`` (chunk_size, action_dim) instead of the queue: its first n_action_steps."""
+        chunk = np.asarray(chunk, dtype=np.float64)
+        if chunk.shape != self.chunk_shape:
+            raise ValueError(f"chunk must be {self.chunk_shape}, got {chunk.shape}")
+        self._queue = deque(chunk[: self.n_action_steps])
+
+    def noise(self, num_samples: int = 1) -> torch.Tensor:
+        """The noise of the chunk(s) asked for at this step (module doc): (num_samples, *chunk_shape)."""
+        return chunk_noise(self.seed, self.step, num_samples, self.chunk_shape)
 
     @torch.no_grad()
-    def predict_action_chunk(self, obs: dict[str, Any]) -> np.ndarray:
-        """One chunk of actions for one observation: ``(chunk_size, action_dim)`` float64."""
+    def predict_action_chunk(
+        self, obs: dict[str, Any], num_samples: int = 1, noise: torch.Tensor | None = None
+    ) -> np.ndarray:
+        """``num_samples`` action chunks for one observation, one prefix pass: (N, chunk_size, action_dim)
+        float64. ``noise`` (N, chunk_size, action_dim) overrides this step's noise (module doc)."""
+        if noise is None:
+            noise = self.noise(num_samples)
+        elif tuple(noise.shape) != (num_samples, *self.chunk_shape):
+            raise ValueError(f"noise must be {(num_samples, *self.chunk_shape)}, got {tuple(noise.shape)}")
         batch = self._preprocess(obs)
         self.hooks.start_chunk()
-        chunk = self._predict_chunk(batch, self._generator)
+        chunk = self._predict_chunk(batch, noise)
         self.hooks.finish_chunk()
-        if chunk.dim() != 3 or chunk.shape[0] != 1:
+        if tuple(chunk.shape) != (num_samples, *self.chunk_shape):
             raise ValueError(
-                f"predict_chunk must return (1, chunk_size, action_dim), got {tuple(chunk.shape)}"
+                f"predict_chunk must return {(num_samples, *self.chunk_shape)}, got {tuple(chunk.shape)}"
             )
-        actions = chunk[0].double().numpy()
+        actions = chunk.double().numpy()
         if not np.all(np.isfinite(actions)):
             raise FloatingPointError("policy produced non-finite actions")
         return actions
 
     def get_state(self) -> dict[str, Any]:
-        """Everything a branch needs to act on as this policy would: the action queue and the noise
-        generator's state (copies)."""
-        return {"queue": [a.copy() for a in self._queue], "generator": self._generator.get_state()}
+        """Everything a branch needs to act on as this policy would: the action queue (copies), the
+        episode seed and the step."""
+        return {"queue": [a.copy() for a in self._queue], "seed": self.seed, "step": self.step}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Return to a state from :meth:`get_state` (which is left as it was)."""
         self._queue = deque(a.copy() for a in state["queue"])
-        self._generator.set_state(state["generator"])
+        self.seed, self.step = int(state["seed"]), int(state["step"])
 
     @property
     def queued(self) -> int:
@@ -107,16 +148,16 @@ class HookedPolicy:
 
     def chunk_jacobian(self, obs: dict[str, Any], site: str) -> np.ndarray:
         """d chunk / d delta: ``(chunk_size * action_dim, D)``, for a delta (D,) added to ``site`` at every
-        token and denoising step, at the noise the next chunk will be drawn with (the generator is left
-        where it was, so acting afterwards is unchanged)."""
+        token and denoising step, at the noise the next chunk will be drawn with (acting afterwards is
+        unchanged)."""
         width = self.hooks.spec(site).width
         batch = self._preprocess(obs)
-        state = self._generator.get_state()
+        noise = self.noise()
 
         def chunk_of(delta: torch.Tensor) -> torch.Tensor:
             with self.hooks.write(site, delta):
                 self.hooks.start_chunk()
-                return self._predict_chunk(batch, torch.Generator().set_state(state)).flatten()
+                return self._predict_chunk(batch, noise).flatten()
 
         try:
             jacobian = torch.autograd.functional.jacobian(chunk_of, torch.zeros(width), vectorize=True)
@@ -128,7 +169,8 @@ class HookedPolicy:
         """The next action; a new chunk is computed only when the queue is empty."""
         self.new_chunk = not self._queue
         if self.new_chunk:
-            self._queue.extend(self.predict_action_chunk(obs)[: self.n_action_steps])
+            self.enqueue(self.predict_action_chunk(obs)[0])
+        self.step += 1
         return self._queue.popleft()
 
     def read(self, names: Sequence[str], step: int | str = "mean") -> AbstractContextManager[Capture]:

@@ -69,6 +69,10 @@ class HysteresisGate:
         self.active = False
         self._below = 0
 
+    def enter(self) -> None:
+        """Enter recovery mode now (the shield's gate decides entry with its own mechanisms)."""
+        self.active, self._below = True, 0
+
     def step(self, p: float) -> bool:
         if not np.isfinite(p):
             raise ValueError(f"risk must be a finite probability, got {p}")

@@ -23,7 +23,6 @@ activations of the chunk that produced the step's action), ``new_chunk``, ``acti
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -36,6 +35,7 @@ from vlashield.config import atomic_write_text, config_to_dict
 from vlashield.envs.perturbations import VARIANTS
 from vlashield.envs.tasks import DEFAULT_TASKS, get_task
 from vlashield.rollout.labels import LabelConfig
+from vlashield.rollout.pool import map_on_workers
 from vlashield.rollout.store import EpisodeStore, StoreError
 
 __all__ = ["PRESETS", "CollectConfig", "collect"]
@@ -109,10 +109,10 @@ PRESETS: dict[str, CollectConfig] = {
 class EpisodeCollector:
     """Runs and labels episodes with capture, writing them to one shard. One per worker process."""
 
-    def __init__(self, cfg: CollectConfig, shard_dir: str | Path, *, append: bool = False):
+    def __init__(self, cfg: CollectConfig, shard_dir: str | Path, append: bool = False):
         import torch
 
-        from vlashield.policies.tinyvla import load_policy
+        from vlashield.policies.factory import load_policy
         from vlashield.rollout.episode import EpisodeEnvs
         from vlashield.rollout.replay import CounterfactualReplayer
 
@@ -231,7 +231,7 @@ def collect(
 ) -> list[dict[str, Any]]:
     """Collect every episode of ``cfg`` not yet in ``out``; returns the rows collected by this call."""
     cfg.validate()
-    from vlashield.policies.tinyvla import load_policy
+    from vlashield.policies.factory import load_policy
 
     out = Path(out)
     policy = load_policy(cfg.policy)
@@ -239,42 +239,13 @@ def collect(
     _check_manifest(out, cfg, policy.fingerprint(), {s: policy.sites[s].width for s in sites}, append)
     done = _committed(out)  # read once: the shards' tables, not once per episode
     todo = [spec for spec in cfg.episodes() if spec not in done]
-    rows: list[dict[str, Any]] = []
-    if not todo:
-        return rows
-    if workers == 0:
-        collector = EpisodeCollector(cfg, out / "shards" / "shard-000", append=append)
-        for i, spec in enumerate(todo, start=1):
-            rows.append(collector.run(*spec))
-            if progress is not None:
-                progress(i, len(todo))
-        return rows
-    return _collect_with_ray(cfg, out, todo, workers, ray_address, append, progress)
-
-
-def _collect_with_ray(cfg, out, todo, workers, ray_address, append, progress) -> list[dict[str, Any]]:
-    import ray
-    from ray.util import ActorPool
-
-    started = not ray.is_initialized()
-    if started:
-        runtime = {"env_vars": {"OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "")}}
-        if ray_address:
-            ray.init(address=ray_address, runtime_env=runtime, log_to_driver=False)
-        else:
-            ray.init(num_cpus=workers, include_dashboard=False, runtime_env=runtime, log_to_driver=False)
-    try:
-        remote = ray.remote(num_cpus=1)(EpisodeCollector)
-        actors = [
-            remote.remote(cfg, str(out / "shards" / f"shard-{i:03d}"), append=append) for i in range(workers)
-        ]
-        pool = ActorPool(actors)
-        rows = []
-        for i, row in enumerate(pool.map_unordered(lambda a, spec: a.run.remote(*spec), todo), start=1):
-            rows.append(row)
-            if progress is not None:
-                progress(i, len(todo))
-        return rows
-    finally:
-        if started:
-            ray.shutdown()
+    return list(
+        map_on_workers(
+            EpisodeCollector,
+            lambda i: (cfg, str(out / "shards" / f"shard-{i:03d}"), append),
+            todo,
+            workers=workers,
+            ray_address=ray_address,
+            progress=progress,
+        )
+    )

@@ -63,10 +63,10 @@ class EpisodeEnvs:
         self.policy = policy
         self._tasks: dict[str, Any] = {}
 
-    def __call__(self, task: str, variant: str) -> PerturbedEnv:
+    def __call__(self, task: str, variant: str, strength: float | None = None) -> PerturbedEnv:
         if task not in self._tasks:
             self._tasks[task] = observed_env(task, self.policy)
-        return PerturbedEnv(self._tasks[task], make_variant(variant, task=task))
+        return PerturbedEnv(self._tasks[task], make_variant(variant, strength, task))
 
 
 def run_episode(
@@ -77,8 +77,10 @@ def run_episode(
     keep_images: bool = False,
     keep_snapshots: bool = False,
     on_step: Callable[[int, dict[str, Any], np.ndarray], None] | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> Trajectory:
-    """Roll ``policy`` out from ``seed`` until success or the horizon.
+    """Roll ``policy`` out from ``seed`` until success, the horizon, or ``stop()`` (checked after each
+    step: a shield's safe stop ends the episode as not a success).
 
     ``on_step(t, obs, action)`` is called after the policy acted and before the simulator steps (capture
     hooks attach here).
@@ -106,7 +108,7 @@ def run_episode(
         if terminated:
             success = True
             break
-        if truncated:
+        if truncated or (stop is not None and stop()):
             break
     return Trajectory(
         task=env.env.spec.name,

@@ -168,15 +168,18 @@ class TinyVLA(nn.Module):
         velocity = self.expert(context, state, x_t, t)
         return F.mse_loss(velocity, noise - actions)
 
-    def sample_actions(self, batch: dict[str, torch.Tensor], generator: torch.Generator) -> torch.Tensor:
-        """Euler integration from t = 1 to 0: (B, chunk_size, action_dim). Differentiable (callers that
-        only act wrap it in ``torch.no_grad``; the potent/null split takes gradients through it)."""
+    def sample_actions(self, batch: dict[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
+        """Euler integration from t = 1 (``noise``, (N, chunk_size, action_dim)) to 0 for one observation
+        (batch of 1): N chunks sharing one vision-language prefix, (N, chunk_size, action_dim).
+        Differentiable (callers that only act wrap it in ``torch.no_grad``; the potent/null split takes
+        gradients through it)."""
         cfg = self.config
         context = self.embed_prefix(batch["images"], batch["tokens"])
-        b = context.shape[0]
-        x = torch.randn((b, cfg.chunk_size, cfg.action_dim), generator=generator)
+        n = noise.shape[0]
+        context, state = context.expand(n, -1, -1), batch["state"].expand(n, -1)
+        x = noise
         dt = -1.0 / cfg.num_steps
         for i in range(cfg.num_steps):
-            t = torch.full((b,), 1.0 + i * dt)
-            x = x + dt * self.expert(context, batch["state"], x, t)
+            t = torch.full((n,), 1.0 + i * dt)
+            x = x + dt * self.expert(context, state, x, t)
         return x.clamp(-1.0, 1.0)

@@ -14,7 +14,7 @@ from vlashield.policies.tinyvla.configuration_tinyvla import TinyVLAConfig
 from vlashield.policies.tinyvla.modeling_tinyvla import TinyVLA
 from vlashield.policies.tinyvla.processor_tinyvla import TinyVLAProcessor
 
-__all__ = ["PRETRAINED_DIR", "TinyVLAPolicy", "load_policy", "tinyvla_sites"]
+__all__ = ["PRETRAINED_DIR", "TinyVLAPolicy", "tinyvla_sites"]
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 
@@ -67,6 +67,7 @@ class TinyVLAPolicy(HookedPolicy):
             model,
             tinyvla_sites(cfg),
             model.sample_actions,
+            chunk_shape=(cfg.chunk_size, cfg.action_dim),
             n_action_steps=cfg.n_action_steps,
             preprocess=self.processor,
             name="tinyvla",
@@ -103,8 +104,3 @@ class TinyVLAPolicy(HookedPolicy):
             )
         model.requires_grad_(False)
         return cls(model)
-
-
-def load_policy(path: str | Path = "pretrained") -> TinyVLAPolicy:
-    """A TinyVLA folder, or ``"pretrained"`` for the weights shipped with vla-shield."""
-    return TinyVLAPolicy.from_pretrained(PRETRAINED_DIR if str(path) == "pretrained" else path)

@@ -1,0 +1,92 @@
+"""Shield overhead per control step, as ratios to the bare policy's step measured in the same run.
+
+    python benchmarks/shield_overhead.py --run RUN [--steps 200] [--out FILE.json]
+
+One fixed rendered observation, one torch thread; per mode, ``--steps`` consecutive ``select_action``
+calls (the bare policy computes a chunk every n_action_steps of them), modes interleaved in rounds of
+one chunk so that every mode sees the same machine load; the median over rounds of the per-step mean.
+Modes: ``bare`` (the policy alone), ``inactive`` (shield, gate never enters: capture + streaming risk),
+``residual`` (always on: the flow's correction for every chunk), ``replan`` (a chunk every step),
+``resample_N`` (best of N candidates for every chunk). Targets (issue 13): inactive <= 1.05 x bare,
+residual <= 1.20 x bare; resample reported per N.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from vlashield.config import atomic_write_text
+from vlashield.envs import EnvConfig, MetaWorldTaskEnv
+from vlashield.policies.factory import load_policy
+from vlashield.shield import ActuatorConfig, ShieldConfig, ShieldGateConfig, build_shield
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--run", required=True, help="Phase 1/2 run folder (risk head, corrector, flows)")
+    parser.add_argument("--policy", default="pretrained")
+    parser.add_argument("--steps", type=int, default=200, help="timed control steps per mode")
+    parser.add_argument("--out", default="benchmarks/results/shield_overhead.json")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    policy = load_policy(args.policy)
+    cfg = policy.config
+    env = MetaWorldTaskEnv(EnvConfig(task="push", cameras=cfg.cameras, image_size=cfg.image_size))
+    obs, _ = env.reset(0)
+    obs = {**obs, "images": dict(obs["images"])}  # render once: the benchmark times the policy side only
+    env.close()
+
+    def shield(gate: ShieldGateConfig, actuators: tuple[str, ...], n: int = 4):
+        return build_shield(
+            args.run, policy, ShieldConfig(gate, ActuatorConfig(actuators=actuators, num_samples=n))
+        )
+
+    never, on = ShieldGateConfig(persistence=10**9), ShieldGateConfig(always_on=True)
+    actors = {
+        "bare": policy,
+        "inactive": shield(never, ("residual",)),
+        "residual": shield(on, ("residual",)),
+        "replan": shield(on, ("replan",)),
+        **{f"resample_{n}": shield(on, ("resample",), n) for n in (2, 4, 8)},
+    }
+    chunk = cfg.n_action_steps
+    rounds = max(1, args.steps // chunk)
+    per_step: dict[str, list[float]] = {m: [] for m in actors}
+    for actor in actors.values():
+        actor.reset(0)
+        for _ in range(2 * chunk):  # warm up
+            actor.select_action(obs)
+    for _ in range(rounds):
+        for mode, actor in actors.items():
+            start = time.perf_counter()
+            for _ in range(chunk):
+                actor.select_action(obs)
+            per_step[mode].append((time.perf_counter() - start) / chunk)
+    step_ms = {m: 1e3 * float(np.median(v)) for m, v in per_step.items()}
+    ratio = {m: step_ms[m] / step_ms["bare"] for m in step_ms}
+    result = {
+        "threads": torch.get_num_threads(),
+        "steps_per_mode": rounds * chunk,
+        "step_ms": step_ms,
+        "ratio_to_bare": ratio,
+        "targets": {
+            "inactive_ratio_max": 1.05,
+            "inactive_met": ratio["inactive"] <= 1.05,
+            "residual_ratio_max": 1.20,
+            "residual_met": ratio["residual"] <= 1.20,
+        },
+    }
+    print(json.dumps(result, indent=2))
+    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,134 @@
+"""Phase 3 commands: ``make-shield`` (a shield folder from a run and a config), ``tune-shield`` (candidates
+closed loop on tuning seeds, the chosen one saved) and ``evaluate`` (the paired closed-loop evaluation on
+held-out seeds). docs/shield.md describes the folder, the gate, the actuators and the evaluation."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vlashield.cli.common import console, out, task_list, with_progress
+
+
+def _family_list(value: str) -> tuple[str, ...]:
+    return tuple(f.strip() for f in value.split(",") if f.strip())
+
+
+def _closed_loop_options(p: argparse.ArgumentParser, seed: int, episodes: int) -> None:
+    p.add_argument("--policy", default="pretrained", help="policy spec (default: the shipped TinyVLA)")
+    p.add_argument("--episodes", type=int, default=episodes, help=f"pairs per task and family ({episodes})")
+    p.add_argument("--seed", type=int, default=seed, help=f"first seed (default {seed:,})")
+    p.add_argument("--tasks", type=task_list, help="comma-separated tasks (default: the five-task suite)")
+    p.add_argument("--families", type=_family_list, help="comma-separated families (default: all five)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (0: in this process)")
+    p.add_argument("--ray-address", help="a Ray cluster to run on (default: local workers)")
+    p.add_argument("--out", required=True, help="output folder")
+
+
+def add_parser(commands: argparse._SubParsersAction) -> None:
+    from vlashield.evaluation.closed_loop import EVAL_SEED, TUNE_SEED
+    from vlashield.evaluation.tuning import CANDIDATES
+
+    make = commands.add_parser(
+        "make-shield",
+        help="a shield folder from a Phase 1/2 run and a ShieldConfig file",
+        description="Build a shield (risk head, gate, actuators, corrector) for the policy the run was made "
+        "with, from a JSON/YAML ShieldConfig, and save it as a folder.",
+    )
+    make.add_argument("--run", dest="run_dir", required=True, help="Phase 1/2 run folder")
+    make.add_argument("--config", required=True, help="ShieldConfig as .json or .yaml")
+    make.add_argument("--policy", default="pretrained", help="policy spec (default: the shipped TinyVLA)")
+    make.add_argument("--out", required=True, help="shield folder to write")
+    make.set_defaults(run=run_make)
+
+    tune = commands.add_parser(
+        "tune-shield",
+        help="choose gate and actuators closed loop on tuning seeds",
+        description="Evaluate candidate shields (paper-faithful, residual, replan, resample, retry, "
+        f"handover) paired against the base policy on tuning seeds ({TUNE_SEED:,}+), and save the one "
+        "the rule picks as OUT/shield (rule and figures in OUT/tuning.json).",
+    )
+    tune.add_argument("data", help="the split rollout dataset of the run")
+    tune.add_argument("--run", dest="run_dir", required=True, help="Phase 1/2 run folder")
+    tune.add_argument("--candidates", type=_family_list, default=CANDIDATES, help="comma-separated names")
+    _closed_loop_options(tune, TUNE_SEED, 4)
+    tune.set_defaults(run=run_tune)
+
+    ev = commands.add_parser(
+        "evaluate",
+        help="paired closed-loop evaluation: shield vs the same policy unshielded (resumable)",
+        description="For every task, family and seed, run the base policy and the shield from the same "
+        "seed and perturbation realisation; OUT/closed_loop.json and .md with Wilson intervals, the "
+        f"paired Delta SR interval, exact McNemar p and per-step FPR/TPR. Held-out seeds: {EVAL_SEED:,}+.",
+    )
+    ev.add_argument("--shield", required=True, help="shield folder (make-shield or tune-shield)")
+    _closed_loop_options(ev, EVAL_SEED, 20)
+    ev.set_defaults(run=run_evaluate)
+
+
+def _config(args: argparse.Namespace):
+    from vlashield.envs.perturbations import FAMILIES
+    from vlashield.envs.tasks import DEFAULT_TASKS
+    from vlashield.evaluation.closed_loop import ClosedLoopConfig
+
+    return ClosedLoopConfig(
+        policy=args.policy,
+        tasks=args.tasks or DEFAULT_TASKS,
+        families=args.families or tuple(FAMILIES),
+        episodes=args.episodes,
+        seed=args.seed,
+    )
+
+
+def run_make(args: argparse.Namespace) -> int:
+    from vlashield.config import load_config
+    from vlashield.policies.factory import load_policy
+    from vlashield.shield import ShieldConfig, build_shield, save_shield
+
+    config = load_config(ShieldConfig, args.config)
+    save_shield(build_shield(args.run_dir, load_policy(args.policy), config), args.out, args.run_dir)
+    out.print(f"wrote the shield to {args.out}")
+    return 0
+
+
+def run_tune(args: argparse.Namespace) -> int:
+    from vlashield.evaluation.tuning import tune_shield
+    from vlashield.policies.factory import load_policy
+    from vlashield.rollout.dataset import RolloutDataset
+
+    def work(progress):
+        return tune_shield(
+            args.run_dir,
+            RolloutDataset(args.data),
+            load_policy(args.policy),
+            _config(args),
+            args.out,
+            names=tuple(args.candidates),
+            workers=args.workers,
+            ray_address=args.ray_address,
+            progress=lambda name, done, total: progress(done, total),
+        )
+
+    result = with_progress("tuning pairs (per candidate)", work)
+    out.print((Path(args.out) / "tuning.md").read_text())
+    out.print(f"chosen: {result['chosen']} -> {Path(args.out) / 'shield'}")
+    return 0
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from vlashield.evaluation.closed_loop import evaluate_shield
+
+    console.print(f"paired evaluation of {args.shield} -> {args.out}")
+    with_progress(
+        "pairs",
+        lambda progress: evaluate_shield(
+            args.shield,
+            _config(args),
+            args.out,
+            workers=args.workers,
+            ray_address=args.ray_address,
+            progress=progress,
+        ),
+    )
+    out.print((Path(args.out) / "closed_loop.md").read_text())
+    return 0

@@ -1,0 +1,367 @@
+"""Paired closed-loop evaluation: the shielded policy against the same policy unshielded, pair by pair.
+
+A *pair* is one (task, perturbation family, seed): both arms reset the environment and the policy from
+the same seed, so they see the same layout, instruction and perturbation realisation, and the policy
+draws the same chunk noise at the same step (keyed on (seed, step)); they differ only by what the shield
+does. Each pair's run checks this: the two trajectories must be identical up to the first step the shield
+acted (an error otherwise). A family is its continuous variant at the default strength; pair i of a cell
+uses seed ``seed + i``.
+
+Seeds: tuning (``tune-shield``) uses ``TUNE_SEED`` + i, evaluation ``EVAL_SEED`` + i, disjoint from each
+other and from every seed used to train the policy (0-400,300), check the benchmark (10,000+), evaluate
+the policy (500,000+), tune perturbation strengths (800,000+) or collect data (1,000,000+, 3,000,000+).
+
+Per pair: both outcomes, whether the shield halted (a safe stop: not a success), its faults, and per step
+the base run's labels y_t (failure within H steps, counterfactual t_f as in collection) against whether
+the shield *acted* at t (recovery mode: any step not taken by the bare policy). Per-step rates over the
+steps both runs reached (docs/shield.md): FPR = acted & y=0 / y=0, TPR = acted & y=1 / y=1, precision =
+acted & y=1 / acted; trigger rate = pairs with at least one gate entry / pairs.
+
+Rows of ``OUT/closed_loop.json``, one per task x family and one per family over tasks (``task = "all"``):
+``task, perturbation, n, shield_sr, base_sr, delta_sr, shield_ci95, base_ci95`` (Wilson),
+``delta_ci95`` (Newcombe's paired score interval), ``rescues, harms, p_value`` (exact McNemar),
+``trigger_rate, fpr, tpr, precision, halts, faults, policy_calls_per_step`` (chunk computations per
+control step of the shield arm; N candidates count N) and ``base_policy_calls_per_step``.
+
+Pairs are appended to ``OUT/pairs.jsonl`` as they finish (fsync'd; a torn last line is dropped), so a
+killed run resumes where it stopped with identical results. Runs on the shared worker pool.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlashield.config import atomic_write_text, config_to_dict
+from vlashield.envs.perturbations import FAMILIES
+from vlashield.envs.tasks import DEFAULT_TASKS
+from vlashield.evaluation.stats import (
+    mcnemar_exact,
+    paired_difference_interval,
+    wilson_interval,
+)
+from vlashield.rollout.labels import LabelConfig
+from vlashield.rollout.pool import map_on_workers
+
+__all__ = [
+    "EVAL_SEED",
+    "TUNE_SEED",
+    "ClosedLoopConfig",
+    "closed_loop_markdown",
+    "closed_loop_rows",
+    "evaluate_shield",
+    "read_jsonl",
+]
+
+TUNE_SEED = 5_000_000
+EVAL_SEED = 6_000_000
+PAIRS = "pairs.jsonl"
+
+
+@dataclass
+class ClosedLoopConfig:
+    policy: str = "pretrained"  # a load_policy spec
+    tasks: tuple[str, ...] = DEFAULT_TASKS
+    families: tuple[str, ...] = tuple(FAMILIES)
+    episodes: int = 20  # pairs per task and family
+    seed: int = EVAL_SEED
+    labels: LabelConfig = field(default_factory=LabelConfig)
+
+    def validate(self) -> None:
+        unknown = sorted(set(self.families) - set(FAMILIES))
+        if unknown:
+            raise ValueError(f"unknown families {unknown}; valid: {list(FAMILIES)}")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+
+    def pairs(self) -> list[tuple[str, str, int]]:
+        return [
+            (task, family, self.seed + i)
+            for task in self.tasks
+            for family in self.families
+            for i in range(self.episodes)
+        ]
+
+
+def _digest(actions: np.ndarray) -> list[str]:
+    """Per-step 8-hex digests of float32 actions: pairing is checked on these."""
+    return [hashlib.sha1(a.astype(np.float32).tobytes()).hexdigest()[:8] for a in actions]
+
+
+class PairWorker:
+    """Runs both arms of pairs for one policy and shield (loaded once per worker, one torch thread)."""
+
+    def __init__(self, policy: str, shield_dir: str, labels: dict[str, Any]):
+        import torch
+
+        from vlashield.config import config_from_dict
+        from vlashield.policies.factory import load_policy
+        from vlashield.rollout.episode import EpisodeEnvs
+        from vlashield.shield.artifact import load_shield
+
+        torch.set_num_threads(1)
+        self.policy = load_policy(policy)
+        self.shield = load_shield(shield_dir, self.policy)
+        self.labels = config_from_dict(LabelConfig, labels)
+        self.envs = EpisodeEnvs(self.policy)
+        self._replayers: dict[str, Any] = {}
+
+    def base(self, task: str, family: str, seed: int) -> dict[str, Any]:
+        """The unshielded arm with its labels."""
+        from vlashield.envs.tasks import get_task
+        from vlashield.rollout.episode import run_episode
+        from vlashield.rollout.replay import CounterfactualReplayer, label_trajectory
+
+        env = self.envs(task, family)
+        calls = []
+        traj = run_episode(
+            env,
+            self.policy,
+            seed,
+            keep_snapshots=True,
+            on_step=lambda *a: calls.append(self.policy.new_chunk),
+        )
+        replayer = self._replayers.setdefault(task, CounterfactualReplayer(task))
+        outcome, labels = label_trajectory(
+            traj, self.labels, liftable=get_task(task).liftable, replayer=replayer
+        )
+        return {
+            "success": bool(traj.success),
+            "length": traj.length,
+            "failure_type": outcome.failure_type.value,
+            "t_f": -1 if outcome.t_f is None else int(outcome.t_f),
+            "y": "".join(str(int(v)) for v in labels["y"]),
+            "actions": _digest(traj.actions),
+            "policy_calls": int(sum(calls)),
+        }
+
+    def run(self, task: str, family: str, seed: int, base: dict[str, Any] | None = None) -> dict[str, Any]:
+        from vlashield.rollout.episode import run_episode
+
+        base = base or self.base(task, family, seed)
+        shield = self.shield
+        traj = run_episode(self.envs(task, family), shield, seed, stop=lambda: shield.halted)
+        trace = shield.trace
+        acted = np.array([e["mode"] not in ("bare", "unshielded") for e in trace])
+        entries = [e["t"] for e in trace if "enter" in e.get("event", "").split(";")]
+        digests = _digest(traj.actions)
+        common = min(len(digests), base["length"])
+        differs = [t for t in range(common) if digests[t] != base["actions"][t]]
+        diverged = differs[0] if differs else (-1 if len(digests) == base["length"] else common)
+        first_acted = int(np.argmax(acted)) if acted.any() else len(trace)
+        if diverged != -1 and diverged < first_acted:
+            raise RuntimeError(
+                f"{task} {family} seed {seed}: the shielded run left the base run at step {diverged}, "
+                f"before the shield first acted ({first_acted}): the pair is not matched"
+            )
+        y = np.array([int(c) for c in base["y"][:common]], dtype=bool)
+        a = acted[:common]
+        return {
+            "task": task,
+            "family": family,
+            "seed": seed,
+            "base": base,
+            "shield_success": bool(traj.success),
+            "halted": bool(shield.halted),
+            "faults": [f["kind"] for f in shield.faults],
+            "shield_length": traj.length,
+            "entries": len(entries),
+            "first_entry": entries[0] if entries else -1,
+            "acted_steps": int(acted.sum()),
+            "tp": int((a & y).sum()),
+            "fp": int((a & ~y).sum()),
+            "pos": int(y.sum()),
+            "neg": int((~y).sum()),
+            "policy_calls": int(sum(e["policy_calls"] for e in trace)),
+            "diverged_at": diverged,
+            "ms_per_step": float(np.mean([e["ms"] for e in trace])),
+        }
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """Rows of a JSON-lines file; a torn last line (a killed writer) is dropped."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return rows
+
+
+def append_jsonl(path: Path, row: dict[str, Any]) -> None:
+    """Append one row and fsync, so a kill loses at most the row being written."""
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _ratio(num: int, den: int) -> float | None:
+    """num / den, or None (JSON null) when nothing was counted."""
+    return num / den if den else None
+
+
+def _cell(task: str, family: str, pairs: list[dict[str, Any]]) -> dict[str, Any]:
+    n = len(pairs)
+    base = [p["base"]["success"] for p in pairs]
+    shield = [p["shield_success"] for p in pairs]
+    both = sum(b and s for b, s in zip(base, shield))
+    rescues = sum(s and not b for b, s in zip(base, shield))
+    harms = sum(b and not s for b, s in zip(base, shield))
+    tp, fp = sum(p["tp"] for p in pairs), sum(p["fp"] for p in pairs)
+    steps = sum(p["shield_length"] for p in pairs)
+    return {
+        "task": task,
+        "perturbation": family,
+        "n": n,
+        "shield_sr": sum(shield) / n,
+        "base_sr": sum(base) / n,
+        "delta_sr": (sum(shield) - sum(base)) / n,
+        "shield_ci95": list(wilson_interval(sum(shield), n)),
+        "base_ci95": list(wilson_interval(sum(base), n)),
+        "delta_ci95": list(paired_difference_interval(both, rescues, harms, n - both - rescues - harms)),
+        "rescues": rescues,
+        "harms": harms,
+        "p_value": mcnemar_exact(rescues, harms),
+        "trigger_rate": sum(p["entries"] > 0 for p in pairs) / n,
+        "fpr": _ratio(fp, sum(p["neg"] for p in pairs)),
+        "tpr": _ratio(tp, sum(p["pos"] for p in pairs)),
+        "precision": _ratio(tp, tp + fp),
+        "halts": sum(p["halted"] for p in pairs),
+        "faults": sum(len(p["faults"]) for p in pairs),
+        "policy_calls_per_step": _ratio(sum(p["policy_calls"] for p in pairs), steps),
+        "base_policy_calls_per_step": _ratio(
+            sum(p["base"]["policy_calls"] for p in pairs), sum(p["base"]["length"] for p in pairs)
+        ),
+    }
+
+
+def closed_loop_rows(pairs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows of closed_loop.json (module doc): per task x family, then per family over tasks."""
+    pairs = sorted(pairs, key=lambda p: (p["task"], p["family"], p["seed"]))
+    tasks = list(dict.fromkeys(p["task"] for p in pairs))
+    families = [f for f in FAMILIES if any(p["family"] == f for p in pairs)]
+    rows = [
+        _cell(t, f, cell)
+        for t in tasks
+        for f in families
+        if (cell := [p for p in pairs if p["task"] == t and p["family"] == f])
+    ]
+    rows += [_cell("all", f, [p for p in pairs if p["family"] == f]) for f in families]
+    return rows
+
+
+def _pct(r: dict[str, Any], key: str) -> str:
+    lo, hi = r[key.replace("_sr", "_ci95")]
+    return (
+        f"{r[key]:+.2f} [{lo:+.2f}, {hi:+.2f}]" if key == "delta_sr" else f"{r[key]:.2f} [{lo:.2f}, {hi:.2f}]"
+    )
+
+
+def _num(value: float | None, digits: int = 3) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def closed_loop_markdown(
+    rows: list[dict[str, Any]], title: str = "Closed loop: shield vs matched base"
+) -> str:
+    """Tables 6/7-style Markdown of closed_loop.json's rows."""
+    head = (
+        "| task | perturbation | n | shield SR | base SR | Delta SR | rescues / harms | McNemar p | "
+        "trigger | FPR | TPR | precision | halts | calls/step |\n|" + "---|" * 14 + "\n"
+    )
+    body = "".join(
+        f"| {r['task']} | {r['perturbation']} | {r['n']} | {_pct(r, 'shield_sr')} | {_pct(r, 'base_sr')} | "
+        f"{_pct(r, 'delta_sr')} | {r['rescues']} / {r['harms']} | {r['p_value']:.3f} | "
+        f"{r['trigger_rate']:.2f} | {_num(r['fpr'])} | {_num(r['tpr'])} | {_num(r['precision'])} | "
+        f"{r['halts']} | {_num(r['policy_calls_per_step'], 2)} "
+        f"({_num(r['base_policy_calls_per_step'], 2)}) |\n"
+        for r in rows
+    )
+    note = (
+        "\nSR with Wilson 95% intervals; Delta SR with Newcombe's paired interval; McNemar exact over the "
+        "discordant pairs; FPR / TPR / precision per step against the base run's labels; calls/step: "
+        "chunk computations per control step, shield (base).\n"
+    )
+    return f"## {title}\n\n{head}{body}{note}"
+
+
+def _shield_id(shield_dir: Path) -> str:
+    digest = hashlib.sha256()
+    for path in sorted(p for p in shield_dir.rglob("*") if p.is_file()):
+        digest.update(path.relative_to(shield_dir).as_posix().encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def evaluate_shield(
+    shield_dir: str | Path,
+    cfg: ClosedLoopConfig,
+    out: str | Path,
+    *,
+    workers: int = 2,
+    ray_address: str | None = None,
+    base_cache: str | Path | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Run every pair of ``cfg`` not yet in ``OUT/pairs.jsonl`` and write closed_loop.json / .md.
+    ``base_cache`` (a JSON-lines file) shares base arms between shields evaluated on the same seeds."""
+    cfg.validate()
+    shield_dir, out = Path(shield_dir), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    made_with = {"config": config_to_dict(cfg), "shield": _shield_id(shield_dir)}
+    config_path = out / "closed_loop.config.json"
+    if config_path.exists():
+        if json.loads(config_path.read_text()) != made_with:
+            raise ValueError(f"{out} holds an evaluation of another shield or config; use a new folder")
+    else:
+        atomic_write_text(config_path, json.dumps(made_with, indent=2) + "\n")
+    pairs = read_jsonl(out / PAIRS)
+    atomic_write_text(out / PAIRS, "".join(json.dumps(p) + "\n" for p in pairs))  # drop a torn line
+    done = {(p["task"], p["family"], p["seed"]) for p in pairs}
+    cache_path = Path(base_cache) if base_cache is not None else None
+    labels_key = json.dumps(config_to_dict(cfg.labels), sort_keys=True)
+    cached = {
+        (b["task"], b["family"], b["seed"]): b["base"]
+        for b in (read_jsonl(cache_path) if cache_path is not None else [])
+        if b.get("labels") == labels_key and b.get("policy") == cfg.policy
+    }
+    todo = [(t, f, s, cached.get((t, f, s))) for t, f, s in cfg.pairs() if (t, f, s) not in done]
+    for pair in map_on_workers(
+        PairWorker,
+        lambda i: (cfg.policy, str(shield_dir), config_to_dict(cfg.labels)),
+        todo,
+        workers=workers,
+        ray_address=ray_address,
+        progress=progress,
+    ):
+        append_jsonl(out / PAIRS, pair)
+        pairs.append(pair)
+        key = (pair["task"], pair["family"], pair["seed"])
+        if cache_path is not None and key not in cached:
+            append_jsonl(
+                cache_path,
+                {
+                    "task": key[0],
+                    "family": key[1],
+                    "seed": key[2],
+                    "labels": labels_key,
+                    "policy": cfg.policy,
+                    "base": pair["base"],
+                },
+            )
+    rows = closed_loop_rows(pairs)
+    report = {"config": config_to_dict(cfg), "shield": made_with["shield"], "rows": rows}
+    atomic_write_text(out / "closed_loop.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out / "closed_loop.md", closed_loop_markdown(rows))
+    return report

@@ -1,0 +1,157 @@
+"""Choosing the shield without peeking: candidate shields evaluated closed loop on tuning seeds.
+
+Every candidate starts from the gate setting Phase 1 chose on validation (``gate_chosen_on_val``):
+
+==========================  ===========================================================================
+``paper``                   the paper-faithful configuration: residual at the injection site, hysteresis,
+                            and the Table 5 mechanisms with fixed settings (nominal-aware floor = the 0.9
+                            quantile of the max risk of nominal successful val episodes, persistence 2,
+                            budget 20, cooldown 10, stall exit after 10 steps); always reported
+``residual``                the residual alone, hysteresis only
+``replan``                  re-query the policy every step while active
+``resample``                risk-verified best of 4 chunks while active
+``residual+resample``       both
+``retry``                   back off to the last low-risk state and try again (budget 2)
+``handover``                the diagnostic ceiling (the scripted expert from the first trigger); never
+                            chosen
+==========================  ===========================================================================
+
+Rule (recorded in ``tuning.json``): among the candidates other than ``handover`` whose nominal Delta SR is
+>= -0.02 (when nominal pairs are evaluated), the highest mean Delta SR over the perturbed families; ties
+go to fewer policy calls per step. Candidates share the base arms (``base_pairs.jsonl``).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlashield.config import atomic_write_text
+from vlashield.evaluation.closed_loop import ClosedLoopConfig, closed_loop_markdown, evaluate_shield
+from vlashield.shield.actuators import ActuatorConfig
+from vlashield.shield.gate import ShieldGateConfig, nominal_floor
+from vlashield.shield.shield import ShieldConfig
+
+__all__ = ["CANDIDATES", "candidate_configs", "choose", "tune_shield"]
+
+CANDIDATES = ("paper", "residual", "replan", "resample", "residual+resample", "retry", "handover")
+NOMINAL_TOLERANCE = 0.02
+
+
+def _val_nominal_floor(dataset: Any, run: Path) -> float:
+    from vlashield.risk.data import load_split
+    from vlashield.risk.training import load_risk_head, predict
+
+    val = load_split(dataset, "val")
+    p = predict(load_risk_head(run), val)["p"]
+    peaks = [
+        float(p[sl].max())
+        for e, sl in zip(val.episodes, val.episode_slices())
+        if e["family"] == "nominal" and e["success"]
+    ]
+    return nominal_floor(peaks, 0.9) if peaks else 0.0
+
+
+def candidate_configs(run: str | Path, dataset: Any, names: tuple[str, ...] = CANDIDATES) -> dict:
+    """name -> ShieldConfig for the named candidates (module doc)."""
+    from vlashield.risk.phase1 import read_metrics
+
+    run = Path(run)
+    setting = read_metrics(run, "gate_chosen_on_val", "vla-shield sweep-gate")["val"]
+    if setting is None:
+        raise ValueError(f"{run}: Phase 1 chose no gate setting on val; nothing to start the shield from")
+    gate = ShieldGateConfig(setting["delta_high"], setting["delta_low"], setting["exit_steps"])
+    unknown = sorted(set(names) - set(CANDIDATES))
+    if unknown:
+        raise ValueError(f"unknown candidates {unknown}; valid: {CANDIDATES}")
+    configs = {}
+    for name in names:
+        g = copy.deepcopy(gate)
+        if name == "paper":
+            g.nominal_floor = _val_nominal_floor(dataset, run)
+            g.persistence, g.budget, g.cooldown, g.stall_steps = 2, 20, 10, 10
+            actuators = ("residual",)
+        else:
+            actuators = tuple(name.split("+"))
+        configs[name] = ShieldConfig(g, ActuatorConfig(actuators=actuators))
+    return configs
+
+
+def choose(summaries: dict[str, dict[str, Any]]) -> str:
+    """The rule of the module doc over ``summaries[name]`` = {perturbed_delta, nominal_delta, calls}."""
+    eligible = {
+        n: s
+        for n, s in summaries.items()
+        if n != "handover" and (s["nominal_delta"] is None or s["nominal_delta"] >= -NOMINAL_TOLERANCE)
+    }
+    if not eligible:
+        raise ValueError("no candidate keeps nominal success within the tolerance")
+    return max(eligible, key=lambda n: (eligible[n]["perturbed_delta"], -eligible[n]["calls"]))
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean Delta SR over perturbed families, nominal Delta SR, calls per step, from the family rows."""
+    family = [r for r in rows if r["task"] == "all"]
+    perturbed = [r["delta_sr"] for r in family if r["perturbation"] != "nominal"]
+    nominal = [r["delta_sr"] for r in family if r["perturbation"] == "nominal"]
+    n = sum(r["n"] for r in family)
+    return {
+        "perturbed_delta": float(np.mean(perturbed)) if perturbed else float("nan"),
+        "nominal_delta": nominal[0] if nominal else None,
+        "calls": sum(r["policy_calls_per_step"] * r["n"] for r in family) / max(n, 1),
+        "fpr": float(np.mean(fprs)) if (fprs := [r["fpr"] for r in family if r["fpr"] is not None]) else None,
+    }
+
+
+def tune_shield(
+    run: str | Path,
+    dataset: Any,
+    policy: Any,
+    cfg: ClosedLoopConfig,
+    out: str | Path,
+    *,
+    names: tuple[str, ...] = CANDIDATES,
+    workers: int = 2,
+    ray_address: str | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Evaluate every candidate on ``cfg``'s (tuning) seeds; write ``OUT/tuning.json``, ``tuning.md`` and
+    the chosen shield as ``OUT/shield`` (the paper-faithful one stays in ``OUT/candidates/paper/shield``)."""
+    from vlashield.shield.artifact import build_shield, save_shield
+
+    run, out = Path(run), Path(out)
+    configs = candidate_configs(run, dataset, names)
+    summaries, tables = {}, []
+    for name, config in configs.items():
+        folder = out / "candidates" / name
+        save_shield(build_shield(run, policy, config), folder / "shield", run)
+        report = evaluate_shield(
+            folder / "shield",
+            cfg,
+            folder,
+            workers=workers,
+            ray_address=ray_address,
+            base_cache=out / "base_pairs.jsonl",
+            progress=None if progress is None else (lambda d, t, n=name: progress(n, d, t)),
+        )
+        summaries[name] = summarise(report["rows"])
+        tables.append(
+            closed_loop_markdown([r for r in report["rows"] if r["task"] == "all"], f"Candidate {name}")
+        )
+    chosen = choose(summaries)
+    save_shield(build_shield(run, policy, configs[chosen]), out / "shield", run)
+    result = {
+        "rule": "max mean Delta SR over perturbed families, nominal Delta SR >= -0.02, handover excluded; "
+        "ties: fewer policy calls per step",
+        "seeds": {"first": cfg.seed, "pairs_per_cell": cfg.episodes},
+        "candidates": summaries,
+        "chosen": chosen,
+    }
+    atomic_write_text(out / "tuning.json", json.dumps(result, indent=2) + "\n")
+    atomic_write_text(out / "tuning.md", f"Chosen on tuning seeds: **{chosen}**\n\n" + "\n".join(tables))
+    return result

@@ -1,0 +1,30 @@
+"""``load_policy(spec)``: the one place a policy is built from its name, for every command and worker.
+
+Specs: ``"pretrained"`` (the TinyVLA shipped with vla-shield), ``"tinyvla:PATH"`` or a bare ``PATH`` (a
+TinyVLA folder saved by ``save_pretrained``). Configs store the spec string, so a worker process builds
+the same policy from it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+__all__ = ["POLICY_KINDS", "load_policy"]
+
+POLICY_KINDS = ("tinyvla",)
+
+
+def load_policy(spec: str | Path = "pretrained") -> Any:
+    """The policy named by ``spec`` (module doc), with its weights frozen."""
+    from vlashield.policies.tinyvla import PRETRAINED_DIR, TinyVLAPolicy
+
+    spec = str(spec)
+    if spec == "pretrained":
+        return TinyVLAPolicy.from_pretrained(PRETRAINED_DIR)
+    kind, sep, path = spec.partition(":")
+    if sep and kind in POLICY_KINDS:
+        return TinyVLAPolicy.from_pretrained(path)
+    if sep and len(kind) > 1 and not Path(spec).exists():
+        raise ValueError(f"unknown policy kind {kind!r} in {spec!r}; valid: {', '.join(POLICY_KINDS)}")
+    return TinyVLAPolicy.from_pretrained(spec)

@@ -1,0 +1,30 @@
+"""The runtime shield: streaming risk, the gate, the actuators and the fail-safe around a frozen policy.
+
+Three lines of Python::
+
+    policy = load_policy("pretrained")
+    shield = load_shield("runs/demo/shield", policy)      # refuses another policy by name
+    action = shield.select_action(obs)                    # after shield.reset(seed), every control step
+"""
+
+from vlashield.risk.monitor import RiskMonitor, RiskReading
+from vlashield.shield.actuators import ACTUATORS, ActuatorConfig
+from vlashield.shield.artifact import build_shield, load_shield, save_shield
+from vlashield.shield.gate import GateEvent, ShieldGate, ShieldGateConfig, nominal_floor
+from vlashield.shield.shield import Shield, ShieldConfig
+
+__all__ = [
+    "ACTUATORS",
+    "ActuatorConfig",
+    "GateEvent",
+    "RiskMonitor",
+    "RiskReading",
+    "Shield",
+    "ShieldConfig",
+    "ShieldGate",
+    "ShieldGateConfig",
+    "build_shield",
+    "load_shield",
+    "nominal_floor",
+    "save_shield",
+]

@@ -1,0 +1,277 @@
+"""``Shield(policy, head, config, correction)``: the frozen policy behind the monitor, gate and actuators,
+itself a policy (``reset(seed)``, ``select_action(obs)``).
+
+One control step t of :meth:`Shield.select_action`:
+
+1. act: recovery mode inactive -> the policy's own action (its sites read); active -> the actuators
+   (:mod:`vlashield.shield.actuators`) produce it;
+2. read: the record of the chunk behind that action goes to the :class:`RiskMonitor` -> p_t, z_t, TTF;
+3. decide: the :class:`ShieldGate` updates with p_t and sets the mode for step t+1; on entry and exit the
+   policy's queue is flushed, so the change acts on the very next step.
+
+A shield that never triggers calls the policy exactly as the bare loop does (reads do not change
+activations) and the policy's chunk noise is keyed on (episode seed, step), so its trajectory is the
+base run's, step for step, until the shield first acts (tested).
+
+**Fail-safe.** An exception or a NaN anywhere in the shield, or its own compute (monitor, gate,
+correction, candidate scoring: not the policy's chunk computation) over ``time_budget_ms``, makes that
+step's action the unshielded one (the policy's state is put back first) and logs a fault in
+``shield.faults``; the rest of the episode runs unshielded (fail-open, the default) or, with
+``fail_closed``, halts. The control loop never sees the exception.
+
+Every step is traced in ``shield.trace``: p_t, TTF, the mode the action was taken in, the gate event and
+why, the actuators used, ||Delta||, the candidates' risks and the chosen one, chunk computations spent
+(``policy_calls``; N candidates count N) and the wall time in ms.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vlashield.correction.online import ResidualCorrection
+from vlashield.risk.model import RiskHead
+from vlashield.risk.monitor import RiskMonitor
+from vlashield.shield.actuators import GRASP_FAILURES, ActuatorConfig, RetryMotion
+from vlashield.shield.gate import ShieldGate, ShieldGateConfig
+
+__all__ = ["Shield", "ShieldConfig"]
+
+
+@dataclass
+class ShieldConfig:
+    gate: ShieldGateConfig = field(default_factory=ShieldGateConfig)
+    actuators: ActuatorConfig = field(default_factory=ActuatorConfig)
+    fail_closed: bool = False  # on a fault: halt (True) or run unshielded (False)
+    time_budget_ms: float = 0.0  # the shield's own compute per step; 0: no limit
+    activation_dtype: str = "float16"  # as the risk head's training data stored activations
+
+    def validate(self) -> None:
+        self.gate.validate()
+        self.actuators.validate()
+        if self.gate.always_on and set(self.actuators.actuators) & {"retry", "halt", "handover"}:
+            raise ValueError("an always-on gate only combines with residual, replan and resample")
+        if self.time_budget_ms < 0:
+            raise ValueError(f"time_budget_ms must be >= 0, got {self.time_budget_ms}")
+
+
+def _note(entry: dict[str, Any], event: str) -> None:
+    """Add a gate event to a step's trace entry (``event``: events of the step joined by ";")."""
+    if event:
+        entry["event"] = f"{entry['event']};{event}" if entry.get("event") else event
+
+
+class Shield:
+    def __init__(
+        self, policy: Any, head: RiskHead, config: ShieldConfig, correction: ResidualCorrection | None = None
+    ):
+        config.validate()
+        if config.actuators.uses("residual") and correction is None:
+            raise ValueError("the residual actuator needs a ResidualCorrection (a trained flow)")
+        missing = [s for s in head.site_names if s not in policy.sites]
+        if missing:
+            raise ValueError(f"the risk head reads sites {missing} that this policy does not have")
+        self.policy, self.head, self.config, self.correction = policy, head, config, correction
+        extra = [correction.site] if correction is not None else []
+        self.monitor = RiskMonitor(head, extra, config.activation_dtype)
+        self.gate = ShieldGate(config.gate)
+        self._experts: dict[str, Any] = {}
+        self.reset()
+
+    # ------------------------------------------------------------------------------------ policy API
+    def reset(self, seed: int | None = None) -> None:
+        self.policy.reset(seed)
+        self.monitor.reset()
+        self.gate.reset()
+        self.seed = 0 if seed is None else int(seed)
+        self.trace: list[dict[str, Any]] = []
+        self.faults: list[dict[str, Any]] = []
+        self.halted = False
+        self._faulted = False
+        self._handover: Any | None = None
+        self._retry: RetryMotion | None = None
+        self._retries = 0
+        self._record: dict[str, np.ndarray] | None = None
+        self._states: list[np.ndarray] = []
+        self._risks: list[float] = []
+        self._last_action: np.ndarray | None = None
+
+    def select_action(self, obs: dict[str, Any]) -> np.ndarray:
+        started = time.perf_counter()
+        entry: dict[str, Any] = {"t": len(self.trace), "mode": "bare", "policy_calls": 0, "fault": None}
+        self._entry, self._policy_s = entry, 0.0
+        if self._faulted:
+            action = self._fallback(obs, entry)
+        else:
+            saved = self.policy.get_state()
+            try:
+                action = self._shielded(obs, entry)
+                own_ms = 1000 * (time.perf_counter() - started - self._policy_s)
+                if self.config.time_budget_ms and own_ms > self.config.time_budget_ms:
+                    raise TimeoutError(f"shield step took {own_ms:.1f} ms > {self.config.time_budget_ms} ms")
+                if not np.all(np.isfinite(action)):
+                    raise FloatingPointError("shield produced a non-finite action")
+            except Exception as err:  # the fail-safe: never let the shield crash the control loop
+                self.faults.append({"t": entry["t"], "kind": type(err).__name__, "message": str(err)})
+                entry["fault"] = type(err).__name__
+                self._faulted = True
+                self.policy.set_state(saved)
+                action = self._fallback(obs, entry)
+        entry["ms"] = 1000 * (time.perf_counter() - started)
+        self.trace.append(entry)
+        self._last_action = np.asarray(action, dtype=np.float64)
+        return self._last_action
+
+    @property
+    def sites(self) -> list[str]:
+        return self.monitor.sites
+
+    # ----------------------------------------------------------------------------------- one step
+    def _shielded(self, obs: dict[str, Any], entry: dict[str, Any]) -> np.ndarray:
+        if self.halted:
+            entry["mode"] = "halt"
+            return self._hold()
+        if self._handover is not None:
+            entry["mode"] = "handover"
+            return self._handover.select_action(obs)
+        if self._retry is not None:
+            action = self._retry.action(obs)
+            if action is not None:
+                entry["mode"] = "retry"
+                return action
+            self._retry = None
+            self.policy.flush()
+            _note(entry, self.gate.release("retry_done").event)
+        remedy = self.gate.active and self.config.actuators.remedies()
+        action, record = self._remedy(obs, entry) if remedy else self._bare(obs, entry)
+        reading = self.monitor.push(record)
+        entry |= {"p": reading.p, "ttf": reading.ttf}
+        self._states.append(np.asarray(obs["state"], dtype=np.float64))
+        self._risks.append(reading.p)
+        change = float("inf")
+        if self._last_action is not None and entry["mode"] == "bare":
+            change = float(np.linalg.norm(action - self._last_action))
+        event = self.gate.step(
+            reading.p, obs.get("task"), change, lambda: self._candidate_change(obs, obs.get("task"))
+        )
+        _note(entry, event.event)
+        if event.event == "enter" or event.event.startswith("exit"):
+            self.policy.flush()
+        if event.event == "enter":
+            self._on_enter(obs, reading)
+        return action
+
+    def _on_enter(self, obs: dict[str, Any], reading) -> None:
+        cfg = self.config.actuators
+        if cfg.uses("halt"):
+            self.halted = True
+        elif cfg.uses("handover"):
+            from vlashield.policies.scripted import ScriptedExpert
+
+            task = obs["task"]
+            self._handover = self._experts.setdefault(task, ScriptedExpert(task))
+        elif cfg.uses("retry"):
+            if self._retries >= cfg.retry_budget:
+                _note(self._entry, self.gate.release("retry_budget").event)
+                return
+            self._retries += 1
+            posterior = self.correction.type_posterior(reading.z) if self.correction is not None else {}
+            grasp = bool(posterior) and max(posterior, key=posterior.get) in GRASP_FAILURES
+            last_gripper = float(self._last_action[3]) if self._last_action is not None else -1.0
+            self._retry = RetryMotion.plan(
+                self._states, self._risks, self.config.gate.delta_low, last_gripper, grasp, cfg
+            )
+
+    def _hold(self) -> np.ndarray:
+        gripper = float(self._last_action[3]) if self._last_action is not None else -1.0
+        return np.array([0.0, 0.0, 0.0, gripper])
+
+    def _fallback(self, obs: dict[str, Any], entry: dict[str, Any]) -> np.ndarray:
+        if self.config.fail_closed:
+            self.halted = True
+            entry["mode"] = "halt"
+            return self._hold()
+        entry["mode"] = "unshielded"
+        action = self.policy.select_action(obs)
+        entry["policy_calls"] += int(self.policy.new_chunk)
+        return action
+
+    def _timed_policy(self, fn, *args, **kwargs):
+        started = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self._policy_s += time.perf_counter() - started
+
+    def _latest(self, capture, row: int = 0) -> dict[str, np.ndarray] | None:
+        if not capture.records:
+            return None
+        latest = capture.latest()
+        return {s: latest[s][row].numpy() for s in self.sites}
+
+    def _bare(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        with self.policy.read(self.sites) as capture:
+            action = self._timed_policy(self.policy.select_action, obs)
+        entry["policy_calls"] += int(self.policy.new_chunk)
+        self._record = self._latest(capture) or self._record
+        return action, self._record
+
+    def _delta(self, task: str):
+        """alpha * U_k f(z_t, c) from the latest reading, or None before the first one."""
+        if self.monitor.reading is None:
+            return None
+        words = [self.config.actuators.seed, self.seed, len(self.trace)]
+        key = int(np.random.SeedSequence(words).generate_state(1)[0])
+        delta = self.correction.delta(
+            self.monitor.reading.z, self.monitor.history(self.correction.site), task, key
+        )
+        delta = self.config.actuators.alpha * delta
+        if not bool(delta.isfinite().all()):
+            raise FloatingPointError("the correction is not finite")
+        return delta
+
+    def _remedy(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        cfg = self.config.actuators
+        entry["mode"] = "+".join(a for a in cfg.actuators)
+        if cfg.uses("replan"):
+            self.policy.flush()
+        if self.policy.queued:
+            return self._pop(obs, entry)
+        delta = self._delta(obs["task"]) if cfg.uses("residual") else None
+        n = cfg.num_samples if cfg.uses("resample") else 1
+        with ExitStack() as stack:
+            if delta is not None:
+                stack.enter_context(self.policy.write(self.correction.site, delta))
+                entry["delta_norm"] = float(delta.norm())
+            capture = stack.enter_context(self.policy.read(self.sites))
+            chunks = self._timed_policy(self.policy.predict_action_chunk, obs, n)
+        entry["policy_calls"] += n
+        chosen = 0
+        if n > 1:
+            latest = capture.latest()
+            risks = self.monitor.score({s: latest[s].numpy() for s in self.sites})
+            chosen = int(np.argmin(risks))
+            entry |= {"candidates": [round(float(r), 4) for r in risks], "chosen": chosen}
+        self._record = self._latest(capture, chosen)
+        self.policy.enqueue(chunks[chosen])
+        return self.policy.select_action(obs), self._record
+
+    def _pop(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The next queued action of a chunk the remedy computed (its record stays the latest)."""
+        return self.policy.select_action(obs), self._record
+
+    def _candidate_change(self, obs: dict[str, Any], task: str) -> float:
+        """max |corrected chunk - base chunk| at this observation and the same noise (the candidate action
+        gate); infinite where the remedy has no residual to test."""
+        if not self.config.actuators.uses("residual"):
+            return float("inf")
+        delta = self._delta(task)
+        base = self._timed_policy(self.policy.predict_action_chunk, obs)[0]
+        with self.policy.write(self.correction.site, delta):
+            corrected = self._timed_policy(self.policy.predict_action_chunk, obs)[0]
+        self._entry["policy_calls"] += 2
+        return float(np.abs(corrected - base).max())

@@ -1,0 +1,120 @@
+"""The paired closed-loop evaluation: its table on hand-made pairs, and a kill -9 that resumes exactly."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from vlashield.evaluation.closed_loop import closed_loop_markdown, closed_loop_rows, read_jsonl
+
+
+def pair(task, family, seed, base, shield, tp=0, fp=0, pos=10, neg=10, entries=0, halted=False):
+    return {
+        "task": task,
+        "family": family,
+        "seed": seed,
+        "base": {"success": base, "length": 20, "policy_calls": 5},
+        "shield_success": shield,
+        "halted": halted,
+        "faults": [],
+        "shield_length": 20,
+        "entries": entries,
+        "tp": tp,
+        "fp": fp,
+        "pos": pos,
+        "neg": neg,
+        "policy_calls": 10,
+    }
+
+
+def test_rows_count_rescues_harms_and_per_step_rates():
+    pairs = [
+        pair("push", "action_noise", 0, False, True, tp=4, fp=1, entries=1),  # rescue
+        pair("push", "action_noise", 1, True, False, fp=3, entries=2),  # harm
+        pair("push", "action_noise", 2, False, True, tp=2, entries=1),  # rescue
+        pair("push", "action_noise", 3, True, True),
+        pair("reach", "action_noise", 0, False, False, halted=True, entries=1),
+        pair("push", "nominal", 0, True, True),
+    ]
+    rows = closed_loop_rows(pairs)
+    cell = next(r for r in rows if r["task"] == "push" and r["perturbation"] == "action_noise")
+    assert (cell["n"], cell["rescues"], cell["harms"]) == (4, 2, 1)
+    assert cell["shield_sr"] == 0.75 and cell["base_sr"] == 0.5 and cell["delta_sr"] == 0.25
+    assert cell["tpr"] == pytest.approx(6 / 40) and cell["fpr"] == pytest.approx(4 / 40)
+    assert cell["precision"] == pytest.approx(6 / 10) and cell["trigger_rate"] == 0.75
+    assert cell["policy_calls_per_step"] == 0.5 and cell["base_policy_calls_per_step"] == 0.25
+    assert cell["p_value"] == 1.0  # 2 vs 1 discordant pairs
+    lo, hi = cell["delta_ci95"]
+    assert lo < 0.25 < hi
+    family = next(r for r in rows if r["task"] == "all" and r["perturbation"] == "action_noise")
+    assert family["n"] == 5 and family["halts"] == 1
+    assert [r["perturbation"] for r in rows if r["task"] == "all"] == ["nominal", "action_noise"]
+    assert "| all | action_noise | 5 |" in closed_loop_markdown(rows)
+
+
+def test_read_jsonl_drops_a_torn_last_line(tmp_path):
+    path = tmp_path / "pairs.jsonl"
+    path.write_text(json.dumps({"a": 1}) + "\n" + '{"a": 2')
+    assert read_jsonl(path) == [{"a": 1}]
+
+
+EVALUATE = """
+import sys
+from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
+from vlashield.rollout.labels import LabelConfig
+cfg = ClosedLoopConfig(policy=sys.argv[1], tasks=("push",), families=("nominal", "action_noise"), episodes=2,
+                       labels=LabelConfig(timeout_rule="stall"))
+evaluate_shield(sys.argv[2], cfg, sys.argv[3], workers=0)
+"""
+
+
+def test_evaluate_is_paired_and_resumes_after_kill_9_with_identical_results(
+    tmp_path, tiny_run, tiny_policy_dir
+):
+    from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
+    from vlashield.policies.factory import load_policy
+    from vlashield.rollout.labels import LabelConfig
+    from vlashield.shield import ActuatorConfig, ShieldConfig, ShieldGateConfig, build_shield, save_shield
+
+    _, run = tiny_run
+    policy = load_policy(tiny_policy_dir)
+    gate = ShieldGateConfig(delta_high=0.5, delta_low=0.2, exit_steps=2)
+    shield = build_shield(run, policy, ShieldConfig(gate, ActuatorConfig(actuators=("residual", "replan"))))
+    save_shield(shield, tmp_path / "shield", run)
+    cfg = ClosedLoopConfig(
+        policy=tiny_policy_dir,
+        tasks=("push",),
+        families=("nominal", "action_noise"),
+        episodes=2,
+        labels=LabelConfig(timeout_rule="stall"),
+    )
+    whole = evaluate_shield(tmp_path / "shield", cfg, tmp_path / "whole", workers=0)
+    pairs = read_jsonl(tmp_path / "whole" / "pairs.jsonl")
+    assert len(pairs) == 4 and all(
+        p["diverged_at"] == -1 or p["diverged_at"] > p["first_entry"] for p in pairs
+    )
+    assert sum(r["n"] for r in whole["rows"] if r["task"] == "all") == 4
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", EVALUATE, tiny_policy_dir, str(tmp_path / "shield"), str(killed)],
+        start_new_session=True,
+    )
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and len(read_jsonl(killed / "pairs.jsonl")) < 1:
+            time.sleep(0.2)
+        assert proc.poll() is None, "the evaluation finished before it could be killed"
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    done = len(read_jsonl(killed / "pairs.jsonl"))
+    assert 1 <= done < 4
+    resumed = evaluate_shield(tmp_path / "shield", cfg, killed, workers=0)
+    assert resumed["rows"] == whole["rows"]
+    with pytest.raises(ValueError, match="another shield or config"):
+        evaluate_shield(tmp_path / "shield", ClosedLoopConfig(policy=tiny_policy_dir, episodes=1), killed)

@@ -1,0 +1,341 @@
+"""The runtime shield: gate mechanisms, streaming risk, actuators, pairing, fail-safe, the shield folder."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from vlashield.risk.gate import GateConfig, HysteresisGate
+from vlashield.shield import ActuatorConfig, ShieldConfig, ShieldGate, ShieldGateConfig, nominal_floor
+
+
+def run_gate(cfg, risks, **kwargs):
+    gate = ShieldGate(cfg)
+    return [gate.step(p, **kwargs) for p in risks]
+
+
+def active(events):
+    return [e.active for e in events]
+
+
+# --------------------------------------------------------------------------------------------- gate
+def test_gate_without_mechanisms_is_the_hysteresis_gate():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        risks = rng.uniform(size=80)
+        cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.4, exit_steps=2)
+        plain = HysteresisGate(GateConfig(0.8, 0.4, 2))
+        assert active(run_gate(cfg, risks)) == [plain.step(p) for p in risks]
+
+
+def test_entry_and_exit_events_name_their_reason():
+    cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, exit_steps=2)
+    events = run_gate(cfg, [0.1, 0.9, 0.5, 0.2, 0.2, 0.1])
+    assert [e.event for e in events] == ["", "enter", "", "", "exit:low", ""]
+    assert active(events) == [False, True, True, True, False, False]
+
+
+def test_trigger_persistence_blocks_single_spikes():
+    cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, persistence=3)
+    events = run_gate(cfg, [0.9, 0.1, 0.9, 0.9, 0.9, 0.9])
+    assert [e.event for e in events][:5] == [
+        "blocked:persistence",
+        "",
+        "blocked:persistence",
+        "blocked:persistence",
+        "enter",
+    ]
+
+
+def test_recovery_budget_and_cooldown():
+    cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, budget=3, cooldown=2)
+    events = run_gate(cfg, [0.9] * 9)
+    assert [e.event for e in events] == [
+        "enter",
+        "",
+        "",
+        "exit:budget",
+        "blocked:cooldown",
+        "blocked:cooldown",
+        "enter",
+        "",
+        "",
+    ]
+
+
+def test_adaptive_stall_exit_leaves_when_risk_does_not_fall():
+    cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, stall_steps=3, stall_margin=0.1)
+    assert run_gate(cfg, [0.85, 0.9, 0.9, 0.9])[-1].event == "exit:stall"
+    falling = run_gate(cfg, [0.85, 0.8, 0.7, 0.6, 0.6])
+    assert all(e.active for e in falling)
+
+
+def test_task_conditioned_and_nominal_aware_thresholds():
+    cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, task_delta_high={"push": 0.95})
+    assert not any(active(run_gate(cfg, [0.9] * 3, task="push")))
+    assert all(active(run_gate(cfg, [0.9] * 3, task="reach")))
+    floor = nominal_floor([0.5, 0.6, 0.92, 0.7], quantile=1.0)
+    assert floor == pytest.approx(0.92)
+    cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, nominal_floor=floor)
+    assert not any(active(run_gate(cfg, [0.9] * 3)))
+    assert active(run_gate(cfg, [0.95]))[0]
+    with pytest.raises(ValueError, match="task_delta_high"):
+        ShieldGateConfig(delta_low=0.5, task_delta_high={"push": 0.2}).validate()
+
+
+def test_temporal_and_candidate_action_gates():
+    cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, min_action_change=0.2)
+    assert run_gate(cfg, [0.9], action_change=0.1)[0].event == "blocked:action"
+    assert run_gate(cfg, [0.9], action_change=0.3)[0].event == "enter"
+    asked = []
+    cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, min_candidate_change=0.05)
+    gate = ShieldGate(cfg)
+    assert gate.step(0.5, candidate_change=lambda: asked.append(1) or 1.0).event == ""
+    assert not asked  # only asked when an entry hinges on it
+    assert gate.step(0.9, candidate_change=lambda: 0.01).event == "blocked:candidate"
+    assert gate.step(0.9, candidate_change=lambda: 0.5).event == "enter"
+
+
+def test_always_on_gate_and_bad_settings():
+    assert all(active(run_gate(ShieldGateConfig(always_on=True), [0.0, 0.1])))
+    with pytest.raises(ValueError, match="finite"):
+        ShieldGate(ShieldGateConfig()).step(float("nan"))
+    with pytest.raises(ValueError, match="delta_low"):
+        ShieldGateConfig(delta_high=0.3, delta_low=0.5).validate()
+    with pytest.raises(ValueError, match=r"only .* combine"):
+        ActuatorConfig(actuators=("residual", "halt")).validate()
+    with pytest.raises(ValueError, match="always-on"):
+        ShieldConfig(ShieldGateConfig(always_on=True), ActuatorConfig(actuators=("halt",))).validate()
+
+
+# ----------------------------------------------------------------------------------- stats
+def test_mcnemar_and_paired_interval():
+    from scipy.stats import binomtest
+
+    from vlashield.evaluation.stats import mcnemar_exact, paired_difference_interval
+
+    assert mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(9, 1) == pytest.approx(binomtest(1, 10, 0.5).pvalue)
+    assert mcnemar_exact(9, 1) < 0.05 < mcnemar_exact(6, 2)
+    lo, hi = paired_difference_interval(30, 5, 2, 13)
+    assert lo < 3 / 50 < hi
+    # coverage of the paired interval at its nominal rate on simulated correlated pairs
+    rng = np.random.default_rng(0)
+    covered = 0
+    for _ in range(400):
+        base = rng.uniform(size=40) < 0.6
+        shield = np.where(rng.uniform(size=40) < 0.8, base, rng.uniform(size=40) < 0.7)
+        both, r = int((base & shield).sum()), int((shield & ~base).sum())
+        h, n = int((base & ~shield).sum()), int((~base & ~shield).sum())
+        lo, hi = paired_difference_interval(both, r, h, n)
+        truth = (0.8 * 0.6 + 0.2 * 0.7) - 0.6
+        covered += lo <= truth <= hi
+    assert 0.91 <= covered / 400 <= 0.99
+
+
+# ------------------------------------------------------------------------------ with a policy
+@pytest.fixture(scope="module")
+def parts(tiny_run, tiny_policy_dir):
+    from vlashield.policies.factory import load_policy
+
+    ds, run = tiny_run
+    return ds, run, load_policy(tiny_policy_dir)
+
+
+def make_shield(parts, gate=None, actuators=("residual",), **kwargs):
+    from vlashield.shield import build_shield
+
+    _, run, policy = parts
+    cfg = ShieldConfig(gate or ShieldGateConfig(), ActuatorConfig(actuators=actuators), **kwargs)
+    return build_shield(run, policy, cfg)
+
+
+def env_for(policy, variant="action_noise/continuous", task="push"):
+    from vlashield.rollout.episode import EpisodeEnvs
+
+    return EpisodeEnvs(policy)(task, variant)
+
+
+def rollout(env, actor, seed=3, steps=24):
+    obs, _ = env.reset(seed)
+    actor.reset(seed)
+    actions = []
+    for _ in range(steps):
+        action = actor.select_action(obs)
+        actions.append(np.asarray(action).copy())
+        obs, *_ = env.step(action)
+    return np.array(actions)
+
+
+NEVER = ShieldGateConfig(persistence=10**6)
+
+
+def test_streaming_risk_equals_batch_risk_on_a_stored_episode(parts):
+    from vlashield.risk.data import load_split
+    from vlashield.risk.monitor import RiskMonitor
+    from vlashield.risk.training import load_risk_head, predict
+
+    ds, run, _ = parts
+    head = load_risk_head(run)
+    data = load_split(ds, "all")
+    batch = predict(head, data)
+    monitor = RiskMonitor(head)
+    for sl in data.episode_slices()[:2]:
+        monitor.reset()
+        streamed = []
+        for i in range(sl.start, sl.stop):
+            record = {s: data.acts[s][i] for s in head.site_names}
+            if i > sl.start:  # a candidate scored at the step matches the reading it would give
+                scored = monitor.score({s: v[None] for s, v in record.items()})[0]
+                assert scored == pytest.approx(_peek(monitor, record), abs=1e-6)
+            streamed.append(monitor.push(record))
+        np.testing.assert_allclose([r.p for r in streamed], batch["p"][sl], atol=1e-6)
+        np.testing.assert_allclose([r.ttf for r in streamed], batch["ttf"][sl], rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(np.stack([r.z for r in streamed]), batch["z"][sl], atol=1e-5)
+    with pytest.raises(ValueError, match="NaN"):
+        monitor.push({s: np.full(w, np.nan) for s, w in head.config.sites.items()})
+    with pytest.raises(ValueError, match="lacks site"):
+        monitor.push({})
+
+
+def _peek(monitor, record):
+    """The risk push(record) would read, without changing the monitor."""
+    state = monitor.get_state()
+    p = monitor.push(record).p
+    monitor.set_state(state)
+    return p
+
+
+def test_a_shield_that_never_triggers_reproduces_the_base_run(parts):
+    _, _, policy = parts
+    env = env_for(policy)
+    base = rollout(env, policy)
+    shield = make_shield(parts, NEVER)
+    np.testing.assert_array_equal(rollout(env, shield), base)
+    assert all(e["mode"] == "bare" for e in shield.trace) and not shield.faults
+    assert {"p", "ttf", "ms", "policy_calls"} <= set(shield.trace[0])
+
+
+def test_alpha_zero_always_on_residual_is_bit_identical(parts):
+    from vlashield.shield import build_shield
+
+    _, run, policy = parts
+    env = env_for(policy)
+    base = rollout(env, policy)
+    cfg = ShieldConfig(ShieldGateConfig(always_on=True), ActuatorConfig(actuators=("residual",), alpha=0.0))
+    shield = build_shield(run, policy, cfg)
+    np.testing.assert_array_equal(rollout(env, shield), base)
+    assert all(e["mode"] == "residual" for e in shield.trace)
+    assert any(e.get("delta_norm", 1.0) == 0.0 for e in shield.trace)
+    cfg.actuators.alpha = 1.0
+    moved = rollout(env, build_shield(run, policy, cfg))
+    assert np.abs(moved - base).max() > 1e-6
+
+
+def test_replan_and_resample_spend_and_choose_as_documented(parts):
+    on = ShieldGateConfig(always_on=True)
+    _, _, policy = parts
+    env = env_for(policy)
+    replan = make_shield(parts, on, ("replan",))
+    rollout(env, replan, steps=8)
+    assert all(e["policy_calls"] == 1 for e in replan.trace)
+    resample = make_shield(parts, on, ("resample",))
+    resample.config.actuators.num_samples = 3
+    rollout(env, resample, steps=8)
+    scored = [e for e in resample.trace if "candidates" in e]
+    assert len(scored) == 2  # one new chunk every n_action_steps
+    for e in scored:
+        assert len(e["candidates"]) == 3 and e["chosen"] == int(np.argmin(e["candidates"]))
+
+
+def test_retry_halt_and_handover(parts):
+    trigger = ShieldGateConfig(delta_high=0.0, delta_low=0.0)  # enters after the first step
+    _, _, policy = parts
+    env = env_for(policy, "nominal")
+    halt = make_shield(parts, trigger, ("halt",))
+    actions = rollout(env, halt, steps=5)
+    assert halt.halted and np.all(actions[1:, :3] == 0) and halt.trace[0]["event"] == "enter"
+    handover = make_shield(parts, trigger, ("handover",))
+    obs, _ = env.reset(3)
+    handover.reset(3)
+    handover.select_action(obs)
+    from vlashield.policies.scripted import ScriptedExpert
+
+    np.testing.assert_array_equal(handover.select_action(obs), ScriptedExpert("push").select_action(obs))
+    retry = make_shield(parts, ShieldGateConfig(delta_high=0.0, delta_low=0.0, persistence=12), ("retry",))
+    rollout(env, retry, steps=90)
+    events = ";".join(e.get("event", "") for e in retry.trace).split(";")
+    assert retry._retries == retry.config.actuators.retry_budget
+    assert events.count("exit:retry_done") == 2 and "exit:retry_budget" in events
+
+
+def test_retry_motion_backs_off_to_the_last_low_risk_state():
+    from vlashield.shield.actuators import HAND_STEP_M, RetryMotion
+
+    states = [np.array([0.0, 0.6 + 0.01 * t, 0.2, 0.5]) for t in range(10)]
+    risks = [0.1] * 4 + [0.9] * 6
+    cfg = ActuatorConfig(actuators=("retry",), retry_steps=20)
+    motion = RetryMotion.plan(states, risks, 0.3, last_gripper=1.0, grasp_failure=True, cfg=cfg)
+    np.testing.assert_allclose(motion.target, states[3][:3])  # the most recent step below delta_low
+    action = motion.action({"state": states[-1]})
+    np.testing.assert_allclose(action, [0.0, -1.0, 0.0, -1.0])  # back along y, gripper opened
+    hold = RetryMotion.plan(states, risks, 0.3, last_gripper=0.7, grasp_failure=False, cfg=cfg)
+    near = {"state": states[3] + np.array([0, 0.5 * HAND_STEP_M, 0, 0])}
+    assert hold.action(near) is None  # within tolerance: the motion is over
+    assert RetryMotion.plan(states, [0.9] * 10, 0.3, 0.7, False, cfg).target[1] == pytest.approx(0.6)
+
+
+def test_faults_fall_back_to_the_unshielded_action_and_are_logged(parts, monkeypatch):
+    _, _, policy = parts
+    env = env_for(policy)
+    base = rollout(env, policy, steps=6)
+    shield = make_shield(parts, NEVER)
+    calls = {"n": 0}
+    push = shield.monitor.push
+
+    def flaky(record):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("monitor broke")
+        return push(record)
+
+    monkeypatch.setattr(shield.monitor, "push", flaky)
+    np.testing.assert_array_equal(rollout(env, shield, steps=6), base)  # the loop never saw the error
+    assert shield.faults == [{"t": 2, "kind": "RuntimeError", "message": "monitor broke"}]
+    assert [e["mode"] for e in shield.trace][2:] == ["unshielded"] * 4
+    # a NaN correction while acting, and a time-budget overrun, likewise; fail-closed halts instead
+    on = make_shield(parts, ShieldGateConfig(always_on=True))
+    monkeypatch.setattr(on.correction, "delta", lambda *a: torch.full((32,), float("nan")))
+    np.testing.assert_array_equal(rollout(env, on, steps=6)[4:], base[4:])
+    assert on.faults and on.faults[0]["kind"] == "FloatingPointError"
+    slow = make_shield(parts, NEVER, time_budget_ms=1e-6)
+    np.testing.assert_array_equal(rollout(env, slow, steps=3), base[:3])
+    assert slow.faults[0]["kind"] == "TimeoutError"
+    closed = make_shield(parts, NEVER, time_budget_ms=1e-6, fail_closed=True)
+    rollout(env, closed, steps=3)
+    assert closed.halted and closed.trace[0]["mode"] == "halt"
+
+
+def test_shield_folder_round_trip_and_refuses_another_policy(parts, tmp_path):
+    from vlashield.policies.tinyvla import TinyVLA, TinyVLAPolicy
+    from vlashield.shield import load_shield, save_shield
+
+    from .conftest import tiny_vla_config
+
+    _, run, policy = parts
+    shield = make_shield(parts, ShieldGateConfig(delta_high=0.6, persistence=2), ("residual", "replan"))
+    save_shield(shield, tmp_path / "shield", run)
+    loaded = load_shield(tmp_path / "shield", policy)
+    assert loaded.config == shield.config
+    env = env_for(policy)
+    np.testing.assert_array_equal(rollout(env, loaded, steps=10), rollout(env, shield, steps=10))
+    torch.manual_seed(1)
+    other = TinyVLAPolicy(TinyVLA(tiny_vla_config()))
+    with pytest.raises(ValueError, match="is a shield for policy tinyvla"):
+        load_shield(tmp_path / "shield", other)
+    (tmp_path / "shield" / "shield.json").write_text("{not json")
+    with pytest.raises(ValueError, match="corrupt or not a shield"):
+        load_shield(tmp_path / "shield", policy)
+    meta = json.loads((run / "risk_head.json").read_text())
+    assert meta["config"]["policy_fingerprint"] == policy.fingerprint()
