@@ -77,6 +77,7 @@ def main() -> None:
         "steps_per_mode": rounds * chunk,
         "step_ms": step_ms,
         "ratio_to_bare": ratio,
+        "overhead_ms": {m: step_ms[m] - step_ms["bare"] for m in step_ms if m != "bare"},
         "targets": {
             "inactive_ratio_max": 1.05,
             "inactive_met": ratio["inactive"] <= 1.05,

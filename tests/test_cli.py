@@ -29,6 +29,13 @@ COMMANDS = [
     ["sweep-gate"],
     ["baselines"],
     ["phase1"],
+    ["fit-subspace"],
+    ["potent"],
+    ["train-flow"],
+    ["rescue-test"],
+    ["make-shield"],
+    ["tune-shield"],
+    ["evaluate"],
 ]
 
 

@@ -179,20 +179,25 @@ def test_streaming_risk_equals_batch_risk_on_a_stored_episode(parts):
     ds, run, _ = parts
     head = load_risk_head(run)
     data = load_split(ds, "all")
+    fresh = ds.steps("new_chunk", data.episodes).astype(bool)
     batch = predict(head, data)
-    monitor = RiskMonitor(head)
+    monitor, ahead = RiskMonitor(head), RiskMonitor(head, lookahead=4)
     for sl in data.episode_slices()[:2]:
         monitor.reset()
-        streamed = []
+        ahead.reset()
+        streamed, served = [], []
         for i in range(sl.start, sl.stop):
             record = {s: data.acts[s][i] for s in head.site_names}
             if i > sl.start:  # a candidate scored at the step matches the reading it would give
                 scored = monitor.score({s: v[None] for s, v in record.items()})[0]
                 assert scored == pytest.approx(_peek(monitor, record), abs=1e-6)
             streamed.append(monitor.push(record))
-        np.testing.assert_allclose([r.p for r in streamed], batch["p"][sl], atol=1e-6)
-        np.testing.assert_allclose([r.ttf for r in streamed], batch["ttf"][sl], rtol=1e-5, atol=1e-4)
-        np.testing.assert_allclose(np.stack([r.z for r in streamed]), batch["z"][sl], atol=1e-5)
+            served.append(ahead.push(record, fresh=bool(fresh[i])))  # readings batched per chunk
+        assert fresh[sl].sum() < sl.stop - sl.start  # records do repeat within chunks
+        for readings in (streamed, served):
+            np.testing.assert_allclose([r.p for r in readings], batch["p"][sl], atol=1e-6)
+            np.testing.assert_allclose([r.ttf for r in readings], batch["ttf"][sl], rtol=1e-5, atol=1e-4)
+            np.testing.assert_allclose(np.stack([r.z for r in readings]), batch["z"][sl], atol=1e-5)
     with pytest.raises(ValueError, match="NaN"):
         monitor.push({s: np.full(w, np.nan) for s, w in head.config.sites.items()})
     with pytest.raises(ValueError, match="lacks site"):
@@ -294,11 +299,11 @@ def test_faults_fall_back_to_the_unshielded_action_and_are_logged(parts, monkeyp
     calls = {"n": 0}
     push = shield.monitor.push
 
-    def flaky(record):
+    def flaky(record, fresh=True):
         calls["n"] += 1
         if calls["n"] == 3:
             raise RuntimeError("monitor broke")
-        return push(record)
+        return push(record, fresh)
 
     monkeypatch.setattr(shield.monitor, "push", flaky)
     np.testing.assert_array_equal(rollout(env, shield, steps=6), base)  # the loop never saw the error
@@ -339,3 +344,55 @@ def test_shield_folder_round_trip_and_refuses_another_policy(parts, tmp_path):
         load_shield(tmp_path / "shield", policy)
     meta = json.loads((run / "risk_head.json").read_text())
     assert meta["config"]["policy_fingerprint"] == policy.fingerprint()
+
+
+def test_make_shield_and_evaluate_commands(parts, tmp_path, tiny_policy_dir, capsys):
+    from vlashield.cli.main import main
+    from vlashield.config import save_config
+
+    _, run, _ = parts
+    cfg = ShieldConfig(
+        ShieldGateConfig(delta_high=0.6), ActuatorConfig(actuators=("resample",), num_samples=2)
+    )
+    save_config(cfg, tmp_path / "shield.yaml")
+    common = ["--policy", tiny_policy_dir]
+    assert (
+        main(
+            [
+                "make-shield",
+                "--run",
+                str(run),
+                "--config",
+                str(tmp_path / "shield.yaml"),
+                *common,
+                "--out",
+                str(tmp_path / "shield"),
+            ]
+        )
+        == 0
+    )
+    args = [
+        "evaluate",
+        "--shield",
+        str(tmp_path / "shield"),
+        *common,
+        "--tasks",
+        "button-press",
+        "--families",
+        "nominal",
+        "--episodes",
+        "1",
+        "--workers",
+        "0",
+        "--out",
+        str(tmp_path / "eval"),
+    ]
+    assert main(args) == 0
+    report = json.loads((tmp_path / "eval" / "closed_loop.json").read_text())
+    assert [(r["task"], r["perturbation"], r["n"]) for r in report["rows"]] == [
+        ("button-press", "nominal", 1),
+        ("all", "nominal", 1),
+    ]
+    assert "| all | nominal | 1 |" in capsys.readouterr().out
+    assert main(["evaluate", "--shield", str(tmp_path), *common, "--out", str(tmp_path / "x")]) == 2
+    assert "not a shield folder" in capsys.readouterr().err

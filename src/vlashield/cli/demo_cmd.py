@@ -10,8 +10,12 @@ Stages so far:
 5. Phase 2: the PCA subspace and conceptors at the injection site (Figure 4), the residual flow and its
    two controls (Table 4), the site's potent / null split from the frozen policy's Jacobians on
    held-out episodes (RUN/phase1/corrector/), and the oracle-trigger rescue test (restored branches
-   with and without each correction, RUN/phase1/rescue_rows.json).
-Later stages (shield, paired evaluation, report) append here.
+   with and without each correction, RUN/phase1/rescue_rows.json);
+6. shield tuning: candidate shields (the paper-faithful one, residual, replan, resample, retry, the
+   handover ceiling) paired against the base policy on tuning seeds; the rule picks one (RUN/shield/);
+7. paired closed-loop evaluation on held-out seeds of the chosen and the paper-faithful shield
+   (RUN/closed_loop/<name>/closed_loop.json and .md): the closed-loop table ends the demo.
+Later stages (the report) append here.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     demo.add_argument("--policy-episodes", type=int, default=10, help="policy episodes per task and family")
     demo.add_argument("--workers", type=int, default=2, help="worker processes for closed-loop episodes")
     demo.add_argument("--preset", default="quick", choices=PRESET_NAMES, help="collection size")
+    demo.add_argument("--tune-episodes", type=int, default=1, help="tuning pairs per task and family")
+    demo.add_argument("--eval-episodes", type=int, default=2, help="held-out pairs per task and family")
     demo.set_defaults(run=run_demo)
 
 
@@ -46,7 +52,15 @@ def run_demo(args: argparse.Namespace) -> int:
     from vlashield.config import save_config
     from vlashield.correction.phase2 import run_fit_subspace, run_potent, run_train_flow
     from vlashield.correction.rescue import run_rescue
+    from vlashield.evaluation.closed_loop import (
+        EVAL_SEED,
+        TUNE_SEED,
+        ClosedLoopConfig,
+        closed_loop_markdown,
+        evaluate_shield,
+    )
     from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
+    from vlashield.evaluation.tuning import tune_shield
     from vlashield.policies.factory import load_policy
     from vlashield.risk.phase1 import run_phase1, too_small_for_phase1
     from vlashield.rollout.check import CheckConfig, run_check
@@ -56,14 +70,14 @@ def run_demo(args: argparse.Namespace) -> int:
     run_dir = Path(args.out)
     check_cfg = CheckConfig(episodes=args.expert_episodes)
     save_config(check_cfg, run_dir / "env_check.config.json")
-    console.print(f"[bold]Stage 1/5: benchmark check[/bold] -> {run_dir / 'env_check.json'}")
+    console.print(f"[bold]Stage 1/7: benchmark check[/bold] -> {run_dir / 'env_check.json'}")
     report = with_progress("benchmark check", lambda progress: run_check(check_cfg, progress=progress))
     write_json(run_dir / "env_check.json", report)
     out.print(check_table(report))
 
     eval_cfg = PolicyEvalConfig(episodes=args.policy_episodes, workers=args.workers)
     save_config(eval_cfg, run_dir / "policy_eval.config.json")
-    console.print(f"[bold]Stage 2/5: policy check (shipped TinyVLA)[/bold] -> {run_dir / 'policy_eval.json'}")
+    console.print(f"[bold]Stage 2/7: policy check (shipped TinyVLA)[/bold] -> {run_dir / 'policy_eval.json'}")
     policy_report = with_progress(
         "policy episodes", lambda progress: evaluate_policy(eval_cfg, progress=progress)
     )
@@ -72,7 +86,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     data_dir = run_dir / "dataset"
     collect_cfg = PRESETS[args.preset]
-    console.print(f"[bold]Stage 3/5: collection ({args.preset} preset)[/bold] -> {data_dir}")
+    console.print(f"[bold]Stage 3/7: collection ({args.preset} preset)[/bold] -> {data_dir}")
     with_progress(
         "episodes", lambda progress: collect(collect_cfg, data_dir, workers=args.workers, progress=progress)
     )
@@ -85,7 +99,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     phase1_dir = run_dir / "phase1"
     console.print(
-        f"[bold]Stage 4/5: Phase 1 (probes, risk head, calibration, gate, baselines)[/bold] -> {phase1_dir}"
+        f"[bold]Stage 4/7: Phase 1 (probes, risk head, calibration, gate, baselines)[/bold] -> {phase1_dir}"
     )
     reason = too_small_for_phase1(dataset)
     if reason is not None:
@@ -100,7 +114,7 @@ def run_demo(args: argparse.Namespace) -> int:
     out.print((phase1_dir / "summary.md").read_text())
 
     console.print(
-        "[bold]Stage 5/5: Phase 2 (subspace, conceptors, residual flow, potent split, rescue test)[/bold] -> "
+        "[bold]Stage 5/7: Phase 2 (subspace, conceptors, residual flow, potent split, rescue test)[/bold] -> "
         f"{phase1_dir}"
     )
     policy = load_policy()
@@ -123,4 +137,42 @@ def run_demo(args: argparse.Namespace) -> int:
         lambda progress: run_rescue(dataset, phase1_dir, policy, progress=progress),
     )["rescue"]
     out.print(rescue_table(rescue))
+
+    shield_dir = run_dir / "shield"
+    console.print(f"[bold]Stage 6/7: shield tuning on tuning seeds[/bold] -> {shield_dir}")
+    tune_cfg = ClosedLoopConfig(episodes=args.tune_episodes, seed=TUNE_SEED)
+    tuning = with_progress(
+        "tuning pairs (per candidate)",
+        lambda progress: tune_shield(
+            phase1_dir,
+            dataset,
+            policy,
+            tune_cfg,
+            shield_dir,
+            workers=args.workers,
+            progress=lambda name, done, total: progress(done, total),
+        ),
+    )
+    out.print(f"chosen on tuning seeds: {tuning['chosen']} ({tuning['rule']})")
+
+    console.print(f"[bold]Stage 7/7: paired closed-loop evaluation on held-out seeds[/bold] -> {run_dir}")
+    eval_cfg = ClosedLoopConfig(episodes=args.eval_episodes, seed=EVAL_SEED)
+    shields = {
+        f"chosen ({tuning['chosen']})": shield_dir / "shield",
+        "paper-faithful": shield_dir / "candidates" / "paper" / "shield",
+    }
+    for name, folder in shields.items():
+        report = with_progress(
+            f"{name} shield pairs",
+            lambda progress, folder=folder, name=name: evaluate_shield(
+                folder,
+                eval_cfg,
+                run_dir / "closed_loop" / name.split()[0],
+                workers=args.workers,
+                base_cache=run_dir / "closed_loop" / "base_pairs.jsonl",
+                progress=progress,
+            ),
+        )
+        rows = [r for r in report["rows"] if r["task"] == "all"]
+        out.print(closed_loop_markdown(rows, f"Closed loop, {name} shield"))
     return 0

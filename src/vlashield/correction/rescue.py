@@ -106,7 +106,7 @@ class _Brancher:
         }
         self.site = corrector.site
         dtype = dataset.manifest["config"].get("activation_dtype", "float16")
-        self.monitor = RiskMonitor(head, [corrector.site], dtype)
+        self.monitor = RiskMonitor(head, [corrector.site], dtype, policy.n_action_steps)
         tasks = next(iter(self.corrections.values())).tasks
         self.experts = {task: ScriptedExpert(task) for task in tasks}
         self.envs = EpisodeEnvs(policy)
@@ -120,10 +120,11 @@ class _Brancher:
             else:
                 with self.policy.write(self.site, delta):
                     action = self.policy.select_action(obs)
-        if capture.records:
+        fresh = bool(capture.records)
+        if fresh:
             latest = capture.latest()
             self._record = {s: latest[s][0].numpy() for s in self.monitor.sites}
-        self.monitor.push(self._record)
+        self.monitor.push(self._record, fresh)
         return action
 
     def replay(self, e: dict[str, Any], step: int):
@@ -217,10 +218,16 @@ def run_rescue(
     from vlashield.risk.data import load_split
     from vlashield.risk.phase1 import read_metrics, update_metrics
     from vlashield.risk.training import load_risk_head, predict
+    from vlashield.rollout.collect import CHUNK_NOISE
 
     cfg = cfg or RescueConfig()
     cfg.validate()
     run = Path(run)
+    if dataset.manifest.get("chunk_noise") != CHUNK_NOISE:
+        raise ValueError(
+            f"{dataset.path} was collected before the policy's chunk noise was keyed on (seed, step), so "
+            "its episodes cannot be replayed from their seeds; collect it again"
+        )
     corrector = open_corrector(dataset, run, policy)
     head = load_risk_head(run, dataset.manifest["policy_fingerprint"])
     setting = read_metrics(run, "gate_chosen_on_val", "vla-shield sweep-gate")["val"]

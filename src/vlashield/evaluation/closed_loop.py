@@ -316,8 +316,12 @@ def evaluate_shield(
 ) -> dict[str, Any]:
     """Run every pair of ``cfg`` not yet in ``OUT/pairs.jsonl`` and write closed_loop.json / .md.
     ``base_cache`` (a JSON-lines file) shares base arms between shields evaluated on the same seeds."""
+    from vlashield.policies.factory import load_policy
+    from vlashield.shield.artifact import load_shield
+
     cfg.validate()
     shield_dir, out = Path(shield_dir), Path(out)
+    load_shield(shield_dir, load_policy(cfg.policy))  # a wrong folder or policy fails here, not in a worker
     out.mkdir(parents=True, exist_ok=True)
     made_with = {"config": config_to_dict(cfg), "shield": _shield_id(shield_dir)}
     config_path = out / "closed_loop.config.json"

@@ -32,13 +32,22 @@ class RiskReading:
 
 
 class RiskMonitor:
-    """``reset()`` per episode, ``push(record)`` per control step -> :class:`RiskReading`.
+    """``reset()`` per episode, ``push(record, fresh)`` per control step -> :class:`RiskReading`.
 
     ``extra_sites`` are kept in the window too (the correction site, when it is not a head site).
+    ``lookahead`` (the policy's n_action_steps): a record repeats until the next chunk, so when a fresh
+    record arrives the readings of this step and the next ``lookahead - 1`` are computed in one batch
+    and served while the record repeats (``fresh=False``); a fresh record earlier (a flushed queue)
+    discards them. The readings are the ones step-by-step pushes would give (tested).
     """
 
-    def __init__(self, head: RiskHead, extra_sites: Sequence[str] = (), dtype: str = "float16"):
+    def __init__(
+        self, head: RiskHead, extra_sites: Sequence[str] = (), dtype: str = "float16", lookahead: int = 1
+    ):
+        if lookahead < 1:
+            raise ValueError(f"lookahead must be >= 1, got {lookahead}")
         self.head = head.eval()
+        self.lookahead = lookahead
         self.window = head.config.window
         self.sites = list(dict.fromkeys([*head.site_names, *extra_sites]))
         self.dtype = np.dtype(dtype)
@@ -49,6 +58,7 @@ class RiskMonitor:
         self._records: deque[dict[str, np.ndarray]] = deque(maxlen=self.window)
         self.step = -1
         self.reading: RiskReading | None = None
+        self._ahead: list[RiskReading] = []
 
     def get_state(self) -> dict:
         """The monitor's episode state (records, step, latest reading), for branches restored later."""
@@ -57,11 +67,13 @@ class RiskMonitor:
             "records": list(self._records),
             "step": self.step,
             "reading": self.reading,
+            "ahead": list(self._ahead),
         }
 
     def set_state(self, state: dict) -> None:
         self._first, self.step, self.reading = state["first"], state["step"], state["reading"]
         self._records = deque(state["records"], maxlen=self.window)
+        self._ahead = list(state["ahead"])
 
     def _as_stored(self, record: dict[str, np.ndarray], batch: bool = False) -> dict[str, np.ndarray]:
         out = {}
@@ -86,30 +98,41 @@ class RiskMonitor:
         pad = [self._first[site]] * (self.window - len(self._records))
         return np.stack(pad + [r[site] for r in self._records])
 
-    def _windows(self) -> dict[str, torch.Tensor]:
-        """site -> (1, W, D): the head's input at the latest record."""
-        return {site: torch.as_tensor(self.history(site))[None] for site in self.head.site_names}
-
     def _step_input(self, n: int, step: int) -> torch.Tensor | None:
         return torch.full((n,), step, dtype=torch.long) if self.head.config.time_input else None
 
     @torch.no_grad()
-    def push(self, record: dict[str, np.ndarray]) -> RiskReading:
-        """Add the record (site -> (D,)) of the next control step and read the risk there."""
+    def push(self, record: dict[str, np.ndarray], fresh: bool = True) -> RiskReading:
+        """Add the record (site -> (D,)) of the next control step and read the risk there; ``fresh=False``
+        says it is the previous step's record again (same chunk)."""
+        if not fresh and self._ahead:
+            self._records.append(self._records[-1])
+            self.step += 1
+            self.reading = self._ahead.pop(0)
+            return self.reading
         stored = self._as_stored(record)
         if self._first is None:
             self._first = stored
         self._records.append(stored)
         self.step += 1
-        out = self.head(self._windows(), self._step_input(1, self.step))
-        logit = float(out["logit"][0])
-        self.reading = RiskReading(
-            step=self.step,
-            p=float(self.head.calibrated(np.array([logit]))[0]),
-            logit=logit,
-            ttf=float(np.expm1(max(float(out["log_ttf"][0]), 0.0))),
-            z=out["z"][0].numpy().copy(),
-        )
+        n = self.lookahead if fresh else 1
+        windows = {}
+        for site in self.head.site_names:
+            h = self.history(site)
+            ahead = [np.concatenate([h[j:], np.repeat(h[-1:], j, axis=0)]) for j in range(n)]
+            windows[site] = torch.as_tensor(np.stack(ahead))
+        steps = torch.arange(self.step, self.step + n) if self.head.config.time_input else None
+        out = self.head(windows, steps)
+        logit = out["logit"].double().numpy()
+        p = self.head.calibrated(logit)
+        ttf = np.expm1(np.maximum(out["log_ttf"].double().numpy(), 0.0))
+        readings = [
+            RiskReading(
+                self.step + j, float(p[j]), float(logit[j]), float(ttf[j]), out["z"][j].numpy().copy()
+            )
+            for j in range(n)
+        ]
+        self.reading, self._ahead = readings[0], readings[1:]
         return self.reading
 
     @torch.no_grad()

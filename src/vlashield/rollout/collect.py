@@ -41,6 +41,7 @@ from vlashield.rollout.store import EpisodeStore, StoreError
 __all__ = ["PRESETS", "CollectConfig", "collect"]
 
 DATASET_SCHEMA = "vlashield.rollouts"
+CHUNK_NOISE = "seed-step"  # the policy's chunk noise is keyed on (episode seed, step): episodes replay
 SHARD_SCHEMA = "vlashield.rollouts.shard"
 
 
@@ -198,6 +199,7 @@ def _check_manifest(
         "config": config_to_dict(cfg),
         "policy_fingerprint": fingerprint,
         "sites": sites,
+        "chunk_noise": CHUNK_NOISE,
     }
     path = out / "dataset.json"
     if path.exists():

@@ -77,7 +77,7 @@ class Shield:
             raise ValueError(f"the risk head reads sites {missing} that this policy does not have")
         self.policy, self.head, self.config, self.correction = policy, head, config, correction
         extra = [correction.site] if correction is not None else []
-        self.monitor = RiskMonitor(head, extra, config.activation_dtype)
+        self.monitor = RiskMonitor(head, extra, config.activation_dtype, policy.n_action_steps)
         self.gate = ShieldGate(config.gate)
         self._experts: dict[str, Any] = {}
         self.reset()
@@ -147,8 +147,8 @@ class Shield:
             self.policy.flush()
             _note(entry, self.gate.release("retry_done").event)
         remedy = self.gate.active and self.config.actuators.remedies()
-        action, record = self._remedy(obs, entry) if remedy else self._bare(obs, entry)
-        reading = self.monitor.push(record)
+        action, record, fresh = self._remedy(obs, entry) if remedy else self._bare(obs, entry)
+        reading = self.monitor.push(record, fresh)
         entry |= {"p": reading.p, "ttf": reading.ttf}
         self._states.append(np.asarray(obs["state"], dtype=np.float64))
         self._risks.append(reading.p)
@@ -213,12 +213,14 @@ class Shield:
         latest = capture.latest()
         return {s: latest[s][row].numpy() for s in self.sites}
 
-    def _bare(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def _bare(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict, bool]:
+        """The policy's own action, the record behind it and whether that record is a new chunk's."""
         with self.policy.read(self.sites) as capture:
             action = self._timed_policy(self.policy.select_action, obs)
         entry["policy_calls"] += int(self.policy.new_chunk)
-        self._record = self._latest(capture) or self._record
-        return action, self._record
+        fresh = bool(capture.records)
+        self._record = self._latest(capture) if fresh else self._record
+        return action, self._record, fresh
 
     def _delta(self, task: str):
         """alpha * U_k f(z_t, c) from the latest reading, or None before the first one."""
@@ -258,11 +260,11 @@ class Shield:
             entry |= {"candidates": [round(float(r), 4) for r in risks], "chosen": chosen}
         self._record = self._latest(capture, chosen)
         self.policy.enqueue(chunks[chosen])
-        return self.policy.select_action(obs), self._record
+        return self.policy.select_action(obs), self._record, True
 
-    def _pop(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def _pop(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict, bool]:
         """The next queued action of a chunk the remedy computed (its record stays the latest)."""
-        return self.policy.select_action(obs), self._record
+        return self.policy.select_action(obs), self._record, False
 
     def _candidate_change(self, obs: dict[str, Any], task: str) -> float:
         """max |corrected chunk - base chunk| at this observation and the same noise (the candidate action
