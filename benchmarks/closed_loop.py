@@ -30,6 +30,11 @@ from vlashield.shield import build_shield, load_shield, save_shield
 EXPERT_FAMILIES = ("action_noise", "joint_noise")
 
 
+def same_shield(a: Path, b: Path) -> bool:
+    """Whether two shield folders hold the same configuration (the parts come from the same run)."""
+    return json.loads((a / "shield.json").read_text()) == json.loads((b / "shield.json").read_text())
+
+
 def family_rows(report: dict) -> dict[str, dict]:
     return {r["perturbation"]: r for r in report["rows"] if r["task"] == "all"}
 
@@ -59,7 +64,9 @@ def targets(arms: dict[str, dict[str, dict]]) -> dict:
             "delta_sr": best["nominal"]["delta_sr"],
             "met": best["nominal"]["delta_sr"] >= -0.02,
         }
-    if always is not None:
+    if always is None:
+        out["gated_vs_always_on"] = "not measured: no always-on arm was evaluated"
+    else:
         out["gated_vs_always_on"] = {
             f: {
                 "gated_sr": best[f]["shield_sr"],
@@ -86,6 +93,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--result", default="benchmarks/results/closed_loop.json")
+    parser.add_argument(
+        "--no-always-on", action="store_true", help="skip the always-on arm (its target is then not measured)"
+    )
     args = parser.parse_args()
     out, started = Path(args.out), time.time()
     policy = load_policy(args.policy)
@@ -111,14 +121,18 @@ def main() -> None:
         "handover": out / "tune" / "candidates" / "handover" / "shield",
     }
     chosen = load_shield(shields["chosen"], policy)
-    if chosen.config.actuators.remedies():
+    if chosen.config.actuators.remedies() and not args.no_always_on:
         config = copy.deepcopy(chosen.config)
         config.gate.always_on = True
         save_shield(build_shield(args.run, policy, config), out / "always_on" / "shield", args.run)
         shields["always_on"] = out / "always_on" / "shield"
     eval_cfg = ClosedLoopConfig(policy=args.policy, episodes=args.episodes, seed=EVAL_SEED)
-    arms = {}
+    arms, same_as = {}, {}
     for name, folder in shields.items():
+        twin = next((n for n in arms if same_shield(shields[n], folder)), None)
+        if twin is not None:  # e.g. the rule chose the paper-faithful shield: one evaluation serves both
+            arms[name], same_as[name] = arms[twin], twin
+            continue
         report = evaluate_shield(
             folder,
             eval_cfg,
@@ -133,6 +147,7 @@ def main() -> None:
         "tuning": tuning,
         "evaluation_seeds": {"first": EVAL_SEED, "pairs_per_task_and_family": args.episodes},
         "arms": {name: list(rows.values()) for name, rows in arms.items()},
+        "same_shield_as": same_as,
         "targets": targets(arms),
         "seconds": round(time.time() - started),
     }

@@ -171,6 +171,14 @@ def rollout(env, actor, seed=3, steps=24):
 NEVER = ShieldGateConfig(persistence=10**6)
 
 
+def assert_paired(base, actions, shield):
+    """The shielded run equals the base run up to the first step the shield acted on."""
+    acted = [e["mode"] not in ("bare", "unshielded") for e in shield.trace]
+    first = acted.index(True) if any(acted) else len(acted)
+    np.testing.assert_array_equal(actions[:first], base[:first])
+    return first
+
+
 def test_streaming_risk_equals_batch_risk_on_a_stored_episode(parts):
     from vlashield.risk.data import load_split
     from vlashield.risk.monitor import RiskMonitor
@@ -260,6 +268,7 @@ def test_retry_halt_and_handover(parts):
     env = env_for(policy, "nominal")
     halt = make_shield(parts, trigger, ("halt",))
     actions = rollout(env, halt, steps=5)
+    assert assert_paired(rollout(env, policy, steps=5), actions, halt) == 1
     assert halt.halted and np.all(actions[1:, :3] == 0) and halt.trace[0]["event"] == "enter"
     handover = make_shield(parts, trigger, ("handover",))
     obs, _ = env.reset(3)
@@ -268,8 +277,12 @@ def test_retry_halt_and_handover(parts):
     from vlashield.policies.scripted import ScriptedExpert
 
     np.testing.assert_array_equal(handover.select_action(obs), ScriptedExpert("push").select_action(obs))
+    base = rollout(env, policy, steps=90)
+    at_once = make_shield(parts, trigger, ("retry",))  # a retry whose target is where the hand already is
+    assert_paired(base, rollout(env, at_once, steps=90), at_once)
+    assert at_once.trace[1]["mode"] == "retry"
     retry = make_shield(parts, ShieldGateConfig(delta_high=0.0, delta_low=0.0, persistence=12), ("retry",))
-    rollout(env, retry, steps=90)
+    assert_paired(base, rollout(env, retry, steps=90), retry)
     events = ";".join(e.get("event", "") for e in retry.trace).split(";")
     assert retry._retries == retry.config.actuators.retry_budget
     assert events.count("exit:retry_done") == 2 and "exit:retry_budget" in events

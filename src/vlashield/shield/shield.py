@@ -6,8 +6,9 @@ One control step t of :meth:`Shield.select_action`:
 1. act: recovery mode inactive -> the policy's own action (its sites read); active -> the actuators
    (:mod:`vlashield.shield.actuators`) produce it;
 2. read: the record of the chunk behind that action goes to the :class:`RiskMonitor` -> p_t, z_t, TTF;
-3. decide: the :class:`ShieldGate` updates with p_t and sets the mode for step t+1; on entry and exit the
-   policy's queue is flushed, so the change acts on the very next step.
+3. decide: the :class:`ShieldGate` updates with p_t and sets the mode for step t+1; when a remedy
+   (residual, replan, resample) enters or exits, the policy's queue is flushed, so the change acts on the
+   very next step; retry, halt and handover take over from the next step.
 
 A shield that never triggers calls the policy exactly as the bare loop does (reads do not change
 activations) and the policy's chunk noise is keyed on (episode seed, step), so its trajectory is the
@@ -144,7 +145,8 @@ class Shield:
                 entry["mode"] = "retry"
                 return action
             self._retry = None
-            self.policy.flush()
+            self.policy.flush()  # the policy tries again from here, with a new chunk
+            entry["mode"] = "retry"  # the shield changed this step: the retry ended on it
             _note(entry, self.gate.release("retry_done").event)
         remedy = self.gate.active and self.config.actuators.remedies()
         action, record, fresh = self._remedy(obs, entry) if remedy else self._bare(obs, entry)
@@ -159,15 +161,17 @@ class Shield:
             reading.p, obs.get("task"), change, lambda: self._candidate_change(obs, obs.get("task"))
         )
         _note(entry, event.event)
-        if event.event == "enter" or event.event.startswith("exit"):
-            self.policy.flush()
         if event.event == "enter":
             self._on_enter(obs, reading)
+        elif event.event.startswith("exit") and self.config.actuators.remedies():
+            self.policy.flush()  # the bare policy resumes at once
         return action
 
     def _on_enter(self, obs: dict[str, Any], reading) -> None:
         cfg = self.config.actuators
-        if cfg.uses("halt"):
+        if cfg.remedies():
+            self.policy.flush()  # the remedy acts on the very next step
+        elif cfg.uses("halt"):
             self.halted = True
         elif cfg.uses("handover"):
             from vlashield.policies.scripted import ScriptedExpert
