@@ -45,7 +45,7 @@ def targets(arms: dict[str, dict[str, dict]]) -> dict:
     for family, r in best.items():
         if family == "nominal":
             continue
-        headroom = ceiling[family]["shield_sr"] - r["base_sr"]
+        headroom = ceiling[family]["delta_sr"]  # handover - base on the handover arm's own pairs
         out[family] = {
             "delta_sr": r["delta_sr"],
             "delta_ci95": r["delta_ci95"],
@@ -90,7 +90,10 @@ def main() -> None:
     parser.add_argument("--out", required=True, help="work folder (tuning, pairs)")
     parser.add_argument("--policy", default="pretrained")
     parser.add_argument("--tune-episodes", type=int, default=3)
-    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--episodes", type=int, default=20, help="pairs per task and family, chosen shield")
+    parser.add_argument(
+        "--other-episodes", type=int, help="pairs per task and family of the other arms (default: --episodes)"
+    )
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--result", default="benchmarks/results/closed_loop.json")
     parser.add_argument(
@@ -127,6 +130,8 @@ def main() -> None:
         save_shield(build_shield(args.run, policy, config), out / "always_on" / "shield", args.run)
         shields["always_on"] = out / "always_on" / "shield"
     eval_cfg = ClosedLoopConfig(policy=args.policy, episodes=args.episodes, seed=EVAL_SEED)
+    other_cfg = copy.deepcopy(eval_cfg)
+    other_cfg.episodes = args.other_episodes or args.episodes  # the first seeds of the chosen arm's pairs
     arms, same_as = {}, {}
     for name, folder in shields.items():
         twin = next((n for n in arms if same_shield(shields[n], folder)), None)
@@ -135,7 +140,7 @@ def main() -> None:
             continue
         report = evaluate_shield(
             folder,
-            eval_cfg,
+            eval_cfg if name == "chosen" else other_cfg,
             out / "eval" / name,
             workers=args.workers,
             base_cache=out / "eval_base_pairs.jsonl",
@@ -145,11 +150,14 @@ def main() -> None:
     result = {
         "data": RolloutDataset(args.data).provenance(),
         "tuning": tuning,
-        "evaluation_seeds": {"first": EVAL_SEED, "pairs_per_task_and_family": args.episodes},
+        "evaluation_seeds": {
+            "first": EVAL_SEED,
+            "pairs_per_task_and_family": {"chosen": args.episodes, "others": other_cfg.episodes},
+        },
         "arms": {name: list(rows.values()) for name, rows in arms.items()},
         "same_shield_as": same_as,
         "targets": targets(arms),
-        "seconds": round(time.time() - started),
+        "seconds_this_call": round(time.time() - started),  # a resumed call counts only its own work
     }
     print(json.dumps(result["targets"], indent=2))
     atomic_write_text(args.result, json.dumps(result, indent=2) + "\n")

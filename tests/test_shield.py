@@ -120,6 +120,8 @@ def test_mcnemar_and_paired_interval():
     assert mcnemar_exact(9, 1) < 0.05 < mcnemar_exact(6, 2)
     lo, hi = paired_difference_interval(30, 5, 2, 13)
     assert lo < 3 / 50 < hi
+    lo, hi = paired_difference_interval(24, 0, 0, 26)  # no discordant pair: still an interval
+    assert lo < -0.02 and hi > 0.02 and lo == pytest.approx(-hi)
     # coverage of the paired interval at its nominal rate on simulated correlated pairs
     rng = np.random.default_rng(0)
     covered = 0

@@ -53,8 +53,9 @@ def mcnemar_exact(rescues: int, harms: int) -> float:
 def paired_difference_interval(
     both: int, rescues: int, harms: int, neither: int, confidence: float = 0.95
 ) -> tuple[float, float]:
-    """Newcombe's hybrid score interval (his method 10) for SR(shield) - SR(base) over paired runs:
-    ``both`` succeeded, ``rescues`` (shield only), ``harms`` (base only), ``neither``."""
+    """Newcombe's hybrid score interval (his method 10, with the continuity-corrected correlation) for
+    SR(shield) - SR(base) over paired runs: ``both`` succeeded, ``rescues`` (shield only), ``harms``
+    (base only), ``neither``. With no discordant pair it still has width (about +-0.04 at n = 50)."""
     n = both + rescues + harms + neither
     if n == 0:
         return -1.0, 1.0
@@ -62,7 +63,10 @@ def paired_difference_interval(
     l1, u1 = wilson_interval(both + rescues, n, confidence)
     l2, u2 = wilson_interval(both + harms, n, confidence)
     margins = (both + rescues) * (harms + neither) * (both + harms) * (rescues + neither)
-    phi = (both * neither - rescues * harms) / math.sqrt(margins) if margins else 0.0
+    cross = both * neither - rescues * harms
+    if cross > 0:  # Newcombe's continuity correction of the correlation
+        cross = max(cross - n / 2, 0.0)
+    phi = cross / math.sqrt(margins) if margins else 0.0
     lower = math.sqrt(max((p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2, 0.0))
     upper = math.sqrt(max((u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2, 0.0))
     d = p1 - p2
