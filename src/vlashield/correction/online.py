@@ -3,11 +3,12 @@
 c is built exactly as in training (:mod:`vlashield.correction.training`): the risk head's z_t, the task
 one-hot, the conditioner's failure-type posterior and the last W steps of the correction site (standardised
 with the subspace mean and the training split's spread). The flow's noise is drawn from a key the caller
-gives (the rescue test and the shield use (seed, episode seed, step)), so a correction is reproducible.
+names (the rescue test and the shield use (seed, episode seed, step)), so a correction is reproducible.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -54,15 +55,16 @@ class ResidualCorrection:
         return dict(zip(self.failure_types, p.tolist()))
 
     @torch.no_grad()
-    def delta(self, z: np.ndarray, site_window: np.ndarray, task: str, key: int) -> torch.Tensor:
-        """The residual (D,) float32 from z_t (z_dim,) and the site's last W records (W, D)."""
+    def delta(self, z: np.ndarray, site_window: np.ndarray, task: str, key: Sequence[int]) -> torch.Tensor:
+        """The residual (D,) float32 from z_t (z_dim,) and the site's last W records (W, D); the flow's
+        noise is drawn from the stream named by ``key`` (e.g. (seed, episode seed, step))."""
         window = (np.asarray(site_window, dtype=np.float32) - self.corrector.subspace.mean_) / self.site_std
         cond = self.conditioner(
             torch.as_tensor(z, dtype=torch.float32)[None],
             self._task(task),
             torch.as_tensor(window, dtype=torch.float32)[None],
         )
-        generator = torch.Generator().manual_seed(int(key))
+        generator = torch.Generator().manual_seed(int(np.random.SeedSequence(list(key)).generate_state(1)[0]))
         x = self.flow.sample(cond, generator, self.config["sample_steps"], self.config["method"])
         lifted = self.corrector.residual(x.double().numpy(), self.max_norm, self.config["potent_only"])
         return torch.as_tensor(lifted[0], dtype=torch.float32)

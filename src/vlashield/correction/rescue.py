@@ -165,10 +165,11 @@ class _Brancher:
                     and self.policy.queued == 0
                     and self.monitor.reading is not None
                 ):
-                    key = int(np.random.SeedSequence([self.cfg.seed, int(e["seed"]), t]).generate_state(1)[0])
-                    reading = self.monitor.reading
                     delta = self.corrections[role].delta(
-                        reading.z, self.monitor.history(self.site), e["task"], key
+                        self.monitor.reading.z,
+                        self.monitor.history(self.site),
+                        e["task"],
+                        (self.cfg.seed, int(e["seed"]), t),
                     )
                 action = self._act(obs, delta)
             obs, _, terminated, truncated, _ = env.step(action)

@@ -147,15 +147,14 @@ class RiskMonitor:
                 s: torch.as_tensor(np.repeat(stored[s][:, None], self.window, axis=1))
                 for s in self.head.site_names
             }
-        else:  # the window of the next step: the last W - 1 records (edge-padded), then the candidate
-            kept = (
-                list(self._records)[max(0, len(self._records) - self.window + 1) :] if self.window > 1 else []
-            )
-            windows = {}
-            for s in self.head.site_names:
-                past = [self._first[s]] * (self.window - 1 - len(kept)) + [r[s] for r in kept]
-                past = np.asarray(past, dtype=np.float32).reshape(-1, stored[s].shape[1])
-                w = np.concatenate([np.repeat(past[None], n, axis=0), stored[s][:, None]], axis=1)
-                windows[s] = torch.as_tensor(w)
+        else:  # the next step's window: this one without its oldest entry, then the candidate
+            windows = {
+                s: torch.as_tensor(
+                    np.concatenate(
+                        [np.repeat(self.history(s)[None, 1:], n, axis=0), stored[s][:, None]], axis=1
+                    )
+                )
+                for s in self.head.site_names
+            }
         logit = self.head(windows, self._step_input(n, self.step + 1))["logit"].double().numpy()
         return self.head.calibrated(logit)

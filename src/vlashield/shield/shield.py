@@ -230,8 +230,7 @@ class Shield:
         """alpha * U_k f(z_t, c) from the latest reading, or None before the first one."""
         if self.monitor.reading is None:
             return None
-        words = [self.config.actuators.seed, self.seed, len(self.trace)]
-        key = int(np.random.SeedSequence(words).generate_state(1)[0])
+        key = (self.config.actuators.seed, self.seed, len(self.trace))
         delta = self.correction.delta(
             self.monitor.reading.z, self.monitor.history(self.correction.site), task, key
         )
