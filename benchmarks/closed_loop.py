@@ -5,8 +5,9 @@ always-on version of the chosen remedy, each paired against the base policy on h
 
 1. ``tune_shield`` on tuning seeds (5,000,000+, ``--tune-episodes`` pairs per task and family) chooses a
    candidate by its rule (evaluation/tuning.py); nothing of the evaluation seeds is seen;
-2. every arm is evaluated once on evaluation seeds (6,000,000+, ``--episodes`` pairs per task and family),
-   the base arms shared;
+2. every arm is evaluated once on evaluation seeds (``--eval-seed``, 6,000,000+ by default, ``--episodes``
+   pairs per task and family), the base arms shared; the handover arm is the ceiling at the chosen
+   candidate's gate level;
 3. ``benchmarks/results/closed_loop.json``: each arm's family rows, and every target with its figures.
 
 Resumable: rerun the same command and finished pairs are kept.
@@ -94,6 +95,12 @@ def main() -> None:
     parser.add_argument(
         "--other-episodes", type=int, help="pairs per task and family of the other arms (default: --episodes)"
     )
+    parser.add_argument(
+        "--eval-seed",
+        type=int,
+        default=EVAL_SEED,
+        help="first evaluation seed; a re-measurement after a method change takes a fresh block",
+    )
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--result", default="benchmarks/results/closed_loop.json")
     parser.add_argument(
@@ -118,10 +125,11 @@ def main() -> None:
         workers=args.workers,
         progress=lambda n, d, t: progress(f"tune {n}")(d, t),
     )
+    handover = "handover" if tuning["chosen_level"] == "val" else f"handover@{tuning['chosen_level']}"
     shields = {
         "chosen": out / "tune" / "shield",
         "paper": out / "tune" / "candidates" / "paper" / "shield",
-        "handover": out / "tune" / "candidates" / "handover" / "shield",
+        "handover": out / "tune" / "candidates" / handover / "shield",  # the ceiling at the chosen level
     }
     chosen = load_shield(shields["chosen"], policy)
     if chosen.config.actuators.remedies() and not args.no_always_on:
@@ -129,7 +137,7 @@ def main() -> None:
         config.gate.always_on = True
         save_shield(build_shield(args.run, policy, config), out / "always_on" / "shield", args.run)
         shields["always_on"] = out / "always_on" / "shield"
-    eval_cfg = ClosedLoopConfig(policy=args.policy, episodes=args.episodes, seed=EVAL_SEED)
+    eval_cfg = ClosedLoopConfig(policy=args.policy, episodes=args.episodes, seed=args.eval_seed)
     other_cfg = copy.deepcopy(eval_cfg)
     other_cfg.episodes = args.other_episodes or args.episodes  # the first seeds of the chosen arm's pairs
     arms, same_as = {}, {}
@@ -141,9 +149,9 @@ def main() -> None:
         report = evaluate_shield(
             folder,
             eval_cfg if name == "chosen" else other_cfg,
-            out / "eval" / name,
+            out / f"eval_{args.eval_seed}" / name,
             workers=args.workers,
-            base_cache=out / "eval_base_pairs.jsonl",
+            base_cache=out / f"eval_base_pairs_{args.eval_seed}.jsonl",
             progress=progress(f"evaluate {name}"),
         )
         arms[name] = family_rows(report)
@@ -151,7 +159,7 @@ def main() -> None:
         "data": RolloutDataset(args.data).provenance(),
         "tuning": tuning,
         "evaluation_seeds": {
-            "first": EVAL_SEED,
+            "first": args.eval_seed,
             "pairs_per_task_and_family": {"chosen": args.episodes, "others": other_cfg.episodes},
         },
         "arms": {name: list(rows.values()) for name, rows in arms.items()},

@@ -181,6 +181,8 @@ def test_gate_choice_bounds_the_false_alarm_rate_where_validation_can():
     assert best_at_fpr(rows, 0.1)["episode_tpr"] == 0.7
     assert best_at_fpr(rows, 0.1, bound=True)["episode_tpr"] == 0.5
     assert best_at_fpr(rows, 0.005, bound=True) is None
+    rows[0]["step_fpr"], rows[1]["step_fpr"] = 0.03, 0.004  # per step: only the second is <= 0.01
+    assert best_at_fpr(rows, 0.01, per_step=True)["episode_tpr"] == 0.5
 
 
 def test_hysteresis_gate_enters_high_and_exits_after_k_low_steps():

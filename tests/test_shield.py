@@ -136,6 +136,39 @@ def test_mcnemar_and_paired_interval():
     assert 0.91 <= covered / 400 <= 0.99
 
 
+def test_tuning_candidates_are_remedies_at_gate_levels_chosen_on_val(tiny_run, tmp_path):
+    import shutil
+
+    from vlashield.evaluation.tuning import candidate_configs, choose, gate_levels
+
+    ds, run = tiny_run
+    run = shutil.copytree(run, tmp_path / "run")
+    assert list(gate_levels(run)) == ["val"]  # no val sweep: only Phase 1's setting
+    row = {"delta_low": 0.2, "exit_steps": 1, "episode_tpr": 0.5, "median_lead_steps": 3}
+    rows = [
+        row | {"delta_high": 0.5, "step_fpr": 0.01},
+        row | {"delta_high": 0.3, "step_fpr": 0.04, "episode_tpr": 0.7},
+    ]
+    (run / "gate_sweep_val.json").write_text(json.dumps(rows))
+    levels = gate_levels(run)
+    assert list(levels) == ["val", "fpr0.05"]  # fpr0.02 picks 0.5: Phase 1's setting, dropped
+    assert levels["fpr0.05"].delta_high == 0.3
+    configs = candidate_configs(run, ds, ("paper", "resample", "resample@fpr0.02", "retry@fpr0.05"))
+    assert list(configs) == ["paper", "resample", "retry@fpr0.05"]
+    assert configs["retry@fpr0.05"].gate.delta_high == 0.3
+    assert configs["retry@fpr0.05"].actuators.actuators == ("retry",)
+    assert configs["paper"].gate.persistence == 2 and configs["resample"].gate.persistence == 1
+    with pytest.raises(ValueError, match=r"unknown candidate 'resample@fpr0\.5'"):
+        candidate_configs(run, ds, ("resample@fpr0.5",))
+    summaries = {
+        "handover@fpr0.05": {"perturbed_delta": 0.3, "nominal_delta": 0.0, "calls": 0.2},
+        "resample@fpr0.05": {"perturbed_delta": 0.1, "nominal_delta": -0.03, "calls": 0.4},
+        "retry": {"perturbed_delta": 0.02, "nominal_delta": 0.0, "calls": 0.25},
+        "residual": {"perturbed_delta": 0.02, "nominal_delta": 0.0, "calls": 0.26},
+    }
+    assert choose(summaries) == "retry"  # handover never; nominal loss > 0.02 out; tie: fewer calls
+
+
 # ------------------------------------------------------------------------------ with a policy
 @pytest.fixture(scope="module")
 def parts(tiny_run, tiny_policy_dir):

@@ -44,13 +44,16 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     tune = commands.add_parser(
         "tune-shield",
         help="choose gate and actuators closed loop on tuning seeds",
-        description="Evaluate candidate shields (paper-faithful, residual, replan, resample, retry, "
-        f"handover) paired against the base policy on tuning seeds ({TUNE_SEED:,}+), and save the one "
-        "the rule picks as OUT/shield (rule and figures in OUT/tuning.json).",
+        description="Evaluate candidate shields (the paper-faithful one, and residual, replan, resample, "
+        "retry, handover at each gate level chosen on val, named REMEDY@LEVEL) paired against the base "
+        f"policy on tuning seeds ({TUNE_SEED:,}+), and save the one the rule picks as OUT/shield (rule "
+        "and figures in OUT/tuning.json).",
     )
     tune.add_argument("data", help="the split rollout dataset of the run")
     tune.add_argument("--run", dest="run_dir", required=True, help="Phase 1/2 run folder")
-    tune.add_argument("--candidates", type=_family_list, default=CANDIDATES, help="comma-separated names")
+    tune.add_argument(
+        "--candidates", type=_family_list, default=CANDIDATES, help="comma-separated names (default: all)"
+    )
     _closed_loop_options(tune, TUNE_SEED, 4)
     tune.set_defaults(run=run_tune)
 

@@ -1,22 +1,33 @@
 """Choosing the shield without peeking: candidate shields evaluated closed loop on tuning seeds.
 
-Every candidate starts from the gate setting Phase 1 chose on validation (``gate_chosen_on_val``):
+A candidate is a remedy at a gate *level*, named ``remedy`` at the level Phase 1 chose and
+``remedy@level`` otherwise. Levels are gate settings (delta_high, delta_low, K) chosen on validation
+traces (``RUN/gate_sweep_val.json``), each the best episode TPR (then longest lead) under its limit:
+
+=============  ============================================================================================
+``val``        Phase 1's operating point (``gate_chosen_on_val``: episode FPR's Wilson bound <= 0.1)
+``fpr0.02``    val per-step FPR <= 0.02 (earlier, more frequent entries)
+``fpr0.05``    val per-step FPR <= 0.05 (the false-trigger budget of the paper's Tables 6-7)
+=============  ============================================================================================
+
+A level whose setting equals an earlier level's is dropped. Remedies:
 
 ==========================  ===========================================================================
-``paper``                   the paper-faithful configuration: residual at the injection site, hysteresis,
-                            and the Table 5 mechanisms with fixed settings (nominal-aware floor = the 0.9
-                            quantile of the max risk of nominal successful val episodes, persistence 2,
-                            budget 20, cooldown 10, stall exit after 10 steps); always reported
+``paper``                   the paper-faithful configuration, at level ``val`` only: residual at the
+                            injection site, hysteresis, and the Table 5 mechanisms with fixed settings
+                            (nominal-aware floor = the 0.9 quantile of the max risk of nominal successful
+                            val episodes, persistence 2, budget 20, cooldown 10, stall exit after 10
+                            steps); always reported
 ``residual``                the residual alone, hysteresis only
 ``replan``                  re-query the policy every step while active
 ``resample``                risk-verified best of 4 chunks while active
 ``residual+resample``       both
 ``retry``                   back off to the last low-risk state and try again (budget 2)
-``handover``                the diagnostic ceiling (the scripted expert from the first trigger); never
-                            chosen
+``handover``                the diagnostic ceiling at that level (the scripted expert from the first
+                            trigger); never chosen
 ==========================  ===========================================================================
 
-Rule (recorded in ``tuning.json``): among the candidates other than ``handover`` whose nominal Delta SR is
+Rule (recorded in ``tuning.json``): among the candidates other than handover whose nominal Delta SR is
 >= -0.02 (when nominal pairs are evaluated), the highest mean Delta SR over the perturbed families; ties
 go to fewer policy calls per step. Candidates share the base arms (``base_pairs.jsonl``).
 """
@@ -31,16 +42,54 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.config import atomic_write_text
+from vlashield.config import atomic_write_text, config_to_dict
 from vlashield.evaluation.closed_loop import ClosedLoopConfig, closed_loop_markdown, evaluate_shield
 from vlashield.shield.actuators import ActuatorConfig
 from vlashield.shield.gate import ShieldGateConfig, nominal_floor
 from vlashield.shield.shield import ShieldConfig
 
-__all__ = ["CANDIDATES", "candidate_configs", "choose", "tune_shield"]
+__all__ = ["CANDIDATES", "candidate_configs", "candidate_names", "choose", "gate_levels", "tune_shield"]
 
-CANDIDATES = ("paper", "residual", "replan", "resample", "residual+resample", "retry", "handover")
+REMEDIES = ("residual", "replan", "resample", "residual+resample", "retry", "handover")
+LEVELS = {"val": None, "fpr0.02": 0.02, "fpr0.05": 0.05}  # level -> val per-step FPR limit
 NOMINAL_TOLERANCE = 0.02
+
+
+def candidate_names(remedies: tuple[str, ...] = REMEDIES, levels: tuple[str, ...] = tuple(LEVELS)):
+    """``paper`` and every remedy at every level, in the module doc's naming."""
+    return ("paper", *(r if lv == "val" else f"{r}@{lv}" for lv in levels for r in remedies))
+
+
+CANDIDATES = candidate_names()
+
+
+def split_name(name: str) -> tuple[str, str]:
+    """``"resample@fpr0.05"`` -> ``("resample", "fpr0.05")``; no level means ``val``."""
+    remedy, _, level = name.partition("@")
+    return remedy, level or "val"
+
+
+def gate_levels(run: str | Path) -> dict[str, ShieldGateConfig]:
+    """level -> the hysteresis setting of the module doc's table, distinct settings only."""
+    from vlashield.risk.gate import best_at_fpr
+    from vlashield.risk.phase1 import read_metrics
+
+    run = Path(run)
+    setting = read_metrics(run, "gate_chosen_on_val", "vla-shield sweep-gate")["val"]
+    if setting is None:
+        raise ValueError(f"{run}: Phase 1 chose no gate setting on val; nothing to start the shield from")
+    sweep = run / "gate_sweep_val.json"
+    rows = json.loads(sweep.read_text()) if sweep.exists() else []
+    levels, seen = {}, set()
+    for level, limit in LEVELS.items():
+        row = setting if limit is None else best_at_fpr(rows, limit, per_step=True)
+        if row is None:
+            continue
+        key = (row["delta_high"], row["delta_low"], row["exit_steps"])
+        if key not in seen:
+            seen.add(key)
+            levels[level] = ShieldGateConfig(*key)
+    return levels
 
 
 def _val_nominal_floor(dataset: Any, run: Path) -> float:
@@ -58,27 +107,24 @@ def _val_nominal_floor(dataset: Any, run: Path) -> float:
 
 
 def candidate_configs(run: str | Path, dataset: Any, names: tuple[str, ...] = CANDIDATES) -> dict:
-    """name -> ShieldConfig for the named candidates (module doc)."""
-    from vlashield.risk.phase1 import read_metrics
-
+    """name -> ShieldConfig for the named candidates whose level exists for this run (module doc)."""
     run = Path(run)
-    setting = read_metrics(run, "gate_chosen_on_val", "vla-shield sweep-gate")["val"]
-    if setting is None:
-        raise ValueError(f"{run}: Phase 1 chose no gate setting on val; nothing to start the shield from")
-    gate = ShieldGateConfig(setting["delta_high"], setting["delta_low"], setting["exit_steps"])
-    unknown = sorted(set(names) - set(CANDIDATES))
-    if unknown:
-        raise ValueError(f"unknown candidates {unknown}; valid: {CANDIDATES}")
+    levels = gate_levels(run)
+    for name in names:
+        remedy, level = split_name(name)
+        if name != "paper" and (remedy not in REMEDIES or level not in LEVELS):
+            raise ValueError(f"unknown candidate {name!r}; valid: {CANDIDATES}")
     configs = {}
     for name in names:
-        g = copy.deepcopy(gate)
+        remedy, level = split_name(name)
+        if level not in levels:  # the same setting as an earlier level, or none under its limit
+            continue
+        g = copy.deepcopy(levels[level])
         if name == "paper":
             g.nominal_floor = _val_nominal_floor(dataset, run)
             g.persistence, g.budget, g.cooldown, g.stall_steps = 2, 20, 10, 10
-            actuators = ("residual",)
-        else:
-            actuators = tuple(name.split("+"))
-        configs[name] = ShieldConfig(g, ActuatorConfig(actuators=actuators))
+            remedy = "residual"
+        configs[name] = ShieldConfig(g, ActuatorConfig(actuators=tuple(remedy.split("+"))))
     return configs
 
 
@@ -87,7 +133,8 @@ def choose(summaries: dict[str, dict[str, Any]]) -> str:
     eligible = {
         n: s
         for n, s in summaries.items()
-        if n != "handover" and (s["nominal_delta"] is None or s["nominal_delta"] >= -NOMINAL_TOLERANCE)
+        if split_name(n)[0] != "handover"
+        and (s["nominal_delta"] is None or s["nominal_delta"] >= -NOMINAL_TOLERANCE)
     }
     if not eligible:
         raise ValueError("no candidate keeps nominal success within the tolerance")
@@ -149,8 +196,10 @@ def tune_shield(
         "rule": "max mean Delta SR over perturbed families, nominal Delta SR >= -0.02, handover excluded; "
         "ties: fewer policy calls per step",
         "seeds": {"first": cfg.seed, "pairs_per_cell": cfg.episodes},
+        "levels": {lv: config_to_dict(g) for lv, g in gate_levels(run).items()},
         "candidates": summaries,
         "chosen": chosen,
+        "chosen_level": split_name(chosen)[1],
     }
     atomic_write_text(out / "tuning.json", json.dumps(result, indent=2) + "\n")
     atomic_write_text(out / "tuning.md", f"Chosen on tuning seeds: **{chosen}**\n\n" + "\n".join(tables))

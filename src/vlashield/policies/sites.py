@@ -92,7 +92,8 @@ class Capture:
 
 
 def _pool(h: torch.Tensor) -> torch.Tensor:
-    return (h.mean(dim=1) if h.dim() == 3 else h).detach().float().clone()
+    """A firing's read: (B, T, D) -> its mean over tokens (a new tensor); (B, D) -> a float32 copy."""
+    return h.detach().mean(dim=1).float() if h.dim() == 3 else h.detach().float().clone()
 
 
 def _add(h: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:

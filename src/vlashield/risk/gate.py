@@ -141,11 +141,16 @@ def sweep_gate(
     return rows
 
 
-def best_at_fpr(rows: list[dict], max_fpr: float = 0.1, bound: bool = False) -> dict | None:
+def best_at_fpr(
+    rows: list[dict], max_fpr: float = 0.1, bound: bool = False, per_step: bool = False
+) -> dict | None:
     """The setting with the best episode TPR (then longest lead) among those with episode FPR <= max_fpr,
-    or, with ``bound``, among those whose FPR's Wilson 95% upper bound is <= max_fpr."""
+    or, with ``bound``, among those whose FPR's Wilson 95% upper bound is <= max_fpr, or, with
+    ``per_step``, among those whose per-step FPR is <= max_fpr."""
 
     def fpr(r: dict) -> float:
+        if per_step:
+            return r["step_fpr"]
         return r["episode_fpr_ci95"][1] if bound else r["episode_fpr"]
 
     ok = [r for r in rows if fpr(r) <= max_fpr and np.isfinite(r["episode_tpr"])]

@@ -144,11 +144,12 @@ class RiskHead(nn.Module):
         """windows: site -> (B, W, D_site), step: (B,) steps since reset (read with ``time_input``)
         -> {"logit": (B,), "log_ttf": (B,), "z": (B, z_dim)}."""
         self.check_inputs(windows, step)
-        tokens = []
-        for i, site in enumerate(self.site_names):
-            x = (windows[site] - getattr(self, f"mean_{i}")) / getattr(self, f"std_{i}")
-            tokens.append(self.temporal(self.inputs[i](x)))
-        h = self.cross_layer(torch.stack(tokens, dim=1) + self.layer_embed)  # (B, L, C)
+        projected = [
+            self.inputs[i]((windows[site] - getattr(self, f"mean_{i}")) / getattr(self, f"std_{i}"))
+            for i, site in enumerate(self.site_names)
+        ]  # L x (B, W, C); the temporal CNN is shared, so all sites go through it as one batch
+        tokens = self.temporal(torch.cat(projected)).unflatten(0, (len(projected), -1))  # (L, B, C)
+        h = self.cross_layer(tokens.transpose(0, 1) + self.layer_embed)  # (B, L, C)
         fused, _ = self.pool(self.query.expand(len(h), -1, -1), h, h, need_weights=False)
         fused = fused[:, 0] if self.time is None else fused[:, 0] + self.time(step)
         z = self.to_z(fused)
