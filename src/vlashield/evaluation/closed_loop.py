@@ -11,7 +11,8 @@ Seeds: tuning (``tune-shield``) uses ``TUNE_SEED`` + i, evaluation ``EVAL_SEED``
 other and from every seed used to train the policy (0-400,300), check the benchmark (10,000+), evaluate
 the policy (500,000+), tune perturbation strengths (800,000+) or collect data (1,000,000+, 3,000,000+).
 
-Per pair: both outcomes, whether the shield halted (a safe stop: not a success), its faults, and per step
+Per pair: both outcomes, whether the shield halted (a safe stop: not a success), its faults, the shield's
+p_t and whether it acted at every step (``risk``, ``acted``: the report's gate traces), and per step
 the base run's labels y_t (failure within H steps, counterfactual t_f as in collection) against whether
 the shield *acted* at t (recovery mode: any step not taken by the bare policy). Per-step rates over the
 steps both runs reached (docs/shield.md): FPR = acted & y=0 / y=0, TPR = acted & y=1 / y=1, precision =
@@ -182,6 +183,8 @@ class PairWorker:
             "policy_calls": int(sum(e["policy_calls"] for e in trace)),
             "diverged_at": diverged,
             "ms_per_step": float(np.mean([e["ms"] for e in trace])),
+            "risk": [round(float(e["p"]), 4) if "p" in e else None for e in trace],  # p_t per step
+            "acted": "".join(str(int(v)) for v in acted),
         }
 
 

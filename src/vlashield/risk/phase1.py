@@ -511,18 +511,20 @@ def table3_markdown(table: dict[str, dict]) -> str:
 
 
 def too_small_for_phase1(dataset: RolloutDataset) -> str | None:
-    """Why ``dataset``'s splits cannot support Phase 1, or None: val and test each need a failed and two
-    successful episodes (AUCs need both classes; the conformal bands need successes to calibrate on)."""
+    """Why ``dataset``'s splits cannot support Phase 1, or None: train needs a failed and a successful
+    episode (probes and the head need both classes), val and test each a failed and two successful ones
+    (AUCs need both classes; the conformal bands need successes to calibrate on)."""
     splits = dataset.splits()
     if splits is None:
         return "it has no splits (vla-shield dataset split)"
     outcome = {e["id"]: e["success"] for e in dataset.episodes}
-    for name in ("val", "test"):
+    for name, need in (("train", 1), ("val", 2), ("test", 2)):
         wins = sum(outcome[i] for i in splits[name])
         losses = len(splits[name]) - wins
-        if wins < 2 or losses < 1:
+        if wins < need or losses < 1:
             return (
-                f"its {name} split has {wins} successful and {losses} failed episodes (needs >= 2 and >= 1)"
+                f"its {name} split has {wins} successful and {losses} failed episodes "
+                f"(needs >= {need} and >= 1)"
             )
     return None
 

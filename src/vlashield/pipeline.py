@@ -1,0 +1,321 @@
+"""The main job, ``vla-shield demo``: every stage of the shield pipeline on the embedded benchmark, each
+reused when rerun with the same config (:mod:`vlashield.stages`).
+
+=============  ===============================================================  ==========================
+stage          what it does                                                      writes (in DIR)
+=============  ===============================================================  ==========================
+``check``      renderer, speed, scripted-expert success per family               env_check.json
+``collect``    labelled, perturbed episodes with activations; split by layout   dataset/
+``phase1``     probes, risk head, calibration, gate sweep, SAFE baselines       phase1/ (summary.md)
+``ablation``   the paper's Runs A-D and C with the step input (Table 3)         ablation/table3.json
+``phase2``     subspace, conceptors, residual flows, potent split, rescue test  phase1/corrector/, flows
+``tune``       candidate shields paired against the base policy, tuning seeds   tuning/ (tuning.json)
+``evaluate``   chosen and paper-faithful shield, held-out seeds (paired)        closed_loop/<arm>/
+``report``     summary.json, figures, report.html, paired videos                summary.json, report.html
+=============  ===============================================================  ==========================
+
+The policy check of earlier versions is gone: the closed-loop base arm measures the same thing. Presets
+(:data:`PRESETS`): ``smoke`` (minutes, the test suite runs it end to end), ``quick`` (``make demo``) and
+``full`` (the benchmark sizes of benchmarks/closed_loop.py).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from vlashield.config import atomic_write_text, config_to_dict
+from vlashield.correction.rescue import RescueConfig
+from vlashield.correction.training import FlowConfig
+from vlashield.evaluation.closed_loop import EVAL_SEED, TUNE_SEED, ClosedLoopConfig
+from vlashield.evaluation.tuning import CANDIDATES
+from vlashield.risk.training import RiskTrainConfig
+from vlashield.rollout.check import CheckConfig
+from vlashield.rollout.collect import PRESETS as COLLECT_PRESETS
+from vlashield.rollout.collect import CollectConfig
+from vlashield.stages import StageRunner
+
+__all__ = ["ARMS", "PRESETS", "TUNING", "DemoConfig", "run_pipeline"]
+
+TUNING = "tuning"  # tune-shield's folder in DIR: the chosen shield in shield/, every candidate in candidates/
+ARMS = {"chosen": f"{TUNING}/shield", "paper": f"{TUNING}/candidates/paper/shield"}  # arm -> shield folder
+
+
+@dataclass
+class DemoConfig:
+    """Sizes of every stage. Closed-loop seeds: tuning ``TUNE_SEED``+, evaluation ``EVAL_SEED``+."""
+
+    check: CheckConfig = field(default_factory=CheckConfig)
+    collect: CollectConfig = field(default_factory=lambda: copy.deepcopy(COLLECT_PRESETS["quick"]))
+    split: tuple[float, float, float] = (0.7, 0.15, 0.15)
+    phase1: RiskTrainConfig = field(default_factory=RiskTrainConfig)
+    intervals_resamples: int = 1000  # bootstrap resamples of Phase 1's intervals
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    potent_per_task: int = 1  # held-out episodes per task whose Jacobians give the potent split
+    rescue: RescueConfig = field(default_factory=RescueConfig)
+    candidates: tuple[str, ...] = CANDIDATES
+    tune: ClosedLoopConfig = field(default_factory=lambda: ClosedLoopConfig(episodes=1, seed=TUNE_SEED))
+    evaluate: ClosedLoopConfig = field(default_factory=lambda: ClosedLoopConfig(episodes=2, seed=EVAL_SEED))
+    ablation: bool = True  # Runs A-D (Table 3): four more risk heads
+    videos: int = 4  # paired videos in the report (0: none)
+
+
+SMOKE_TASKS = ("push", "pick-place")  # the two the shipped policy fails most
+
+PRESETS: dict[str, DemoConfig] = {
+    # every stage in minutes on two tasks: the test suite runs it end to end
+    "smoke": DemoConfig(
+        check=CheckConfig(tasks=SMOKE_TASKS, episodes=1, speed_steps=30),
+        collect=CollectConfig(
+            tasks=SMOKE_TASKS,
+            variants={
+                "nominal": 3,
+                "action_noise/continuous": 2,
+                "image_blur/continuous": 2,
+                "joint_noise/continuous": 2,
+            },
+            seed=1_500_000,
+        ),
+        split=(0.4, 0.3, 0.3),
+        phase1=RiskTrainConfig(max_epochs=2),
+        intervals_resamples=50,
+        flow=FlowConfig(hidden=32, layers=1, max_epochs=2),
+        rescue=RescueConfig(budget=10, max_failed=2, max_successful=2),
+        candidates=("paper", "resample", "handover"),
+        tune=ClosedLoopConfig(
+            tasks=SMOKE_TASKS, families=("nominal", "action_noise"), episodes=1, seed=TUNE_SEED
+        ),
+        evaluate=ClosedLoopConfig(tasks=SMOKE_TASKS, families=("nominal", "action_noise"), episodes=1),
+        videos=0,
+    ),
+    # ``make demo``
+    "quick": DemoConfig(
+        check=CheckConfig(episodes=4, speed_steps=100),
+        candidates=("paper", "residual", "replan", "resample", "retry", "handover", "resample@fpr0.05"),
+    ),
+    # the benchmark's sizes (benchmarks/closed_loop.py): hours on two cores
+    "full": DemoConfig(
+        collect=copy.deepcopy(COLLECT_PRESETS["eval"]),
+        split=(0.45, 0.2, 0.35),
+        tune=ClosedLoopConfig(episodes=3, seed=TUNE_SEED),
+        evaluate=ClosedLoopConfig(episodes=20),
+        videos=8,
+    ),
+}
+
+
+class Reporter:
+    """How the pipeline talks: ``stage(i, n, title, path)``, ``show(text)``, ``progress(desc, work)``."""
+
+    def stage(self, index: int, total: int, title: str, path: Path, reused: bool) -> None: ...
+
+    def show(self, text: Any) -> None: ...
+
+    def progress(self, description: str, work: Callable[[Callable[[int, int], None]], Any]) -> Any:
+        return work(lambda done, total: None)
+
+
+def run_pipeline(
+    cfg: DemoConfig, out: str | Path, *, workers: int = 2, reporter: Reporter | None = None
+) -> dict[str, Any]:
+    """Run (or reuse) every stage into ``out``; returns summary.json's content."""
+    from vlashield.correction.phase2 import run_fit_subspace, run_potent, run_train_flow
+    from vlashield.correction.rescue import run_rescue
+    from vlashield.evaluation.closed_loop import evaluate_shield
+    from vlashield.evaluation.tuning import tune_shield
+    from vlashield.policies.factory import load_policy
+    from vlashield.report import build_report, write_summary
+    from vlashield.risk.phase1 import run_ablation, run_phase1, too_small_for_phase1
+    from vlashield.rollout.check import run_check
+    from vlashield.rollout.collect import collect
+    from vlashield.rollout.dataset import RolloutDataset
+
+    ui = reporter or Reporter()
+    out = Path(out)
+    started = time.time()
+    atomic_write_text(out / "demo.config.json", json.dumps(config_to_dict(cfg), indent=2) + "\n")
+    runner = StageRunner(out)
+    data_dir, phase1_dir, shield_dir = out / "dataset", out / "phase1", out / TUNING
+    policy_spec = cfg.collect.policy
+    for loop in (cfg.tune, cfg.evaluate):
+        if loop.policy != policy_spec:
+            raise ValueError(f"the closed-loop policy {loop.policy!r} is not the collected {policy_spec!r}")
+    total = 8
+
+    def stage(index, name, title, path, config, work, depends=(), outputs=()):
+        ui.stage(index, total, title, path, runner.is_done(name, config, depends, outputs))
+        return runner.run(name, config, work, depends, outputs).result
+
+    stage(
+        1,
+        "check",
+        "benchmark check",
+        out / "env_check.json",
+        config_to_dict(cfg.check),
+        lambda: _write_json(
+            out / "env_check.json", ui.progress("benchmark check", lambda p: run_check(cfg.check, p))
+        ),
+        outputs=[out / "env_check.json"],
+    )
+
+    def do_collect():
+        ui.progress("episodes", lambda p: collect(cfg.collect, data_dir, workers=workers, progress=p))
+        dataset = RolloutDataset(data_dir, verify=True)
+        splits = dataset.split(cfg.split)
+        info = dataset.info()
+        return {"info": info, "splits": {k: len(v) for k, v in splits.items()}}
+
+    stage(
+        2,
+        "collect",
+        "collection",
+        data_dir,
+        {"collect": config_to_dict(cfg.collect), "split": list(cfg.split)},
+        do_collect,
+        outputs=[data_dir],
+    )
+    dataset = RolloutDataset(data_dir)
+    reason = too_small_for_phase1(dataset)
+    if reason is not None:
+        raise ValueError(f"the collection is too small for Phase 1: {reason}; collect more episodes")
+
+    def do_phase1():
+        ui.progress(
+            "risk head epochs",
+            lambda p: run_phase1(
+                dataset, phase1_dir, cfg.phase1, epoch_progress=p, n_resamples=cfg.intervals_resamples
+            ),
+        )
+        return {"summary": (phase1_dir / "summary.md").read_text()}
+
+    stage(
+        3,
+        "phase1",
+        "Phase 1 (probes, risk head, calibration, gate, baselines)",
+        phase1_dir,
+        {"train": config_to_dict(cfg.phase1), "intervals_resamples": cfg.intervals_resamples},
+        do_phase1,
+        depends=["collect"],
+        outputs=[phase1_dir],
+    )
+    stage(
+        4,
+        "ablation",
+        "Runs A-D (Table 3)",
+        out / "ablation",
+        {"train": config_to_dict(cfg.phase1), "on": cfg.ablation},
+        lambda: {"runs": list(run_ablation(dataset, out / "ablation", cfg.phase1)) if cfg.ablation else []},
+        depends=["collect"],
+        outputs=[out / "ablation"],
+    )
+    policy = load_policy(policy_spec)
+
+    def do_phase2():
+        run_fit_subspace(dataset, phase1_dir)
+        run_train_flow(dataset, phase1_dir, cfg.flow)
+        ui.progress(
+            "potent split episodes",
+            lambda p: run_potent(dataset, phase1_dir, policy, per_task=cfg.potent_per_task, progress=p),
+        )
+        ui.progress(
+            "rescue-test restore points", lambda p: run_rescue(dataset, phase1_dir, policy, cfg.rescue, p)
+        )
+        return {}
+
+    stage(
+        5,
+        "phase2",
+        "Phase 2 (subspace, conceptors, residual flows, potent split, rescue test)",
+        phase1_dir / "corrector",
+        {
+            "flow": config_to_dict(cfg.flow),
+            "potent_per_task": cfg.potent_per_task,
+            "rescue": config_to_dict(cfg.rescue),
+        },
+        do_phase2,
+        depends=["phase1"],
+        outputs=[phase1_dir / "corrector"],
+    )
+
+    stage(
+        6,
+        "tune",
+        "shield tuning on tuning seeds",
+        shield_dir,
+        {"closed_loop": config_to_dict(cfg.tune), "candidates": list(cfg.candidates)},
+        lambda: ui.progress(
+            "tuning pairs (per candidate)",
+            lambda p: tune_shield(
+                phase1_dir,
+                dataset,
+                policy,
+                cfg.tune,
+                shield_dir,
+                names=cfg.candidates,
+                workers=workers,
+                progress=lambda name, done, n: p(done, n),
+            ),
+        ),
+        depends=["phase2"],
+        outputs=[shield_dir],
+    )
+
+    def do_evaluate():
+        reports = {}
+        for arm, folder in ARMS.items():
+            reports[arm] = ui.progress(
+                f"{arm} shield pairs",
+                lambda p, folder=folder, arm=arm: evaluate_shield(
+                    out / folder,
+                    cfg.evaluate,
+                    out / "closed_loop" / arm,
+                    workers=workers,
+                    base_cache=out / "closed_loop" / "base_pairs.jsonl",
+                    progress=p,
+                ),
+            )["shield"]
+        return {"shields": reports}
+
+    stage(
+        7,
+        "evaluate",
+        "paired closed-loop evaluation on held-out seeds",
+        out / "closed_loop",
+        {"closed_loop": config_to_dict(cfg.evaluate)},
+        do_evaluate,
+        depends=["tune"],
+        outputs=[out / "closed_loop"],
+    )
+
+    def do_report():
+        if not cfg.videos:
+            shutil.rmtree(out / "videos", ignore_errors=True)
+            return {"videos": []}
+        from vlashield.report.videos import film_pairs
+
+        return {"videos": ui.progress("paired videos", lambda p: film_pairs(out, cfg.videos, progress=p))}
+
+    stage(
+        8,
+        "report",
+        "report (summary.json, figures, report.html, videos)",
+        out / "report.html",
+        {"videos": cfg.videos},
+        do_report,
+        depends=["evaluate", "check"],
+        outputs=[out / "videos"] if cfg.videos else [],
+    )
+    summary = write_summary(out, wall_seconds=time.time() - started)
+    build_report(out)
+    return summary
+
+
+def _write_json(path: Path, data: Any) -> Any:
+    atomic_write_text(path, json.dumps(data, indent=2) + "\n")
+    return data

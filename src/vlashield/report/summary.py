@@ -1,0 +1,156 @@
+"""``DIR/summary.json``: every headline figure of a demo run in one documented file (docs/report.md,
+validated against ``summary.schema.json``, shipped with the package).
+
+Built from the stored artifacts alone: the stage records (``DIR/stages/*.json``), Phase 1/2's
+``phase1/metrics.json``, ``shield/tuning.json`` and each arm's ``closed_loop/<arm>/closed_loop.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from vlashield.config import atomic_write_text
+from vlashield.pipeline import TUNING
+
+__all__ = ["PHASE1_KEYS", "build_summary", "load_schema", "validate_summary", "write_summary"]
+
+SCHEMA_VERSION = 1
+PHASE1_KEYS = (
+    "wauc",
+    "ap",
+    "ttf_pearson",
+    "silhouette",
+    "ece_before",
+    "ece_after",
+    "brier_before",
+    "brier_after",
+    "temperature",
+    "safe_mlp",
+    "safe_lstm",
+    "safe_auc",
+    "auc_time_matched",
+    "auc_prefailure",
+    "median_lead_steps",
+    "gate_chosen_on_val",
+)
+FLOW_KEYS = ("val_loss", "residual_norm", "nonzero_frac")
+STAGES = ("check", "collect", "phase1", "ablation", "phase2", "tune", "evaluate", "report")
+
+
+def load_schema() -> dict[str, Any]:
+    return json.loads(resources.files("vlashield.report").joinpath("summary.schema.json").read_text())
+
+
+def validate_summary(summary: dict[str, Any]) -> None:
+    """Raise ``ValueError`` naming the first place where ``summary`` breaks the schema."""
+    import jsonschema
+
+    try:
+        jsonschema.validate(summary, load_schema())
+    except jsonschema.ValidationError as err:
+        where = "/".join(str(p) for p in err.absolute_path) or "(top level)"
+        raise ValueError(f"summary.json does not match its schema at {where}: {err.message}") from err
+
+
+def _json(path: Path) -> dict[str, Any]:
+    if not path.exists():
+        raise ValueError(f"{path} is missing: run `vla-shield demo` (or the stage that writes it) first")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: corrupt JSON ({err})") from err
+
+
+def _finite(value: Any) -> Any:
+    """NaN / inf -> None (JSON has no NaN), recursively."""
+    if isinstance(value, float) and (value != value or value in (float("inf"), float("-inf"))):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _flows(metrics: dict[str, Any]) -> dict[str, Any]:
+    rescue = metrics.get("rescue", {})
+    out = {}
+    for role, flow in metrics.get("flows", {}).items():
+        row = {k: flow.get(k) for k in FLOW_KEYS}
+        result = rescue.get(role, {})
+        row["rescue_rate"] = result.get("rescue", {}).get("rate")
+        row["harm_rate"] = result.get("harm", {}).get("rate")
+        row["rescue_ci95"] = result.get("rescue", {}).get("ci95")
+        row["harm_ci95"] = result.get("harm", {}).get("ci95")
+        out[role] = row
+    return out
+
+
+def build_summary(run: str | Path) -> dict[str, Any]:
+    """summary.json's content for the demo folder ``run`` (module doc)."""
+    run = Path(run)
+    records = {name: _json(run / "stages" / f"{name}.json") for name in STAGES}
+    unfinished = [n for n, r in records.items() if r["status"] != "done"]
+    if unfinished:
+        raise ValueError(f"{run}: stages {unfinished} have not finished; rerun `vla-shield demo`")
+    metrics = _json(run / "phase1" / "metrics.json")
+    tuning = _json(run / TUNING / "tuning.json")
+    demo_cfg = _json(run / "demo.config.json")
+    arms = {}
+    for arm in sorted(p.name for p in (run / "closed_loop").iterdir() if (p / "closed_loop.json").exists()):
+        report = _json(run / "closed_loop" / arm / "closed_loop.json")
+        arms[arm] = {
+            "candidate": tuning["chosen"] if arm == "chosen" else arm,
+            "shield_id": report["shield"],
+            "first_seed": report["config"]["seed"],
+            "pairs_per_cell": report["config"]["episodes"],
+            "rows": report["rows"],
+        }
+    check = _json(run / "env_check.json")
+    summary = {
+        "schema_version": SCHEMA_VERSION,
+        "versions": records["report"]["versions"],
+        "policy": {"spec": demo_cfg["collect"]["policy"], "fingerprint": metrics.get("policy_fingerprint")},
+        "seeds": {
+            "check": demo_cfg["check"]["seed"],
+            "collect": demo_cfg["collect"]["seed"],
+            "tune": demo_cfg["tune"]["seed"],
+            "evaluate": demo_cfg["evaluate"]["seed"],
+        },
+        "stages": {
+            name: {"key": r["key"], "seconds": r["seconds"], "versions": r["versions"]}
+            for name, r in records.items()
+        },
+        "check": {"renderer": check["renderer"], "steps_per_s": check["steps_per_s"]},
+        "dataset": records["collect"]["result"]["splits"],
+        "phase1": {k: metrics.get(k) for k in PHASE1_KEYS},
+        "injection_site": metrics.get("injection_site", {}).get("site"),
+        "flows": _flows(metrics),
+        "tuning": {
+            "rule": tuning["rule"],
+            "chosen": tuning["chosen"],
+            "chosen_level": tuning.get("chosen_level", "val"),
+            "candidates": tuning["candidates"],
+        },
+        "ablation": _json(table3) if (table3 := run / "ablation" / "table3.json").exists() else None,
+        "closed_loop": arms,
+        "videos": records["report"]["result"].get("videos", []),
+    }
+    return _finite(summary)
+
+
+def write_summary(run: str | Path, wall_seconds: float | None = None) -> dict[str, Any]:
+    """Build, validate and atomically write ``RUN/summary.json``; ``wall_seconds`` of the demo call."""
+    summary = build_summary(run)
+    if wall_seconds is not None:
+        summary["wall_seconds"] = round(wall_seconds, 1)
+    else:
+        previous = Path(run) / "summary.json"
+        if previous.exists():
+            summary["wall_seconds"] = json.loads(previous.read_text()).get("wall_seconds")
+    validate_summary(summary)
+    atomic_write_text(Path(run) / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary

@@ -1,0 +1,199 @@
+"""The main job and the report: stage reuse, the smoke demo end to end, summary.json against its schema,
+a self-contained report.html whose numbers all come from summary.json, videos, the wheel's files."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vlashield.stages import StageRunner
+
+
+def test_stages_are_reused_and_a_changed_config_reruns_its_dependants_only(tmp_path):
+    calls = []
+
+    def pipeline(a_cfg, b_cfg, c_cfg):
+        runner = StageRunner(tmp_path)
+        for name, cfg, deps in (("a", a_cfg, ()), ("b", b_cfg, ("a",)), ("c", c_cfg, ())):
+            out = tmp_path / name
+
+            def work(name=name, out=out, cfg=cfg):
+                calls.append(name)
+                out.mkdir(exist_ok=True)
+                (out / "made").write_text(str(cfg))
+                return {"cfg": cfg}
+
+            runner.run(name, cfg, work, depends=deps, outputs=[out])
+        return runner
+
+    pipeline(1, 1, 1)
+    assert calls == ["a", "b", "c"]
+    runner = pipeline(1, 1, 1)
+    assert calls == ["a", "b", "c"] and all(r["reused"] for r in runner.records.values())
+    (tmp_path / "b" / "stale").write_text("from the old config")
+    pipeline(2, 1, 1)  # a changed: a and b (which reads a) rerun, c does not
+    assert calls[3:] == ["a", "b"]
+    assert not (tmp_path / "b" / "stale").exists()  # a changed stage's outputs are removed first
+    record = json.loads((tmp_path / "stages" / "b.json").read_text())
+    assert record["status"] == "done" and record["result"] == {"cfg": 1}
+    assert set(record["versions"]) >= {"python", "torch", "numpy", "vla-shield"}
+    # a killed stage (record left "running" with the same key) runs again over its outputs
+    killed = json.loads((tmp_path / "stages" / "c.json").read_text()) | {"status": "running"}
+    (tmp_path / "stages" / "c.json").write_text(json.dumps(killed))
+    (tmp_path / "c" / "partial").write_text("resume me")
+    pipeline(2, 1, 1)
+    assert calls[5:] == ["c"] and (tmp_path / "c" / "partial").exists()
+    # a deleted output reruns its stage
+    (tmp_path / "a" / "made").unlink()
+    (tmp_path / "a").rmdir()
+    pipeline(2, 1, 1)
+    assert calls[6:] == ["a"]  # same key for a, so b stays reused
+    (tmp_path / "stages" / "a.json").write_text("{torn")
+    with pytest.raises(ValueError, match="corrupt stage record"):
+        pipeline(2, 1, 1)
+
+
+# ------------------------------------------------------------------------------ the smoke demo
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    from vlashield.cli.main import main
+
+    out = tmp_path_factory.mktemp("demo") / "smoke"
+    assert main(["demo", "--preset", "smoke", "--out", str(out)]) == 0
+    return out
+
+
+def _numeric_leaves(value, found):
+    if isinstance(value, bool) or value is None:
+        return found
+    if isinstance(value, int | float):
+        found.add(float(value))
+    elif isinstance(value, dict):
+        for v in value.values():
+            _numeric_leaves(v, found)
+    elif isinstance(value, list):
+        for v in value:
+            _numeric_leaves(v, found)
+    return found
+
+
+def test_smoke_demo_summary_matches_its_schema(smoke):
+    import jsonschema
+
+    from vlashield.report.summary import load_schema, validate_summary
+
+    summary = json.loads((smoke / "summary.json").read_text())
+    jsonschema.validate(summary, load_schema())
+    assert set(summary["closed_loop"]) == {"chosen", "paper"}
+    assert summary["stages"]["collect"]["seconds"] > 0 and summary["wall_seconds"] > 0
+    assert summary["ablation"] and set(summary["ablation"]) >= {"A", "B", "C", "D"}
+    broken = json.loads(json.dumps(summary))
+    broken["closed_loop"]["chosen"]["rows"][0]["shield_sr"] = 1.5
+    with pytest.raises(ValueError, match="closed_loop/chosen/rows/0/shield_sr"):
+        validate_summary(broken)
+
+
+def test_smoke_report_is_self_contained_and_every_number_comes_from_the_summary(smoke):
+    from vlashield.report.html import FIGURES
+
+    html = (smoke / "report.html").read_text()
+    assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//""", html)  # no network requests
+    sources = re.findall(r"<img [^>]*src=\"([^\"]+)\"", html)
+    assert sources and all(s.startswith("data:image/png;base64,") for s in sources)
+    for name in FIGURES:
+        assert f'id="fig-{name}"' in html, f"figure {name} missing from the report"
+    for section in ("detection", "calibration", "ablation", "correction", "closed-loop", "videos"):
+        assert f'id="{section}"' in html
+    summary = json.loads((smoke / "summary.json").read_text())
+    leaves = _numeric_leaves(summary, set())
+    cells = re.findall(r'<td class="num">([^<]*)</td>', html)
+    assert len(cells) > 50
+    for cell in cells:
+        for number in re.findall(r"-?\d+(?:\.\d+)?", cell):
+            digits = len(number.split(".")[1]) if "." in number else 0
+            assert any(round(v, digits) == float(number) for v in leaves), (
+                f"{number} ({cell!r}) not in summary"
+            )
+
+
+def test_rerun_reuses_every_stage_and_report_rebuilds_the_same_page(smoke, capsys):
+    from vlashield.cli.main import main
+
+    records = {p.name: p.read_text() for p in (smoke / "stages").glob("*.json")}
+    summary = json.loads((smoke / "summary.json").read_text())
+    html = (smoke / "report.html").read_text()
+    assert main(["demo", "--preset", "smoke", "--out", str(smoke)]) == 0
+    assert capsys.readouterr().err.count("(reused:") == len(records)
+    assert {p.name: p.read_text() for p in (smoke / "stages").glob("*.json")} == records
+    assert main(["report", str(smoke)]) == 0
+    rebuilt = json.loads((smoke / "summary.json").read_text())
+    assert rebuilt["closed_loop"] == summary["closed_loop"] and rebuilt["phase1"] == summary["phase1"]
+    assert (smoke / "report.html").read_text() == html
+    assert main(["report", str(smoke / "nowhere")]) == 2
+    assert "is missing" in capsys.readouterr().err
+
+
+def test_videos_rerun_only_the_report_stage_and_play_back(smoke):
+    import imageio.v2 as imageio
+
+    from vlashield.cli.main import main
+
+    before = {p.name: p.read_text() for p in (smoke / "stages").glob("*.json") if p.stem != "report"}
+    assert main(["demo", "--preset", "smoke", "--out", str(smoke), "--videos", "1"]) == 0
+    after = {p.name: p.read_text() for p in (smoke / "stages").glob("*.json") if p.stem != "report"}
+    assert after == before  # only the report stage's config changed
+    videos = json.loads((smoke / "summary.json").read_text())["videos"]
+    assert len(videos) == 1
+    with imageio.get_reader(smoke / videos[0]["file"]) as reader:
+        frames = [frame for frame in reader]
+    assert len(frames) >= 10 and frames[0].shape[1] > frames[0].shape[0]  # side by side, strip below
+    assert videos[0]["file"] in (smoke / "report.html").read_text()
+
+
+def test_side_by_side_pads_the_shorter_run_and_moves_the_cursor():
+    from vlashield.report.videos import SCALE, STRIP, side_by_side
+
+    base = [np.full((8, 8, 3), 50, np.uint8)] * 3
+    shield = [np.full((8, 8, 3), 200, np.uint8)] * 5
+    strip = np.full((STRIP, 16 * SCALE, 3), 255, np.uint8)
+    frames = side_by_side(base, shield, strip)
+    assert len(frames) == 5 and frames[0].shape == (8 * SCALE + STRIP, 16 * SCALE, 3)
+    assert (frames[4][0, 0] == 50).all() and (frames[4][0, -1] == 200).all()  # base held at its last frame
+    cursor = [int(np.argmin(f[-1, :, 0])) for f in frames]
+    assert cursor == sorted(cursor) and cursor[0] < cursor[-1]
+
+
+def test_the_wheel_ships_the_policy_weights_schema_and_template(tmp_path):
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+            ".",
+        ],
+        check=True,
+        cwd=Path(__file__).parents[1],
+    )
+    (wheel,) = tmp_path.glob("vla_shield-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for needed in (
+        "vlashield/policies/tinyvla/pretrained/model.safetensors",
+        "vlashield/policies/tinyvla/pretrained/config.json",
+        "vlashield/policies/tinyvla/pretrained/MODEL_CARD.md",
+        "vlashield/report/summary.schema.json",
+        "vlashield/report/template.html",
+    ):
+        assert needed in names, f"{needed} is not in the wheel"
