@@ -110,21 +110,28 @@ PRESETS: dict[str, DemoConfig] = {
 }
 
 
-class Reporter:
-    """How the pipeline talks: ``stage(i, n, title, path)``, ``show(text)``, ``progress(desc, work)``."""
+class StageUI:
+    """How the pipeline talks (silent by default): ``stage(i, n, title, path, reused)`` as each stage
+    starts, ``progress(description, work)`` runs ``work(progress(done, total))``."""
 
     def stage(self, index: int, total: int, title: str, path: Path, reused: bool) -> None: ...
-
-    def show(self, text: Any) -> None: ...
 
     def progress(self, description: str, work: Callable[[Callable[[int, int], None]], Any]) -> Any:
         return work(lambda done, total: None)
 
 
 def run_pipeline(
-    cfg: DemoConfig, out: str | Path, *, workers: int = 2, reporter: Reporter | None = None
+    cfg: DemoConfig, out: str | Path, *, workers: int = 2, ui: StageUI | None = None
 ) -> dict[str, Any]:
-    """Run (or reuse) every stage into ``out``; returns summary.json's content."""
+    """Run (or reuse) every stage into ``out`` (one Ray runtime for all their pools); returns
+    summary.json's content."""
+    from vlashield.rollout.pool import ray_session
+
+    with ray_session():
+        return _run_stages(cfg, Path(out), workers, ui or StageUI())
+
+
+def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[str, Any]:
     from vlashield.correction.phase2 import run_fit_subspace, run_potent, run_train_flow
     from vlashield.correction.rescue import run_rescue
     from vlashield.evaluation.closed_loop import evaluate_shield
@@ -136,8 +143,6 @@ def run_pipeline(
     from vlashield.rollout.collect import collect
     from vlashield.rollout.dataset import RolloutDataset
 
-    ui = reporter or Reporter()
-    out = Path(out)
     started = time.time()
     atomic_write_text(out / "demo.config.json", json.dumps(config_to_dict(cfg), indent=2) + "\n")
     runner = StageRunner(out)

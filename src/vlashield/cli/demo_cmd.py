@@ -46,9 +46,6 @@ class _Console:
         note = " (reused: same config)" if reused else ""
         console.print(f"[bold]Stage {index}/{total}: {title}[/bold] -> {path}{note}")
 
-    def show(self, text):
-        out.print(text)
-
     def progress(self, description, work):
         return with_progress(description, work)
 
@@ -61,7 +58,7 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.videos is not None:
         cfg.videos = args.videos
     started = time.time()
-    summary = run_pipeline(cfg, args.out, workers=args.workers, reporter=_Console())
+    summary = run_pipeline(cfg, args.out, workers=args.workers, ui=_Console())
     for arm, a in summary["closed_loop"].items():
         rows = [r for r in a["rows"] if r["task"] == "all"]
         out.print(closed_loop_markdown(rows, f"Closed loop, {arm} shield ({a['candidate']}), held-out seeds"))

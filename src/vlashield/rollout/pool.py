@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
-__all__ = ["map_on_workers"]
+__all__ = ["map_on_workers", "ray_session"]
 
 
 def map_on_workers(
@@ -45,13 +46,35 @@ def map_on_workers(
             ray.init(address=ray_address, runtime_env=runtime, log_to_driver=False)
         else:
             ray.init(num_cpus=workers, include_dashboard=False, runtime_env=runtime, log_to_driver=False)
+        if _holds:
+            _holds[-1] = True  # the enclosing ray_session shuts it down
+    remote = ray.remote(num_cpus=1)(worker)
+    actors = [remote.remote(*args(i)) for i in range(min(workers, len(jobs)))]
     try:
-        remote = ray.remote(num_cpus=1)(worker)
-        pool = ActorPool([remote.remote(*args(i)) for i in range(min(workers, len(jobs)))])
+        pool = ActorPool(actors)
         for i, result in enumerate(pool.map_unordered(lambda a, job: a.run.remote(*job), jobs), start=1):
             yield result
             if progress is not None:
                 progress(i, len(jobs))
     finally:
-        if started:
+        for actor in actors:  # free their CPUs for the next pool of the same Ray runtime
+            ray.kill(actor)
+        if started and not _holds:
+            ray.shutdown()
+
+
+_holds: list[bool] = []  # open ray_session blocks: whether a pool started Ray inside each
+
+
+@contextmanager
+def ray_session() -> Iterator[None]:
+    """Keep a Ray runtime that a pool starts inside the block alive until the block ends, so that a job
+    of many pools (the demo) pays Ray's start-up once, and only if some pool runs at all."""
+    _holds.append(False)
+    try:
+        yield
+    finally:
+        if _holds.pop():
+            import ray
+
             ray.shutdown()

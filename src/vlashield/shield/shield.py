@@ -218,7 +218,10 @@ class Shield:
         return {s: latest[s][row].numpy() for s in self.sites}
 
     def _bare(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict, bool]:
-        """The policy's own action, the record behind it and whether that record is a new chunk's."""
+        """The policy's own action, the record behind it and whether that record is a new chunk's (the
+        hooks are installed only for a step that computes a chunk)."""
+        if self.policy.queued:
+            return self._timed_policy(self.policy.select_action, obs), self._record, False
         with self.policy.read(self.sites) as capture:
             action = self._timed_policy(self.policy.select_action, obs)
         entry["policy_calls"] += int(self.policy.new_chunk)
