@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
+import urllib.parse
 import venv
 from pathlib import Path
 
@@ -78,28 +80,46 @@ def _browser() -> str | None:
     return None
 
 
-@pytest.mark.skipif(_browser() is None, reason="no headless Chromium here (apt install chromium)")
-def test_a_headless_browser_renders_the_report_offline(installed_demo, tmp_path):
-    _, demo = installed_demo
-    shot = tmp_path / "report.png"
+BROWSER_HOSTS = ("google.com", "googleapis.com", "gvt1.com")  # Chromium's own background services
+
+
+def _render(page: Path, shot: Path, netlog: Path) -> tuple[subprocess.CompletedProcess, set[str]]:
+    """Screenshot ``page`` headless; returns the run and the URLs the page (not the browser) requested."""
     result = subprocess.run(
         [
             _browser(),
             "--headless=new",
             "--no-sandbox",
             "--disable-gpu",
+            "--no-first-run",
+            "--disable-background-networking",
             "--enable-logging=stderr",
             "--v=0",
+            f"--log-net-log={netlog}",
             f"--screenshot={shot}",
             "--window-size=1280,4000",
-            (demo / "report.html").as_uri(),
+            page.as_uri(),
         ],
         capture_output=True,
         text=True,
         timeout=120,
     )
+    urls = set(re.findall(r'"url":"([^"]+)"', netlog.read_text())) if netlog.exists() else set()
+    own = {u for u in urls if urllib.parse.urlparse(u).hostname.endswith(BROWSER_HOSTS)}
+    return result, {u for u in urls - own if not u.startswith(("file:", "data:"))}
+
+
+@pytest.mark.skipif(_browser() is None, reason="no headless Chromium here (apt install chromium)")
+def test_a_headless_browser_renders_the_report_offline(installed_demo, tmp_path):
+    _, demo = installed_demo
+    bad = tmp_path / "bad.html"  # the check can fail: a page that loads an image from the network
+    bad.write_text('<html><body><img src="http://example.com/x.png"></body></html>')
+    _, requested = _render(bad, tmp_path / "bad.png", tmp_path / "bad.json")
+    assert "http://example.com/x.png" in requested
+    shot = tmp_path / "report.png"
+    result, requested = _render(demo / "report.html", shot, tmp_path / "net.json")
     assert shot.exists() and shot.stat().st_size > 10_000, result.stderr[-2000:]
-    console = [line for line in result.stderr.splitlines() if "CONSOLE" in line and "error" in line.lower()]
-    assert not console, console
-    assert "net::" not in result.stderr  # no network request was attempted
+    console = [line for line in result.stderr.splitlines() if "CONSOLE" in line]
+    assert not console, console  # no script errors, no blocked loads (the page's CSP reports them here)
+    assert not requested, requested
     shutil.copy(shot, demo / "report_screenshot.png")

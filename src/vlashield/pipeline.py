@@ -94,14 +94,17 @@ PRESETS: dict[str, DemoConfig] = {
         evaluate=ClosedLoopConfig(tasks=SMOKE_TASKS, families=("nominal", "action_noise"), episodes=1),
         videos=0,
     ),
-    # ``make demo``
+    # ``make demo``: Runs A-D are off (five more heads, ~15 minutes here: --preset full or ablate-risk)
     "quick": DemoConfig(
         check=CheckConfig(episodes=4, speed_steps=100),
+        phase1=RiskTrainConfig(threads=2),  # nothing else runs while a head trains
+        ablation=False,
         candidates=("paper", "residual", "replan", "resample", "retry", "handover", "resample@fpr0.05"),
     ),
     # the benchmark's sizes (benchmarks/closed_loop.py): hours on two cores
     "full": DemoConfig(
         collect=copy.deepcopy(COLLECT_PRESETS["eval"]),
+        phase1=RiskTrainConfig(threads=2),
         split=(0.45, 0.2, 0.35),
         tune=ClosedLoopConfig(episodes=3, seed=TUNE_SEED),
         evaluate=ClosedLoopConfig(episodes=20),
