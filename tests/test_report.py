@@ -197,3 +197,10 @@ def test_the_wheel_ships_the_policy_weights_schema_and_template(tmp_path):
         "vlashield/report/template.html",
     ):
         assert needed in names, f"{needed} is not in the wheel"
+
+
+def test_the_cli_offers_exactly_the_pipeline_presets():
+    from vlashield.cli.demo_cmd import PRESET_NAMES
+    from vlashield.pipeline import PRESETS
+
+    assert tuple(PRESETS) == PRESET_NAMES

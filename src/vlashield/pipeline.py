@@ -94,12 +94,16 @@ PRESETS: dict[str, DemoConfig] = {
         evaluate=ClosedLoopConfig(tasks=SMOKE_TASKS, families=("nominal", "action_noise"), episodes=1),
         videos=0,
     ),
-    # ``make demo``: Runs A-D are off (five more heads, ~15 minutes here: --preset full or ablate-risk)
+    # ``make demo``, sized for <= 25 minutes with the install on two cores: Runs A-D off (five more heads,
+    # ~15 minutes: --preset full or ablate-risk), at most 10 successful restore points in the rescue test,
+    # five candidates (residual and replan at Phase 1's level changed no tuning outcome in the benchmark)
     "quick": DemoConfig(
         check=CheckConfig(episodes=4, speed_steps=100),
         phase1=RiskTrainConfig(threads=2),  # nothing else runs while a head trains
+        intervals_resamples=500,
         ablation=False,
-        candidates=("paper", "residual", "replan", "resample", "retry", "handover", "resample@fpr0.05"),
+        rescue=RescueConfig(max_successful=10),
+        candidates=("paper", "resample", "retry", "handover", "resample@fpr0.05"),
     ),
     # the benchmark's sizes (benchmarks/closed_loop.py): hours on two cores
     "full": DemoConfig(

@@ -41,8 +41,8 @@ def draw_figures(run: str | Path, summary: dict[str, Any]) -> None:
     gate_trace_plot(select_pairs(pairs, TRACES), gate, _figure_path(run, "gate_traces"))
 
 
-def _f(digits: int):
-    return lambda v: "n/a" if v is None else f"{v:.{digits}f}"
+def _f(digits: int, sign: str = ""):
+    return lambda v: "n/a" if v is None else f"{v:{sign}.{digits}f}"
 
 
 def build_report(run: str | Path) -> Path:
@@ -80,6 +80,8 @@ def build_report(run: str | Path) -> Path:
         f1=_f(1),
         f2=_f(2),
         f3=_f(3),
+        sf2=_f(2, "+"),
+        sf3=_f(3, "+"),
     )
     atomic_write_text(run / "report.html", html)
     return run / "report.html"
