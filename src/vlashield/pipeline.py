@@ -224,7 +224,7 @@ def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[s
         {"train": config_to_dict(cfg.phase1), "on": cfg.ablation},
         lambda: {"runs": list(run_ablation(dataset, out / "ablation", cfg.phase1)) if cfg.ablation else []},
         depends=["collect"],
-        outputs=[out / "ablation"],
+        outputs=[out / "ablation"] if cfg.ablation else [],  # off: nothing to keep, reused as done
     )
     policy = load_policy(policy_spec)
 

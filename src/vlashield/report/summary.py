@@ -135,7 +135,9 @@ def build_summary(run: str | Path) -> dict[str, Any]:
             "chosen_level": tuning.get("chosen_level", "val"),
             "candidates": tuning["candidates"],
         },
-        "ablation": _json(table3) if (table3 := run / "ablation" / "table3.json").exists() else None,
+        "ablation": _json(run / "ablation" / "table3.json")
+        if records["ablation"]["result"]["runs"]
+        else None,
         "closed_loop": arms,
         "videos": records["report"]["result"].get("videos", []),
     }
