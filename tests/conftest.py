@@ -173,3 +173,26 @@ def write_synthetic_rollouts(
     ds = RolloutDataset(path)
     ds.split((0.5, 0.25, 0.25), seed=0)
     return ds
+
+
+def build_wheel(dest):
+    """Build the project's wheel (no dependencies, no isolated build env) into ``dest``; its path."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cmd = [
+        sys.executable,
+        "-m",
+        "pip",
+        "wheel",
+        "--no-deps",
+        "--no-build-isolation",
+        "-q",
+        "-w",
+        str(dest),
+        ".",
+    ]
+    subprocess.run(cmd, check=True, cwd=Path(__file__).parents[1])
+    (wheel,) = Path(dest).glob("vla_shield-*.whl")
+    return wheel

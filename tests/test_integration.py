@@ -9,12 +9,13 @@ import os
 import re
 import shutil
 import subprocess
-import sys
 import urllib.parse
 import venv
 from pathlib import Path
 
 import pytest
+
+from .conftest import build_wheel
 
 pytestmark = pytest.mark.integration
 
@@ -26,23 +27,7 @@ TORCH_SPEC = os.environ.get("TORCH_SPEC", "torch==2.13.0")  # as in the Makefile
 def installed_demo(tmp_path_factory):
     """(python of a fresh venv with the wheel installed, the smoke demo folder it wrote)."""
     root = tmp_path_factory.mktemp("wheel")
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            "--no-deps",
-            "--no-build-isolation",
-            "-q",
-            "-w",
-            str(root),
-            ".",
-        ],
-        check=True,
-        cwd=ROOT,
-    )
-    (wheel,) = root.glob("vla_shield-*.whl")
+    wheel = build_wheel(root)
     venv.create(root / "venv", with_pip=True)
     python = root / "venv" / "bin" / "python"
     pip = [str(python), "-m", "pip", "install", "-q"]

@@ -5,10 +5,7 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 import zipfile
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -171,23 +168,9 @@ def test_side_by_side_pads_the_shorter_run_and_moves_the_cursor():
 
 
 def test_the_wheel_ships_the_policy_weights_schema_and_template(tmp_path):
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            "--no-deps",
-            "--no-build-isolation",
-            "-q",
-            "-w",
-            str(tmp_path),
-            ".",
-        ],
-        check=True,
-        cwd=Path(__file__).parents[1],
-    )
-    (wheel,) = tmp_path.glob("vla_shield-*.whl")
+    from .conftest import build_wheel
+
+    wheel = build_wheel(tmp_path)
     names = set(zipfile.ZipFile(wheel).namelist())
     for needed in (
         "vlashield/policies/tinyvla/pretrained/model.safetensors",

@@ -222,20 +222,9 @@ def test_phase1_pipeline_on_planted_signal(tmp_path):
     )
     m = run_phase1(ds, tmp_path / "run", cfg)
     saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    for key in (
-        "wauc",
-        "ap",
-        "ttf_pearson",
-        "silhouette",
-        "ece_before",
-        "ece_after",
-        "brier_before",
-        "brier_after",
-        "temperature",
-        "safe_mlp",
-        "safe_lstm",
-        "safe_auc",
-    ):
+    from vlashield.report.summary import PHASE1_KEYS
+
+    for key in PHASE1_KEYS:  # every Phase 1 figure summary.json reads
         assert key in saved, key
     assert m["wauc"] > 0.8 and m["safe_auc"] > 0.7  # the planted drift is readable
     assert m["ttf_pearson"] > 0.3

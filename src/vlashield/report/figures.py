@@ -11,6 +11,18 @@ import numpy as np
 __all__ = ["forest_plot", "gate_trace_plot", "select_pairs"]
 
 
+def _save(fig, path: str | Path) -> Path:
+    """Lay out, write (110 dpi PNG, folders made) and close ``fig``."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def forest_plot(arms: dict[str, list[dict[str, Any]]], path: str | Path) -> Path:
     """Delta SR with its paired 95% interval per (task, family) row and per family over tasks, one
     marker per arm; ``arms`` = arm -> closed_loop.json rows."""
@@ -42,12 +54,7 @@ def forest_plot(arms: dict[str, list[dict[str, Any]]], path: str | Path) -> Path
     ax.set_yticks(range(len(labels)), labels[::-1], fontsize=7)
     ax.set_xlabel("Delta SR (shield - base), paired 95% interval")
     ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def select_pairs(pairs: list[dict[str, Any]], n: int) -> list[tuple[str, dict[str, Any]]]:
@@ -103,9 +110,4 @@ def gate_trace_plot(
         ax.set_ylabel("p_t", fontsize=7)
         ax.tick_params(labelsize=6)
     axes[-1, 0].set_xlabel("control step")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
