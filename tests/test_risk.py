@@ -120,6 +120,24 @@ def test_risk_head_shapes_and_start_of_episode_window():
     assert not torch.allclose(*head(same, torch.tensor([0, 150]))["logit"])
 
 
+def test_temporal_cnn_reads_exactly_its_receptive_field_and_matches_the_full_window():
+    from vlashield.risk.model import TemporalCNN
+
+    torch.manual_seed(0)
+    cnn = TemporalCNN(16, dropout=0.3).eval()
+    x = torch.randn(4, 16, 16)
+    cropped = cnn(x)
+    rf, cnn.receptive_field = cnn.receptive_field, x.shape[1]  # convolve the whole window
+    assert rf == 8 and torch.equal(cnn(x), cropped)
+    cnn.receptive_field = rf
+    older = x.clone()
+    older[:, : -rf] += 5.0  # steps before the receptive field do not matter ...
+    assert torch.equal(cnn(older), cropped)
+    oldest_read = x.clone()
+    oldest_read[:, -rf] += 5.0  # ... its first step does
+    assert not torch.allclose(cnn(oldest_read), cropped)
+
+
 def test_risk_head_without_time_input_ignores_step():
     head = small_head(time_input=False)
     x = {"a": torch.randn(2, 5, 6), "b": torch.randn(2, 5, 4)}

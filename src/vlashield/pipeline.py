@@ -95,15 +95,16 @@ PRESETS: dict[str, DemoConfig] = {
         videos=0,
     ),
     # ``make demo``, sized for <= 25 minutes with the install on two cores: Runs A-D off (five more heads,
-    # ~15 minutes: --preset full or ablate-risk), at most 10 successful restore points in the rescue test,
-    # five candidates (residual and replan at Phase 1's level changed no tuning outcome in the benchmark)
+    # ~15 minutes: --preset full or ablate-risk), early stopping after 3 epochs without a better checkpoint
+    # (5 in the benchmark), at most 10 successful restore points in the rescue test, four candidates (in
+    # the benchmark's tuning, residual and replan at Phase 1's level changed no outcome and retry lost most)
     "quick": DemoConfig(
         check=CheckConfig(episodes=4, speed_steps=100),
-        phase1=RiskTrainConfig(threads=2),  # nothing else runs while a head trains
+        phase1=RiskTrainConfig(threads=2, patience=3),  # nothing else runs while a head trains
         intervals_resamples=500,
         ablation=False,
         rescue=RescueConfig(max_successful=10),
-        candidates=("paper", "resample", "retry", "handover", "resample@fpr0.05"),
+        candidates=("paper", "resample", "handover", "resample@fpr0.05"),
     ),
     # the benchmark's sizes (benchmarks/closed_loop.py): hours on two cores
     "full": DemoConfig(

@@ -55,18 +55,26 @@ class RiskHeadConfig:
 
 
 class TemporalCNN(nn.Module):
-    """(B, W, C) -> (B, C): residual dilated 1-D convolutions over time, read out at the last step."""
+    """(B, W, C) -> (B, C): residual dilated 1-D convolutions over time, read out at the last step.
+
+    The convolutions are centred (zero padding on both sides), so the last step's output depends on the
+    last ``receptive_field`` = 1 + 1 + 2 + 4 = 8 steps only; ``forward`` convolves just those (the same
+    output as over the whole window, at a fraction of the cost).
+    """
+
+    DILATIONS = (1, 2, 4)
 
     def __init__(self, channels: int, dropout: float):
         super().__init__()
         self.convs = nn.ModuleList(
-            nn.Conv1d(channels, channels, kernel_size=3, dilation=d, padding=d) for d in (1, 2, 4)
+            nn.Conv1d(channels, channels, kernel_size=3, dilation=d, padding=d) for d in self.DILATIONS
         )
         self.norm = nn.LayerNorm(channels)
         self.drop = nn.Dropout(dropout)
+        self.receptive_field = 1 + sum(self.DILATIONS)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = x.transpose(1, 2)  # (B, C, W)
+        h = x[:, -self.receptive_field :].transpose(1, 2)  # (B, C, <= receptive_field)
         for conv in self.convs:
             h = h + self.drop(F.gelu(conv(h)))
         return self.norm(h[:, :, -1])
