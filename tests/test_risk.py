@@ -131,7 +131,7 @@ def test_temporal_cnn_reads_exactly_its_receptive_field_and_matches_the_full_win
     assert rf == 8 and torch.equal(cnn(x), cropped)
     cnn.receptive_field = rf
     older = x.clone()
-    older[:, : -rf] += 5.0  # steps before the receptive field do not matter ...
+    older[:, :-rf] += 5.0  # steps before the receptive field do not matter ...
     assert torch.equal(cnn(older), cropped)
     oldest_read = x.clone()
     oldest_read[:, -rf] += 5.0  # ... its first step does
