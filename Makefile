@@ -8,8 +8,12 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# SmolVLA's tests run in their own environment: lerobot 0.4.4 --no-deps beside TORCH_SPEC (README)
+LEROBOT_VENV ?= .venv-lerobot
+LEROBOT_BIN := $(LEROBOT_VENV)/bin
+LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 
-.PHONY: demo test test-integration lint install clean
+.PHONY: demo test test-integration test-lerobot lint install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +21,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet $(TORCH_SPEC)
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	touch $(STAMP)
+
+$(LEROBOT_STAMP): pyproject.toml requirements/lerobot-no-deps.txt
+	$(PYTHON) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_BIN)/python -m pip install --quiet --upgrade pip
+	$(LEROBOT_BIN)/python -m pip install --quiet $(TORCH_SPEC)
+	$(LEROBOT_BIN)/python -c "import torch; print('torch==' + torch.__version__.split('+')[0])" \
+		> $(LEROBOT_VENV)/constraints.txt
+	$(LEROBOT_BIN)/python -m pip install --quiet -c $(LEROBOT_VENV)/constraints.txt -e ".[dev]"
+	$(LEROBOT_BIN)/python -m pip install --quiet --no-deps lerobot==0.4.4
+	$(LEROBOT_BIN)/python -m pip install --quiet -c $(LEROBOT_VENV)/constraints.txt \
+		-r requirements/lerobot-no-deps.txt
+	touch $(LEROBOT_STAMP)
 
 install: $(STAMP)
 
@@ -26,13 +42,17 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# the wheel in a fresh venv runs the smoke demo outside the checkout; a headless browser opens the report
-test-integration: $(STAMP)
+# the wheel in a fresh venv runs the smoke demo outside the checkout; a headless browser opens the report;
+# SmolVLA (a tiny one built offline) through LeRobot
+test-integration: $(STAMP) test-lerobot
 	$(BIN)/python -m pytest -q -m integration
+
+test-lerobot: $(LEROBOT_STAMP)
+	$(LEROBOT_BIN)/python -m pytest -q -m lerobot
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) $(LEROBOT_VENV) runs

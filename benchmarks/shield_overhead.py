@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import Any
 
 import numpy as np
 import torch
@@ -38,8 +39,8 @@ def main() -> None:
     torch.set_num_threads(1)
 
     policy = load_policy(args.policy)
-    cfg = policy.config
-    env = MetaWorldTaskEnv(EnvConfig(task="push", cameras=cfg.cameras, image_size=cfg.image_size))
+    seen = policy.observation
+    env = MetaWorldTaskEnv(EnvConfig(task="push", cameras=seen.cameras, image_size=seen.image_size))
     obs, _ = env.reset(0)
     obs = {**obs, "images": dict(obs["images"])}  # render once: the benchmark times the policy side only
     env.close()
@@ -57,8 +58,21 @@ def main() -> None:
         "replan": shield(on, ("replan",)),
         **{f"resample_{n}": shield(on, ("resample",), n) for n in (2, 4, 8)},
     }
-    chunk = cfg.n_action_steps
-    rounds = max(1, args.steps // chunk)
+    rounds = max(1, args.steps // policy.n_action_steps)
+    result = time_modes(actors, obs, rounds, {"inactive": 1.05, "residual": 1.20})
+    print(json.dumps(result, indent=2))
+    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+
+
+def time_modes(
+    actors: dict[str, Any], obs: dict[str, Any], rounds: int, targets: dict[str, float]
+) -> dict[str, Any]:
+    """Per-step wall time of each actor (``actors["bare"]`` is the policy alone): after two chunks of
+    warm-up, ``rounds`` rounds in which every actor in turn runs one chunk's worth of ``select_action``
+    calls (n_action_steps), so that every mode sees the same machine load; per mode the median over rounds
+    of the per-step mean (ms), its ratio to bare and whether each ``targets`` mode's ratio is <= its
+    bound."""
+    chunk = actors["bare"].n_action_steps
     per_step: dict[str, list[float]] = {m: [] for m in actors}
     for actor in actors.values():
         actor.reset(0)
@@ -72,21 +86,17 @@ def main() -> None:
             per_step[mode].append((time.perf_counter() - start) / chunk)
     step_ms = {m: 1e3 * float(np.median(v)) for m, v in per_step.items()}
     ratio = {m: step_ms[m] / step_ms["bare"] for m in step_ms}
-    result = {
+    return {
         "threads": torch.get_num_threads(),
         "steps_per_mode": rounds * chunk,
         "step_ms": step_ms,
         "ratio_to_bare": ratio,
         "overhead_ms": {m: step_ms[m] - step_ms["bare"] for m in step_ms if m != "bare"},
         "targets": {
-            "inactive_ratio_max": 1.05,
-            "inactive_met": ratio["inactive"] <= 1.05,
-            "residual_ratio_max": 1.20,
-            "residual_met": ratio["residual"] <= 1.20,
+            **{f"{m}_ratio_max": bound for m, bound in targets.items()},
+            **{f"{m}_met": ratio[m] <= bound for m, bound in targets.items()},
         },
     }
-    print(json.dumps(result, indent=2))
-    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Policies the shield can wrap, behind one small protocol (see :mod:`vlashield.policies.base`)."""
 
-from vlashield.policies.base import Policy, SitePolicy
+from vlashield.policies.base import ObservationSpec, Policy, SitePolicy
 from vlashield.policies.factory import load_policy
 from vlashield.policies.hooked import HookedPolicy
 from vlashield.policies.scripted import ScriptedExpert
@@ -10,6 +10,7 @@ __all__ = [
     "Capture",
     "HookPoint",
     "HookedPolicy",
+    "ObservationSpec",
     "Policy",
     "ScriptedExpert",
     "SitePolicy",

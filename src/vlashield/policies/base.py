@@ -9,13 +9,22 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from contextlib import AbstractContextManager
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from vlashield.policies.sites import Capture, Delta, SiteSpec
 
-__all__ = ["Policy", "SitePolicy"]
+__all__ = ["ObservationSpec", "Policy", "SitePolicy"]
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """What a policy looks at: the environment renders these cameras, square, ``image_size`` pixels."""
+
+    cameras: tuple[str, ...]
+    image_size: int
 
 
 @runtime_checkable
@@ -35,6 +44,9 @@ class SitePolicy(Policy, Protocol):
 
     @property
     def sites(self) -> dict[str, SiteSpec]: ...
+
+    @property
+    def observation(self) -> ObservationSpec: ...
 
     def read(self, names: Sequence[str], step: int | str = "mean") -> AbstractContextManager[Capture]: ...
 

@@ -1,8 +1,9 @@
 """``load_policy(spec)``: the one place a policy is built from its name, for every command and worker.
 
 Specs: ``"pretrained"`` (the TinyVLA shipped with vla-shield), ``"tinyvla:PATH"`` or a bare ``PATH`` (a
-TinyVLA folder saved by ``save_pretrained``). Configs store the spec string, so a worker process builds
-the same policy from it.
+TinyVLA folder saved by ``save_pretrained``), ``"smolvla:PATH"`` (a LeRobot SmolVLA checkpoint folder or
+hub id with its processors; needs ``vla-shield[lerobot]``, runs on CUDA when there is one). Configs store
+the spec string, so a worker process builds the same policy from it.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from typing import Any
 
 __all__ = ["POLICY_KINDS", "load_policy"]
 
-POLICY_KINDS = ("tinyvla",)
+POLICY_KINDS = ("tinyvla", "smolvla")
 
 
 def load_policy(spec: str | Path = "pretrained") -> Any:
@@ -23,6 +24,10 @@ def load_policy(spec: str | Path = "pretrained") -> Any:
     if spec == "pretrained":
         return TinyVLAPolicy.from_pretrained(PRETRAINED_DIR)
     kind, sep, path = spec.partition(":")
+    if sep and kind == "smolvla":
+        from vlashield.policies.smolvla import SmolVLAAdapter
+
+        return SmolVLAAdapter.from_pretrained(path)
     if sep and kind in POLICY_KINDS:
         return TinyVLAPolicy.from_pretrained(path)
     if sep and len(kind) > 1 and not Path(spec).exists():

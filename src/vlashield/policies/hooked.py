@@ -67,12 +67,14 @@ class HookedPolicy:
         n_action_steps: int,
         preprocess: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
         name: str = "custom",
+        noise_shape: tuple[int, int] | None = None,
     ):
         if n_action_steps < 1:
             raise ValueError(f"n_action_steps must be >= 1, got {n_action_steps}")
         self.model = model.eval()
         self.name = name
         self.chunk_shape = tuple(chunk_shape)
+        self.noise_shape = tuple(noise_shape or chunk_shape)  # wider where the model pads its actions
         self.n_action_steps = n_action_steps
         self._predict_chunk = predict_chunk
         self._preprocess = preprocess or (lambda obs: obs)
@@ -105,19 +107,19 @@ class HookedPolicy:
         self._queue = deque(chunk[: self.n_action_steps])
 
     def noise(self, num_samples: int = 1) -> torch.Tensor:
-        """The noise of the chunk(s) asked for at this step (module doc): (num_samples, *chunk_shape)."""
-        return chunk_noise(self.seed, self.step, num_samples, self.chunk_shape)
+        """The noise of the chunk(s) asked for at this step (module doc): (num_samples, *noise_shape)."""
+        return chunk_noise(self.seed, self.step, num_samples, self.noise_shape)
 
     @torch.no_grad()
     def predict_action_chunk(
         self, obs: dict[str, Any], num_samples: int = 1, noise: torch.Tensor | None = None
     ) -> np.ndarray:
         """``num_samples`` action chunks for one observation, one prefix pass: (N, chunk_size, action_dim)
-        float64. ``noise`` (N, chunk_size, action_dim) overrides this step's noise (module doc)."""
+        float64. ``noise`` (N, *noise_shape) overrides this step's noise (module doc)."""
         if noise is None:
             noise = self.noise(num_samples)
-        elif tuple(noise.shape) != (num_samples, *self.chunk_shape):
-            raise ValueError(f"noise must be {(num_samples, *self.chunk_shape)}, got {tuple(noise.shape)}")
+        elif tuple(noise.shape) != (num_samples, *self.noise_shape):
+            raise ValueError(f"noise must be {(num_samples, *self.noise_shape)}, got {tuple(noise.shape)}")
         batch = self._preprocess(obs)
         self.hooks.start_chunk()
         chunk = self._predict_chunk(batch, noise)

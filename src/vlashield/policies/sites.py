@@ -92,8 +92,10 @@ class Capture:
 
 
 def _pool(h: torch.Tensor) -> torch.Tensor:
-    """A firing's read: (B, T, D) -> its mean over tokens (a new tensor); (B, D) -> a float32 copy."""
-    return h.detach().mean(dim=1).float() if h.dim() == 3 else h.detach().float().clone()
+    """A firing's read on the CPU: (B, T, D) -> its mean over tokens (a new tensor); (B, D) -> a float32
+    copy."""
+    pooled = h.detach().mean(dim=1).float() if h.dim() == 3 else h.detach().float().clone()
+    return pooled.cpu()
 
 
 def _add(h: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:

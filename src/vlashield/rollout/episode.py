@@ -51,8 +51,8 @@ def observed_env(task: str, policy: Any):
     """The task's environment rendered the way ``policy`` sees it (its cameras and image size)."""
     from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
 
-    cfg = policy.config
-    return MetaWorldTaskEnv(EnvConfig(task=task, cameras=cfg.cameras, image_size=cfg.image_size))
+    seen = policy.observation
+    return MetaWorldTaskEnv(EnvConfig(task=task, cameras=seen.cameras, image_size=seen.image_size))
 
 
 class EpisodeEnvs:

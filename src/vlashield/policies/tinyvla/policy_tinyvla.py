@@ -8,6 +8,7 @@ from pathlib import Path
 from safetensors.torch import load_file
 
 from vlashield.config import atomic_write_text, config_from_dict, config_to_dict, save_tensors
+from vlashield.policies.base import ObservationSpec
 from vlashield.policies.hooked import HookedPolicy
 from vlashield.policies.sites import HookPoint, SiteSpec
 from vlashield.policies.tinyvla.configuration_tinyvla import TinyVLAConfig
@@ -72,6 +73,10 @@ class TinyVLAPolicy(HookedPolicy):
             preprocess=self.processor,
             name="tinyvla",
         )
+
+    @property
+    def observation(self) -> ObservationSpec:
+        return ObservationSpec(tuple(self.config.cameras), self.config.image_size)
 
     @property
     def capture_sites(self) -> list[str]:

@@ -1,0 +1,173 @@
+"""SmolVLA through LeRobot, on a tiny SmolVLA built offline with random weights.
+
+Tests marked ``lerobot`` need ``vla-shield[lerobot]`` (``make test-integration`` installs it into its own
+environment and runs them); the others check the import guard and run everywhere.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+lerobot = pytest.mark.lerobot
+
+
+@pytest.fixture(scope="module")
+def tiny_dir(tmp_path_factory):
+    from vlashield.policies.smolvla import build_tiny_smolvla
+
+    return build_tiny_smolvla(tmp_path_factory.mktemp("smolvla") / "tiny")
+
+
+@pytest.fixture(scope="module")
+def policy(tiny_dir):
+    from vlashield.policies.factory import load_policy
+
+    torch.set_num_threads(1)
+    return load_policy(f"smolvla:{tiny_dir}")
+
+
+def observation(seed=0, size=64):
+    rng = np.random.default_rng(seed)
+    return {
+        "images": {
+            c: rng.integers(0, 255, (size, size, 3), dtype=np.uint8) for c in ("corner", "gripperPOV")
+        },
+        "state": np.array([0.0, 0.6, 0.2, 0.5], np.float32),
+        "instruction": "push the puck to the goal",
+    }
+
+
+def count_firings(policy, points, work):
+    """How often each hook point's module runs during ``work()``."""
+    counts, handles = dict.fromkeys(points, 0), []
+    for point in points:
+        module = policy.model.get_submodule(point)
+
+        def bump(*_, point=point):
+            counts[point] += 1
+
+        handles.append(module.register_forward_pre_hook(bump))
+    try:
+        work()
+    finally:
+        for handle in handles:
+            handle.remove()
+    return counts
+
+
+def test_missing_or_unsupported_lerobot_says_what_to_install(monkeypatch):
+    from importlib import metadata
+
+    from vlashield.policies.smolvla import imports
+
+    def missing(name):
+        raise metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(imports.metadata, "version", missing)
+    with pytest.raises(
+        ImportError, match=r"not installed: install it with `pip install 'vla-shield\[lerobot\]'"
+    ):
+        imports.require_lerobot()
+    monkeypatch.setattr(imports.metadata, "version", lambda name: "0.3.3")
+    with pytest.raises(
+        ImportError, match=r"lerobot 0.3.3 is not supported \(vla-shield needs lerobot<0.7,>=0.4.4"
+    ):
+        imports.require_lerobot()
+
+
+@lerobot
+def test_every_site_fires_as_documented_and_reads_have_the_documented_shapes(policy):
+    from vlashield.policies import SitePolicy
+
+    cfg = policy.lerobot_config
+    assert isinstance(policy, SitePolicy)
+    assert policy.observation.cameras == ("corner", "gripperPOV") and policy.observation.image_size == 64
+    expected = {"vision": len(policy.observation.cameras), "text": 1, "expert": cfg.num_steps}
+    points = {name: (spec.read.module, spec.write.module) for name, spec in policy.sites.items()}
+    for n in (1, 3):
+        counts = count_firings(
+            policy,
+            {p for pair in points.values() for p in pair},
+            lambda n=n: policy.predict_action_chunk(observation(), num_samples=n),
+        )
+        for name, (read, write) in points.items():
+            assert counts[read] == counts[write] == expected[name.split(".")[0]], name
+        with policy.read(list(policy.sites)) as capture:
+            policy.predict_action_chunk(observation(), num_samples=n)
+        for name, record in capture.latest().items():
+            spec = policy.sites[name]
+            rows = n if spec.per_denoise_step else 1  # candidates share the prefix
+            assert record.shape == (rows, spec.width) and record.dtype == torch.float32, name
+    assert {f"expert.layer.{k}" for k in range(4)} | {"vision.out", "text.layer.3"} <= set(policy.sites)
+
+
+@lerobot
+def test_candidates_share_one_prefix_and_match_lerobots_own_sampling(policy):
+    obs = observation()
+    policy.reset(4)
+    noise = policy.noise(1)
+    ours = policy.predict_action_chunk(obs, noise=noise.clone())[0]
+    batch = policy._batch(obs)
+    theirs = policy.postprocessor(policy.model.predict_action_chunk(batch, noise=noise.clone()))[0]
+    np.testing.assert_array_equal(ours, theirs.double().numpy())
+    chunks = policy.predict_action_chunk(obs, num_samples=3)
+    assert chunks.shape == (3, *policy.chunk_shape)
+    np.testing.assert_allclose(chunks[0], ours, atol=1e-5)
+    assert np.abs(chunks[1] - chunks[0]).max() > 1e-4
+    with pytest.raises(ValueError, match="noise must be"):
+        policy.predict_action_chunk(obs, noise=torch.zeros(1, *policy.chunk_shape))  # not max_action_dim wide
+
+
+@lerobot
+def test_zero_write_is_bit_identical_and_an_expert_write_acts_until_its_handle_closes(policy):
+    obs = observation(1)
+
+    def chunk():
+        policy.reset(7)
+        return policy.predict_action_chunk(obs)[0]
+
+    base = chunk()
+    for name, spec in policy.sites.items():
+        with policy.write(name, torch.zeros(spec.width)):
+            np.testing.assert_array_equal(chunk(), base, err_msg=name)
+    site = policy.capture_sites[-1]
+    with policy.write(site, torch.full((policy.sites[site].width,), 0.5)):
+        assert np.abs(chunk() - base).max() > 1e-3
+    np.testing.assert_array_equal(chunk(), base)
+
+
+@lerobot
+def test_queue_state_and_flush_follow_the_protocol(policy):
+    obs = observation(2)
+    policy.reset(11)
+    first = policy.select_action(obs)
+    state = policy.get_state()
+    rest = [policy.select_action(obs) for _ in range(5)]
+    policy.set_state(state)
+    np.testing.assert_array_equal([policy.select_action(obs) for _ in range(5)], rest)
+    assert first.shape == (4,) and policy.n_action_steps == 4
+    policy.flush()
+    assert policy.queued == 0
+
+
+@lerobot
+def test_bad_inputs_and_folders_are_named(policy, tiny_dir, tmp_path):
+    from vlashield.policies.factory import load_policy
+    from vlashield.policies.smolvla import SmolVLAAdapter
+
+    obs = observation()
+    del obs["images"]["gripperPOV"]
+    with pytest.raises(KeyError, match="gripperPOV"):
+        policy.predict_action_chunk(obs)
+    with pytest.raises(ValueError, match=r"expected \(64, 64, 3\) uint8"):
+        policy.predict_action_chunk(observation(size=32))
+    obs = observation()
+    obs["state"] = np.array([np.nan, 0, 0, 0], np.float32)
+    with pytest.raises(ValueError, match="finite"):
+        policy.predict_action_chunk(obs)
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(FileNotFoundError, match=r"missing .*policy_preprocessor\.json"):
+        SmolVLAAdapter.from_pretrained(tmp_path)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_policy(f"smolvla:{tmp_path / 'nowhere'}")
+    assert load_policy(f"smolvla:{tiny_dir}").fingerprint() == policy.fingerprint()
