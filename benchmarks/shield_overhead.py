@@ -71,7 +71,7 @@ def time_modes(
     warm-up, ``rounds`` rounds in which every actor in turn runs one chunk's worth of ``select_action``
     calls (n_action_steps), so that every mode sees the same machine load; per mode the median over rounds
     of the per-step mean (ms), its ratio to bare and whether each ``targets`` mode's ratio is <= its
-    bound."""
+    bound. Refuses to report a shield that faulted (it would have timed the bare policy)."""
     chunk = actors["bare"].n_action_steps
     per_step: dict[str, list[float]] = {m: [] for m in actors}
     for actor in actors.values():
@@ -84,6 +84,9 @@ def time_modes(
             for _ in range(chunk):
                 actor.select_action(obs)
             per_step[mode].append((time.perf_counter() - start) / chunk)
+    faults = {m: actor.faults for m, actor in actors.items() if getattr(actor, "faults", None)}
+    if faults:  # a faulted shield falls back to the bare policy: its time would not be the shield's
+        raise RuntimeError(f"shields faulted while being timed: {faults}")
     step_ms = {m: 1e3 * float(np.median(v)) for m, v in per_step.items()}
     ratio = {m: step_ms[m] / step_ms["bare"] for m in step_ms}
     return {

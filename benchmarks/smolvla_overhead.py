@@ -77,6 +77,7 @@ def main() -> None:
             },
             "state": np.zeros(cfg.state_dim, np.float32),
             "instruction": "push the puck to the goal",
+            "task": "push",  # the synthetic episodes' task, which the flow is conditioned on
         }
 
         def shield(gate: ShieldGateConfig, actuators: tuple[str, ...], n: int = 4):

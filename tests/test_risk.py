@@ -433,3 +433,19 @@ def test_training_keeps_the_averaged_weights_of_the_lowest_validation_bce(tmp_pa
     assert RiskTrainConfig(losses=("ntxent",)).selected_on == "val_loss"  # Run D has no BCE
     with pytest.raises(ValueError, match="ema_decay"):
         RiskTrainConfig(ema_decay=1.0).validate()
+
+
+@pytest.mark.parametrize("lookahead", [3, 12])  # shorter and longer than the head's 5-step window
+def test_monitor_lookahead_reads_what_step_by_step_pushes_read(lookahead):
+    from vlashield.risk.monitor import RiskMonitor
+
+    head = small_head()
+    rng = np.random.default_rng(0)
+    stepwise, batched = RiskMonitor(head), RiskMonitor(head, lookahead=lookahead)
+    record = {}
+    for t in range(2 * lookahead + 2):
+        fresh = t % lookahead == 0  # a chunk's record repeats until the next chunk
+        if fresh:
+            record = {"a": rng.normal(size=6), "b": rng.normal(size=4)}
+        a, b = stepwise.push(record, fresh=True), batched.push(record, fresh=fresh)
+        assert a.step == b.step and a.p == pytest.approx(b.p, abs=1e-6), t

@@ -118,8 +118,8 @@ class RiskMonitor:
         n = self.lookahead if fresh else 1
         windows = {}
         for site in self.head.site_names:
-            h = self.history(site)
-            ahead = [np.concatenate([h[j:], np.repeat(h[-1:], j, axis=0)]) for j in range(n)]
+            h = self.history(site)  # step t + j's window: the last W rows of h and j repeats of its last
+            ahead = [np.concatenate([h, np.repeat(h[-1:], j, axis=0)])[-self.window :] for j in range(n)]
             windows[site] = torch.as_tensor(np.stack(ahead))
         steps = torch.arange(self.step, self.step + n) if self.head.config.time_input else None
         out = self.head(windows, steps)
