@@ -70,8 +70,9 @@ def time_modes(
     """Per-step wall time of each actor (``actors["bare"]`` is the policy alone): after two chunks of
     warm-up, ``rounds`` rounds in which every actor in turn runs one chunk's worth of ``select_action``
     calls (n_action_steps), so that every mode sees the same machine load; per mode the median over rounds
-    of the per-step mean (ms), its ratio to bare and whether each ``targets`` mode's ratio is <= its
-    bound. Refuses to report a shield that faulted (it would have timed the bare policy)."""
+    of the per-step mean (ms), its ratio to bare, the shield's own time per step from its trace (outside
+    the policy's calls, warm-up included) and whether each ``targets`` mode's ratio is <= its bound.
+    Refuses to report a shield that faulted (it would have timed the bare policy)."""
     chunk = actors["bare"].n_action_steps
     per_step: dict[str, list[float]] = {m: [] for m in actors}
     for actor in actors.values():
@@ -89,7 +90,13 @@ def time_modes(
         raise RuntimeError(f"shields faulted while being timed: {faults}")
     step_ms = {m: 1e3 * float(np.median(v)) for m, v in per_step.items()}
     ratio = {m: step_ms[m] / step_ms["bare"] for m in step_ms}
+    own_ms = {  # the shield's own work per step, outside the policy's calls (its hooks run inside them)
+        m: float(np.mean([e["ms"] - e["policy_ms"] for e in actor.trace]))
+        for m, actor in actors.items()
+        if getattr(actor, "trace", None)
+    }
     return {
+        "shield_own_ms_per_step": own_ms,
         "threads": torch.get_num_threads(),
         "steps_per_mode": rounds * chunk,
         "step_ms": step_ms,

@@ -262,7 +262,8 @@ def test_a_shield_that_never_triggers_reproduces_the_base_run(parts):
     shield = make_shield(parts, NEVER)
     np.testing.assert_array_equal(rollout(env, shield), base)
     assert all(e["mode"] == "bare" for e in shield.trace) and not shield.faults
-    assert {"p", "ttf", "ms", "policy_calls"} <= set(shield.trace[0])
+    assert {"p", "ttf", "ms", "policy_ms", "policy_calls"} <= set(shield.trace[0])
+    assert all(0.0 <= e["policy_ms"] <= e["ms"] for e in shield.trace)
 
 
 def test_alpha_zero_always_on_residual_is_bit_identical(parts):

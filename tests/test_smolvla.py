@@ -171,3 +171,63 @@ def test_bad_inputs_and_folders_are_named(policy, tiny_dir, tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_policy(f"smolvla:{tmp_path / 'nowhere'}")
     assert load_policy(f"smolvla:{tiny_dir}").fingerprint() == policy.fingerprint()
+
+
+@pytest.fixture(scope="module")
+def trained_spec(tmp_path_factory):
+    """A tiny SmolVLA behaviour-cloned on 12 scripted button-press demonstrations (it succeeds on some
+    episodes and fails others, so every stage has both); its ``smolvla:PATH`` spec."""
+    from vlashield.cli.main import main
+    from vlashield.policies.smolvla import SmolVLAAdapter, build_tiny_smolvla, finetune_smolvla
+
+    root = tmp_path_factory.mktemp("smolvla_trained")
+    demos = root / "demos"
+    record = ["demos", "record", "--out", str(demos), "--tasks", "button-press", "--episodes", "12"]
+    assert main([*record, "--cameras", "corner,gripperPOV", "--image-size", "64"]) == 0
+    policy = SmolVLAAdapter.from_pretrained(build_tiny_smolvla(root / "policy"), device="cpu")
+    losses = finetune_smolvla(policy, (str(demos),), steps=600)
+    assert losses[-1] < 0.2 * losses[0]
+    policy.save_pretrained(root / "policy")
+    return f"smolvla:{root / 'policy'}"
+
+
+@lerobot
+def test_the_pipeline_commands_run_on_smolvla(trained_spec, tmp_path):
+    import json
+
+    from vlashield.cli.main import main
+    from vlashield.config import save_config
+    from vlashield.policies.factory import load_policy
+    from vlashield.rollout.collect import CollectConfig
+    from vlashield.rollout.dataset import RolloutDataset
+    from vlashield.shield import ActuatorConfig, ShieldConfig, ShieldGateConfig
+
+    data, run, shield, out = (str(tmp_path / name) for name in ("data", "run", "shield", "eval"))
+    variants = {"nominal": 4, "action_noise/continuous": 4, "joint_noise/continuous": 4}
+    save_config(
+        CollectConfig(policy=trained_spec, tasks=("button-press",), variants=variants, seed=2_000_000),
+        tmp_path / "collect.yaml",
+    )
+    assert main(["collect", "--config", str(tmp_path / "collect.yaml"), "--out", data, "--workers", "0"]) == 0
+    dataset = RolloutDataset(data)
+    policy = load_policy(trained_spec)
+    assert dataset.manifest["policy_fingerprint"] == policy.fingerprint()
+    assert dataset.sites == {s: policy.sites[s].width for s in policy.capture_sites}
+    outcomes = [e["success"] for e in dataset.episodes]
+    assert len(outcomes) == 12 and 0 < sum(outcomes) < 12  # both kinds, from one policy
+    assert main(["dataset", "split", data, "--fractions", "0.5,0.25,0.25"]) == 0
+    assert main(["probe", data, "--out", run]) == 0
+    assert main(["train-risk", data, "--out", run, "--epochs", "2"]) == 0
+    assert main(["fit-subspace", data, "--run", run]) == 0
+    assert main(["train-flow", data, "--run", run, "--target", "conceptor", "--epochs", "2"]) == 0
+    gate = ShieldGateConfig(delta_high=0.5, delta_low=0.3)
+    save_config(ShieldConfig(gate, ActuatorConfig(actuators=("residual",))), tmp_path / "shield.yaml")
+    make = ["make-shield", "--run", run, "--config", str(tmp_path / "shield.yaml"), "--policy", trained_spec]
+    assert main([*make, "--out", shield]) == 0
+    evaluate = ["evaluate", "--shield", shield, "--policy", trained_spec, "--tasks", "button-press"]
+    evaluate += ["--families", "nominal,action_noise", "--episodes", "2", "--workers", "0", "--out", out]
+    assert main(evaluate) == 0
+    report = json.loads((tmp_path / "eval" / "closed_loop.json").read_text())
+    rows = {(r["task"], r["perturbation"]): r for r in report["rows"]}
+    assert rows[("all", "nominal")]["n"] == 2 and rows[("all", "action_noise")]["n"] == 2
+    assert all(0.0 <= r["shield_sr"] <= 1.0 and 0.0 <= r["base_sr"] <= 1.0 for r in rows.values())

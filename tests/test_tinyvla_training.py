@@ -39,12 +39,16 @@ def config(demos, steps):
 
 
 def test_demo_arrays_chunks_and_tokens(demos):
-    data = T.load_demos((demos,), SMALL)
+    from vlashield.policies.tinyvla.processor_tinyvla import TinyVLAProcessor
+    from vlashield.rollout.demos import load_demos
+
+    data = load_demos((demos,), SMALL.cameras, SMALL.chunk_size)
     n = len(data.states)
     assert data.images.shape == (n, 2, 96, 96, 3) and data.chunks.shape == (n, SMALL.chunk_size, 4)
     np.testing.assert_array_equal(data.chunks[1:, 0], data.chunks[:-1, 1])  # chunk t+1 starts one later
     np.testing.assert_array_equal(data.chunks[-1], np.repeat(data.chunks[-1, :1], SMALL.chunk_size, 0))
-    assert data.tokens[0, 0] > 1  # a known word, not pad/unk
+    tokens = T.demo_tokens(data, TinyVLAProcessor(SMALL))
+    assert tokens.shape[0] == n and tokens[0, 0] > 1  # a known word, not pad/unk
 
 
 def test_random_shift_moves_content_within_pad():

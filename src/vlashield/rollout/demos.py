@@ -18,8 +18,11 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
+import zarr
 
 from vlashield.config import config_to_dict
 from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
@@ -29,7 +32,7 @@ from vlashield.policies.scripted import ScriptedExpert
 from vlashield.rollout.episode import run_episode
 from vlashield.rollout.store import EpisodeStore
 
-__all__ = ["DemoConfig", "record_demos"]
+__all__ = ["DemoArrays", "DemoConfig", "load_demos", "record_demos"]
 
 DEMO_SCHEMA = "vlashield.demos"
 
@@ -108,3 +111,44 @@ def record_demos(
                 progress(task, kept, cfg.episodes_per_task)
         env.env.close()
     return store
+
+
+@dataclass
+class DemoArrays:
+    """Every kept demonstration step of one or more stores, for behaviour cloning (N steps)."""
+
+    images: np.ndarray  # (N, C, H, W, 3) uint8, cameras in the order asked for
+    states: np.ndarray  # (N, 4) float32
+    chunks: np.ndarray  # (N, chunk_size, 4) float32: actions t..t+chunk-1, padded with the episode's last
+    instructions: list[str]  # (N,) the episode's instruction
+    tasks: list[str]  # (N,)
+
+
+def load_demos(paths: tuple[str, ...], cameras: tuple[str, ...], chunk_size: int) -> DemoArrays:
+    """Read every kept demonstration of the stores at ``paths`` into memory."""
+    images, states, chunks, instructions, tasks = [], [], [], [], []
+    for path in paths:
+        rows = [r for r in pq.read_table(Path(path) / "episodes.parquet").to_pylist() if r["kept"]]
+        steps = zarr.open_group(str(Path(path) / "steps.zarr"), mode="r")
+        missing = [c for c in cameras if f"image.{c}" not in steps]
+        if missing:
+            raise ValueError(f"{path} has no images for camera(s) {missing}")
+        arrays = {k: steps[k][:] for k in ("state", "action", *(f"image.{c}" for c in cameras))}
+        for row in rows:
+            a, b = row["start"], row["stop"]
+            actions = arrays["action"][a:b]
+            idx = np.minimum(np.arange(b - a)[:, None] + np.arange(chunk_size)[None], b - a - 1)
+            chunks.append(actions[idx])
+            states.append(arrays["state"][a:b])
+            images.append(np.stack([arrays[f"image.{c}"][a:b] for c in cameras], axis=1))
+            instructions += [row["instruction"]] * (b - a)
+            tasks += [row["task"]] * (b - a)
+    if not images:
+        raise ValueError(f"no kept demonstrations in {list(paths)}")
+    return DemoArrays(
+        np.concatenate(images),
+        np.concatenate(states),
+        np.concatenate(chunks).astype(np.float32),
+        instructions,
+        tasks,
+    )

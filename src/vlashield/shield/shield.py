@@ -123,6 +123,7 @@ class Shield:
                 self.policy.set_state(saved)
                 action = self._fallback(obs, entry)
         entry["ms"] = 1000 * (time.perf_counter() - started)
+        entry["policy_ms"] = 1000 * self._policy_s  # inside the policy's calls (its site hooks included)
         self.trace.append(entry)
         self._last_action = np.asarray(action, dtype=np.float64)
         return self._last_action

@@ -184,10 +184,6 @@ def offline_smolvla(cfg: OfflineSmolVLAConfig, folder: str | Path, device: str =
 
 def build_tiny_smolvla(path: str | Path, cfg: OfflineSmolVLAConfig = TINY) -> Path:
     """Write a random-weight SmolVLA checkpoint folder at ``path`` (module doc); returns the path."""
-    require_lerobot()
     path = Path(path).resolve()
-    policy, *processors = _lerobot_parts(cfg, path)
-    policy.save_pretrained(path)
-    for processor in processors:
-        processor.save_pretrained(path)
+    offline_smolvla(cfg, path).save_pretrained(path)
     return path

@@ -188,6 +188,12 @@ class SmolVLAAdapter(HookedPolicy):
         policy.requires_grad_(False)
         return cls(policy.eval(), pre, post, cameras)
 
+    def save_pretrained(self, path: str | Path) -> None:
+        """The checkpoint folder ``from_pretrained`` reads: LeRobot's policy files and both processors."""
+        self.model.save_pretrained(Path(path))
+        for processor in (self.preprocessor, self.postprocessor):
+            processor.save_pretrained(Path(path))
+
     @property
     def observation(self) -> ObservationSpec:
         return ObservationSpec(tuple(self.camera_of.values()), self.image_size)

@@ -17,9 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import torch
-import zarr
 from safetensors.torch import load_file
 
 from vlashield.config import atomic_write_text, config_from_dict, config_to_dict, save_tensors
@@ -27,8 +25,9 @@ from vlashield.policies.tinyvla.configuration_tinyvla import TinyVLAConfig
 from vlashield.policies.tinyvla.modeling_tinyvla import TinyVLA
 from vlashield.policies.tinyvla.policy_tinyvla import TinyVLAPolicy
 from vlashield.policies.tinyvla.processor_tinyvla import TinyVLAProcessor
+from vlashield.rollout.demos import DemoArrays, load_demos
 
-__all__ = ["DemoArrays", "TrainConfig", "load_demos", "train"]
+__all__ = ["TrainConfig", "demo_tokens", "train"]
 
 
 @dataclass
@@ -49,44 +48,10 @@ class TrainConfig:
     policy: TinyVLAConfig = field(default_factory=TinyVLAConfig)
 
 
-@dataclass
-class DemoArrays:
-    images: np.ndarray  # (N, C, H, W, 3) uint8
-    states: np.ndarray  # (N, 4) float32
-    chunks: np.ndarray  # (N, chunk_size, 4) float32: actions t..t+chunk-1, padded with the episode's last
-    tokens: np.ndarray  # (N, max_text_tokens) int64
-    tasks: list[str]
-
-
-def load_demos(paths: tuple[str, ...], cfg: TinyVLAConfig) -> DemoArrays:
-    """Read every kept demonstration of the stores at ``paths`` into memory."""
-    processor = TinyVLAProcessor(cfg)
-    images, states, chunks, tokens, tasks = [], [], [], [], []
-    for path in paths:
-        rows = [r for r in pq.read_table(Path(path) / "episodes.parquet").to_pylist() if r["kept"]]
-        steps = zarr.open_group(str(Path(path) / "steps.zarr"), mode="r")
-        missing = [c for c in cfg.cameras if f"image.{c}" not in steps]
-        if missing:
-            raise ValueError(f"{path} has no images for camera(s) {missing}")
-        arrays = {k: steps[k][:] for k in ("state", "action", *(f"image.{c}" for c in cfg.cameras))}
-        for row in rows:
-            a, b = row["start"], row["stop"]
-            actions = arrays["action"][a:b]
-            idx = np.minimum(np.arange(b - a)[:, None] + np.arange(cfg.chunk_size)[None], b - a - 1)
-            chunks.append(actions[idx])
-            states.append(arrays["state"][a:b])
-            images.append(np.stack([arrays[f"image.{c}"][a:b] for c in cfg.cameras], axis=1))
-            tokens.append(np.tile(processor.tokenize(row["instruction"]), (b - a, 1)))
-            tasks += [row["task"]] * (b - a)
-    if not images:
-        raise ValueError(f"no kept demonstrations in {list(paths)}")
-    return DemoArrays(
-        np.concatenate(images),
-        np.concatenate(states),
-        np.concatenate(chunks).astype(np.float32),
-        np.concatenate(tokens).astype(np.int64),
-        tasks,
-    )
+def demo_tokens(data: DemoArrays, processor: TinyVLAProcessor) -> np.ndarray:
+    """(N, max_text_tokens) int64: each demonstration step's instruction in TinyVLA's vocabulary."""
+    known = {text: processor.tokenize(text) for text in set(data.instructions)}
+    return np.array([known[text] for text in data.instructions], dtype=np.int64)
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
@@ -155,7 +120,7 @@ def train(
     initial = TinyVLAPolicy.from_pretrained(cfg.init) if cfg.init else None
     if initial is not None and not config_path.exists():
         cfg = dataclasses.replace(cfg, policy=initial.config)
-    data = load_demos(cfg.data, cfg.policy)
+    data = load_demos(cfg.data, cfg.policy.cameras, cfg.policy.chunk_size)
     if not config_path.exists() and initial is None:
         mean, std = data.states.mean(0), data.states.std(0) + 1e-3
         cfg = dataclasses.replace(
@@ -168,6 +133,7 @@ def train(
         atomic_write_text(config_path, json.dumps(config_to_dict(cfg), indent=2) + "\n")
     model = TinyVLA(cfg.policy).train()
     processor = TinyVLAProcessor(cfg.policy)
+    tokens = demo_tokens(data, processor)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     step = _load_checkpoint(run, model, opt, gen)
@@ -183,7 +149,7 @@ def train(
         batch = {
             "images": random_shift(processor.images(data.images[idx]), cfg.shift_pad, gen),
             "state": processor.state(data.states[idx]),
-            "tokens": torch.from_numpy(data.tokens[idx]),
+            "tokens": torch.from_numpy(tokens[idx]),
             "actions": torch.from_numpy(data.chunks[idx]),
         }
         for group in opt.param_groups:
