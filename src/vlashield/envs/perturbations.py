@@ -198,7 +198,7 @@ class CameraShift(Perturbation):
 
     family: ClassVar[str] = "camera_shift"
     stage: ClassVar[str | None] = VISION_UPSTREAM
-    pivot: tuple[float, float, float] = (0.0, 0.7, 0.0)  # workspace centre, metres
+    pivot: tuple[float, float, float] = (0.0, 0.7, 0.0)  # Meta-World's workspace centre, metres
     _angles: tuple[float, float] = field(default=(0.0, 0.0), init=False, repr=False)
 
     def on_reset(self, env: MetaWorldTaskEnv, seed: int) -> None:
@@ -220,8 +220,8 @@ class CameraShift(Perturbation):
                 model.cam_mat0[cid] = (rot @ env.nominal_cam_mat0[cid].reshape(3, 3)).ravel()
                 continue
             if model.cam_bodyid[cid] == 0:  # world-fixed: orbit the workspace centre
-                pos = env.nominal_cam_pos[cid] - np.asarray(self.pivot)
-                model.cam_pos[cid] = np.asarray(self.pivot) + rot @ pos
+                pivot = np.asarray(getattr(env, "camera_pivot", self.pivot))  # the env's own, if it has one
+                model.cam_pos[cid] = pivot + rot @ (env.nominal_cam_pos[cid] - pivot)
             out = np.empty(4)
             mujoco.mju_mulQuat(out, q, env.nominal_cam_quat[cid])
             model.cam_quat[cid] = out
