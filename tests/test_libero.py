@@ -4,6 +4,7 @@ test runs everywhere."""
 
 import sys
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -41,6 +42,8 @@ def test_a_perturbed_libero_episode_is_labelled_and_restores_exactly():
     assert traj.length == 24 and not traj.success and traj.perturbed.all()
     assert traj.states.shape == (24, 8) and traj.images["agentview"].shape == (24, 64, 64, 3)
     assert not np.array_equal(traj.actions, traj.executed_actions)  # the noise acted
+    flags = env.inner.sim._render_context_offscreen.scn.flags  # fast_render, set again after the reset
+    assert flags[mujoco.mjtRndFlag.mjRND_SHADOW] == 0 and flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == 0
     outcome = classify_episode(traj, LabelConfig(), liftable=True)
     assert outcome.failure_type is not FailureType.NONE and 0 <= outcome.t_f < traj.length
     labels = step_labels(outcome, traj.length, horizon=10)
