@@ -29,6 +29,21 @@ def test_missing_libero_names_what_to_install(monkeypatch):
         LiberoTaskEnv()
 
 
+def test_libero_task_names_expand_and_validate():
+    from vlashield.envs.tasks import canonical_task, expand_tasks, is_libero, task_liftable
+    from vlashield.rollout.replay import replayer_for
+
+    tasks = expand_tasks(["push-v3", "libero_goal", "libero_10/03"])
+    assert tasks[0] == "push" and tasks[1:11] == tuple(f"libero_goal/{i}" for i in range(10))
+    assert tasks[-1] == "libero_10/3" and is_libero(tasks[-1]) and not is_libero("push")
+    for bad in ("libero_spatial/10", "libero_spatial/x", "libero_spatial/"):
+        with pytest.raises(ValueError, match="LIBERO tasks are named <suite>/<index>"):
+            canonical_task(bad)
+    with pytest.raises(ValueError, match="unknown task 'lift'"):
+        canonical_task("lift")
+    assert task_liftable("libero_object/2") and replayer_for("libero_object/2") is None
+
+
 @libero
 def test_a_perturbed_libero_episode_is_labelled_and_restores_exactly():
     from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
@@ -63,3 +78,25 @@ def test_a_perturbed_libero_episode_is_labelled_and_restores_exactly():
     plain, _ = PerturbedEnv(env, make_variant("nominal")).reset(3)
     assert np.abs(view.astype(int) - plain["images"]["agentview"]).mean() > 5
     np.testing.assert_array_equal(plain["images"]["agentview"], traj.images["agentview"][0])
+
+
+@libero
+@pytest.mark.lerobot
+def test_collect_runs_a_smolvla_on_a_libero_task(tmp_path):
+    import dataclasses
+
+    from vlashield.cli.main import main
+    from vlashield.policies.smolvla import TINY, build_tiny_smolvla
+    from vlashield.rollout.dataset import RolloutDataset
+
+    # LeRobot's LIBERO features: cameras image / image2 (agentview / wrist), 8-d state, 7-d actions
+    shape = dataclasses.replace(TINY, cameras=("image", "image2"), state_dim=8, action_dim=7)
+    spec = f"smolvla:{build_tiny_smolvla(tmp_path / 'policy', shape)}"
+    args = ["collect", "--preset", "smoke", "--policy", spec, "--tasks", "libero_spatial/0"]
+    assert main([*args, "--workers", "0", "--out", str(tmp_path / "data")]) == 0
+    dataset = RolloutDataset(tmp_path / "data", verify=True)
+    episodes = dataset.episodes
+    assert [e["task"] for e in episodes] == ["libero_spatial/0"] * 2
+    assert all(e["length"] == 280 and not e["success"] for e in episodes)  # random weights, the horizon
+    assert set(dataset.sites) == {"expert.layer.1", "expert.layer.2", "expert.layer.3"}
+    assert {e["t_f_rule"] for e in episodes} <= {"stall", "event"}  # no scripted expert on LIBERO

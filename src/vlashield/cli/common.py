@@ -21,10 +21,11 @@ out = Console(width=None if sys.stdout.isatty() else 140)  # tables and results
 
 
 def task_list(value: str) -> tuple[str, ...]:
-    from vlashield.envs.tasks import get_task
+    """Comma-separated Meta-World tasks, LIBERO tasks (``libero_spatial/3``) or whole LIBERO suites."""
+    from vlashield.envs.tasks import expand_tasks
 
     try:
-        return tuple(get_task(t.strip()).name for t in value.split(",") if t.strip())
+        return expand_tasks([t.strip() for t in value.split(",") if t.strip()])
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from err
 

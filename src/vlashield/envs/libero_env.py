@@ -37,10 +37,10 @@ import mujoco
 import numpy as np
 
 from vlashield.envs.metaworld_env import EnvSnapshot, LazyImages, PhysicsSignals
+from vlashield.envs.tasks import LIBERO_HORIZONS
 
-__all__ = ["LIBERO_CAMERAS", "LIBERO_HORIZONS", "LiberoConfig", "LiberoTaskEnv"]
+__all__ = ["LIBERO_CAMERAS", "LiberoConfig", "LiberoTaskEnv"]
 
-LIBERO_HORIZONS = {"libero_spatial": 280, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
 LIBERO_CAMERAS = ("agentview", "robot0_eye_in_hand")  # LeRobot's ``image`` and ``image2``
 INSTALL_HINT = (
     "LIBERO environments need the `libero` module with its scene assets: `pip install -c constraints.txt "
@@ -117,7 +117,8 @@ class LiberoTaskEnv:
         bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
         if not os.path.exists(bddl):
             raise FileNotFoundError(f"{bddl} is missing: {INSTALL_HINT}")
-        self.spec = LiberoTask(task.name, (task.language,))
+        self.spec = LiberoTask(f"{self.config.suite}/{self.config.task_id}", (task.language,))  # vla-shield's
+        self.libero_name = task.name
         self.instruction = task.language
         self.init_states = np.asarray(suite.get_task_init_states(self.config.task_id))
         self.max_steps = self.config.max_steps or LIBERO_HORIZONS[self.config.suite]

@@ -14,7 +14,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["DEFAULT_TASKS", "TASKS", "TaskSpec", "get_task"]
+__all__ = [
+    "DEFAULT_TASKS",
+    "LIBERO_HORIZONS",
+    "TASKS",
+    "TaskSpec",
+    "canonical_task",
+    "expand_tasks",
+    "get_task",
+    "is_libero",
+    "task_liftable",
+]
+
+# LIBERO suites (vlashield.envs.libero_env): a task is named ``<suite>/<index>``; horizons as LeRobot's
+LIBERO_HORIZONS = {"libero_spatial": 280, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
+LIBERO_TASKS_PER_SUITE = 10
 
 
 @dataclass(frozen=True)
@@ -110,3 +124,36 @@ def get_task(name: str) -> TaskSpec:
     if short not in TASKS:
         raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
     return TASKS[short]
+
+
+def is_libero(name: str) -> bool:
+    """Is ``name`` a LIBERO task (``libero_spatial/3``) rather than a Meta-World one?"""
+    return name.split("/")[0] in LIBERO_HORIZONS
+
+
+def canonical_task(name: str) -> str:
+    """The name vla-shield stores for a task: Meta-World's short name, or ``<suite>/<index>``."""
+    if not is_libero(name):
+        return get_task(name).name
+    suite, _, index = name.partition("/")
+    if not index.isdigit() or int(index) >= LIBERO_TASKS_PER_SUITE:
+        raise ValueError(
+            f"LIBERO tasks are named <suite>/<index>, index 0-{LIBERO_TASKS_PER_SUITE - 1}, got {name!r}"
+        )
+    return f"{suite}/{int(index)}"
+
+
+def expand_tasks(names: list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    """Canonical task names, a bare LIBERO suite (``libero_spatial``) standing for all its tasks."""
+    out: list[str] = []
+    for name in names:
+        if name in LIBERO_HORIZONS:
+            out += [f"{name}/{i}" for i in range(LIBERO_TASKS_PER_SUITE)]
+        else:
+            out.append(canonical_task(name))
+    return tuple(out)
+
+
+def task_liftable(name: str) -> bool:
+    """Can the task's object be lifted (so dropped)? LIBERO's pick-and-place tasks: yes."""
+    return True if is_libero(name) else get_task(name).liftable

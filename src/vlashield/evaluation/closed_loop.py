@@ -117,9 +117,9 @@ class PairWorker:
 
     def base(self, task: str, family: str, seed: int) -> dict[str, Any]:
         """The unshielded arm with its labels."""
-        from vlashield.envs.tasks import get_task
+        from vlashield.envs.tasks import task_liftable
         from vlashield.rollout.episode import run_episode
-        from vlashield.rollout.replay import CounterfactualReplayer, label_trajectory
+        from vlashield.rollout.replay import label_trajectory, replayer_for
 
         env = self.envs(task, family)
         calls = []
@@ -130,9 +130,10 @@ class PairWorker:
             keep_snapshots=True,
             on_step=lambda *a: calls.append(self.policy.new_chunk),
         )
-        replayer = self._replayers.setdefault(task, CounterfactualReplayer(task))
+        if task not in self._replayers:
+            self._replayers[task] = replayer_for(task)
         outcome, labels = label_trajectory(
-            traj, self.labels, liftable=get_task(task).liftable, replayer=replayer
+            traj, self.labels, liftable=task_liftable(task), replayer=self._replayers[task]
         )
         return {
             "success": bool(traj.success),

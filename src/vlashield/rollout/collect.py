@@ -33,7 +33,7 @@ import numpy as np
 
 from vlashield.config import atomic_write_text, config_to_dict
 from vlashield.envs.perturbations import VARIANTS
-from vlashield.envs.tasks import DEFAULT_TASKS, get_task
+from vlashield.envs.tasks import DEFAULT_TASKS, canonical_task, task_liftable
 from vlashield.rollout.labels import LabelConfig
 from vlashield.rollout.pool import map_on_workers
 from vlashield.rollout.store import EpisodeStore, StoreError
@@ -66,7 +66,7 @@ class CollectConfig:
 
     def validate(self) -> None:
         for task in self.tasks:
-            get_task(task)
+            canonical_task(task)  # a Meta-World or LIBERO task name, or a ValueError naming the valid ones
         unknown = sorted(set(self.variants) - set(VARIANTS))
         if unknown:
             raise ValueError(f"unknown variants {unknown}; valid: {list(VARIANTS)}")
@@ -115,7 +115,7 @@ class EpisodeCollector:
 
         from vlashield.policies.factory import load_policy
         from vlashield.rollout.episode import EpisodeEnvs
-        from vlashield.rollout.replay import CounterfactualReplayer
+        from vlashield.rollout.replay import replayer_for
 
         torch.set_num_threads(1)
         self.cfg = cfg
@@ -123,7 +123,7 @@ class EpisodeCollector:
         self.sites = list(cfg.sites) or self.policy.capture_sites
         self.store = EpisodeStore(shard_dir, SHARD_SCHEMA, config_to_dict(cfg), allow_config_change=append)
         self._envs = EpisodeEnvs(self.policy)
-        self._replayers = {task: CounterfactualReplayer(task) for task in cfg.tasks}
+        self._replayers = {task: replayer_for(task) for task in cfg.tasks}
 
     def run(self, task: str, variant: str, seed: int) -> dict[str, Any]:
         """Collect, label and commit one episode; returns its episode row."""
@@ -145,9 +145,8 @@ class EpisodeCollector:
             traj = run_episode(
                 env, self.policy, seed, keep_images=self.cfg.keep_images, keep_snapshots=True, on_step=record
             )
-        spec = get_task(task)
         outcome, labels = label_trajectory(
-            traj, self.cfg.labels, liftable=spec.liftable, replayer=self._replayers[task]
+            traj, self.cfg.labels, liftable=task_liftable(task), replayer=self._replayers[task]
         )
         dtype = np.dtype(self.cfg.activation_dtype)
         steps = {f"act.{site}": np.stack(v).astype(dtype) for site, v in acts.items()}

@@ -48,10 +48,18 @@ class Trajectory:
 
 
 def observed_env(task: str, policy: Any):
-    """The task's environment rendered the way ``policy`` sees it (its cameras and image size)."""
-    from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
+    """The task's environment (Meta-World, or LIBERO for ``<suite>/<index>``) rendered the way ``policy``
+    sees it (its cameras and image size)."""
+    from vlashield.envs.tasks import is_libero
 
     seen = policy.observation
+    if is_libero(task):
+        from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
+
+        suite, _, index = task.partition("/")
+        return LiberoTaskEnv(LiberoConfig(suite, int(index), seen.cameras, seen.image_size))
+    from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
+
     return MetaWorldTaskEnv(EnvConfig(task=task, cameras=seen.cameras, image_size=seen.image_size))
 
 

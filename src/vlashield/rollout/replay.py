@@ -12,7 +12,7 @@ from vlashield.policies.scripted import ScriptedExpert
 from vlashield.rollout.episode import Trajectory
 from vlashield.rollout.labels import EpisodeOutcome, LabelConfig, classify_episode, step_labels
 
-__all__ = ["CounterfactualReplayer", "label_trajectory"]
+__all__ = ["CounterfactualReplayer", "label_trajectory", "replayer_for"]
 
 
 class CounterfactualReplayer:
@@ -47,6 +47,14 @@ class CounterfactualReplayer:
 
     def close(self) -> None:
         self.env.close()
+
+
+def replayer_for(task: str) -> CounterfactualReplayer | None:
+    """The task's counterfactual replayer, or None where there is no scripted expert (LIBERO): timeouts
+    there get the stall rule's t_f."""
+    from vlashield.envs.tasks import is_libero
+
+    return None if is_libero(task) else CounterfactualReplayer(task)
 
 
 def label_trajectory(

@@ -41,6 +41,8 @@ from vlashield.policies.smolvla.imports import require_lerobot
 __all__ = ["SmolVLAAdapter", "smolvla_sites"]
 
 IMAGE_PREFIX = "observation.images."
+# LeRobot's LIBERO features name the cameras ``image`` (agentview) and ``image2`` (the wrist camera)
+LEROBOT_CAMERA_NAMES = {"image": "agentview", "image2": "robot0_eye_in_hand"}
 EXPERT = "model.vlm_with_expert.lm_expert"
 VLM = "model.vlm_with_expert.vlm.model"
 
@@ -101,7 +103,8 @@ class SmolVLAAdapter(HookedPolicy):
     observation dicts (``images`` camera -> (H, W, 3) uint8, ``state``, ``instruction``) and named sites.
 
     ``cameras`` maps each of the checkpoint's image features (``observation.images.<name>``) to the
-    environment camera that feeds it; by default the camera called ``<name>``.
+    environment camera that feeds it; by default the camera called ``<name>``, except LeRobot's LIBERO
+    names ``image`` / ``image2`` (agentview / robot0_eye_in_hand).
     """
 
     def __init__(
@@ -125,7 +128,10 @@ class SmolVLAAdapter(HookedPolicy):
             raise ValueError(
                 f"cameras names unknown image features {unknown}; the checkpoint has {list(features)}"
             )
-        self.camera_of = {key: cameras.get(key, key.removeprefix(IMAGE_PREFIX)) for key in features}
+        self.camera_of = {}
+        for key in features:
+            name = key.removeprefix(IMAGE_PREFIX)
+            self.camera_of[key] = cameras.get(key, LEROBOT_CAMERA_NAMES.get(name, name))
         sizes = {shape[1:] for shape in features.values()}
         if len(sizes) != 1 or len({*next(iter(sizes))}) != 1:
             raise ValueError(
