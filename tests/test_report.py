@@ -81,6 +81,18 @@ def _numeric_leaves(value, found):
     return found
 
 
+def test_the_chosen_and_paper_arms_share_one_evaluation_when_they_are_one_shield(smoke):
+    from vlashield.evaluation.closed_loop import shield_id
+
+    tuning = smoke / "tuning"
+    chosen = json.loads((tuning / "tuning.json").read_text())["chosen"]
+    same = shield_id(tuning / "shield") == shield_id(tuning / "candidates" / "paper" / "shield")
+    assert same == (chosen == "paper")
+    pairs = [(smoke / "closed_loop" / arm / "pairs.jsonl").read_bytes() for arm in ("chosen", "paper")]
+    # pair records carry each run's own step times: equal bytes mean one evaluation, copied
+    assert (pairs[0] == pairs[1]) == same and b"ms_per_step" in pairs[0]
+
+
 def test_smoke_demo_summary_matches_its_schema(smoke):
     import jsonschema
 

@@ -142,7 +142,7 @@ def run_pipeline(
 def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[str, Any]:
     from vlashield.correction.phase2 import run_fit_subspace, run_potent, run_train_flow
     from vlashield.correction.rescue import run_rescue
-    from vlashield.evaluation.closed_loop import evaluate_shield
+    from vlashield.evaluation.closed_loop import evaluate_shield, shield_id
     from vlashield.evaluation.tuning import tune_shield
     from vlashield.policies.factory import load_policy
     from vlashield.report import build_report, write_summary
@@ -280,8 +280,14 @@ def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[s
     )
 
     def do_evaluate():
-        reports = {}
+        reports, evaluated = {}, {}  # shield id -> the arm that evaluated it
         for arm, folder in ARMS.items():
+            same = evaluated.get(shield_id(out / folder))
+            if same is not None:  # the same shield (tuning chose the paper-faithful one): same pairs
+                shutil.copytree(out / "closed_loop" / same, out / "closed_loop" / arm, dirs_exist_ok=True)
+                reports[arm] = reports[same]
+                continue
+            evaluated[shield_id(out / folder)] = arm
             reports[arm] = ui.progress(
                 f"{arm} shield pairs",
                 lambda p, folder=folder, arm=arm: evaluate_shield(

@@ -60,6 +60,7 @@ __all__ = [
     "closed_loop_rows",
     "evaluate_shield",
     "read_jsonl",
+    "shield_id",
 ]
 
 TUNE_SEED = 5_000_000
@@ -301,7 +302,8 @@ def closed_loop_markdown(
     return f"## {title}\n\n{head}{body}{note}"
 
 
-def _shield_id(shield_dir: Path) -> str:
+def shield_id(shield_dir: Path) -> str:
+    """A content hash of a shield folder (every file's path and bytes): equal ids, equal shields."""
     digest = hashlib.sha256()
     for path in sorted(p for p in shield_dir.rglob("*") if p.is_file()):
         digest.update(path.relative_to(shield_dir).as_posix().encode())
@@ -328,7 +330,7 @@ def evaluate_shield(
     shield_dir, out = Path(shield_dir), Path(out)
     load_shield(shield_dir, load_policy(cfg.policy))  # a wrong folder or policy fails here, not in a worker
     out.mkdir(parents=True, exist_ok=True)
-    made_with = {"config": config_to_dict(cfg), "shield": _shield_id(shield_dir)}
+    made_with = {"config": config_to_dict(cfg), "shield": shield_id(shield_dir)}
     config_path = out / "closed_loop.config.json"
     if config_path.exists():
         if json.loads(config_path.read_text()) != made_with:
