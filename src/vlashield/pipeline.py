@@ -282,12 +282,13 @@ def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[s
     def do_evaluate():
         reports, evaluated = {}, {}  # shield id -> the arm that evaluated it
         for arm, folder in ARMS.items():
-            same = evaluated.get(shield_id(out / folder))
+            sid = shield_id(out / folder)
+            same = evaluated.get(sid)
             if same is not None:  # the same shield (tuning chose the paper-faithful one): same pairs
                 shutil.copytree(out / "closed_loop" / same, out / "closed_loop" / arm, dirs_exist_ok=True)
                 reports[arm] = reports[same]
                 continue
-            evaluated[shield_id(out / folder)] = arm
+            evaluated[sid] = arm
             reports[arm] = ui.progress(
                 f"{arm} shield pairs",
                 lambda p, folder=folder, arm=arm: evaluate_shield(
