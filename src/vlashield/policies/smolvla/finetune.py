@@ -51,11 +51,8 @@ def finetune_smolvla(
     try:
         for step in range(steps):
             idx = torch.randint(0, len(data.states), (batch_size,), generator=generator).numpy()
-            images = torch.from_numpy(data.images[idx]).permute(0, 1, 4, 2, 3).float() / 255.0
-            frame = {key: images[:, i] for i, key in enumerate(policy.camera_of)}  # cameras' order
-            frame["observation.state"] = torch.from_numpy(data.states[idx])
-            frame["task"] = [data.instructions[i] for i in idx]
-            batch = policy.preprocessor(frame)
+            images = {key: data.images[idx, i] for i, key in enumerate(policy.camera_of)}  # cameras' order
+            batch = policy.preprocess_frames(images, data.states[idx], [data.instructions[i] for i in idx])
             batch["action"] = torch.from_numpy(np.ascontiguousarray(data.chunks[idx]))
             batch["action_is_pad"] = torch.zeros(batch_size, chunk_size, dtype=torch.bool)
             loss, _ = model.forward(batch)

@@ -213,7 +213,7 @@ class SmolVLAAdapter(HookedPolicy):
 
     def _batch(self, obs: dict[str, Any]) -> dict[str, Any]:
         """vla-shield's observation -> SmolVLA's preprocessed batch (images in [0, 1], state, task)."""
-        frame: dict[str, Any] = {}
+        images: dict[str, np.ndarray] = {}
         for key, camera in self.camera_of.items():
             if camera not in obs["images"]:
                 raise KeyError(
@@ -226,12 +226,23 @@ class SmolVLAAdapter(HookedPolicy):
                     f"camera {camera!r}: expected ({self.image_size}, {self.image_size}, 3) uint8, "
                     f"got {image.shape} {image.dtype}"
                 )
-            frame[key] = torch.from_numpy(image.copy()).permute(2, 0, 1).float() / 255.0
-        state = torch.as_tensor(np.asarray(obs["state"], dtype=np.float32))
-        if state.shape != (self.state_dim,) or not torch.isfinite(state).all():
+            images[key] = image
+        state = np.asarray(obs["state"], dtype=np.float32)
+        if state.shape != (self.state_dim,) or not np.isfinite(state).all():
             raise ValueError(f"SmolVLA expects a finite ({self.state_dim},) state, got {state.tolist()}")
-        frame["observation.state"] = state
-        frame["task"] = obs["instruction"]
+        return self.preprocess_frames(images, state, obs["instruction"])
+
+    def preprocess_frames(
+        self, images: dict[str, np.ndarray], state: np.ndarray, task: str | list[str]
+    ) -> dict[str, Any]:
+        """The preprocessor's batch from one frame or a batch of them: ``images`` image feature ->
+        (..., H, W, 3) uint8, ``state`` (..., state_dim), ``task`` an instruction (or one per frame)."""
+        frame: dict[str, Any] = {
+            key: torch.from_numpy(np.array(image)).movedim(-1, -3).float() / 255.0
+            for key, image in images.items()
+        }
+        frame["observation.state"] = torch.from_numpy(np.asarray(state, dtype=np.float32))
+        frame["task"] = task
         return self.preprocessor(frame)
 
     def _sample(self, batch: dict[str, Any], noise: torch.Tensor) -> torch.Tensor:
