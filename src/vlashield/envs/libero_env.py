@@ -36,7 +36,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from vlashield.envs.metaworld_env import EnvSnapshot, LazyImages, PhysicsSignals
+from vlashield.envs.metaworld_env import EnvSnapshot, LazyImages, PhysicsSignals, pose_cameras
 from vlashield.envs.tasks import LIBERO_HORIZONS
 
 __all__ = ["LIBERO_CAMERAS", "LiberoConfig", "LiberoTaskEnv"]
@@ -201,13 +201,7 @@ class LiberoTaskEnv:
         }
 
     def _render(self, before_render, after_render) -> dict[str, np.ndarray]:
-        model = self.model
-        model.cam_pos[:] = self.nominal_cam_pos
-        model.cam_quat[:] = self.nominal_cam_quat
-        model.cam_mat0[:] = self.nominal_cam_mat0
-        if before_render is not None:
-            before_render()
-        mujoco.mj_camlight(model, self.data)  # rendering reads data.cam_x*, derived from model.cam_*
+        pose_cameras(self, before_render)
         size = self.config.image_size
         images = {
             cam: np.ascontiguousarray(

@@ -86,6 +86,17 @@ class EnvSnapshot:
     instruction: str
 
 
+def pose_cameras(env: Any, before_render: Callable[[], None] | None) -> None:
+    """Put ``env``'s cameras at their nominal poses (``env.nominal_cam_*``), let ``before_render`` move
+    them, and derive the camera frames rendering reads (data.cam_x*, from model.cam_*)."""
+    env.model.cam_pos[:] = env.nominal_cam_pos
+    env.model.cam_quat[:] = env.nominal_cam_quat
+    env.model.cam_mat0[:] = env.nominal_cam_mat0
+    if before_render is not None:
+        before_render()
+    mujoco.mj_camlight(env.model, env.data)
+
+
 class LazyImages(Mapping):
     """``{camera: (H, W, 3) uint8}`` rendered on first access, for the state the observation was made in."""
 
@@ -224,12 +235,7 @@ class MetaWorldTaskEnv:
         }
 
     def _render(self, before_render, after_render) -> dict[str, np.ndarray]:
-        self.model.cam_pos[:] = self.nominal_cam_pos
-        self.model.cam_quat[:] = self.nominal_cam_quat
-        self.model.cam_mat0[:] = self.nominal_cam_mat0
-        if before_render is not None:
-            before_render()
-        mujoco.mj_camlight(self.model, self.data)  # rendering reads data.cam_x*, derived from model.cam_*
+        pose_cameras(self, before_render)
         images = {cam: self._renderer.render(self.data, cam) for cam in self.config.cameras}
         return images if after_render is None else after_render(images)
 
