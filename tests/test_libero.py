@@ -44,6 +44,50 @@ def test_libero_task_names_expand_and_validate():
     assert task_liftable("libero_object/2") and replayer_for("libero_object/2") is None
 
 
+def test_env_option_names_a_whole_benchmark(capsys):
+    from vlashield.cli.main import build_parser
+    from vlashield.envs.tasks import DEFAULT_TASKS
+
+    parser = build_parser()
+    collect = ["collect", "--preset", "smoke", "--out", "x"]
+    assert parser.parse_args([*collect, "--env", "libero:libero_goal"]).tasks == tuple(
+        f"libero_goal/{i}" for i in range(10)
+    )
+    assert parser.parse_args([*collect, "--env", "metaworld"]).tasks == DEFAULT_TASKS
+    evaluate = ["evaluate", "--shield", "s", "--out", "o", "--env", "libero:libero_10,libero_spatial"]
+    assert len(parser.parse_args(evaluate).tasks) == 20
+    for bad in (["--env", "libero"], ["--env", "libero:nowhere"], ["--env", "x", "--tasks", "push"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args([*collect, *bad])
+    assert "--env is metaworld or libero:SUITE" in capsys.readouterr().err
+
+
+def test_the_libero_expert_scripts_bowl_tasks_only():
+    from vlashield.policies.scripted import LiberoBowlExpert, scripted_expert
+
+    with pytest.raises(ValueError, match=r"scripts libero_goal/1, .*'libero_goal/0' is not one of them"):
+        scripted_expert("libero_goal/0")
+    expert = scripted_expert("libero_goal/01")
+    assert isinstance(expert, LiberoBowlExpert) and expert.task == "libero_goal/1"
+    eef, bowl, target = np.array([0.0, 0.0, 1.2]), np.array([-0.1, 0.0, 0.9]), np.array([-0.3, 0.2, 0.9])
+    action = expert.select_action({"privileged": np.r_[eef, bowl, target]})
+    assert action.shape == (7,) and action[6] == -1.0  # open, heading for the rim on the bowl's -y side
+    assert action[0] < 0 and action[1] < 0 and action[2] < 0 and np.abs(action).max() <= 1.0
+
+
+@libero
+def test_the_libero_expert_succeeds_and_its_demos_record(tmp_path):
+    from vlashield.cli.main import main
+    from vlashield.rollout.demos import load_demos
+
+    args = ["demos", "record", "--tasks", "libero_goal/1", "--episodes", "2", "--image-size", "32"]
+    assert main([*args, "--cameras", "agentview,robot0_eye_in_hand", "--out", str(tmp_path / "demos")]) == 0
+    demos = load_demos((str(tmp_path / "demos"),), ("agentview", "robot0_eye_in_hand"), chunk_size=5)
+    assert demos.states.shape[1] == 8 and demos.chunks.shape[1:] == (5, 7)
+    assert demos.images.shape[1:] == (2, 32, 32, 3) and set(demos.tasks) == {"libero_goal/1"}
+    assert 2 * 40 < len(demos.states) < 2 * 150  # two successful demonstrations of ~75 steps
+
+
 @libero
 def test_a_perturbed_libero_episode_is_labelled_and_restores_exactly():
     from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
@@ -78,6 +122,11 @@ def test_a_perturbed_libero_episode_is_labelled_and_restores_exactly():
     plain, _ = PerturbedEnv(env, make_variant("nominal")).reset(3)
     assert np.abs(view.astype(int) - plain["images"]["agentview"]).mean() > 5
     np.testing.assert_array_equal(plain["images"]["agentview"], traj.images["agentview"][0])
+    # the scripted expert's view: end effector, the goal's object and its target (libero_spatial/0: the
+    # bowl and the plate)
+    assert env.goal_names == ("akita_black_bowl_1", "plate_1") and plain["privileged"].shape == (9,)
+    np.testing.assert_allclose(plain["privileged"][:3], plain["state"][:3], atol=1e-6)
+    assert abs(plain["privileged"][6:8] - plain["privileged"][3:5]).max() > 0.05  # two objects apart
 
 
 @libero

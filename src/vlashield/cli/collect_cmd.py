@@ -7,7 +7,7 @@ import json
 
 from rich.table import Table
 
-from vlashield.cli.common import out, task_list, with_progress
+from vlashield.cli.common import add_task_options, out, with_progress
 
 PRESET_NAMES = ("smoke", "quick", "eval", "paper")  # rollout.collect.PRESETS (tested), not imported here
 
@@ -24,11 +24,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     source.add_argument("--preset", choices=PRESET_NAMES, help="a built-in collection size")
     col.add_argument("--out", required=True, help="dataset folder")
     col.add_argument("--policy", help="override the config's policy (pretrained, a folder, smolvla:PATH)")
-    col.add_argument(
-        "--tasks",
-        type=task_list,
-        help="override the config's tasks: Meta-World names, LIBERO tasks (libero_spatial/3) or suites",
-    )
+    add_task_options(col, "default: the config's")
     col.add_argument("--workers", type=int, default=2, help="Ray workers (0: in-process, no Ray)")
     col.add_argument("--ray-address", help="address of a running Ray cluster (default: start one locally)")
     col.add_argument("--append", action="store_true", help="add to a dataset made with another config/policy")

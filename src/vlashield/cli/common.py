@@ -30,6 +30,35 @@ def task_list(value: str) -> tuple[str, ...]:
         raise argparse.ArgumentTypeError(str(err)) from err
 
 
+def env_tasks(value: str) -> tuple[str, ...]:
+    """``--env`` spelling of a task set: ``metaworld`` (the five-task suite) or ``libero:SUITE[,SUITE]``."""
+    from vlashield.envs.tasks import DEFAULT_TASKS
+
+    name, _, suites = value.partition(":")
+    if name == "metaworld" and not suites:
+        return DEFAULT_TASKS
+    if name == "libero" and suites:
+        return task_list(suites)
+    raise argparse.ArgumentTypeError(f"--env is metaworld or libero:SUITE[,SUITE], got {value!r}")
+
+
+def add_task_options(parser: argparse.ArgumentParser, default: str) -> None:
+    """``--tasks`` (names) or ``--env`` (a whole suite), both setting ``args.tasks``."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
+        "--tasks",
+        type=task_list,
+        help=f"comma-separated Meta-World names, LIBERO tasks (libero_spatial/3) or suites ({default})",
+    )
+    group.add_argument(
+        "--env",
+        dest="tasks",
+        metavar="BENCHMARK",
+        type=env_tasks,
+        help="a whole benchmark instead: metaworld (the five-task suite) or libero:SUITE (its ten tasks)",
+    )
+
+
 def progress_bar() -> Progress:
     return Progress(
         TextColumn("{task.description}"),

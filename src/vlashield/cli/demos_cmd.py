@@ -7,7 +7,7 @@ import json
 
 from rich.table import Table
 
-from vlashield.cli.common import out, progress_bar, task_list
+from vlashield.cli.common import add_task_options, out, progress_bar
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
@@ -21,9 +21,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         "Rerunning the same command resumes where it stopped.",
     )
     record.add_argument("--out", required=True, help="dataset folder")
-    record.add_argument(
-        "--tasks", type=task_list, help="comma-separated tasks (default: the five-task suite)"
-    )
+    add_task_options(record, "default: the five-task suite; LIBERO: its bowl tasks")
     record.add_argument("--episodes", type=int, default=50, help="successful demos per task")
     record.add_argument("--seed", type=int, default=0, help="first seed")
     record.add_argument(
@@ -33,7 +31,9 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         help="std of noise on executed actions; labels stay the clean expert action",
     )
     record.add_argument("--image-size", type=int, default=96, help="square image size, pixels")
-    record.add_argument("--cameras", default="corner", help="comma-separated camera names")
+    record.add_argument(
+        "--cameras", default="corner", help="comma-separated cameras (LIBERO: agentview,robot0_eye_in_hand)"
+    )
     record.add_argument("--append", action="store_true", help="add to a dataset written with another config")
     record.set_defaults(run=run_record)
 

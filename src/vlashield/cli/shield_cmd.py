@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vlashield.cli.common import console, out, task_list, with_progress
+from vlashield.cli.common import add_task_options, console, out, with_progress
 
 
 def _family_list(value: str) -> tuple[str, ...]:
@@ -18,11 +18,7 @@ def _closed_loop_options(p: argparse.ArgumentParser, seed: int, episodes: int) -
     p.add_argument("--policy", default="pretrained", help="policy spec (default: the shipped TinyVLA)")
     p.add_argument("--episodes", type=int, default=episodes, help=f"pairs per task and family ({episodes})")
     p.add_argument("--seed", type=int, default=seed, help=f"first seed (default {seed:,})")
-    p.add_argument(
-        "--tasks",
-        type=task_list,
-        help="comma-separated tasks: Meta-World names, LIBERO tasks or suites (default: the five-task suite)",
-    )
+    add_task_options(p, "default: the five-task suite")
     p.add_argument("--families", type=_family_list, help="comma-separated families (default: all five)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (0: in this process)")
     p.add_argument("--ray-address", help="a Ray cluster to run on (default: local workers)")

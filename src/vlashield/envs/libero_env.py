@@ -11,7 +11,10 @@ installs offline with them; install it under a constraints file that keeps your 
 * Observations: ``images`` camera -> (H, W, 3) uint8, rendered when first read, after the perturbation
   suite moved the cameras, as LeRobot's LIBERO processor hands them to SmolVLA (robosuite's render turned
   by 180 degrees); ``state`` (8,) float32 = end-effector position (m), its orientation as an axis-angle
-  (rad), the two gripper finger positions (LeRobot's LIBERO state); ``instruction``; ``task``.
+  (rad), the two gripper finger positions (LeRobot's LIBERO state); ``instruction``; ``task``;
+  ``privileged`` (9,) float64 for scripted experts, never for the learned policy: the end effector, the
+  goal's object and the goal's target positions (m; the BDDL goal's first predicate, e.g. ``On bowl
+  stove_cook_region``; a one-argument goal such as ``Turnon stove`` has the object as its target).
 * ``snapshot()`` / ``restore()`` are exact: the MuJoCo state plus the Python-side state that robosuite
   keeps outside it (the gripper's integrated command, the controller's and the observables' numeric
   attributes, the environment's clocks); tested over replayed steps.
@@ -130,6 +133,8 @@ class LiberoTaskEnv:
             camera_heights=self.config.image_size,
             camera_widths=self.config.image_size,
         )
+        predicate = self.inner.parsed_problem["goal_state"][0]  # e.g. ['on', 'akita_black_bowl_1', 'plate_1']
+        self.goal_names: tuple[str, str] = (predicate[1], predicate[-1])  # (object, target)
         self.t, self.seed = 0, 0
         self._raw: dict[str, np.ndarray] = {}
         self._version = 0
@@ -198,7 +203,17 @@ class LiberoTaskEnv:
             "state": self._state(),
             "instruction": self.instruction,
             "task": self.spec.name,
+            "privileged": np.concatenate(
+                [self._raw["robot0_eef_pos"], *(self._position(name) for name in self.goal_names)]
+            ).astype(np.float64),
         }
+
+    def _position(self, name: str) -> np.ndarray:
+        """(3,) world position (m) of a BDDL object or fixture (its body) or region (its site)."""
+        inner = self.inner
+        if name in inner.obj_body_id:
+            return inner.sim.data.body_xpos[inner.obj_body_id[name]].copy()
+        return inner.sim.data.get_site_xpos(name).copy()
 
     def _render(self, before_render, after_render) -> dict[str, np.ndarray]:
         pose_cameras(self, before_render)

@@ -3,17 +3,19 @@
 from vlashield.policies.base import ObservationSpec, Policy, SitePolicy
 from vlashield.policies.factory import load_policy
 from vlashield.policies.hooked import HookedPolicy
-from vlashield.policies.scripted import ScriptedExpert
+from vlashield.policies.scripted import LiberoBowlExpert, ScriptedExpert, scripted_expert
 from vlashield.policies.sites import Capture, HookPoint, SiteSpec
 
 __all__ = [
     "Capture",
     "HookPoint",
     "HookedPolicy",
+    "LiberoBowlExpert",
     "ObservationSpec",
     "Policy",
     "ScriptedExpert",
     "SitePolicy",
     "SiteSpec",
     "load_policy",
+    "scripted_expert",
 ]

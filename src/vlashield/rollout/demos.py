@@ -2,9 +2,13 @@
 
 Schema ``vlashield.demos`` v1 (docs/datasets.md):
 
-* steps: ``image.<camera>`` (T, H, W, 3) uint8, ``state`` (T, 4) float32 [hand xyz m, gripper],
-  ``action`` (T, 4) float32 the expert's clean action (the label), ``executed_action`` (T, 4) float32
-  what the simulator received, ``step`` (T,) int32.
+* steps: ``image.<camera>`` (T, H, W, 3) uint8, ``state`` (T, S) float32 (Meta-World S = 4: hand xyz
+  m, gripper; LIBERO S = 8: LeRobot's LIBERO state), ``action`` (T, A) float32 the expert's clean action
+  (the label; A = 4 Meta-World, 7 LIBERO), ``executed_action`` (T, A) float32 what the simulator
+  received, ``step`` (T,) int32.
+
+Experts: Meta-World's scripted policy per task; on LIBERO the bowl pick-and-place script
+(:data:`~vlashield.policies.scripted.LIBERO_BOWL_TASKS`), observed at ``env``'s cameras and image size.
 * episodes: ``task``, ``seed``, ``instruction``, ``success``, ``kept`` (only successful demos have steps),
   ``length``, ``start``, ``stop``, ``episode_index``.
 
@@ -15,7 +19,6 @@ Recording resumes: (task, seed) pairs already in the store are skipped.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,11 +28,11 @@ import pyarrow.parquet as pq
 import zarr
 
 from vlashield.config import config_to_dict
-from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
+from vlashield.envs.metaworld_env import EnvConfig
 from vlashield.envs.perturbations import ActionNoise, Nominal, PerturbedEnv
-from vlashield.envs.tasks import DEFAULT_TASKS, get_task
-from vlashield.policies.scripted import ScriptedExpert
-from vlashield.rollout.episode import run_episode
+from vlashield.envs.tasks import DEFAULT_TASKS, canonical_task
+from vlashield.policies.scripted import scripted_expert
+from vlashield.rollout.episode import run_episode, task_env
 from vlashield.rollout.store import EpisodeStore
 
 __all__ = ["DemoArrays", "DemoConfig", "load_demos", "record_demos"]
@@ -50,8 +53,7 @@ class DemoConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
 
     def validate(self) -> None:
-        for task in self.tasks:
-            get_task(task)
+        self.tasks = tuple(canonical_task(task) for task in self.tasks)
         if self.episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if self.action_noise < 0:
@@ -73,14 +75,13 @@ def record_demos(
     store = EpisodeStore(out, DEMO_SCHEMA, config_to_dict(cfg), allow_config_change=allow_config_change)
     done = {(row["task"], row["seed"]) for row in store.episodes}
     for k, task in enumerate(cfg.tasks):
-        env_cfg = dataclasses.replace(cfg.env, task=task)
         noise = (
             ActionNoise(strength=cfg.action_noise, name="demo/action_noise")
             if cfg.action_noise
             else Nominal()
         )
-        env = PerturbedEnv(MetaWorldTaskEnv(env_cfg), noise)
-        expert = ScriptedExpert(task)
+        expert = scripted_expert(task)
+        env = PerturbedEnv(task_env(task, cfg.env), noise)
         kept = sum(1 for row in store.episodes if row["task"] == task and row["kept"])
         first = cfg.seed + k * cfg.seed_stride
         for seed in range(first, first + cfg.episodes_per_task * cfg.max_attempts_factor):
@@ -118,8 +119,8 @@ class DemoArrays:
     """Every kept demonstration step of one or more stores, for behaviour cloning (N steps)."""
 
     images: np.ndarray  # (N, C, H, W, 3) uint8, cameras in the order asked for
-    states: np.ndarray  # (N, 4) float32
-    chunks: np.ndarray  # (N, chunk_size, 4) float32: actions t..t+chunk-1, padded with the episode's last
+    states: np.ndarray  # (N, S) float32
+    chunks: np.ndarray  # (N, chunk_size, A) float32: actions t..t+chunk-1, padded with the episode's last
     instructions: list[str]  # (N,) the episode's instruction
     tasks: list[str]  # (N,)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -12,7 +13,7 @@ from vlashield.envs.metaworld_env import EnvSnapshot, PhysicsSignals
 from vlashield.envs.perturbations import PerturbedEnv, make_variant
 from vlashield.policies.base import Policy
 
-__all__ = ["EpisodeEnvs", "Trajectory", "observed_env", "run_episode"]
+__all__ = ["EpisodeEnvs", "Trajectory", "observed_env", "run_episode", "task_env"]
 
 
 @dataclass
@@ -28,9 +29,9 @@ class Trajectory:
     seed: int
     variant: str
     instruction: str
-    states: np.ndarray  # (T, 4) float32: hand xyz (m), gripper opening
-    actions: np.ndarray  # (T, 4) float64: what the policy asked for
-    executed_actions: np.ndarray  # (T, 4) float64: what the simulator received
+    states: np.ndarray  # (T, S) float32: Meta-World (T, 4) hand xyz (m), gripper; LIBERO (T, 8)
+    actions: np.ndarray  # (T, A) float64: what the policy asked for (A = 4 Meta-World, 7 LIBERO)
+    executed_actions: np.ndarray  # (T, A) float64: what the simulator received
     perturbed: np.ndarray  # (T,) bool: a perturbation was active at step t
     signals: list[PhysicsSignals]
     success: bool
@@ -47,20 +48,29 @@ class Trajectory:
         return np.array([getattr(s, name) for s in self.signals])
 
 
-def observed_env(task: str, policy: Any):
-    """The task's environment (Meta-World, or LIBERO for ``<suite>/<index>``) rendered the way ``policy``
-    sees it (its cameras and image size)."""
+def task_env(task: str, config: Any):
+    """The task's environment (Meta-World, or LIBERO for ``<suite>/<index>``) observed as ``config`` (an
+    :class:`~vlashield.envs.metaworld_env.EnvConfig`) says: its cameras, image size and horizon apply to
+    both, its other fields to Meta-World only."""
     from vlashield.envs.tasks import is_libero
 
-    seen = policy.observation
     if is_libero(task):
         from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
 
         suite, _, index = task.partition("/")
-        return LiberoTaskEnv(LiberoConfig(suite, int(index), seen.cameras, seen.image_size))
-    from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
+        cfg = LiberoConfig(suite, int(index), config.cameras, config.image_size, config.max_steps or 0)
+        return LiberoTaskEnv(cfg)
+    from vlashield.envs.metaworld_env import MetaWorldTaskEnv
 
-    return MetaWorldTaskEnv(EnvConfig(task=task, cameras=seen.cameras, image_size=seen.image_size))
+    return MetaWorldTaskEnv(dataclasses.replace(config, task=task))
+
+
+def observed_env(task: str, policy: Any):
+    """The task's environment rendered the way ``policy`` sees it (its cameras and image size)."""
+    from vlashield.envs.metaworld_env import EnvConfig
+
+    seen = policy.observation
+    return task_env(task, EnvConfig(cameras=seen.cameras, image_size=seen.image_size))
 
 
 class EpisodeEnvs:

@@ -175,10 +175,11 @@ class Shield:
         elif cfg.uses("halt"):
             self.halted = True
         elif cfg.uses("handover"):
-            from vlashield.policies.scripted import ScriptedExpert
+            from vlashield.policies.scripted import scripted_expert
 
             task = obs["task"]
-            self._handover = self._experts.setdefault(task, ScriptedExpert(task))
+            self._handover = self._experts.setdefault(task, scripted_expert(task))
+            self._handover.reset()  # a stateful expert (LIBERO) plans from the state it takes over
         elif cfg.uses("retry"):
             if self._retries >= cfg.retry_budget:
                 _note(self._entry, self.gate.release("retry_budget").event)
