@@ -3,6 +3,7 @@
 Layout of a store folder (readable with plain ``zarr`` and ``pyarrow``, no vla-shield needed)::
 
     DIR/steps.zarr/<key>       arrays of shape (total_steps, ...), chunked along steps, zstd-compressed
+                               (zarr format 3 under zarr 3; format 2 under zarr 2, Python 3.10's)
     DIR/episodes.parquet       one row per episode: its metadata, ``start``/``stop`` step offsets, a crc32
     DIR/store.json             schema name and version, the config that produced the store
 
@@ -29,6 +30,16 @@ from vlashield.config import atomic_write_text
 __all__ = ["EpisodeStore", "StoreError"]
 
 STEP_CHUNK = 256  # steps per chunk along axis 0
+
+
+def _create_array(group: Any, key: str, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...]) -> Any:
+    """An empty zstd-compressed array in ``group``: zarr 3's ``create_array``, zarr 2's ``create_dataset``
+    (zarr 3 needs Python >= 3.11; Python 3.10 installs zarr 2.18)."""
+    if hasattr(group, "create_array"):
+        return group.create_array(key, shape=shape, dtype=dtype, chunks=chunks)
+    from numcodecs import Zstd
+
+    return group.create_dataset(key, shape=shape, dtype=dtype, chunks=chunks, compressor=Zstd(level=0))
 
 
 def _checksum(steps: dict[str, np.ndarray]) -> int:
@@ -147,9 +158,8 @@ class EpisodeStore:
             value = np.asarray(value)
             arr = existing.get(key)
             if arr is None:
-                arr = self.steps.create_array(
-                    key, shape=(0, *value.shape[1:]), dtype=value.dtype, chunks=(STEP_CHUNK, *value.shape[1:])
-                )
+                shape, chunks = (0, *value.shape[1:]), (STEP_CHUNK, *value.shape[1:])
+                arr = _create_array(self.steps, key, shape, value.dtype, chunks)
             elif arr.shape[1:] != value.shape[1:] or arr.dtype != value.dtype:
                 got, has = f"{value.dtype}{value.shape[1:]}", f"{arr.dtype}{arr.shape[1:]}"
                 raise ValueError(f"step array {key!r}: got {got}, store has {has}")
