@@ -118,3 +118,21 @@ def test_evaluate_is_paired_and_resumes_after_kill_9_with_identical_results(
     assert resumed["rows"] == whole["rows"]
     with pytest.raises(ValueError, match="another shield or config"):
         evaluate_shield(tmp_path / "shield", ClosedLoopConfig(policy=tiny_policy_dir, episodes=1), killed)
+
+
+def test_a_handover_shield_is_refused_on_tasks_without_a_scripted_expert(tmp_path, tiny_run, tiny_policy_dir):
+    from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
+    from vlashield.policies.factory import load_policy
+    from vlashield.policies.scripted import has_scripted_expert
+    from vlashield.shield import ActuatorConfig, ShieldConfig, ShieldGateConfig, build_shield, save_shield
+
+    assert has_scripted_expert("push") and has_scripted_expert("libero_spatial/0")
+    assert not has_scripted_expert("libero_spatial/4") and not has_scripted_expert("libero_10/3")
+    _, run = tiny_run
+    gate = ShieldGateConfig(delta_high=0.5, delta_low=0.2)
+    config = ShieldConfig(gate, ActuatorConfig(actuators=("handover",)))
+    save_shield(build_shield(run, load_policy(tiny_policy_dir), config), tmp_path / "shield", run)
+    cfg = ClosedLoopConfig(policy=tiny_policy_dir, tasks=("push", "libero_10/3"), episodes=1)
+    with pytest.raises(ValueError, match=r"scripted expert, which tasks \['libero_10/3'\] do not have"):
+        evaluate_shield(tmp_path / "shield", cfg, tmp_path / "out", workers=0)
+    assert not (tmp_path / "out").exists()  # refused before anything ran or was written

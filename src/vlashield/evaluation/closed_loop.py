@@ -328,7 +328,12 @@ def evaluate_shield(
 
     cfg.validate()
     shield_dir, out = Path(shield_dir), Path(out)
-    load_shield(shield_dir, load_policy(cfg.policy))  # a wrong folder or policy fails here, not in a worker
+    shield = load_shield(shield_dir, load_policy(cfg.policy))  # a wrong folder or policy fails here
+    if shield.config.actuators.uses("handover"):
+        from vlashield.policies.scripted import has_scripted_expert
+
+        if missing := [t for t in cfg.tasks if not has_scripted_expert(t)]:
+            raise ValueError(f"the shield hands over to a scripted expert, which tasks {missing} do not have")
     out.mkdir(parents=True, exist_ok=True)
     made_with = {"config": config_to_dict(cfg), "shield": shield_id(shield_dir)}
     config_path = out / "closed_loop.config.json"

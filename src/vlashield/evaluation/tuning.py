@@ -24,7 +24,8 @@ A level whose setting equals an earlier level's is dropped. Remedies:
 ``residual+resample``       both
 ``retry``                   back off to the last low-risk state and try again (budget 2)
 ``handover``                the diagnostic ceiling at that level (the scripted expert from the first
-                            trigger); never chosen
+                            trigger); never chosen; left out when a task has no scripted expert
+                            (LIBERO beyond its bowl tasks)
 ==========================  ===========================================================================
 
 Rule (recorded in ``tuning.json``): among the candidates other than handover whose nominal Delta SR is
@@ -169,10 +170,13 @@ def tune_shield(
 ) -> dict[str, Any]:
     """Evaluate every candidate on ``cfg``'s (tuning) seeds; write ``OUT/tuning.json``, ``tuning.md`` and
     the chosen shield as ``OUT/shield`` (the paper-faithful one stays in ``OUT/candidates/paper/shield``)."""
+    from vlashield.policies.scripted import has_scripted_expert
     from vlashield.shield.artifact import build_shield, save_shield
 
     run, out = Path(run), Path(out)
     configs = candidate_configs(run, dataset, names)
+    if not all(has_scripted_expert(task) for task in cfg.tasks):  # no expert to hand over to (LIBERO)
+        configs = {n: c for n, c in configs.items() if split_name(n)[0] != "handover"}
     summaries, tables = {}, []
     for name, config in configs.items():
         folder = out / "candidates" / name

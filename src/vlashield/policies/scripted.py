@@ -15,7 +15,13 @@ import numpy as np
 
 from vlashield.envs.tasks import canonical_task, get_task  # importing vlashield.envs picks the GL backend
 
-__all__ = ["LIBERO_BOWL_TASKS", "LiberoBowlExpert", "ScriptedExpert", "scripted_expert"]
+__all__ = [
+    "LIBERO_BOWL_TASKS",
+    "LiberoBowlExpert",
+    "ScriptedExpert",
+    "has_scripted_expert",
+    "scripted_expert",
+]
 
 
 class ScriptedExpert:
@@ -105,6 +111,13 @@ class LiberoBowlExpert:
         if done:
             self.phase, self.waited = self.phase + 1, 0
         return action
+
+
+def has_scripted_expert(task: str) -> bool:
+    """Does :func:`scripted_expert` have one for ``task``? Every Meta-World task, LIBERO's bowl tasks."""
+    from vlashield.envs.tasks import is_libero
+
+    return not is_libero(task) or canonical_task(task) in LIBERO_BOWL_TASKS
 
 
 def scripted_expert(task: str) -> ScriptedExpert | LiberoBowlExpert:
