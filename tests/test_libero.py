@@ -129,23 +129,66 @@ def test_a_perturbed_libero_episode_is_labelled_and_restores_exactly():
     assert abs(plain["privileged"][6:8] - plain["privileged"][3:5]).max() > 0.05  # two objects apart
 
 
-@libero
-@pytest.mark.lerobot
-def test_collect_runs_a_smolvla_on_a_libero_task(tmp_path):
+LIBERO_SHAPE = {"cameras": ("image", "image2"), "state_dim": 8, "action_dim": 7}  # LeRobot's LIBERO features
+
+
+@pytest.fixture(scope="module")
+def libero_smolvla(tmp_path_factory):
+    """A LIBERO-shaped tiny SmolVLA (agentview / wrist cameras, 8-d state, 7-d actions) behaviour-cloned on
+    scripted libero_goal/1 demonstrations, so its episodes end both ways; its ``smolvla:PATH`` spec."""
     import dataclasses
 
     from vlashield.cli.main import main
-    from vlashield.policies.smolvla import TINY, build_tiny_smolvla
+    from vlashield.policies.smolvla import TINY, SmolVLAAdapter, build_tiny_smolvla, finetune_smolvla
+
+    root = tmp_path_factory.mktemp("libero_smolvla")
+    demos = str(root / "demos")
+    record = ["demos", "record", "--tasks", "libero_goal/1", "--episodes", "20", "--action-noise", "0.3"]
+    record += ["--cameras", "agentview,robot0_eye_in_hand", "--image-size", "64"]
+    assert main([*record, "--out", demos]) == 0
+    folder = build_tiny_smolvla(root / "policy", dataclasses.replace(TINY, **LIBERO_SHAPE))
+    policy = SmolVLAAdapter.from_pretrained(folder, device="cpu")
+    losses = finetune_smolvla(policy, (demos,), steps=1200)
+    assert losses[-1] < 0.2 * losses[0]
+    policy.save_pretrained(folder)
+    return f"smolvla:{folder}"
+
+
+@libero
+@pytest.mark.lerobot
+def test_the_readme_commands_run_on_libero(libero_smolvla, tmp_path):
+    """README "Shielding SmolVLA on LIBERO", command by command, on one LIBERO task."""
+    import json
+
+    from vlashield.cli.main import main
+    from vlashield.config import save_config
+    from vlashield.policies.factory import load_policy
+    from vlashield.rollout.collect import CollectConfig
     from vlashield.rollout.dataset import RolloutDataset
 
-    # LeRobot's LIBERO features: cameras image / image2 (agentview / wrist), 8-d state, 7-d actions
-    shape = dataclasses.replace(TINY, cameras=("image", "image2"), state_dim=8, action_dim=7)
-    spec = f"smolvla:{build_tiny_smolvla(tmp_path / 'policy', shape)}"
-    args = ["collect", "--preset", "smoke", "--policy", spec, "--tasks", "libero_spatial/0"]
-    assert main([*args, "--workers", "0", "--out", str(tmp_path / "data")]) == 0
-    dataset = RolloutDataset(tmp_path / "data", verify=True)
-    episodes = dataset.episodes
-    assert [e["task"] for e in episodes] == ["libero_spatial/0"] * 2
-    assert all(e["length"] == 280 and not e["success"] for e in episodes)  # random weights, the horizon
-    assert set(dataset.sites) == {"expert.layer.1", "expert.layer.2", "expert.layer.3"}
-    assert {e["t_f_rule"] for e in episodes} <= {"stall", "event"}  # no scripted expert on LIBERO
+    data, run, tuning, out = (str(tmp_path / name) for name in ("data", "run", "tuning", "eval"))
+    variants = {"nominal": 6, "action_noise/continuous": 6}
+    config = CollectConfig(policy=libero_smolvla, tasks=("libero_goal/1",), variants=variants, seed=2_000_000)
+    save_config(config, tmp_path / "collect.yaml")
+    assert main(["collect", "--config", str(tmp_path / "collect.yaml"), "--out", data, "--workers", "0"]) == 0
+    dataset = RolloutDataset(data, verify=True)
+    outcomes = [e["success"] for e in dataset.episodes]
+    assert len(outcomes) == 12 and 0 < sum(outcomes) < 12  # both kinds, from one SmolVLA
+    assert {e["task"] for e in dataset.episodes} == {"libero_goal/1"}
+    policy = load_policy(libero_smolvla)
+    assert dataset.sites == {s: policy.sites[s].width for s in policy.capture_sites}
+    assert {e["t_f_rule"] for e in dataset.episodes if not e["success"]} <= {"stall", "event"}
+    assert main(["dataset", "split", data, "--fractions", "0.34,0.33,0.33"]) == 0  # calibration needs 4 val
+    assert main(["phase1", data, "--out", run, "--epochs", "2"]) == 0
+    assert main(["fit-subspace", data, "--run", run]) == 0
+    assert main(["train-flow", data, "--run", run, "--epochs", "2"]) == 0
+    closed_loop = ["--policy", libero_smolvla, "--tasks", "libero_goal/1"]
+    closed_loop += ["--families", "nominal,action_noise", "--workers", "0"]
+    tune = ["tune-shield", data, "--run", run, "--candidates", "paper", "--episodes", "1", *closed_loop]
+    assert main([*tune, "--out", tuning]) == 0
+    evaluate = ["evaluate", "--shield", f"{tuning}/shield", "--episodes", "2", *closed_loop, "--out", out]
+    assert main(evaluate) == 0
+    report = json.loads((tmp_path / "eval" / "closed_loop.json").read_text())
+    rows = {(r["task"], r["perturbation"]): r for r in report["rows"]}
+    assert rows[("all", "nominal")]["n"] == 2 and rows[("all", "action_noise")]["n"] == 2
+    assert all(0.0 <= r["shield_sr"] <= 1.0 and 0.0 <= r["base_sr"] <= 1.0 for r in rows.values())

@@ -50,8 +50,9 @@ class CounterfactualReplayer:
 
 
 def replayer_for(task: str) -> CounterfactualReplayer | None:
-    """The task's counterfactual replayer, or None where there is no scripted expert (LIBERO): timeouts
-    there get the stall rule's t_f."""
+    """The task's counterfactual replayer, or None on LIBERO (the replayer re-simulates Meta-World with
+    its scripted experts; LIBERO's expert covers only the bowl tasks): timeouts there get the stall rule's
+    t_f."""
     from vlashield.envs.tasks import is_libero
 
     return None if is_libero(task) else CounterfactualReplayer(task)
