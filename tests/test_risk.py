@@ -120,15 +120,16 @@ def test_risk_head_shapes_and_start_of_episode_window():
     assert not torch.allclose(*head(same, torch.tensor([0, 150]))["logit"])
 
 
-def test_temporal_cnn_reads_exactly_its_receptive_field_and_matches_the_full_window():
+@pytest.mark.parametrize(("causal", "field"), [(False, 8), (True, 15)])
+def test_temporal_cnn_reads_exactly_its_receptive_field_and_matches_the_full_window(causal, field):
     from vlashield.risk.model import TemporalCNN
 
     torch.manual_seed(0)
-    cnn = TemporalCNN(16, dropout=0.3).eval()
+    cnn = TemporalCNN(16, dropout=0.3, causal=causal).eval()
     x = torch.randn(4, 16, 16)
     cropped = cnn(x)
     rf, cnn.receptive_field = cnn.receptive_field, x.shape[1]  # convolve the whole window
-    assert rf == 8 and torch.equal(cnn(x), cropped)
+    assert rf == field and torch.equal(cnn(x), cropped)
     cnn.receptive_field = rf
     older = x.clone()
     older[:, :-rf] += 5.0  # steps before the receptive field do not matter ...

@@ -43,6 +43,7 @@ class RiskHeadConfig:
     horizon: int = 30  # H of the labels the head was trained on (steps)
     time_input: bool = False  # also read the episode step t (steps since reset); off: chosen on val
     time_scale: int = 200  # steps that map to 1.0 in the time features (set from the training episodes)
+    causal: bool = False  # causal convolutions reaching 15 steps back instead of centred ones reaching 8
     policy_fingerprint: str = ""  # the policy whose activations it reads
 
     def validate(self) -> None:
@@ -57,26 +58,30 @@ class RiskHeadConfig:
 class TemporalCNN(nn.Module):
     """(B, W, C) -> (B, C): residual dilated 1-D convolutions over time, read out at the last step.
 
-    The convolutions are centred (zero padding on both sides), so the last step's output depends on the
-    last ``receptive_field`` = 1 + 1 + 2 + 4 = 8 steps only; ``forward`` convolves just those (the same
-    output as over the whole window, at a fraction of the cost).
+    Centred convolutions (zero padding on both sides; the default) make the last step's output depend on
+    the last ``receptive_field`` = 1 + 1 + 2 + 4 = 8 steps only; causal ones (``causal``: padding on the
+    left only, each step sees itself and the past) on the last 1 + 2 (1 + 2 + 4) = 15. ``forward``
+    convolves just those (the same output as over the whole window, at a fraction of the cost).
     """
 
     DILATIONS = (1, 2, 4)
 
-    def __init__(self, channels: int, dropout: float):
+    def __init__(self, channels: int, dropout: float, causal: bool = False):
         super().__init__()
+        self.causal = causal
         self.convs = nn.ModuleList(
-            nn.Conv1d(channels, channels, kernel_size=3, dilation=d, padding=d) for d in self.DILATIONS
+            nn.Conv1d(channels, channels, kernel_size=3, dilation=d, padding=0 if causal else d)
+            for d in self.DILATIONS
         )
         self.norm = nn.LayerNorm(channels)
         self.drop = nn.Dropout(dropout)
-        self.receptive_field = 1 + sum(self.DILATIONS)
+        self.receptive_field = 1 + (2 if causal else 1) * sum(self.DILATIONS)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = x[:, -self.receptive_field :].transpose(1, 2)  # (B, C, <= receptive_field)
         for conv in self.convs:
-            h = h + self.drop(F.gelu(conv(h)))
+            inputs = F.pad(h, (2 * conv.dilation[0], 0)) if self.causal else h
+            h = h + self.drop(F.gelu(conv(inputs)))
         return self.norm(h[:, :, -1])
 
 
@@ -105,7 +110,7 @@ class RiskHead(nn.Module):
             self.register_buffer(f"mean_{i}", torch.zeros(width))
             self.register_buffer(f"std_{i}", torch.ones(width))
         self.inputs = nn.ModuleList(nn.Linear(width, c) for width in cfg.sites.values())
-        self.temporal = TemporalCNN(c, cfg.dropout)
+        self.temporal = TemporalCNN(c, cfg.dropout, cfg.causal)
         self.layer_embed = nn.Parameter(torch.randn(len(cfg.sites), c) * 0.02)
         block = nn.TransformerEncoderLayer(
             c, cfg.heads, 2 * c, cfg.dropout, activation="gelu", batch_first=True, norm_first=True

@@ -462,9 +462,10 @@ def run_selection(
 
 
 def with_variant(cfg: RiskTrainConfig, spec: dict[str, Any]) -> RiskTrainConfig:
-    """``cfg`` with a variant's ``time_input`` (a head field) and training fields applied."""
-    head_changes = {k: v for k, v in spec.items() if k == "time_input"}
-    train_changes = {k: v for k, v in spec.items() if k != "time_input"}
+    """``cfg`` with a variant's head fields (``time_input``, ``causal``) and training fields applied."""
+    head_fields = {f.name for f in dataclasses.fields(cfg.head)}
+    head_changes = {k: v for k, v in spec.items() if k in head_fields}
+    train_changes = {k: v for k, v in spec.items() if k not in head_fields}
     return dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, **head_changes), **train_changes)
 
 
