@@ -238,7 +238,7 @@ class LiberoTaskEnv:
         target = inner.get_object(name)
         fingers = self._raw["robot0_gripper_qpos"]
         tcp = np.asarray(self._raw["robot0_eef_pos"], dtype=np.float64).copy()
-        obj = np.asarray(inner.sim.data.body_xpos[inner.obj_body_id[name]], dtype=np.float64).copy()
+        obj = self._position(name)
         grasped = bool(inner._check_grasp(robot.gripper, target))
         return PhysicsSignals(
             tcp=tcp,

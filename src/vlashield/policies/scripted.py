@@ -82,8 +82,8 @@ class LiberoBowlExpert:
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         privileged = np.asarray(obs["privileged"], dtype=np.float64)
         eef, bowl, target = privileged[:3], privileged[3:6], privileged[6:9]
-        if self.phase <= 3:
-            self.hold = eef[:2] - bowl[:2] if self.phase == 3 else np.array([0.0, -self.RIM])
+        if self.phase == 3:  # lifting: measure where the bowl sits in the hand
+            self.hold = eef[:2] - bowl[:2]
         carry_z = target[2] + 0.18  # the carrying height (m); the target does not move
         rim = bowl[:2] + self.hold
         over = target[:2] + self.hold
