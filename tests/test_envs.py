@@ -101,14 +101,15 @@ def test_horizon_truncates(make_env):
 def test_snapshot_restore_replays_exactly(make_env):
     env = make_env("pick-place", "action_noise/continuous", strength=0.5)
     traj = run_episode(env, ScriptedExpert("pick-place"), seed=4, keep_snapshots=True)
-    k = traj.length // 3
+    k = 5  # the most steps left to drift over
     inner = env.env
     inner.restore(traj.snapshots[k])
     np.testing.assert_array_equal(inner.observe()["state"], traj.states[k])
     for t in range(k, traj.length):
         _, _, terminated, _, _ = inner.step(traj.executed_actions[t])
-        np.testing.assert_allclose(inner.physics_signals().tcp, traj.signals[t].tcp, atol=1e-9)
-        np.testing.assert_allclose(inner.physics_signals().object_pos, traj.signals[t].object_pos, atol=1e-9)
+        # bit for bit: a restore that is only close drifts apart ~100 steps later (contacts amplify it)
+        np.testing.assert_array_equal(inner.physics_signals().tcp, traj.signals[t].tcp)
+        np.testing.assert_array_equal(inner.physics_signals().object_pos, traj.signals[t].object_pos)
     assert terminated == traj.success
 
 

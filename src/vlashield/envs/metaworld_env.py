@@ -326,6 +326,9 @@ class MetaWorldTaskEnv:
         for k, v in snapshot.python_state.items():
             setattr(self._mw, k, copy.deepcopy(v))
         mujoco.mj_forward(self.model, self.data)
+        # mj_forward's constraint solver rewrites qacc_warmstart (by ~1e-14 here): put it back, or a branch
+        # drifts from the original run ~100 steps later (measured), as chaotic contact dynamics amplify it
+        mujoco.mj_setState(self.model, self.data, snapshot.physics, self._state_spec)
         self.seed, self.t, self.instruction = snapshot.seed, snapshot.step, snapshot.instruction
         self._privileged = snapshot.privileged.copy()
         self._last_info = {"success": False}
