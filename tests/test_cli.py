@@ -36,6 +36,7 @@ COMMANDS = [
     ["make-shield"],
     ["tune-shield"],
     ["evaluate"],
+    ["branch"],
     ["report"],
 ]
 

@@ -1,6 +1,7 @@
 """Phase 3 commands: ``make-shield`` (a shield folder from a run and a config), ``tune-shield`` (candidates
-closed loop on tuning seeds, the chosen one saved) and ``evaluate`` (the paired closed-loop evaluation on
-held-out seeds). docs/shield.md describes the folder, the gate, the actuators and the evaluation."""
+closed loop on tuning seeds, the chosen one saved), ``evaluate`` (the paired closed-loop evaluation on
+held-out seeds) and ``branch`` (counterfactual branches: the value of each actuator at sampled states).
+docs/shield.md describes the folder, the gate, the actuators, the evaluation and the branches."""
 
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ def _closed_loop_options(p: argparse.ArgumentParser, seed: int, episodes: int) -
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
+    from vlashield.evaluation.branches import BranchConfig
     from vlashield.evaluation.closed_loop import EVAL_SEED, TUNE_SEED
     from vlashield.evaluation.tuning import CANDIDATES
 
@@ -67,6 +69,33 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     ev.add_argument("--shield", required=True, help="shield folder (make-shield or tune-shield)")
     _closed_loop_options(ev, EVAL_SEED, 20)
     ev.set_defaults(run=run_evaluate)
+
+    br = commands.add_parser(
+        "branch",
+        help="counterfactual branches: the value of each actuator at sampled states (resumable)",
+        description="At sampled steps of a split's episodes, restore the simulator, perturbation, policy "
+        "and shield state and continue once bare and once with each actuator engaged; OUT/shards (a "
+        "branch per row, with the gate's inputs at the state) and OUT/branch_summary.{json,md}: the value "
+        "of intervening (arm - bare success) per actuator and family, with paired intervals.",
+    )
+    br.add_argument("data", help="a split rollout dataset (its episodes are replayed from their seeds)")
+    br.add_argument("--shield", required=True, help="shield folder: risk head, corrector, actuator settings")
+    br.add_argument("--split", default="val", choices=("train", "val", "test"), help="episodes to branch")
+    br.add_argument(
+        "--actuators",
+        type=_family_list,
+        default=BranchConfig.actuators,
+        help=f"arms besides bare (default: {','.join(BranchConfig.actuators)})",
+    )
+    br.add_argument("--states", type=int, default=BranchConfig.states, help="restore points per episode")
+    br.add_argument("--budget", type=int, default=BranchConfig.budget, help="steps a remedy stays engaged")
+    br.add_argument("--families", type=_family_list, help="comma-separated families (default: all five)")
+    br.add_argument("--max-episodes", type=int, help="episodes to branch (default: every one of the split)")
+    br.add_argument("--seed", type=int, default=0, help="seeds the choice of points")
+    br.add_argument("--workers", type=int, default=2, help="worker processes (0: in this process)")
+    br.add_argument("--ray-address", help="a Ray cluster to run on (default: local workers)")
+    br.add_argument("--out", required=True, help="output folder")
+    br.set_defaults(run=run_branch)
 
 
 def _config(args: argparse.Namespace):
@@ -134,4 +163,34 @@ def run_evaluate(args: argparse.Namespace) -> int:
         ),
     )
     out.print((Path(args.out) / "closed_loop.md").read_text())
+    return 0
+
+
+def run_branch(args: argparse.Namespace) -> int:
+    from vlashield.envs.perturbations import FAMILIES
+    from vlashield.evaluation.branches import BranchConfig, run_branches
+
+    cfg = BranchConfig(
+        split=args.split,
+        actuators=tuple(args.actuators),
+        states=args.states,
+        budget=args.budget,
+        families=args.families or tuple(FAMILIES),
+        max_episodes=args.max_episodes,
+        seed=args.seed,
+    )
+    console.print(f"branching {args.data} ({args.split}) with {args.shield} -> {args.out}")
+    with_progress(
+        "restore points",
+        lambda progress: run_branches(
+            args.data,
+            args.shield,
+            cfg,
+            args.out,
+            workers=args.workers,
+            ray_address=args.ray_address,
+            progress=progress,
+        ),
+    )
+    out.print((Path(args.out) / "branch_summary.md").read_text())
     return 0

@@ -36,7 +36,7 @@ import numpy as np
 
 from vlashield.risk.gate import GateConfig, HysteresisGate
 
-__all__ = ["GateEvent", "ShieldGate", "ShieldGateConfig", "nominal_floor"]
+__all__ = ["ForcedGate", "GateEvent", "ShieldGate", "ShieldGateConfig", "nominal_floor"]
 
 
 @dataclass
@@ -145,6 +145,40 @@ class ShieldGate:
         if cfg.stall_steps and self._active_steps >= cfg.stall_steps and p > self._entry_p - cfg.stall_margin:
             return self.release("stall")
         return GateEvent(True)
+
+
+class ForcedGate:
+    """The gate of counterfactual branches (:mod:`vlashield.evaluation.branches`): it never enters by
+    itself; :meth:`engage` makes recovery mode active from the next step on, for ``steps`` steps (None: to
+    the end of the episode), whatever the risk. Same interface as :class:`ShieldGate`."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self._left: int | None = 0  # active steps left; None: active to the end
+
+    @property
+    def active(self) -> bool:
+        return self._left is None or self._left > 0
+
+    def engage(self, steps: int | None) -> GateEvent:
+        if steps is not None and steps < 1:
+            raise ValueError(f"an engagement lasts >= 1 step, got {steps}")
+        self._left = steps
+        return GateEvent(True, "enter:forced")
+
+    def release(self, why: str) -> GateEvent:
+        self._left = 0
+        return GateEvent(False, f"exit:{why}")
+
+    def step(self, p: float, *_: object, **__: object) -> GateEvent:
+        if not np.isfinite(p):
+            raise ValueError(f"risk must be a finite probability, got {p}")
+        if self._left is None or self._left == 0:
+            return GateEvent(self.active)
+        self._left -= 1
+        return self.release("budget") if self._left == 0 else GateEvent(True)
 
 
 def nominal_floor(max_risk: Sequence[float], quantile: float = 0.9) -> float:

@@ -27,6 +27,7 @@ why, the actuators used, ||Delta||, the candidates' risks and the chosen one, ch
 
 from __future__ import annotations
 
+import copy
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -38,7 +39,7 @@ from vlashield.correction.online import ResidualCorrection
 from vlashield.risk.model import RiskHead
 from vlashield.risk.monitor import RiskMonitor
 from vlashield.shield.actuators import GRASP_FAILURES, ActuatorConfig, RetryMotion
-from vlashield.shield.gate import ShieldGate, ShieldGateConfig
+from vlashield.shield.gate import ForcedGate, ShieldGate, ShieldGateConfig
 
 __all__ = ["Shield", "ShieldConfig"]
 
@@ -67,8 +68,20 @@ def _note(entry: dict[str, Any], event: str) -> None:
 
 
 class Shield:
+    """``gate``: the decision maker, ``ShieldGate(config.gate)`` by default; a :class:`ForcedGate` for
+    counterfactual branches, which engage the actuators at a chosen step (:meth:`engage`)."""
+
+    # per-episode fields besides the policy, monitor and gate: what get_state / set_state carry
+    _EPISODE = ("seed", "trace", "faults", "halted", "_faulted", "_handover", "_retry", "_retries",
+                "_record", "_states", "_risks", "_last_action")  # fmt: skip
+
     def __init__(
-        self, policy: Any, head: RiskHead, config: ShieldConfig, correction: ResidualCorrection | None = None
+        self,
+        policy: Any,
+        head: RiskHead,
+        config: ShieldConfig,
+        correction: ResidualCorrection | None = None,
+        gate: ShieldGate | ForcedGate | None = None,
     ):
         config.validate()
         if config.actuators.uses("residual") and correction is None:
@@ -79,7 +92,7 @@ class Shield:
         self.policy, self.head, self.config, self.correction = policy, head, config, correction
         extra = [correction.site] if correction is not None else []
         self.monitor = RiskMonitor(head, extra, config.activation_dtype, policy.n_action_steps)
-        self.gate = ShieldGate(config.gate)
+        self.gate = gate if gate is not None else ShieldGate(config.gate)
         self._experts: dict[str, Any] = {}
         self.reset()
 
@@ -131,6 +144,37 @@ class Shield:
     @property
     def sites(self) -> list[str]:
         return self.monitor.sites
+
+    def get_state(self) -> dict[str, Any]:
+        """The whole episode state (policy, monitor, gate, traces), for branches restored later."""
+        return copy.deepcopy(
+            {
+                "policy": self.policy.get_state(),
+                "monitor": self.monitor.get_state(),
+                "gate": self.gate.__dict__,
+                "episode": {name: getattr(self, name) for name in self._EPISODE},
+            }
+        )
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        state = copy.deepcopy(state)  # a state is restored many times
+        self.policy.set_state(state["policy"])
+        self.monitor.set_state(state["monitor"])
+        self.gate.__dict__.update(state["gate"])
+        for name, value in state["episode"].items():
+            setattr(self, name, value)
+
+    def engage(self, obs: dict[str, Any], steps: int | None) -> None:
+        """Enter recovery mode now, before the step at ``obs``, as a gate entry would have at the end of
+        the step before; a remedy stays on for ``steps`` steps (None: to the end). Needs a
+        :class:`ForcedGate`, and a reading (at least one step taken)."""
+        if not isinstance(self.gate, ForcedGate):
+            raise TypeError("engage needs a shield built with gate=ForcedGate()")
+        if self.monitor.reading is None:
+            raise RuntimeError("engage needs at least one step taken since reset (no risk reading yet)")
+        self._entry = self.trace[-1]
+        _note(self._entry, self.gate.engage(steps).event)
+        self._on_enter(obs, self.monitor.reading)
 
     # ----------------------------------------------------------------------------------- one step
     def _shielded(self, obs: dict[str, Any], entry: dict[str, Any]) -> np.ndarray:
