@@ -16,7 +16,7 @@ state one branch per *arm* runs to success, the horizon or a safe stop:
 The *value of intervention* of an arm at a state is success(arm) - success(bare), in {-1, 0, +1}; with the
 time to outcome (steps from t to success or to the end) it is what a learned gate learns from. Every branch
 also records the gate's inputs at the state (:func:`vlashield.shield.features.state_features`, columns
-``f.<name>``).
+``f.<name>``) and the stored label y_t (failure within H steps: a trigger at y = 0 is a false trigger).
 
 Points: ``states`` distinct steps per episode drawn uniformly from 1..length-1 (seeded by ``seed`` and the
 episode seed), for episodes of ``families`` (``max_episodes``: the first of a seeded shuffle).
@@ -147,6 +147,7 @@ class BranchWorker:
         obs, _ = env.reset(int(e["seed"]))
         replay.reset(int(e["seed"]))
         stored = self.dataset.episode_steps(e, "action")
+        labels = self.dataset.episode_steps(e, "y")
         for t in range(step):
             action = replay.select_action(obs)
             if not np.allclose(action.astype(np.float32), stored[t], atol=ATOL):
@@ -192,6 +193,7 @@ class BranchWorker:
                 "stored_success": bool(e["success"]),
                 "stored_failure_type": e["failure_type"],
                 "t_f": int(e["t_f"]),
+                "y": bool(labels[step]),  # the stored label at the state: failure within H steps
             } | {f"f.{k}": float(v) for k, v in features.items()}
             steps = {
                 "action": np.stack(actions) if actions else np.zeros((0, 4), np.float32),

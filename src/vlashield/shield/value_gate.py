@@ -1,0 +1,252 @@
+"""The learned value-of-intervention gate: which actuator, if any, to engage at a state.
+
+Fit on counterfactual branches (:mod:`vlashield.evaluation.branches`). For each actuator a, a multinomial
+logistic model of its value at a state, v_a(s) = success(a) - success(bare) in {-1, 0, +1}, given what
+the shield reads there (:mod:`vlashield.shield.features`: calibrated risk, TTF, risk slope, failure-type
+posterior, residual change, resample spread) and the task (one-hot). Its predicted gain is
+g_a(x) = P(v = +1 | x) - P(v = -1 | x) = E[v_a | x]. The gate engages argmax_a g_a(x) when that gain
+exceeds ``threshold``, else nothing.
+
+**Threshold** (:meth:`ValueGate.choose_threshold`): on validation branches (episodes the models were not
+fit on), the lowest threshold whose *false-trigger rate* (triggers at states with y = 0, no failure
+within H steps, over such states; the closed loop's per-step FPR) is at most ``fpr_budget``. The
+regularisation C is chosen on the same validation branches by log loss, from a small grid.
+
+Inputs are validated: feature names must match the fitted ones; a NaN feature (a shield without a
+corrector has no residual change) is imputed with its training mean. Saved as
+``DIR/value_gate.json`` (config, feature names, tasks, classes, threshold) and
+``DIR/value_gate.safetensors`` (per actuator: feature means and spreads, coefficients, intercepts).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlashield.config import atomic_write_bytes, atomic_write_text, config_from_dict, config_to_dict
+
+__all__ = ["ValueGate", "ValueGateConfig", "branch_table"]
+
+SCHEMA = "vlashield.value_gate"
+
+
+@dataclass
+class ValueGateConfig:
+    actuators: tuple[str, ...] = ("residual", "resample", "retry")  # what the gate may engage
+    fpr_budget: float = 0.05  # false triggers (at y = 0 states) allowed, per state
+    c_grid: tuple[float, ...] = (0.01, 0.1, 1.0)  # logistic regularisation, chosen on validation
+
+    def validate(self) -> None:
+        if not self.actuators:
+            raise ValueError("a value gate needs at least one actuator")
+        if not 0.0 <= self.fpr_budget <= 1.0:
+            raise ValueError(f"fpr_budget must lie in [0, 1], got {self.fpr_budget}")
+        if not self.c_grid or min(self.c_grid) <= 0:
+            raise ValueError("c_grid needs positive values")
+
+
+def branch_table(rows: Sequence[Mapping[str, Any]], actuators: Sequence[str]) -> dict[str, Any]:
+    """Branch rows (``read_branches``) -> one entry per state that has a bare branch and every actuator's:
+    ``features`` (S, F) float64 (NaN where absent), ``names`` (F,), ``tasks`` (S,), ``episodes`` (S,),
+    ``y`` (S,) bool, ``value`` {actuator: (S,) int in {-1, 0, 1}}."""
+    by_state: dict[tuple[str, int], dict[str, Mapping[str, Any]]] = {}
+    for r in rows:
+        by_state.setdefault((r["episode"], int(r["step"])), {})[r["arm"]] = r
+    states = [arms for arms in by_state.values() if "bare" in arms and all(a in arms for a in actuators)]
+    if not states:
+        raise ValueError(f"no state has a bare branch and branches of every actuator {list(actuators)}")
+    names = sorted({k[2:] for arms in states for k in arms["bare"] if k.startswith("f.")})
+    features = np.array([[arms["bare"].get(f"f.{n}", np.nan) for n in names] for arms in states], float)
+    return {
+        "features": features,
+        "names": names,
+        "tasks": [arms["bare"]["task"] for arms in states],
+        "episodes": [arms["bare"]["episode"] for arms in states],
+        "y": np.array([bool(arms["bare"]["y"]) for arms in states]),
+        "value": {
+            a: np.array([int(arms[a]["success"]) - int(arms["bare"]["success"]) for arms in states])
+            for a in actuators
+        },
+    }
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    z = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return z / z.sum(axis=1, keepdims=True)
+
+
+@dataclass
+class _ValueModel:
+    """One actuator's logistic model over standardised inputs; arrays only (saved as safetensors)."""
+
+    classes: np.ndarray  # (K,) values among {-1, 0, 1} seen in training
+    coef: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (K, F'), K = 1: constant
+    intercept: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,)
+
+    def gain(self, x: np.ndarray) -> np.ndarray:
+        """E[v | x] for standardised inputs x (S, F') -> (S,)."""
+        if len(self.classes) == 1:
+            return np.full(len(x), float(self.classes[0]))
+        logits = x @ self.coef.T + self.intercept
+        if len(self.classes) == 2:  # scikit-learn's binary form: one logit for the second class
+            logits = np.concatenate([np.zeros_like(logits), logits], axis=1)
+        return _softmax(logits) @ self.classes.astype(np.float64)
+
+
+class ValueGate:
+    """``fit(table)`` -> ``choose_threshold(val_table)`` -> ``decide(features, task)`` (module doc)."""
+
+    def __init__(self, config: ValueGateConfig | None = None):
+        self.config = config or ValueGateConfig()
+        self.config.validate()
+        self.names: list[str] = []
+        self.tasks: list[str] = []
+        self.threshold = float("inf")
+        self._mean = self._std = np.zeros(0)
+        self._models: dict[str, _ValueModel] = {}
+
+    # --------------------------------------------------------------------------------------- inputs
+    def _inputs(self, features: np.ndarray, tasks: Sequence[str]) -> np.ndarray:
+        x = np.asarray(features, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != len(self.names) or len(tasks) != len(x):
+            raise ValueError(
+                f"features must be (S, {len(self.names)}) with S tasks, got {x.shape}, {len(tasks)}"
+            )
+        x = np.where(np.isnan(x), self._mean, x)
+        if not np.isfinite(x).all():
+            raise ValueError("features hold inf")
+        onehot = np.array([[float(t == u) for u in self.tasks] for t in tasks]).reshape(
+            len(x), len(self.tasks)
+        )
+        return np.concatenate([(x - self._mean) / self._std, onehot], axis=1)
+
+    def _check_names(self, names: Sequence[str]) -> None:
+        if list(names) != self.names:
+            raise ValueError(f"features {list(names)} are not the ones the gate was fit on ({self.names})")
+
+    # ---------------------------------------------------------------------------------------- fit
+    def fit(self, table: Mapping[str, Any], val: Mapping[str, Any] | None = None) -> ValueGate:
+        """Fit every actuator's model on ``table`` (:func:`branch_table`); with ``val``, C by its log loss."""
+        from sklearn.linear_model import LogisticRegression
+
+        missing = [a for a in self.config.actuators if a not in table["value"]]
+        if missing:
+            raise ValueError(f"the branches hold no values for actuators {missing}")
+        self.names, self.tasks = list(table["names"]), sorted(set(table["tasks"]))
+        raw = np.asarray(table["features"], dtype=np.float64)
+        self._mean = np.nan_to_num(np.nanmean(raw, axis=0), nan=0.0) if len(raw) else np.zeros(raw.shape[1])
+        filled = np.where(np.isnan(raw), self._mean, raw)
+        self._std = np.where(filled.std(axis=0) > 1e-12, filled.std(axis=0), 1.0)
+        x = self._inputs(raw, table["tasks"])
+        xv = (
+            None
+            if val is None
+            else (self._check_names(val["names"]) or self._inputs(val["features"], val["tasks"]))
+        )
+        for a in self.config.actuators:
+            v = np.asarray(table["value"][a])
+            classes = np.unique(v)
+            if len(classes) == 1:
+                self._models[a] = _ValueModel(classes)
+                continue
+            best = None
+            for c in self.config.c_grid:
+                clf = LogisticRegression(C=c, max_iter=2000).fit(x, v)
+                model = _ValueModel(clf.classes_, clf.coef_, clf.intercept_)
+                loss = 0.0 if xv is None else _log_loss(clf, xv, np.asarray(val["value"][a]))
+                if best is None or loss < best[0]:
+                    best = (loss, model)
+                if xv is None:
+                    break  # no validation: the first C of the grid
+            self._models[a] = best[1]
+        return self
+
+    # ------------------------------------------------------------------------------------ predict
+    def gains(self, features: np.ndarray, tasks: Sequence[str]) -> dict[str, np.ndarray]:
+        """Predicted gain E[v_a | x] per actuator: {actuator: (S,)}."""
+        if not self._models:
+            raise RuntimeError("the value gate is not fitted")
+        x = self._inputs(features, tasks)
+        return {a: m.gain(x) for a, m in self._models.items()}
+
+    def choices(self, features: np.ndarray, tasks: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """The best actuator per state (S,) (index into ``config.actuators``) and its gain (S,)."""
+        g = self.gains(features, tasks)
+        stacked = np.stack([g[a] for a in self.config.actuators], axis=1)
+        best = stacked.argmax(axis=1)
+        return best, stacked[np.arange(len(best)), best]
+
+    def decide(self, features: Mapping[str, float], task: str) -> str | None:
+        """The actuator to engage at one state (``state_features``' dict), or None."""
+        self._check_names(sorted(features))
+        best, gain = self.choices(np.array([[features[n] for n in self.names]]), [task])
+        return self.config.actuators[int(best[0])] if gain[0] > self.threshold else None
+
+    def choose_threshold(self, val: Mapping[str, Any]) -> float:
+        """The lowest threshold with false-trigger rate <= ``fpr_budget`` on ``val`` (module doc)."""
+        self._check_names(val["names"])
+        _, gain = self.choices(val["features"], val["tasks"])
+        negatives = np.sort(gain[~np.asarray(val["y"], dtype=bool)])[::-1]
+        allowed = int(np.floor(self.config.fpr_budget * len(negatives)))
+        # trigger iff gain > threshold: at most `allowed` negatives may lie above it
+        self.threshold = float(negatives[allowed]) if allowed < len(negatives) else float("-inf")
+        return self.threshold
+
+    # --------------------------------------------------------------------------------------- I/O
+    def save_pretrained(self, folder: str | Path) -> None:
+        from safetensors.numpy import save
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        arrays = {"mean": self._mean, "std": self._std}
+        for a, m in self._models.items():
+            arrays |= {f"{a}.classes": m.classes.astype(np.int64)}
+            if len(m.classes) > 1:
+                arrays |= {f"{a}.coef": m.coef, f"{a}.intercept": m.intercept}
+        atomic_write_bytes(
+            folder / "value_gate.safetensors", save({k: np.ascontiguousarray(v) for k, v in arrays.items()})
+        )
+        meta = {
+            "schema": SCHEMA,
+            "config": config_to_dict(self.config),
+            "names": self.names,
+            "tasks": self.tasks,
+            "threshold": self.threshold,
+        }
+        atomic_write_text(folder / "value_gate.json", json.dumps(meta, indent=2) + "\n")
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path) -> ValueGate:
+        from safetensors.numpy import load_file
+
+        folder = Path(folder)
+        try:
+            meta = json.loads((folder / "value_gate.json").read_text())
+            if meta.get("schema") != SCHEMA:
+                raise ValueError(f"schema {meta.get('schema')!r} is not {SCHEMA!r}")
+            arrays = load_file(str(folder / "value_gate.safetensors"))
+        except (OSError, json.JSONDecodeError, ValueError) as err:
+            raise ValueError(f"{folder} holds no readable value gate ({err})") from err
+        gate = cls(config_from_dict(ValueGateConfig, meta["config"]))
+        gate.names, gate.tasks, gate.threshold = meta["names"], meta["tasks"], float(meta["threshold"])
+        gate._mean, gate._std = arrays["mean"], arrays["std"]
+        for a in gate.config.actuators:
+            classes = arrays[f"{a}.classes"]
+            if len(classes) == 1:
+                gate._models[a] = _ValueModel(classes)
+            else:
+                gate._models[a] = _ValueModel(classes, arrays[f"{a}.coef"], arrays[f"{a}.intercept"])
+        return gate
+
+
+def _log_loss(clf: Any, x: np.ndarray, v: np.ndarray) -> float:
+    """Validation log loss; a value unseen in training costs log(1e-12)."""
+    p = clf.predict_proba(x)
+    index = {c: i for i, c in enumerate(clf.classes_)}
+    picked = np.array([p[i, index[c]] if c in index else 1e-12 for i, c in enumerate(v)])
+    return float(-np.mean(np.log(np.clip(picked, 1e-12, 1.0))))
