@@ -140,3 +140,86 @@ def test_a_run_killed_mid_point_resumes_to_the_same_branches_and_another_config_
         run_branches(
             ds.path, root / "shield", BranchConfig(split="val", states=1), root / "killed", workers=0
         )
+
+
+def _synthetic_table(n, seed):
+    """States where the residual helps at high risk (+1 with probability p, where failure is coming),
+    retry only harms, and y = failure within H steps follows p."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(0, 1, n)
+    y = rng.uniform(0, 1, n) < p**2
+    helps = y & (rng.uniform(0, 1, n) < p)
+    harms = ~y & (rng.uniform(0, 1, n) < 0.1)
+    return {
+        "features": np.stack([p, rng.normal(0, 1, n), np.where(rng.uniform(0, 1, n) < 0.2, np.nan, 1.0)], 1),
+        "names": ["p", "noise", "residual_change"],
+        "tasks": list(rng.choice(["push", "pick-place"], n)),
+        "episodes": [f"e{i}" for i in range(n)],
+        "y": y,
+        "value": {
+            "residual": helps.astype(int) - harms.astype(int),
+            "retry": -(rng.uniform(0, 1, n) < 0.3).astype(int),
+        },
+    }
+
+
+def test_the_value_gate_keeps_its_false_trigger_budget_on_held_out_branches_and_picks_the_arm_that_helps():
+    from vlashield.shield.value_gate import ValueGate, ValueGateConfig
+
+    budget, fit, rates = 0.05, _synthetic_table(600, 0), []
+    for seed in range(1, 21):  # a fresh validation and held-out set each time
+        gate = ValueGate(ValueGateConfig(actuators=("residual", "retry"), fpr_budget=budget))
+        val, held = _synthetic_table(600, 100 + seed), _synthetic_table(600, 200 + seed)
+        gate.fit(fit, val).choose_threshold(val)
+        best, gain = gate.choices(held["features"], held["tasks"])
+        fired = gain > gate.threshold
+        rates.append(fired[~held["y"]].mean())
+        assert set(best[fired]) == {0}  # only the residual, which is the arm that helps
+        assert fired[held["features"][:, 0] > 0.9].mean() > 0.5 > fired[held["features"][:, 0] < 0.5].mean()
+    # in expectation over validation draws (the split-conformal guarantee); 20 draws: standard error ~0.004
+    assert np.mean(rates) <= budget + 0.005 and min(rates) < budget
+    assert gate.decide({"p": 0.99, "noise": 0.0, "residual_change": np.nan}, "push") == "residual"
+    assert gate.decide({"p": 0.01, "noise": 0.0, "residual_change": 1.0}, "push") is None
+
+
+def test_the_value_gate_round_trips_and_refuses_other_features_and_corrupt_files(tmp_path):
+    from vlashield.shield.value_gate import ValueGate, ValueGateConfig
+
+    fit = _synthetic_table(300, 0)
+    gate = ValueGate(ValueGateConfig(actuators=("residual", "retry"))).fit(fit)
+    gate.choose_threshold(_synthetic_table(300, 1))
+    gate.save_pretrained(tmp_path / "g")
+    back = ValueGate.from_pretrained(tmp_path / "g")
+    held = _synthetic_table(50, 2)
+    for a, g in gate.gains(held["features"], held["tasks"]).items():
+        np.testing.assert_allclose(back.gains(held["features"], held["tasks"])[a], g, rtol=1e-12)
+    assert back.threshold == gate.threshold
+    with pytest.raises(ValueError, match="not the ones the gate was fit on"):
+        back.decide({"p": 0.5}, "push")
+    with pytest.raises(ValueError, match=r"\(S, 3\)"):
+        back.gains(held["features"][:, :2], held["tasks"])
+    (tmp_path / "g" / "value_gate.json").write_text("{trunc")
+    with pytest.raises(ValueError, match="no readable value gate"):
+        ValueGate.from_pretrained(tmp_path / "g")
+
+
+def test_branch_table_pairs_each_state_with_its_bare_branch():
+    from vlashield.shield.value_gate import branch_table
+
+    def row(ep, step, arm, success):
+        return {
+            "episode": ep,
+            "step": step,
+            "arm": arm,
+            "success": success,
+            "task": "push",
+            "y": True,
+            "f.p": 0.5,
+        }
+
+    rows = [row("a", 3, "bare", False), row("a", 3, "retry", True), row("a", 7, "bare", True)]
+    rows += [row("a", 7, "retry", False), row("b", 1, "retry", True)]  # b has no bare branch
+    table = branch_table(rows, ["retry"])
+    assert table["names"] == ["p"] and table["value"]["retry"].tolist() == [1, -1]
+    with pytest.raises(ValueError, match="no state has a bare branch"):
+        branch_table(rows, ["resample"])

@@ -9,7 +9,9 @@ exceeds ``threshold``, else nothing.
 
 **Threshold** (:meth:`ValueGate.choose_threshold`): on validation branches (episodes the models were not
 fit on), the lowest threshold whose *false-trigger rate* (triggers at states with y = 0, no failure
-within H steps, over such states; the closed loop's per-step FPR) is at most ``fpr_budget``. The
+within H steps, over such states; the closed loop's per-step FPR) is at most ``fpr_budget`` for a new
+state exchangeable with them (the split-conformal rank), and never below 0 (a predicted gain <= 0
+never engages). The
 regularisation C is chosen on the same validation branches by log loss, from a small grid.
 
 Inputs are validated: feature names must match the fitted ones; a NaN feature (a shield without a
@@ -131,7 +133,8 @@ class ValueGate:
 
     # ---------------------------------------------------------------------------------------- fit
     def fit(self, table: Mapping[str, Any], val: Mapping[str, Any] | None = None) -> ValueGate:
-        """Fit every actuator's model on ``table`` (:func:`branch_table`); with ``val``, C by its log loss."""
+        """Fit every actuator's model on ``table`` (:func:`branch_table`); C by ``val``'s log loss (without
+        ``val``: the first C of the grid)."""
         from sklearn.linear_model import LogisticRegression
 
         missing = [a for a in self.config.actuators if a not in table["value"]]
@@ -139,15 +142,15 @@ class ValueGate:
             raise ValueError(f"the branches hold no values for actuators {missing}")
         self.names, self.tasks = list(table["names"]), sorted(set(table["tasks"]))
         raw = np.asarray(table["features"], dtype=np.float64)
-        self._mean = np.nan_to_num(np.nanmean(raw, axis=0), nan=0.0) if len(raw) else np.zeros(raw.shape[1])
+        with np.errstate(all="ignore"):
+            self._mean = np.nan_to_num(np.nanmean(raw, axis=0), nan=0.0)  # an all-NaN feature: 0
         filled = np.where(np.isnan(raw), self._mean, raw)
         self._std = np.where(filled.std(axis=0) > 1e-12, filled.std(axis=0), 1.0)
         x = self._inputs(raw, table["tasks"])
-        xv = (
-            None
-            if val is None
-            else (self._check_names(val["names"]) or self._inputs(val["features"], val["tasks"]))
-        )
+        xv = None
+        if val is not None:
+            self._check_names(val["names"])
+            xv = self._inputs(val["features"], val["tasks"])
         for a in self.config.actuators:
             v = np.asarray(table["value"][a])
             classes = np.unique(v)
@@ -155,14 +158,12 @@ class ValueGate:
                 self._models[a] = _ValueModel(classes)
                 continue
             best = None
-            for c in self.config.c_grid:
+            for c in self.config.c_grid if xv is not None else self.config.c_grid[:1]:
                 clf = LogisticRegression(C=c, max_iter=2000).fit(x, v)
                 model = _ValueModel(clf.classes_, clf.coef_, clf.intercept_)
                 loss = 0.0 if xv is None else _log_loss(clf, xv, np.asarray(val["value"][a]))
                 if best is None or loss < best[0]:
                     best = (loss, model)
-                if xv is None:
-                    break  # no validation: the first C of the grid
             self._models[a] = best[1]
         return self
 
@@ -183,7 +184,8 @@ class ValueGate:
 
     def decide(self, features: Mapping[str, float], task: str) -> str | None:
         """The actuator to engage at one state (``state_features``' dict), or None."""
-        self._check_names(sorted(features))
+        if sorted(features) != sorted(self.names):
+            self._check_names(list(features))  # names the difference
         best, gain = self.choices(np.array([[features[n] for n in self.names]]), [task])
         return self.config.actuators[int(best[0])] if gain[0] > self.threshold else None
 
@@ -192,9 +194,15 @@ class ValueGate:
         self._check_names(val["names"])
         _, gain = self.choices(val["features"], val["tasks"])
         negatives = np.sort(gain[~np.asarray(val["y"], dtype=bool)])[::-1]
-        allowed = int(np.floor(self.config.fpr_budget * len(negatives)))
-        # trigger iff gain > threshold: at most `allowed` negatives may lie above it
-        self.threshold = float(negatives[allowed]) if allowed < len(negatives) else float("-inf")
+        # trigger iff gain > threshold. With `allowed` of n validation negatives above it, a new negative
+        # (exchangeable with them) lies above with probability <= (allowed + 1) / (n + 1) <= budget
+        allowed = int(np.floor(self.config.fpr_budget * (len(negatives) + 1))) - 1
+        if allowed < 0:
+            self.threshold = float("inf")  # too few validation negatives to keep the budget: never engage
+        elif allowed < len(negatives):
+            self.threshold = max(float(negatives[allowed]), 0.0)  # and never at a predicted gain <= 0
+        else:
+            self.threshold = 0.0
         return self.threshold
 
     # --------------------------------------------------------------------------------------- I/O
