@@ -178,8 +178,9 @@ def test_the_value_gate_keeps_its_false_trigger_budget_on_held_out_branches_and_
         assert fired[held["features"][:, 0] > 0.9].mean() > 0.5 > fired[held["features"][:, 0] < 0.5].mean()
     # in expectation over validation draws (the split-conformal guarantee); 20 draws: standard error ~0.004
     assert np.mean(rates) <= budget + 0.005 and min(rates) < budget
-    assert gate.decide({"p": 0.99, "noise": 0.0, "residual_change": np.nan}, "push") == "residual"
-    assert gate.decide({"p": 0.01, "noise": 0.0, "residual_change": 1.0}, "push") is None
+    assert gate.decide({"p": 0.99, "noise": 0.0, "residual_change": np.nan}, "push")[0] == "residual"
+    assert gate.decide({"p": 0.01, "noise": 0.0, "residual_change": 1.0}, "push")[0] is None
+    assert 0.5 < gate.config.min_p < 0.99  # the lowest risk it engaged at on validation
 
 
 def test_the_value_gate_round_trips_and_refuses_other_features_and_corrupt_files(tmp_path):
@@ -223,3 +224,45 @@ def test_branch_table_pairs_each_state_with_its_bare_branch():
     assert table["names"] == ["p"] and table["value"]["retry"].tolist() == [1, -1]
     with pytest.raises(ValueError, match="no state has a bare branch"):
         branch_table(rows, ["resample"])
+
+
+def test_a_value_gated_shield_decides_from_its_features_without_moving_the_policy_and_round_trips(
+    branched, tiny_policy_dir
+):
+    from vlashield.policies.factory import load_policy
+    from vlashield.rollout.episode import EpisodeEnvs, run_episode
+    from vlashield.shield import ValueGate, ValueGateConfig, load_shield, with_value_gate
+    from vlashield.shield.value_gate import branch_table
+
+    _, root, _ = branched
+    arms = ("residual", "retry")
+    gate = ValueGate(ValueGateConfig(actuators=arms, budget=3)).fit(
+        branch_table(read_branches(root / "out"), arms)
+    )
+    policy = load_policy(tiny_policy_dir)
+    envs = EpisodeEnvs(policy)
+    bare = run_episode(envs("push", "action_noise/continuous"), policy, seed=11)
+
+    gate.threshold = float("inf")  # decides at every step, never engages
+    never = with_value_gate(root / "shield", gate, root / "never", policy)
+    traj = run_episode(envs("push", "action_noise/continuous"), never, seed=11)
+    np.testing.assert_array_equal(
+        traj.actions, bare.actions
+    )  # the features' chunks left the policy as it was
+    assert sum("value_gain" in e for e in never.trace) == len(never.trace) - 1  # all but step 0 (no reading)
+    assert sum(e["policy_calls"] for e in never.trace) > bare.length / policy.n_action_steps
+
+    gate.threshold = float("-inf")  # engages its best arm as soon as it has a reading
+    with_value_gate(root / "shield", gate, root / "always", policy)
+    always = load_shield(root / "always", policy)
+    assert always.config.value_gate and always.value_gate.threshold == float("-inf")
+    assert always.config.actuators.actuators == arms
+    run_episode(envs("push", "action_noise/continuous"), always, seed=11)
+    first = always.trace[1]["event"]
+    assert (
+        first.startswith("enter:value:") and first.split(":")[2] in arms and always.trace[1]["mode"] != "bare"
+    )
+    with pytest.raises(ValueError, match="pass both or neither"):
+        from vlashield.shield import Shield
+
+        Shield(policy, always.head, always.config, always.correction)

@@ -37,6 +37,7 @@ COMMANDS = [
     ["tune-shield"],
     ["evaluate"],
     ["branch"],
+    ["fit-value-gate"],
     ["report"],
 ]
 

@@ -1,6 +1,7 @@
 """Phase 3 commands: ``make-shield`` (a shield folder from a run and a config), ``tune-shield`` (candidates
 closed loop on tuning seeds, the chosen one saved), ``evaluate`` (the paired closed-loop evaluation on
-held-out seeds) and ``branch`` (counterfactual branches: the value of each actuator at sampled states).
+held-out seeds), ``branch`` (counterfactual branches: the value of each actuator at sampled states) and
+``fit-value-gate`` (a shield whose gate is learned from branches).
 docs/shield.md describes the folder, the gate, the actuators, the evaluation and the branches."""
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     from vlashield.evaluation.branches import BranchConfig
     from vlashield.evaluation.closed_loop import EVAL_SEED, TUNE_SEED
     from vlashield.evaluation.tuning import CANDIDATES
+    from vlashield.shield.value_gate import ValueGateConfig
 
     make = commands.add_parser(
         "make-shield",
@@ -96,6 +98,30 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     br.add_argument("--ray-address", help="a Ray cluster to run on (default: local workers)")
     br.add_argument("--out", required=True, help="output folder")
     br.set_defaults(run=run_branch)
+
+    vg = commands.add_parser(
+        "fit-value-gate",
+        help="a shield whose learned gate engages the actuator with the highest predicted value",
+        description="Fit per-actuator value models on the branches of one split (--branches), choose their "
+        "regularisation and the threshold for a false-trigger budget on another split's branches (--val), "
+        "and save the shield folder the branches were made with, gated by it, to OUT "
+        "(OUT/value_gate_fit.json: the validation figures).",
+    )
+    vg.add_argument("--branches", required=True, help="`vla-shield branch` output of the fitting split")
+    vg.add_argument("--val", required=True, help="`vla-shield branch` output of the validation split")
+    vg.add_argument("--shield", required=True, help="the shield folder both were branched with")
+    vg.add_argument(
+        "--actuators",
+        type=_family_list,
+        default=ValueGateConfig.actuators,
+        help=f"what it may engage (default: {','.join(ValueGateConfig.actuators)})",
+    )
+    vg.add_argument(
+        "--fpr-budget", type=float, default=ValueGateConfig.fpr_budget, help="per-state false triggers"
+    )
+    vg.add_argument("--policy", default="pretrained", help="policy spec (default: the shipped TinyVLA)")
+    vg.add_argument("--out", required=True, help="shield folder to write")
+    vg.set_defaults(run=run_fit_value_gate)
 
 
 def _config(args: argparse.Namespace):
@@ -193,4 +219,30 @@ def run_branch(args: argparse.Namespace) -> int:
         ),
     )
     out.print((Path(args.out) / "branch_summary.md").read_text())
+    return 0
+
+
+def run_fit_value_gate(args: argparse.Namespace) -> int:
+    from vlashield.cli.common import write_json
+    from vlashield.evaluation.branches import branch_manifest, read_branches
+    from vlashield.evaluation.closed_loop import shield_id
+    from vlashield.policies.factory import load_policy
+    from vlashield.shield import ValueGateConfig, with_value_gate
+    from vlashield.shield.value_gate import fit_from_branches
+
+    made = [branch_manifest(args.branches), branch_manifest(args.val)]
+    if any(m["shield"] != shield_id(Path(args.shield)) for m in made):
+        raise ValueError(f"the branches were made with another shield than {args.shield}")
+    budget = made[0]["config"]["budget"]
+    config = ValueGateConfig(actuators=tuple(args.actuators), fpr_budget=args.fpr_budget, budget=budget)
+    gate, figures = fit_from_branches(read_branches(args.branches), read_branches(args.val), config)
+    policy = load_policy(args.policy)
+    with_value_gate(args.shield, gate, args.out, policy)
+    write_json(Path(args.out) / "value_gate_fit.json", figures)
+    v = figures["val"]
+    out.print(
+        f"value gate: threshold {gate.threshold:.3f}, min p {gate.config.min_p:.3f}; on val "
+        f"{v['triggers']} triggers ({v['false_triggers']} of {v['negatives']} y=0 states), mean value per "
+        f"state {v['mean_value']:+.3f} ({v['rescues']} rescues, {v['harms']} harms) -> {args.out}"
+    )
     return 0

@@ -50,6 +50,7 @@ from vlashield.shield.actuators import ACTUATORS, COMBINABLE
 
 __all__ = [
     "BranchConfig",
+    "branch_manifest",
     "branch_markdown",
     "branch_points",
     "branch_summary",
@@ -278,6 +279,17 @@ def branch_markdown(summary: dict[str, Any]) -> str:
         "McNemar over the discordant points.\n"
     )
     return "\n".join(lines) + "\n" + note
+
+
+def branch_manifest(out: str | Path) -> dict[str, Any]:
+    """``OUT/branches.json``: the config, shield id, policy fingerprint, data provenance."""
+    path = Path(out) / "branches.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{out} holds no branches (branches.json missing)")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise StoreError(f"{path} is corrupt ({err})") from err
 
 
 def _manifest(out: Path, made_with: dict[str, Any]) -> None:

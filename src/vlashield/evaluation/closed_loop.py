@@ -154,7 +154,9 @@ class PairWorker:
         traj = run_episode(self.envs(task, family), shield, seed, stop=lambda: shield.halted)
         trace = shield.trace
         acted = np.array([e["mode"] not in ("bare", "unshielded") for e in trace])
-        entries = [e["t"] for e in trace if "enter" in e.get("event", "").split(";")]
+        entries = [
+            e["t"] for e in trace if any(ev.split(":")[0] == "enter" for ev in e.get("event", "").split(";"))
+        ]
         digests = _digest(traj.actions)
         common = min(len(digests), base["length"])
         differs = [t for t in range(common) if digests[t] != base["actions"][t]]

@@ -9,13 +9,15 @@ Three lines of Python::
 
 from vlashield.risk.monitor import RiskMonitor, RiskReading
 from vlashield.shield.actuators import ACTUATORS, ActuatorConfig
-from vlashield.shield.artifact import build_shield, load_shield, save_shield
-from vlashield.shield.gate import GateEvent, ShieldGate, ShieldGateConfig, nominal_floor
+from vlashield.shield.artifact import build_shield, load_shield, save_shield, with_value_gate
+from vlashield.shield.gate import ForcedGate, GateEvent, ShieldGate, ShieldGateConfig, nominal_floor
 from vlashield.shield.shield import Shield, ShieldConfig
+from vlashield.shield.value_gate import ValueGate, ValueGateConfig
 
 __all__ = [
     "ACTUATORS",
     "ActuatorConfig",
+    "ForcedGate",
     "GateEvent",
     "RiskMonitor",
     "RiskReading",
@@ -23,8 +25,11 @@ __all__ = [
     "ShieldConfig",
     "ShieldGate",
     "ShieldGateConfig",
+    "ValueGate",
+    "ValueGateConfig",
     "build_shield",
     "load_shield",
     "nominal_floor",
     "save_shield",
+    "with_value_gate",
 ]

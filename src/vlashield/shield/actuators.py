@@ -45,12 +45,13 @@ class ActuatorConfig:
     retry_tolerance_m: float = 0.01  # the back-off ends within this distance of the target
     seed: int = 0  # keys the flow's noise with (episode seed, step)
 
-    def validate(self) -> None:
+    def validate(self, choice: bool = False) -> None:
+        """``choice``: the actuators are alternatives (a value gate engages one at a time), not combined."""
         names = set(self.actuators)
         unknown = sorted(names - set(ACTUATORS))
         if unknown or not names:
             raise ValueError(f"unknown or no actuators {unknown}; valid: {ACTUATORS}")
-        if len(names) > 1 and not names <= COMBINABLE:
+        if not choice and len(names) > 1 and not names <= COMBINABLE:
             raise ValueError(f"only {sorted(COMBINABLE)} combine; got {sorted(names)}")
         if self.alpha < 0 or self.num_samples < 1 or self.retry_budget < 0 or self.retry_steps < 1:
             raise ValueError("alpha >= 0, num_samples >= 1, retry_budget >= 0 and retry_steps >= 1 required")

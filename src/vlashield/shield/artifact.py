@@ -4,12 +4,14 @@
 ``DIR/risk_head.{json,safetensors}``       the risk head with its calibration map
 ``DIR/corrector/corrector.{json,safetensors}``, ``DIR/corrector/flow_<role>.{json,safetensors}``
                               the correction (only when the residual actuator is used)
+``DIR/value_gate.{json,safetensors}``      the learned value gate (only with ``config.value_gate``)
 
 Loading checks every part against the policy it is given and refuses another policy by name.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -19,8 +21,9 @@ from vlashield.correction.corrector import Corrector
 from vlashield.correction.online import ResidualCorrection
 from vlashield.risk.training import load_risk_head
 from vlashield.shield.shield import Shield, ShieldConfig
+from vlashield.shield.value_gate import ValueGate
 
-__all__ = ["build_shield", "load_shield", "save_shield"]
+__all__ = ["build_shield", "load_shield", "save_shield", "with_value_gate"]
 
 SCHEMA = "vlashield.shield"
 
@@ -31,7 +34,8 @@ def _sites(policy: Any) -> dict[str, int]:
 
 def build_shield(run: str | Path, policy: Any, config: ShieldConfig) -> Shield:
     """A shield from ``RUN`` (Phase 1's risk head; Phase 2's corrector and flows when the residual is
-    used) for ``policy``, which must be the policy the run was made with."""
+    used; the value gate when the config has one) for ``policy``, which must be the policy the run was
+    made with."""
     run = Path(run)
     fingerprint = policy.fingerprint()
     head = load_risk_head(run, fingerprint)
@@ -39,7 +43,8 @@ def build_shield(run: str | Path, policy: Any, config: ShieldConfig) -> Shield:
     if config.actuators.uses("residual"):
         corrector = Corrector.from_pretrained(run / "corrector", fingerprint, _sites(policy))
         correction = ResidualCorrection(corrector, run / "corrector", config.actuators.role)
-    return Shield(policy, head, config, correction)
+    value_gate = ValueGate.from_pretrained(run) if config.value_gate else None
+    return Shield(policy, head, config, correction, value_gate=value_gate)
 
 
 def save_shield(shield: Shield, folder: str | Path, run: str | Path) -> None:
@@ -56,6 +61,8 @@ def save_shield(shield: Shield, folder: str | Path, run: str | Path) -> None:
     for name in files:
         (folder / name).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(folder / name, (run / name).read_bytes())
+    if shield.value_gate is not None:
+        shield.value_gate.save_pretrained(folder)
     meta = {
         "schema": SCHEMA,
         "version": 1,
@@ -87,3 +94,18 @@ def load_shield(folder: str | Path, policy: Any) -> Shield:
             f"this policy ({policy.name} {policy.fingerprint()})"
         )
     return build_shield(folder, policy, config)
+
+
+def with_value_gate(base: str | Path, value_gate: ValueGate, out: str | Path, policy: Any) -> Shield:
+    """A copy of the shield folder ``base`` whose gate is ``value_gate`` (choosing among its actuators,
+    with ``base``'s actuator settings), saved to ``out``; returns the new shield."""
+    shield = load_shield(base, policy)
+    actuators = dataclasses.replace(shield.config.actuators, actuators=tuple(value_gate.config.actuators))
+    config = dataclasses.replace(shield.config, actuators=actuators, value_gate=True)
+    correction = shield.correction
+    if actuators.uses("residual") and correction is None:
+        raise ValueError(f"the value gate may engage the residual, but {base} has no corrector")
+    gated = Shield(policy, shield.head, config, correction, value_gate=value_gate)
+    Path(out).mkdir(parents=True, exist_ok=True)
+    save_shield(gated, out, base)
+    return gated

@@ -162,11 +162,11 @@ class ForcedGate:
     def active(self) -> bool:
         return self._left is None or self._left > 0
 
-    def engage(self, steps: int | None) -> GateEvent:
+    def engage(self, steps: int | None, why: str = "forced") -> GateEvent:
         if steps is not None and steps < 1:
             raise ValueError(f"an engagement lasts >= 1 step, got {steps}")
         self._left = steps
-        return GateEvent(True, "enter:forced")
+        return GateEvent(True, f"enter:{why}")
 
     def release(self, why: str) -> GateEvent:
         self._left = 0

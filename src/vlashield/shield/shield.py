@@ -28,6 +28,7 @@ why, the actuators used, ||Delta||, the candidates' risks and the chosen one, ch
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -39,7 +40,9 @@ from vlashield.correction.online import ResidualCorrection
 from vlashield.risk.model import RiskHead
 from vlashield.risk.monitor import RiskMonitor
 from vlashield.shield.actuators import GRASP_FAILURES, ActuatorConfig, RetryMotion
+from vlashield.shield.features import state_features
 from vlashield.shield.gate import ForcedGate, ShieldGate, ShieldGateConfig
+from vlashield.shield.value_gate import VALUE_GATE_ARMS, ValueGate
 
 __all__ = ["Shield", "ShieldConfig"]
 
@@ -51,10 +54,16 @@ class ShieldConfig:
     fail_closed: bool = False  # on a fault: halt (True) or run unshielded (False)
     time_budget_ms: float = 0.0  # the shield's own compute per step; 0: no limit
     activation_dtype: str = "float16"  # as the risk head's training data stored activations
+    # a learned ValueGate decides instead of `gate`: it engages ONE of `actuators.actuators` at a time
+    value_gate: bool = False
 
     def validate(self) -> None:
         self.gate.validate()
-        self.actuators.validate()
+        self.actuators.validate(choice=self.value_gate)
+        if self.value_gate and not set(self.actuators.actuators) <= set(VALUE_GATE_ARMS):
+            raise ValueError(
+                f"a value gate chooses among {list(VALUE_GATE_ARMS)}, got {self.actuators.actuators}"
+            )
         if self.gate.always_on and set(self.actuators.actuators) & {"retry", "halt", "handover"}:
             raise ValueError("an always-on gate only combines with residual, replan and resample")
         if self.time_budget_ms < 0:
@@ -69,11 +78,16 @@ def _note(entry: dict[str, Any], event: str) -> None:
 
 class Shield:
     """``gate``: the decision maker, ``ShieldGate(config.gate)`` by default; a :class:`ForcedGate` for
-    counterfactual branches, which engage the actuators at a chosen step (:meth:`engage`)."""
+    counterfactual branches, which engage the actuators at a chosen step (:meth:`engage`).
+
+    ``value_gate`` (with ``config.value_gate``): before each step taken in bare mode at risk >= its floor,
+    the shield reads the state's features (:mod:`vlashield.shield.features`; N + 1 chunk computations,
+    counted in the trace) and the learned gate picks the actuator to engage for its budget, or none
+    (:mod:`vlashield.shield.value_gate`)."""
 
     # per-episode fields besides the policy, monitor and gate: what get_state / set_state carry
     _EPISODE = ("seed", "trace", "faults", "halted", "_faulted", "_handover", "_retry", "_retries",
-                "_record", "_states", "_risks", "_last_action")  # fmt: skip
+                "_record", "_states", "_risks", "_last_action", "_engaged")  # fmt: skip
 
     def __init__(
         self,
@@ -82,8 +96,16 @@ class Shield:
         config: ShieldConfig,
         correction: ResidualCorrection | None = None,
         gate: ShieldGate | ForcedGate | None = None,
+        value_gate: ValueGate | None = None,
     ):
         config.validate()
+        if config.value_gate != (value_gate is not None):
+            raise ValueError("config.value_gate and a ValueGate go together: pass both or neither")
+        if value_gate is not None and set(value_gate.config.actuators) != set(config.actuators.actuators):
+            raise ValueError(
+                f"the value gate chooses among {value_gate.config.actuators}, the shield's actuators are "
+                f"{config.actuators.actuators}"
+            )
         if config.actuators.uses("residual") and correction is None:
             raise ValueError("the residual actuator needs a ResidualCorrection (a trained flow)")
         missing = [s for s in head.site_names if s not in policy.sites]
@@ -92,7 +114,10 @@ class Shield:
         self.policy, self.head, self.config, self.correction = policy, head, config, correction
         extra = [correction.site] if correction is not None else []
         self.monitor = RiskMonitor(head, extra, config.activation_dtype, policy.n_action_steps)
-        self.gate = gate if gate is not None else ShieldGate(config.gate)
+        self.value_gate = value_gate
+        if gate is None:
+            gate = ForcedGate() if value_gate is not None else ShieldGate(config.gate)
+        self.gate = gate
         self._experts: dict[str, Any] = {}
         self.reset()
 
@@ -113,6 +138,7 @@ class Shield:
         self._states: list[np.ndarray] = []
         self._risks: list[float] = []
         self._last_action: np.ndarray | None = None
+        self._engaged = self.config.actuators  # the actuators of the current (or next) engagement
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         started = time.perf_counter()
@@ -173,6 +199,7 @@ class Shield:
         if self.monitor.reading is None:
             raise RuntimeError("engage needs at least one step taken since reset (no risk reading yet)")
         self._entry = self.trace[-1]
+        self._engaged = self.config.actuators  # this shield's own actuators (a restored state may differ)
         _note(self._entry, self.gate.engage(steps).event)
         self._on_enter(obs, self.monitor.reading)
 
@@ -184,6 +211,8 @@ class Shield:
         if self._handover is not None:
             entry["mode"] = "handover"
             return self._handover.select_action(obs)
+        if self.value_gate is not None and not self.gate.active and self._retry is None:
+            self._value_decision(obs, entry)
         if self._retry is not None:
             action = self._retry.action(obs)
             if action is not None:
@@ -193,7 +222,7 @@ class Shield:
             self.policy.flush()  # the policy tries again from here, with a new chunk
             entry["mode"] = "retry"  # the shield changed this step: the retry ended on it
             _note(entry, self.gate.release("retry_done").event)
-        remedy = self.gate.active and self.config.actuators.remedies()
+        remedy = self.gate.active and self._engaged.remedies()
         action, record, fresh = self._remedy(obs, entry) if remedy else self._bare(obs, entry)
         reading = self.monitor.push(record, fresh)
         entry |= {"p": reading.p, "ttf": reading.ttf}
@@ -208,12 +237,29 @@ class Shield:
         _note(entry, event.event)
         if event.event == "enter":
             self._on_enter(obs, reading)
-        elif event.event.startswith("exit") and self.config.actuators.remedies():
+        elif event.event.startswith("exit") and self._engaged.remedies():
             self.policy.flush()  # the bare policy resumes at once
         return action
 
+    def _value_decision(self, obs: dict[str, Any], entry: dict[str, Any]) -> None:
+        """The learned gate, before the step at ``obs`` is taken: engage the actuator with the highest
+        predicted gain if it clears the threshold (the branches' engagement point, exactly)."""
+        reading, gate = self.monitor.reading, self.value_gate
+        if reading is None or reading.p < gate.config.min_p:
+            return
+        n = self.config.actuators.num_samples
+        features = self._timed_policy(state_features, self, obs, n)
+        entry["policy_calls"] += n + int(self.correction is not None)
+        arm, gain = gate.decide(features, obs["task"])
+        entry["value_gain"] = round(gain, 4)
+        if arm is None:
+            return
+        self._engaged = dataclasses.replace(self.config.actuators, actuators=(arm,))
+        _note(entry, self.gate.engage(gate.config.budget, f"value:{arm}").event)
+        self._on_enter(obs, reading)
+
     def _on_enter(self, obs: dict[str, Any], reading) -> None:
-        cfg = self.config.actuators
+        cfg = self._engaged
         if cfg.remedies():
             self.policy.flush()  # the remedy acts on the very next step
         elif cfg.uses("halt"):
@@ -289,7 +335,7 @@ class Shield:
         return delta
 
     def _remedy(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        cfg = self.config.actuators
+        cfg = self._engaged
         entry["mode"] = "+".join(a for a in cfg.actuators)
         if cfg.uses("replan"):
             self.policy.flush()
@@ -321,7 +367,7 @@ class Shield:
     def _candidate_change(self, obs: dict[str, Any], task: str) -> float:
         """max |corrected chunk - base chunk| at this observation and the same noise (the candidate action
         gate); infinite where the remedy has no residual to test."""
-        if not self.config.actuators.uses("residual"):
+        if not self._engaged.uses("residual"):
             return float("inf")
         delta = self._delta(task)
         base = self._timed_policy(self.policy.predict_action_chunk, obs)[0]

@@ -32,9 +32,10 @@ import numpy as np
 
 from vlashield.config import atomic_write_bytes, atomic_write_text, config_from_dict, config_to_dict
 
-__all__ = ["ValueGate", "ValueGateConfig", "branch_table"]
+__all__ = ["VALUE_GATE_ARMS", "ValueGate", "ValueGateConfig", "branch_table", "fit_from_branches", "realised"]
 
 SCHEMA = "vlashield.value_gate"
+VALUE_GATE_ARMS = ("residual", "replan", "resample", "retry")  # halt never helps; handover is a ceiling
 
 
 @dataclass
@@ -42,10 +43,14 @@ class ValueGateConfig:
     actuators: tuple[str, ...] = ("residual", "resample", "retry")  # what the gate may engage
     fpr_budget: float = 0.05  # false triggers (at y = 0 states) allowed, per state
     c_grid: tuple[float, ...] = (0.01, 0.1, 1.0)  # logistic regularisation, chosen on validation
+    budget: int = 20  # control steps a remedy stays engaged (the branches' budget)
+    min_p: float = 0.0  # no decision below this risk (saves the features' chunks); set on validation
 
     def validate(self) -> None:
-        if not self.actuators:
-            raise ValueError("a value gate needs at least one actuator")
+        if not self.actuators or not set(self.actuators) <= set(VALUE_GATE_ARMS):
+            raise ValueError(f"a value gate chooses among {list(VALUE_GATE_ARMS)}, got {self.actuators}")
+        if self.budget < 1:
+            raise ValueError(f"budget must be >= 1 step, got {self.budget}")
         if not 0.0 <= self.fpr_budget <= 1.0:
             raise ValueError(f"fpr_budget must lie in [0, 1], got {self.fpr_budget}")
         if not self.c_grid or min(self.c_grid) <= 0:
@@ -182,15 +187,17 @@ class ValueGate:
         best = stacked.argmax(axis=1)
         return best, stacked[np.arange(len(best)), best]
 
-    def decide(self, features: Mapping[str, float], task: str) -> str | None:
-        """The actuator to engage at one state (``state_features``' dict), or None."""
+    def decide(self, features: Mapping[str, float], task: str) -> tuple[str | None, float]:
+        """The actuator to engage at one state (``state_features``' dict), or None; and its gain."""
         if sorted(features) != sorted(self.names):
             self._check_names(list(features))  # names the difference
         best, gain = self.choices(np.array([[features[n] for n in self.names]]), [task])
-        return self.config.actuators[int(best[0])] if gain[0] > self.threshold else None
+        arm = self.config.actuators[int(best[0])] if gain[0] > self.threshold else None
+        return arm, float(gain[0])
 
     def choose_threshold(self, val: Mapping[str, Any]) -> float:
-        """The lowest threshold with false-trigger rate <= ``fpr_budget`` on ``val`` (module doc)."""
+        """The lowest threshold with false-trigger rate <= ``fpr_budget`` on ``val`` (module doc); sets
+        ``config.min_p`` to the lowest risk at which it engages on ``val``."""
         self._check_names(val["names"])
         _, gain = self.choices(val["features"], val["tasks"])
         negatives = np.sort(gain[~np.asarray(val["y"], dtype=bool)])[::-1]
@@ -203,6 +210,9 @@ class ValueGate:
             self.threshold = max(float(negatives[allowed]), 0.0)  # and never at a predicted gain <= 0
         else:
             self.threshold = 0.0
+        fired = gain > self.threshold
+        if "p" in self.names and fired.any():  # the lowest risk it engaged at on val: decide from there
+            self.config.min_p = float(np.asarray(val["features"])[fired, self.names.index("p")].min())
         return self.threshold
 
     # --------------------------------------------------------------------------------------- I/O
@@ -258,3 +268,40 @@ def _log_loss(clf: Any, x: np.ndarray, v: np.ndarray) -> float:
     index = {c: i for i, c in enumerate(clf.classes_)}
     picked = np.array([p[i, index[c]] if c in index else 1e-12 for i, c in enumerate(v)])
     return float(-np.mean(np.log(np.clip(picked, 1e-12, 1.0))))
+
+
+def realised(gate: ValueGate, table: Mapping[str, Any]) -> dict[str, Any]:
+    """What ``gate`` would have done at ``table``'s states: the mean realised value per state (the value
+    of the engaged actuator, 0 where it does not engage), triggers, false triggers (y = 0) and the arms."""
+    best, gain = gate.choices(table["features"], table["tasks"])
+    p = np.asarray(table["features"])[:, gate.names.index("p")] if "p" in gate.names else None
+    fired = gain > gate.threshold
+    if p is not None:
+        fired &= p >= gate.config.min_p
+    arms = [gate.config.actuators[int(b)] for b in best]
+    value = np.array([table["value"][a][i] if f else 0 for i, (a, f) in enumerate(zip(arms, fired))])
+    negatives = ~np.asarray(table["y"], dtype=bool)
+    return {
+        "states": len(value),
+        "mean_value": float(value.mean()),
+        "rescues": int((value > 0).sum()),
+        "harms": int((value < 0).sum()),
+        "triggers": int(fired.sum()),
+        "false_triggers": int((fired & negatives).sum()),
+        "negatives": int(negatives.sum()),
+        "arms": {a: int(sum(f and b == a for f, b in zip(fired, arms))) for a in gate.config.actuators},
+    }
+
+
+def fit_from_branches(
+    fit_rows: Sequence[Mapping[str, Any]], val_rows: Sequence[Mapping[str, Any]], config: ValueGateConfig
+) -> tuple[ValueGate, dict[str, Any]]:
+    """A value gate fit on one set of branches, C and threshold chosen on another (``read_branches``
+    rows of disjoint episodes); returns the gate and its validation figures."""
+    fit = branch_table(fit_rows, config.actuators)
+    val = branch_table(val_rows, config.actuators)
+    if set(fit["episodes"]) & set(val["episodes"]):
+        raise ValueError("the fitting and validation branches share episodes; branch disjoint splits")
+    gate = ValueGate(config).fit(fit, val)
+    gate.choose_threshold(val)
+    return gate, {"fit_states": len(fit["episodes"]), "threshold": gate.threshold, "val": realised(gate, val)}
