@@ -266,3 +266,35 @@ def test_a_value_gated_shield_decides_from_its_features_without_moving_the_polic
         from vlashield.shield import Shield
 
         Shield(policy, always.head, always.config, always.correction)
+
+
+def test_fit_value_gate_learns_from_one_split_chooses_on_another_and_refuses_foreign_branches(
+    branched, tmp_path, capsys
+):
+    ds, root, _ = branched
+    argv = ["branch", str(ds.path), "--shield", str(root / "shield"), "--split", "train", "--states", "1"]
+    assert (
+        main([*argv, "--actuators", "residual,retry", "--budget", "3", "--out", str(tmp_path / "train")]) == 0
+    )
+    fit = ["fit-value-gate", "--branches", str(tmp_path / "train"), "--shield", str(root / "shield")]
+    fit += ["--actuators", "residual,retry", "--policy", ds.manifest["config"]["policy"]]
+    assert main([*fit, "--val", str(root / "out"), "--out", str(tmp_path / "gated")]) == 0
+    figures = json.loads((tmp_path / "gated" / "value_gate_fit.json").read_text())
+    assert figures["val"]["states"] == 2 and figures["fit_states"] == 2
+    meta = json.loads((tmp_path / "gated" / "shield.json").read_text())
+    assert meta["config"]["value_gate"] and meta["config"]["actuators"]["actuators"] == ["residual", "retry"]
+    assert (
+        main([*fit, "--val", str(tmp_path / "train"), "--out", str(tmp_path / "x")]) == 2
+    )  # shared episodes
+    other = tmp_path / "other"
+    (other).mkdir()
+    for f in (root / "shield").rglob("*"):
+        if f.is_file():
+            (other / f.relative_to(root / "shield")).parent.mkdir(parents=True, exist_ok=True)
+            (other / f.relative_to(root / "shield")).write_bytes(f.read_bytes())
+    (other / "shield.json").write_text(
+        (other / "shield.json").read_text().replace('"alpha": 1.0', '"alpha": 0.5')
+    )
+    fit[fit.index(str(root / "shield"))] = str(other)
+    assert main([*fit, "--val", str(root / "out"), "--out", str(tmp_path / "y")]) == 2
+    assert "made with another shield" in capsys.readouterr().err

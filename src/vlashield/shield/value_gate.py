@@ -23,6 +23,7 @@ corrector has no residual change) is imputed with its training mean. Saved as
 from __future__ import annotations
 
 import json
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +33,15 @@ import numpy as np
 
 from vlashield.config import atomic_write_bytes, atomic_write_text, config_from_dict, config_to_dict
 
-__all__ = ["VALUE_GATE_ARMS", "ValueGate", "ValueGateConfig", "branch_table", "fit_from_branches", "realised"]
+__all__ = [
+    "VALUE_GATE_ARMS",
+    "ValueGate",
+    "ValueGateConfig",
+    "branch_table",
+    "engagement_value",
+    "fit_from_branches",
+    "realised",
+]
 
 SCHEMA = "vlashield.value_gate"
 VALUE_GATE_ARMS = ("residual", "replan", "resample", "retry")  # halt never helps; handover is a ceiling
@@ -60,7 +69,7 @@ class ValueGateConfig:
 def branch_table(rows: Sequence[Mapping[str, Any]], actuators: Sequence[str]) -> dict[str, Any]:
     """Branch rows (``read_branches``) -> one entry per state that has a bare branch and every actuator's:
     ``features`` (S, F) float64 (NaN where absent), ``names`` (F,), ``tasks`` (S,), ``episodes`` (S,),
-    ``y`` (S,) bool, ``value`` {actuator: (S,) int in {-1, 0, 1}}."""
+    ``y`` (S,) bool, ``bare_success`` (S,) bool, ``value`` {actuator: (S,) int in {-1, 0, 1}}."""
     by_state: dict[tuple[str, int], dict[str, Mapping[str, Any]]] = {}
     for r in rows:
         by_state.setdefault((r["episode"], int(r["step"])), {})[r["arm"]] = r
@@ -75,6 +84,7 @@ def branch_table(rows: Sequence[Mapping[str, Any]], actuators: Sequence[str]) ->
         "tasks": [arms["bare"]["task"] for arms in states],
         "episodes": [arms["bare"]["episode"] for arms in states],
         "y": np.array([bool(arms["bare"]["y"]) for arms in states]),
+        "bare_success": np.array([bool(arms["bare"]["success"]) for arms in states]),
         "value": {
             a: np.array([int(arms[a]["success"]) - int(arms["bare"]["success"]) for arms in states])
             for a in actuators
@@ -270,27 +280,42 @@ def _log_loss(clf: Any, x: np.ndarray, v: np.ndarray) -> float:
     return float(-np.mean(np.log(np.clip(picked, 1e-12, 1.0))))
 
 
-def realised(gate: ValueGate, table: Mapping[str, Any]) -> dict[str, Any]:
-    """What ``gate`` would have done at ``table``'s states: the mean realised value per state (the value
-    of the engaged actuator, 0 where it does not engage), triggers, false triggers (y = 0) and the arms."""
-    best, gain = gate.choices(table["features"], table["tasks"])
-    p = np.asarray(table["features"])[:, gate.names.index("p")] if "p" in gate.names else None
-    fired = gain > gate.threshold
-    if p is not None:
-        fired &= p >= gate.config.min_p
-    arms = [gate.config.actuators[int(b)] for b in best]
-    value = np.array([table["value"][a][i] if f else 0 for i, (a, f) in enumerate(zip(arms, fired))])
+def engagement_value(arms: Sequence[str | None], table: Mapping[str, Any]) -> dict[str, Any]:
+    """What engaging ``arms[i]`` (None: nothing) at each of ``table``'s states realises: the mean value per
+    state with Newcombe's paired interval (success with the rule vs bare), rescues, harms, triggers, false
+    triggers (at y = 0 states) and triggers per actuator."""
+    from vlashield.evaluation.stats import paired_difference_interval
+
+    bare = np.asarray(table["bare_success"], dtype=bool)
+    value = np.array([table["value"][a][i] if a is not None else 0 for i, a in enumerate(arms)])
+    fired = np.array([a is not None for a in arms])
     negatives = ~np.asarray(table["y"], dtype=bool)
+    rescues, harms = int((value > 0).sum()), int((value < 0).sum())
+    both = int((bare & (value == 0)).sum())
+    n = len(value)
     return {
-        "states": len(value),
+        "states": n,
         "mean_value": float(value.mean()),
-        "rescues": int((value > 0).sum()),
-        "harms": int((value < 0).sum()),
+        "value_ci95": list(paired_difference_interval(both, rescues, harms, n - both - rescues - harms)),
+        "rescues": rescues,
+        "harms": harms,
         "triggers": int(fired.sum()),
         "false_triggers": int((fired & negatives).sum()),
         "negatives": int(negatives.sum()),
-        "arms": {a: int(sum(f and b == a for f, b in zip(fired, arms))) for a in gate.config.actuators},
+        "arms": dict(Counter(a for a in arms if a is not None)),
     }
+
+
+def realised(gate: ValueGate, table: Mapping[str, Any]) -> dict[str, Any]:
+    """:func:`engagement_value` of ``gate``'s decisions at ``table``'s states, as the shield takes them
+    (no decision below ``min_p``)."""
+    best, gain = gate.choices(table["features"], table["tasks"])
+    fired = gain > gate.threshold
+    if "p" in gate.names:
+        fired &= np.asarray(table["features"])[:, gate.names.index("p")] >= gate.config.min_p
+    return engagement_value(
+        [gate.config.actuators[int(b)] if f else None for b, f in zip(best, fired)], table
+    )
 
 
 def fit_from_branches(
