@@ -130,16 +130,13 @@ class _Brancher:
     def replay(self, e: dict[str, Any], step: int):
         """The episode up to ``step`` (exclusive); returns env, obs, the simulator, policy and monitor
         states."""
+        from vlashield.rollout.replay import replay_stored
+
         env = self.envs(e["task"], e["variant"])
-        obs, _ = env.reset(int(e["seed"]))
         self.policy.reset(int(e["seed"]))
         self.monitor.reset()
         stored = self.dataset.episode_steps(e, "action")
-        for t in range(step):
-            action = self._act(obs, None)
-            if not np.allclose(action.astype(np.float32), stored[t], atol=1e-5):
-                raise RuntimeError(f"replay of {e['id']} diverged from the stored episode at step {t}")
-            obs, *_ = env.step(action)
+        obs = replay_stored(env, lambda o: self._act(o, None), e, stored, step)
         state = {
             "policy": self.policy.get_state(),
             "monitor": self.monitor.get_state(),

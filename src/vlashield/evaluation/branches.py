@@ -61,7 +61,6 @@ __all__ = [
 SCHEMA = "vlashield.branches"
 SHARD_SCHEMA = "vlashield.branches.shard"
 BARE = "bare"
-ATOL = 1e-5  # replayed vs stored float32 actions (the rescue test's tolerance)
 
 
 @dataclass
@@ -141,19 +140,15 @@ class BranchWorker:
 
     def run(self, e: dict[str, Any], step: int, arms: list[str]) -> list[dict[str, Any]]:
         """Replay episode ``e`` to ``step``, branch every arm of ``arms`` from there, commit each."""
+        from vlashield.rollout.replay import REPLAY_ATOL, replay_stored
         from vlashield.shield.features import state_features
 
         replay = self.shields[BARE]
         env = self.envs(e["task"], e["variant"])
-        obs, _ = env.reset(int(e["seed"]))
         replay.reset(int(e["seed"]))
         stored = self.dataset.episode_steps(e, "action")
         labels = self.dataset.episode_steps(e, "y")
-        for t in range(step):
-            action = replay.select_action(obs)
-            if not np.allclose(action.astype(np.float32), stored[t], atol=ATOL):
-                raise RuntimeError(f"the replay of {e['id']} left the stored episode at step {t}")
-            obs, *_ = env.step(action)
+        obs = replay_stored(env, replay.select_action, e, stored, step)
         snapshot, state = env.snapshot(), replay.get_state()
         features = state_features(replay, obs, replay.config.actuators.num_samples)
         rows = []
@@ -172,7 +167,9 @@ class BranchWorker:
                     success = bool(terminated)
                     break
             trace = shield.trace[step:]
-            same = len(actions) == len(stored) - step and np.allclose(actions, stored[step:], atol=ATOL)
+            same = len(actions) == len(stored) - step and np.allclose(
+                actions, stored[step:], atol=REPLAY_ATOL
+            )
             if arm == BARE and (success != bool(e["success"]) or not same):
                 raise RuntimeError(
                     f"the bare branch of {e['id']} at step {step} does not reproduce the stored episode: "

@@ -1,8 +1,10 @@
-"""Counterfactual replays from saved simulator states, and episode labelling built on them."""
+"""Counterfactual replays from saved simulator states, episode labelling built on them, and the replay
+of a stored episode from its seed (where the rescue test and the branches restore from)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -12,7 +14,29 @@ from vlashield.policies.scripted import ScriptedExpert
 from vlashield.rollout.episode import Trajectory
 from vlashield.rollout.labels import EpisodeOutcome, LabelConfig, classify_episode, step_labels
 
-__all__ = ["CounterfactualReplayer", "label_trajectory", "replayer_for"]
+__all__ = ["REPLAY_ATOL", "CounterfactualReplayer", "label_trajectory", "replay_stored", "replayer_for"]
+
+REPLAY_ATOL = 1e-5  # replayed vs stored float32 actions
+
+
+def replay_stored(
+    env: Any,
+    act: Callable[[dict[str, Any]], np.ndarray],
+    episode: dict[str, Any],
+    stored: np.ndarray,
+    steps: int,
+) -> dict[str, Any]:
+    """Reset ``env`` to ``episode``'s seed and take its first ``steps`` steps with ``act`` (the frozen
+    policy, reset by the caller), checking each action against the ``stored`` (T, A) ones; returns the
+    observation at ``steps``. A replay that leaves the stored episode is an error: its seed does not
+    reproduce it (another policy, or a collection whose chunk noise was not keyed on the step)."""
+    obs, _ = env.reset(int(episode["seed"]))
+    for t in range(steps):
+        action = act(obs)
+        if not np.allclose(np.asarray(action, dtype=np.float32), stored[t], atol=REPLAY_ATOL):
+            raise RuntimeError(f"the replay of {episode['id']} left the stored episode at step {t}")
+        obs, *_ = env.step(action)
+    return obs
 
 
 class CounterfactualReplayer:

@@ -3,10 +3,13 @@ itself a policy (``reset(seed)``, ``select_action(obs)``).
 
 One control step t of :meth:`Shield.select_action`:
 
+0. (value gate only) decide before acting: at p_{t-1} >= its floor, the learned gate reads the state's
+   features and engages the actuator with the highest predicted gain, or none;
 1. act: recovery mode inactive -> the policy's own action (its sites read); active -> the actuators
    (:mod:`vlashield.shield.actuators`) produce it;
 2. read: the record of the chunk behind that action goes to the :class:`RiskMonitor` -> p_t, z_t, TTF;
-3. decide: the :class:`ShieldGate` updates with p_t and sets the mode for step t+1; when a remedy
+3. decide: the :class:`ShieldGate` (a value gate's :class:`ForcedGate`: its engagement's countdown)
+   updates with p_t and sets the mode for step t+1; when a remedy
    (residual, replan, resample) enters or exits, the policy's queue is flushed, so the change acts on the
    very next step; retry, halt and handover take over from the next step.
 
