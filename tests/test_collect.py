@@ -40,6 +40,31 @@ def test_collects_labelled_episodes_with_activations(tiny_policy_dir, tmp_path):
     assert "image.corner" not in ds.shards[0].steps
 
 
+def test_vision_sites_are_captured_and_stored_like_expert_sites(tiny_policy_dir, tmp_path):
+    sites = ("expert.layer.5", "vision.layer.0", "vision.out")
+    cfg = C.CollectConfig(
+        policy=tiny_policy_dir, tasks=("push",), variants={"image_blur/continuous": 1}, sites=sites
+    )
+    C.collect(cfg, tmp_path / "d", workers=0)
+    ds = RolloutDataset(tmp_path / "d", verify=True)  # checksums cover the vision arrays too
+    assert set(ds.sites) == set(sites)
+    (e,) = ds.episodes
+    new_chunk = ds.episode_steps(e, "new_chunk")
+    for site in sites:
+        act = ds.episode_steps(e, f"act.{site}")
+        assert (
+            act.shape == (e["length"], ds.sites[site]) and act.dtype == np.float16 and np.isfinite(act).all()
+        )
+        assert not np.any(act[1:] != act[:-1], axis=1)[~new_chunk[1:]].any()  # one record per chunk
+
+
+def test_the_vision_preset_names_sites_the_shipped_policy_has():
+    from vlashield.policies.factory import load_policy
+
+    sites = load_policy("pretrained").sites
+    assert set(C.PRESETS["vision"].sites) <= set(sites) and "vision.out" in C.PRESETS["vision"].sites
+
+
 def test_labels_agree_with_recomputation(tiny_policy_dir, tmp_path):
     C.collect(small_config(tiny_policy_dir), tmp_path / "d", workers=0)
     ds = RolloutDataset(tmp_path / "d")

@@ -60,15 +60,21 @@ def test_read_step_selects_one_firing(policy):
     assert not torch.allclose(m, a) and not torch.allclose(m, b)
 
 
-def test_zero_delta_is_bit_identical_and_nonzero_changes_actions(policy):
+@pytest.mark.parametrize("site", ["expert.layer.3", "vision.layer.0", "vision.out"])
+def test_zero_delta_is_bit_identical_and_nonzero_changes_actions(policy, site):
+    """At expert and vision sites alike (the vision encoder's own layers and the visual tokens)."""
+    width = policy.sites[site].width
     policy.reset(3)
-    base = policy.predict_action_chunk(observation())[0]
-    with policy.write("expert.layer.3", torch.zeros(32)):
+    with policy.read([site]) as capture:
+        base = policy.predict_action_chunk(observation())[0]
+    read = capture.latest()[site]
+    assert read.shape == (1, width) and torch.isfinite(read).all()
+    with policy.write(site, torch.zeros(width)):
         policy.reset(3)
         same = policy.predict_action_chunk(observation())[0]
     np.testing.assert_array_equal(base, same)
     # (a constant vector would be invisible: every LayerNorm downstream subtracts the feature mean)
-    with policy.write("expert.layer.3", torch.randn(32, generator=torch.Generator().manual_seed(0))):
+    with policy.write(site, torch.randn(width, generator=torch.Generator().manual_seed(0))):
         policy.reset(3)
         moved = policy.predict_action_chunk(observation())[0]
     assert np.abs(moved - base).max() > 1e-4

@@ -48,6 +48,7 @@ from vlashield.rollout.dataset import RolloutDataset
 __all__ = [
     "format_rate",
     "held_out_episodes",
+    "layer_quotas",
     "phase2_markdown",
     "run_fit_subspace",
     "run_potent",
@@ -75,8 +76,9 @@ def _equal_size(masks: dict[str, np.ndarray], seed: int = 0) -> tuple[dict[str, 
     return out, size
 
 
-def _layer_quotas(data: StepData, masks: dict[str, np.ndarray]) -> dict[str, Any]:
-    """Figure 4's figures: per captured site, its aperture and each class's quota at equal class sizes."""
+def layer_quotas(data: StepData, masks: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Figure 4's figures: per captured site, its aperture and each class's quota at equal class sizes
+    (``masks``: class -> (N,) step mask of ``data``; classes under MIN_STEPS steps are left out)."""
     equal, size = _equal_size(masks)
     out: dict[str, Any] = {"steps_per_class": size, "layers": {}}
     for site, h in data.acts.items():
@@ -113,7 +115,7 @@ def run_fit_subspace(
         {n: c.C_ for n, c in conceptors.items()},
     )
     corrector.save_pretrained(run / "corrector")
-    layers = _layer_quotas(train, masks)
+    layers = layer_quotas(train, masks)
     plots.plot_conceptor_quota(
         layers["layers"], layers["steps_per_class"], run / "figure4_conceptor_quota.png"
     )

@@ -102,6 +102,19 @@ PRESETS: dict[str, CollectConfig] = {
     # variant), 790 layouts, seeds from 3,000,000, disjoint from every seed used to train the policy, tune
     # strengths or collect ``quick``; split 45 / 20 / 35 % for >= 150 test episodes and >= 60 failures
     "eval": CollectConfig(variants=_mix(nominal=4, each=14), seed=3_000_000),
+    # vision-encoder sites beside the expert ones (issue 16: conceptors, corrections and the rescue test at
+    # the vision encoder), the continuous families weighted to the vision-upstream ones: 30 episodes per
+    # task, seeds from 7,100,000 (benchmarks/vision_sites.py)
+    "vision": CollectConfig(
+        variants={
+            "nominal": 6,
+            "action_noise/continuous": 4,
+            "image_blur/continuous": 10,
+            "camera_shift/continuous": 10,
+        },
+        seed=7_100_000,
+        sites=(*(f"expert.layer.{k}" for k in (3, 4, 5, 8, 9, 10)), "vision.layer.1", "vision.out"),
+    ),
     # the paper's scale, ~5,000 episodes (100 nominal + 82 of each variant per task), for a cluster
     "paper": CollectConfig(variants=_mix(nominal=100, each=82)),
 }
