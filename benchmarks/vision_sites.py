@@ -88,8 +88,10 @@ def main() -> None:
             ),
         )
         rescue[site] = m["rescue"]
+    probes = read_metrics(Path(args.run), "probes", "vla-shield probe")
     result = {
         "data": dataset.provenance() | {"sites": list(dataset.sites)},
+        "probe_val_auc": {site: probes[site]["val"]["all"] for site in dataset.sites if site in probes},
         "conceptor_quota_by_family": quotas,
         "rescue": rescue,
         "seconds": round(time.time() - started),

@@ -298,3 +298,47 @@ def test_fit_value_gate_learns_from_one_split_chooses_on_another_and_refuses_for
     fit[fit.index(str(root / "shield"))] = str(other)
     assert main([*fit, "--val", str(root / "out"), "--out", str(tmp_path / "y")]) == 2
     assert "made with another shield" in capsys.readouterr().err
+
+
+def _domain_records(n, seed):
+    """Records whose vision site carries the domain (upstream steps shifted along one direction) and whose
+    expert site is noise: the router must read the vision site to route."""
+    rng = np.random.default_rng(seed)
+    domain = rng.integers(0, 2, n)
+    vision = rng.normal(0, 1, (n, 8)) + 1.5 * domain[:, None] * np.eye(8)[0]
+    return {"expert.layer.8": rng.normal(0, 1, (n, 6)), "vision.out": vision}, domain
+
+
+def test_domain_routing_sends_synthetic_cases_to_the_site_that_can_fix_them(tmp_path):
+    from vlashield.shield.routing import DomainRouter, domain_labels, routing_quality
+
+    assert domain_labels(["action_noise", "joint_noise", "image_blur", "camera_shift"]).tolist() == [
+        0,
+        0,
+        1,
+        1,
+    ]
+    with pytest.raises(ValueError, match="no failure domain"):
+        domain_labels(["nominal"])
+    router = DomainRouter().fit(*_domain_records(400, 0), *_domain_records(200, 1))
+    acts, domain = _domain_records(400, 2)
+    q = routing_quality(router, acts, domain)
+    assert q["accuracy"] > 0.7 and q["auc"] > 0.8
+    upstream = {"expert.layer.8": np.zeros(6), "vision.out": 4.0 * np.eye(8)[0]}
+    expert = {"expert.layer.8": np.zeros(6), "vision.out": -4.0 * np.eye(8)[0]}
+    assert router.route(upstream) == ("vision_upstream", "vision.out")
+    assert router.route(expert) == ("action_expert", "expert.layer.8")
+    blind = DomainRouter().fit(
+        {"expert.layer.8": _domain_records(400, 0)[0]["expert.layer.8"]},
+        _domain_records(400, 0)[1],
+        {"expert.layer.8": _domain_records(200, 1)[0]["expert.layer.8"]},
+        _domain_records(200, 1)[1],
+    )
+    assert routing_quality(blind, acts, domain)["auc"] < 0.6  # the expert site alone does not know
+    router.save_pretrained(tmp_path / "r")
+    back = DomainRouter.from_pretrained(tmp_path / "r")
+    np.testing.assert_allclose(back.p_upstream(acts), router.p_upstream(acts), rtol=1e-12)
+    with pytest.raises(ValueError, match=r"vision.out: records must be \(N, 8\)"):
+        back.p_upstream({"expert.layer.8": np.zeros(6), "vision.out": np.zeros(7)})
+    with pytest.raises(ValueError, match="NaN"):
+        back.p_upstream({"expert.layer.8": np.full(6, np.nan), "vision.out": np.zeros(8)})

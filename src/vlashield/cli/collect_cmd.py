@@ -9,7 +9,13 @@ from rich.table import Table
 
 from vlashield.cli.common import add_task_options, out, with_progress
 
-PRESET_NAMES = ("smoke", "quick", "eval", "vision", "paper")  # rollout.collect.PRESETS (tested), not imported here
+PRESET_NAMES = (
+    "smoke",
+    "quick",
+    "eval",
+    "vision",
+    "paper",
+)  # rollout.collect.PRESETS (tested), not imported here
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:

@@ -24,7 +24,7 @@ episode seed), for episodes of ``families`` (``max_episodes``: the first of a se
 Storage (schema ``vlashield.branches``): ``OUT/branches.json`` (config, shield id, policy fingerprint,
 dataset provenance) and one :class:`~vlashield.rollout.store.EpisodeStore` shard per worker,
 ``OUT/shards/shard-<i>/``: a row per branch (episode, step, arm, outcome, features) with its steps
-(``action`` (T, 4) float32, ``p`` (T,) float32, NaN where the shield read no risk, ``acted`` (T,) bool).
+(``action`` (T, A) float32, ``p`` (T,) float32, NaN where the shield read no risk, ``acted`` (T,) bool).
 A killed run resumes: committed branches are kept, the rest of a point is redone. Runs on the shared
 worker pool (Ray).
 """
@@ -194,7 +194,7 @@ class BranchWorker:
                 "y": bool(labels[step]),  # the stored label at the state: failure within H steps
             } | {f"f.{k}": float(v) for k, v in features.items()}
             steps = {
-                "action": np.stack(actions) if actions else np.zeros((0, 4), np.float32),
+                "action": np.stack(actions) if actions else np.zeros((0, stored.shape[1]), np.float32),
                 "p": np.array([s.get("p", np.nan) for s in trace], dtype=np.float32),
                 "acted": np.array([s["mode"] not in ("bare", "unshielded") for s in trace], dtype=bool),
             }
