@@ -236,14 +236,19 @@ def test_a_value_gated_shield_decides_from_its_features_without_moving_the_polic
 
     _, root, _ = branched
     arms = ("residual", "retry")
-    gate = ValueGate(ValueGateConfig(actuators=arms, budget=3)).fit(
-        branch_table(read_branches(root / "out"), arms)
-    )
+    table = branch_table(read_branches(root / "out"), arms)
+    rng = np.random.default_rng(0)  # the shield's feature names, values that include rescues
+    names, n = table["names"], 60
+    table |= {"features": rng.normal(0, 1, (n, len(names))), "tasks": ["push"] * n, "y": np.ones(n, bool)}
+    table |= {"episodes": [f"e{i}" for i in range(n)], "bare_success": np.zeros(n, bool)}
+    table["value"] = {a: rng.integers(-1, 2, n) for a in arms}
+    gate = ValueGate(ValueGateConfig(actuators=arms, budget=3)).fit(table)
     policy = load_policy(tiny_policy_dir)
     envs = EpisodeEnvs(policy)
     bare = run_episode(envs("push", "action_noise/continuous"), policy, seed=11)
 
-    gate.threshold = float("inf")  # decides at every step, never engages
+    gate.threshold = 0.99  # asked at every step (its models saw rescues), engages nowhere
+    assert gate.can_engage
     never = with_value_gate(root / "shield", gate, root / "never", policy)
     traj = run_episode(envs("push", "action_noise/continuous"), never, seed=11)
     np.testing.assert_array_equal(
@@ -258,10 +263,17 @@ def test_a_value_gated_shield_decides_from_its_features_without_moving_the_polic
     assert always.config.value_gate and always.value_gate.threshold == float("-inf")
     assert always.config.actuators.actuators == arms
     run_episode(envs("push", "action_noise/continuous"), always, seed=11)
-    first = always.trace[1]["event"]
+    first = always.trace[1]["event"].split(";")[0]
     assert (
         first.startswith("enter:value:") and first.split(":")[2] in arms and always.trace[1]["mode"] != "bare"
     )
+    table["value"] = {a: rng.integers(-1, 1, n) for a in arms}  # no rescue anywhere: nothing to ask
+    mute = ValueGate(ValueGateConfig(actuators=arms, budget=3)).fit(table)
+    mute.threshold = 0.0
+    assert not mute.can_engage
+    quiet = with_value_gate(root / "shield", mute, root / "mute", policy)
+    run_episode(envs("push", "action_noise/continuous"), quiet, seed=11)
+    assert not any("value_gain" in e for e in quiet.trace)  # no features computed
     with pytest.raises(ValueError, match="pass both or neither"):
         from vlashield.shield import Shield
 

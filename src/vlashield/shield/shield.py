@@ -248,8 +248,8 @@ class Shield:
         """The learned gate, before the step at ``obs`` is taken: engage the actuator with the highest
         predicted gain if it clears the threshold (the branches' engagement point, exactly)."""
         reading, gate = self.monitor.reading, self.value_gate
-        if reading is None or reading.p < gate.config.min_p:
-            return
+        if reading is None or reading.p < gate.config.min_p or not gate.can_engage:
+            return  # (a gate that cannot engage anywhere is not asked, and its features are not computed)
         n = self.config.actuators.num_samples
         features = self._timed_policy(state_features, self, obs, n)
         entry["policy_calls"] += n + int(self.correction is not None)

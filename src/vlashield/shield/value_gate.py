@@ -190,6 +190,12 @@ class ValueGate:
         x = self._inputs(features, tasks)
         return {a: m.gain(x) for a, m in self._models.items()}
 
+    @property
+    def can_engage(self) -> bool:
+        """Whether any state could engage: a gain is an expectation over a model's values, so it never
+        exceeds the largest value the model was fit on (a model that saw no rescue never predicts > 0)."""
+        return any(float(m.classes.max()) > self.threshold for m in self._models.values())
+
     def choices(self, features: np.ndarray, tasks: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         """The best actuator per state (S,) (index into ``config.actuators``) and its gain (S,)."""
         g = self.gains(features, tasks)
