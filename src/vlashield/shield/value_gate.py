@@ -12,7 +12,9 @@ fit on), the lowest threshold whose *false-trigger rate* (triggers at states wit
 within H steps, over such states; the closed loop's per-step FPR) is at most ``fpr_budget`` for a new
 state exchangeable with them (the split-conformal rank), and never below 0 (a predicted gain <= 0
 never engages). The
-regularisation C is chosen on the same validation branches by log loss, from a small grid.
+regularisation C is chosen on the same validation branches by log loss, from a small grid. ``min_p`` is
+the lowest risk at which it engaged on validation (1.0 if it never did): below it the shield does not
+ask (the features cost N + 1 chunk computations per step).
 
 Inputs are validated: feature names must match the fitted ones; a NaN feature (a shield without a
 corrector has no residual change) is imputed with its training mean. Saved as
@@ -213,7 +215,7 @@ class ValueGate:
 
     def choose_threshold(self, val: Mapping[str, Any]) -> float:
         """The lowest threshold with false-trigger rate <= ``fpr_budget`` on ``val`` (module doc); sets
-        ``config.min_p`` to the lowest risk at which it engages on ``val``."""
+        ``config.min_p`` to the lowest risk at which it engages on ``val`` (1.0 if it never does)."""
         self._check_names(val["names"])
         _, gain = self.choices(val["features"], val["tasks"])
         negatives = np.sort(gain[~np.asarray(val["y"], dtype=bool)])[::-1]
@@ -227,8 +229,9 @@ class ValueGate:
         else:
             self.threshold = 0.0
         fired = gain > self.threshold
-        if "p" in self.names and fired.any():  # the lowest risk it engaged at on val: decide from there
-            self.config.min_p = float(np.asarray(val["features"])[fired, self.names.index("p")].min())
+        if "p" in self.names:  # the lowest risk it engaged at on val: decide from there (never: at p = 1)
+            p = np.asarray(val["features"])[fired, self.names.index("p")]
+            self.config.min_p = float(p.min()) if fired.any() else 1.0
         return self.threshold
 
     # --------------------------------------------------------------------------------------- I/O
