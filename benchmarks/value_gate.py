@@ -19,7 +19,8 @@ by layout, so no layout is in two), all made with the shield folder BASE.
    each ``--compare`` arm's pairs (e.g. the hysteresis gate chosen by tune-shield) on the same pairs.
 4. ``benchmarks/results/value_gate.json`` and ``value_gate.png`` (realised value per actuator by risk).
 
-Targets (issue 16): mean Delta SR > 0 on every family where the test branches show a positive value,
+Targets (issue 16): mean Delta SR > 0 on every family where the test branches show a positive value of an
+actuator the gate may engage (the handover is a ceiling, not one of them),
 per-step FPR <= 0.05, nominal SR within 0.02 of base, and above the best hysteresis gate's mean Delta SR
 on the same pairs; over all perturbed families mean Delta SR >= +0.10 at FPR <= 0.05.
 """
@@ -189,10 +190,10 @@ def main() -> None:
             "all": versus(pairs, other),
             **{f: versus([p for p in pairs if p["family"] == f], other) for f in FAMILIES},
         }
-    positive = [  # families where some actuator has a positive value on the test branches
+    positive = [  # families where an actuator the gate may engage has a positive value on the test branches
         f
         for f, v in result["offline_test"]["families"].items()
-        if max(x["mean_value"] for k, x in v.items() if k.startswith("always_")) > 0
+        if max(v[f"always_{a}"]["mean_value"] for a in gate.config.actuators) > 0
     ]
     perturbed = [rows[f] for f in PERTURBED if f in rows]
     mean_delta = float(np.mean([r["delta_sr"] for r in perturbed]))
