@@ -37,12 +37,12 @@ import numpy as np
 
 from vlashield.config import atomic_write_text
 from vlashield.envs.perturbations import FAMILIES
-from vlashield.evaluation.branches import branch_manifest, read_branches
+from vlashield.evaluation.branches import branch_manifest, fit_value_shield, read_branches
 from vlashield.evaluation.closed_loop import EVAL_SEED, ClosedLoopConfig, evaluate_shield, read_jsonl
 from vlashield.evaluation.stats import mcnemar_exact
 from vlashield.policies.factory import load_policy
-from vlashield.shield import ValueGateConfig, load_shield, with_value_gate
-from vlashield.shield.value_gate import branch_table, engagement_value, fit_from_branches, realised
+from vlashield.shield import ValueGateConfig, load_shield
+from vlashield.shield.value_gate import branch_table, engagement_value, realised
 
 PERTURBED = [f for f in FAMILIES if f != "nominal"]
 
@@ -155,10 +155,10 @@ def main() -> None:
     started, out, root = time.time(), Path(args.out), Path(args.branches)
     policy = load_policy(args.policy)
     base = load_shield(args.shield, policy)
-    budget = branch_manifest(root / "train")["config"]["budget"]
-    config = ValueGateConfig(actuators=tuple(args.actuators.split(",")), budget=budget)
-    gate, fit = fit_from_branches(read_branches(root / "train"), read_branches(root / "val"), config)
-    with_value_gate(args.shield, gate, out / "value" / "shield", policy)
+    config = ValueGateConfig(actuators=tuple(args.actuators.split(",")))
+    gate, fit = fit_value_shield(
+        root / "train", root / "val", args.shield, out / "value" / "shield", policy, config
+    )
     test = branch_table(
         read_branches(root / "test"), tuple(branch_manifest(root / "test")["config"]["actuators"])
     )

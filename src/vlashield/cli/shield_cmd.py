@@ -223,22 +223,14 @@ def run_branch(args: argparse.Namespace) -> int:
 
 
 def run_fit_value_gate(args: argparse.Namespace) -> int:
-    from vlashield.cli.common import write_json
-    from vlashield.evaluation.branches import branch_manifest, read_branches
-    from vlashield.evaluation.closed_loop import shield_id
+    from vlashield.evaluation.branches import fit_value_shield
     from vlashield.policies.factory import load_policy
-    from vlashield.shield import ValueGateConfig, with_value_gate
-    from vlashield.shield.value_gate import fit_from_branches
+    from vlashield.shield import ValueGateConfig
 
-    made = [branch_manifest(args.branches), branch_manifest(args.val)]
-    if any(m["shield"] != shield_id(Path(args.shield)) for m in made):
-        raise ValueError(f"the branches were made with another shield than {args.shield}")
-    budget = made[0]["config"]["budget"]
-    config = ValueGateConfig(actuators=tuple(args.actuators), fpr_budget=args.fpr_budget, budget=budget)
-    gate, figures = fit_from_branches(read_branches(args.branches), read_branches(args.val), config)
-    policy = load_policy(args.policy)
-    with_value_gate(args.shield, gate, args.out, policy)
-    write_json(Path(args.out) / "value_gate_fit.json", figures)
+    config = ValueGateConfig(actuators=tuple(args.actuators), fpr_budget=args.fpr_budget)
+    gate, figures = fit_value_shield(
+        args.branches, args.val, args.shield, args.out, load_policy(args.policy), config
+    )
     v = figures["val"]
     out.print(
         f"value gate: threshold {gate.threshold:.3f}, min p {gate.config.min_p:.3f}; on val "

@@ -54,6 +54,7 @@ __all__ = [
     "branch_markdown",
     "branch_points",
     "branch_summary",
+    "fit_value_shield",
     "read_branches",
     "run_branches",
 ]
@@ -372,3 +373,22 @@ def run_branches(
     atomic_write_text(out / "branch_summary.json", json.dumps(summary, indent=2) + "\n")
     atomic_write_text(out / "branch_summary.md", branch_markdown(summary))
     return summary
+
+
+def fit_value_shield(
+    fit: str | Path, val: str | Path, shield_dir: str | Path, out: str | Path, policy: Any, config: Any
+) -> tuple[Any, dict[str, Any]]:
+    """The shield folder ``shield_dir`` gated by a value gate fit on the branches in ``fit`` and chosen on
+    those in ``val`` (both made with that shield; its budget is theirs), saved to ``out``; returns the
+    gate and its validation figures (also ``OUT/value_gate_fit.json``)."""
+    from vlashield.shield.artifact import with_value_gate
+    from vlashield.shield.value_gate import fit_from_branches
+
+    made = [branch_manifest(fit), branch_manifest(val)]
+    if any(m["shield"] != shield_id(Path(shield_dir)) for m in made):
+        raise ValueError(f"the branches were made with another shield than {shield_dir}")
+    config = dataclasses.replace(config, budget=made[0]["config"]["budget"])
+    gate, figures = fit_from_branches(read_branches(fit), read_branches(val), config)
+    with_value_gate(shield_dir, gate, out, policy)
+    atomic_write_text(Path(out) / "value_gate_fit.json", json.dumps(figures, indent=2) + "\n")
+    return gate, figures
