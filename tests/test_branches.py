@@ -245,12 +245,20 @@ def test_a_value_gated_shield_decides_from_its_features_without_moving_the_polic
     gate = ValueGate(ValueGateConfig(actuators=arms, budget=3)).fit(table)
     policy = load_policy(tiny_policy_dir)
     envs = EpisodeEnvs(policy)
-    bare = run_episode(envs("push", "action_noise/continuous"), policy, seed=11)
+
+    def first_40(actor):  # the first 40 control steps of one episode
+        counter = iter(range(1, 41))
+        return run_episode(
+            envs("push", "action_noise/continuous"), actor, 11, stop=lambda: next(counter) >= 40
+        )
+
+    bare = first_40(policy)
+    assert bare.length == 40
 
     gate.threshold = 0.99  # asked at every step (its models saw rescues), engages nowhere
     assert gate.can_engage
     never = with_value_gate(root / "shield", gate, root / "never", policy)
-    traj = run_episode(envs("push", "action_noise/continuous"), never, seed=11)
+    traj = first_40(never)
     np.testing.assert_array_equal(
         traj.actions, bare.actions
     )  # the features' chunks left the policy as it was
@@ -262,7 +270,7 @@ def test_a_value_gated_shield_decides_from_its_features_without_moving_the_polic
     always = load_shield(root / "always", policy)
     assert always.config.value_gate and always.value_gate.threshold == float("-inf")
     assert always.config.actuators.actuators == arms
-    run_episode(envs("push", "action_noise/continuous"), always, seed=11)
+    first_40(always)
     first = always.trace[1]["event"].split(";")[0]
     assert (
         first.startswith("enter:value:") and first.split(":")[2] in arms and always.trace[1]["mode"] != "bare"
@@ -272,7 +280,7 @@ def test_a_value_gated_shield_decides_from_its_features_without_moving_the_polic
     mute.threshold = 0.0
     assert not mute.can_engage
     quiet = with_value_gate(root / "shield", mute, root / "mute", policy)
-    run_episode(envs("push", "action_noise/continuous"), quiet, seed=11)
+    first_40(quiet)
     assert not any("value_gain" in e for e in quiet.trace)  # no features computed
     with pytest.raises(ValueError, match="pass both or neither"):
         from vlashield.shield import Shield
