@@ -16,7 +16,6 @@ coefficients).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.config import atomic_write_bytes, atomic_write_text, config_from_dict, config_to_dict
+from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
 from vlashield.envs.perturbations import ACTION_EXPERT, FAMILIES, VISION_UPSTREAM
 
 __all__ = ["DOMAINS", "DomainRouter", "RouterConfig", "domain_labels", "routing_quality"]
@@ -128,36 +127,29 @@ class DomainRouter:
         return domain, self.config.routes[domain]
 
     def save_pretrained(self, folder: str | Path) -> None:
-        from safetensors.numpy import save
+        import torch
 
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
         arrays = {
             "mean": self._mean,
             "std": self._std,
             "coef": self._coef,
             "intercept": np.array([self._intercept]),
         }
-        atomic_write_bytes(folder / "router.safetensors", save(arrays))
         meta = {"schema": SCHEMA, "config": config_to_dict(self.config), "widths": self.widths}
-        atomic_write_text(folder / "router.json", json.dumps(meta, indent=2) + "\n")
+        save_artifact(folder, "router", {k: torch.from_numpy(v) for k, v in arrays.items()}, meta)
 
     @classmethod
     def from_pretrained(cls, folder: str | Path) -> DomainRouter:
-        from safetensors.numpy import load_file
-
-        folder = Path(folder)
         try:
-            meta = json.loads((folder / "router.json").read_text())
+            tensors, meta = load_artifact(folder, "router", "router")
             if meta.get("schema") != SCHEMA:
                 raise ValueError(f"schema {meta.get('schema')!r} is not {SCHEMA!r}")
-            arrays = load_file(str(folder / "router.safetensors"))
-        except (OSError, json.JSONDecodeError, ValueError) as err:
+        except (OSError, ValueError) as err:
             raise ValueError(f"{folder} holds no readable router ({err})") from err
         router = cls(config_from_dict(RouterConfig, meta["config"]))
         router.widths = {s: int(w) for s, w in meta["widths"].items()}
-        router._mean, router._std, router._coef = arrays["mean"], arrays["std"], arrays["coef"]
-        router._intercept = float(arrays["intercept"][0])
+        router._mean, router._std, router._coef = (tensors[k].numpy() for k in ("mean", "std", "coef"))
+        router._intercept = float(tensors["intercept"][0])
         return router
 
 

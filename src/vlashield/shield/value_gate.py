@@ -24,7 +24,6 @@ corrector has no residual change) is imputed with its training mean. Saved as
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -33,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.config import atomic_write_bytes, atomic_write_text, config_from_dict, config_to_dict
+from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
 
 __all__ = [
     "VALUE_GATE_ARMS",
@@ -236,18 +235,13 @@ class ValueGate:
 
     # --------------------------------------------------------------------------------------- I/O
     def save_pretrained(self, folder: str | Path) -> None:
-        from safetensors.numpy import save
+        import torch
 
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
         arrays = {"mean": self._mean, "std": self._std}
         for a, m in self._models.items():
             arrays |= {f"{a}.classes": m.classes.astype(np.int64)}
             if len(m.classes) > 1:
                 arrays |= {f"{a}.coef": m.coef, f"{a}.intercept": m.intercept}
-        atomic_write_bytes(
-            folder / "value_gate.safetensors", save({k: np.ascontiguousarray(v) for k, v in arrays.items()})
-        )
         meta = {
             "schema": SCHEMA,
             "config": config_to_dict(self.config),
@@ -255,20 +249,18 @@ class ValueGate:
             "tasks": self.tasks,
             "threshold": self.threshold,
         }
-        atomic_write_text(folder / "value_gate.json", json.dumps(meta, indent=2) + "\n")
+        tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+        save_artifact(folder, "value_gate", tensors, meta)
 
     @classmethod
     def from_pretrained(cls, folder: str | Path) -> ValueGate:
-        from safetensors.numpy import load_file
-
-        folder = Path(folder)
         try:
-            meta = json.loads((folder / "value_gate.json").read_text())
+            tensors, meta = load_artifact(folder, "value_gate", "value gate")
             if meta.get("schema") != SCHEMA:
                 raise ValueError(f"schema {meta.get('schema')!r} is not {SCHEMA!r}")
-            arrays = load_file(str(folder / "value_gate.safetensors"))
-        except (OSError, json.JSONDecodeError, ValueError) as err:
+        except (OSError, ValueError) as err:
             raise ValueError(f"{folder} holds no readable value gate ({err})") from err
+        arrays = {k: t.numpy() for k, t in tensors.items()}
         gate = cls(config_from_dict(ValueGateConfig, meta["config"]))
         gate.names, gate.tasks, gate.threshold = meta["names"], meta["tasks"], float(meta["threshold"])
         gate._mean, gate._std = arrays["mean"], arrays["std"]
