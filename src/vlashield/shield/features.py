@@ -50,10 +50,7 @@ def state_features(shield: Any, obs: dict[str, Any], num_samples: int = 4) -> di
         out["residual_change"] = np.nan
         if shield.correction is not None:
             out |= {f"post.{t}": v for t, v in shield.correction.type_posterior(reading.z).items()}
-            delta = shield._delta(obs["task"])
-            with policy.write(shield.correction.site, delta):
-                corrected = policy.predict_action_chunk(obs)[0]
-            out["residual_change"] = float(np.abs(corrected - chunks[0]).max())
+            out["residual_change"] = shield.residual_change(obs, chunks[0])
     finally:
         policy.set_state(saved)
     return out

@@ -201,10 +201,8 @@ class Shield:
             raise TypeError("engage needs a shield built with gate=ForcedGate()")
         if self.monitor.reading is None:
             raise RuntimeError("engage needs at least one step taken since reset (no risk reading yet)")
-        self._entry = self.trace[-1]
-        self._engaged = self.config.actuators  # this shield's own actuators (a restored state may differ)
-        _note(self._entry, self.gate.engage(steps).event)
-        self._on_enter(obs, self.monitor.reading)
+        # this shield's own actuators (a restored state may hold another engagement's)
+        self._enter(obs, self.trace[-1], self.config.actuators, steps, "forced")
 
     # ----------------------------------------------------------------------------------- one step
     def _shielded(self, obs: dict[str, Any], entry: dict[str, Any]) -> np.ndarray:
@@ -234,9 +232,7 @@ class Shield:
         change = float("inf")
         if self._last_action is not None and entry["mode"] == "bare":
             change = float(np.linalg.norm(action - self._last_action))
-        event = self.gate.step(
-            reading.p, obs.get("task"), change, lambda: self._candidate_change(obs, obs.get("task"))
-        )
+        event = self.gate.step(reading.p, obs.get("task"), change, lambda: self._candidate_change(obs))
         _note(entry, event.event)
         if event.event == "enter":
             self._on_enter(obs, reading)
@@ -257,9 +253,21 @@ class Shield:
         entry["value_gain"] = round(gain, 4)
         if arm is None:
             return
-        self._engaged = dataclasses.replace(self.config.actuators, actuators=(arm,))
-        _note(entry, self.gate.engage(gate.config.budget, f"value:{arm}").event)
-        self._on_enter(obs, reading)
+        actuators = dataclasses.replace(self.config.actuators, actuators=(arm,))
+        self._enter(obs, entry, actuators, gate.config.budget, f"value:{arm}")
+
+    def _enter(
+        self,
+        obs: dict[str, Any],
+        entry: dict[str, Any],
+        actuators: ActuatorConfig,
+        steps: int | None,
+        why: str,
+    ) -> None:
+        """An entry the ForcedGate is told of (a branch's or the value gate's), traced in ``entry``."""
+        self._entry, self._engaged = entry, actuators
+        _note(entry, self.gate.engage(steps, why).event)
+        self._on_enter(obs, self.monitor.reading)
 
     def _on_enter(self, obs: dict[str, Any], reading) -> None:
         cfg = self._engaged
@@ -367,14 +375,18 @@ class Shield:
         """The next queued action of a chunk the remedy computed (its record stays the latest)."""
         return self.policy.select_action(obs), self._record, False
 
-    def _candidate_change(self, obs: dict[str, Any], task: str) -> float:
+    def _candidate_change(self, obs: dict[str, Any]) -> float:
         """max |corrected chunk - base chunk| at this observation and the same noise (the candidate action
         gate); infinite where the remedy has no residual to test."""
         if not self._engaged.uses("residual"):
             return float("inf")
-        delta = self._delta(task)
         base = self._timed_policy(self.policy.predict_action_chunk, obs)[0]
-        with self.policy.write(self.correction.site, delta):
-            corrected = self._timed_policy(self.policy.predict_action_chunk, obs)[0]
         self._entry["policy_calls"] += 2
+        return self._timed_policy(self.residual_change, obs, base)
+
+    def residual_change(self, obs: dict[str, Any], base: np.ndarray) -> float:
+        """max |corrected chunk - ``base``| over the chunk, the corrected one computed at this observation
+        and step's noise with the residual written at the correction site (one chunk computation)."""
+        with self.policy.write(self.correction.site, self._delta(obs["task"])):
+            corrected = self.policy.predict_action_chunk(obs)[0]
         return float(np.abs(corrected - base).max())
