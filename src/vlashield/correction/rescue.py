@@ -146,34 +146,28 @@ class _Brancher:
 
     def branch(self, e, env, snapshot, state, role: str | None, step: int) -> bool:
         """Continue from the saved state: the expert (role None) or the policy with ``role``'s correction."""
+        from vlashield.rollout.replay import continue_from
+
         obs = env.restore(snapshot)
         actor = self.experts[e["task"]] if role is None else None
         self.policy.set_state(state["policy"])
         self.monitor.set_state(state["monitor"])
         self._record = state["record"]
-        while True:
-            t = env.env.t
-            if actor is not None:
-                action = actor.select_action(obs)
-            else:
-                delta = None
-                if (
-                    t < step + self.cfg.budget
-                    and self.policy.queued == 0
-                    and self.monitor.reading is not None
-                ):
-                    delta = self.corrections[role].delta(
-                        self.monitor.reading.z,
-                        self.monitor.history(self.site),
-                        e["task"],
-                        (self.cfg.seed, int(e["seed"]), t),
-                    )
-                action = self._act(obs, delta)
-            obs, _, terminated, truncated, _ = env.step(action)
-            if terminated:
-                return True
-            if truncated:
-                return False
+        if actor is not None:
+            return continue_from(env, obs, actor.select_action)[0]
+
+        def corrected(obs):
+            t, delta = env.env.t, None
+            if t < step + self.cfg.budget and self.policy.queued == 0 and self.monitor.reading is not None:
+                delta = self.corrections[role].delta(
+                    self.monitor.reading.z,
+                    self.monitor.history(self.site),
+                    e["task"],
+                    (self.cfg.seed, int(e["seed"]), t),
+                )
+            return self._act(obs, delta)
+
+        return continue_from(env, obs, corrected)[0]
 
 
 def _rate(hits: int, n: int) -> dict[str, Any]:

@@ -141,7 +141,7 @@ class BranchWorker:
 
     def run(self, e: dict[str, Any], step: int, arms: list[str]) -> list[dict[str, Any]]:
         """Replay episode ``e`` to ``step``, branch every arm of ``arms`` from there, commit each."""
-        from vlashield.rollout.replay import REPLAY_ATOL, replay_stored
+        from vlashield.rollout.replay import REPLAY_ATOL, continue_from, replay_stored
         from vlashield.shield.features import state_features
 
         replay = self.shields[BARE]
@@ -159,14 +159,8 @@ class BranchWorker:
             shield.set_state(state)
             if arm != BARE:
                 shield.engage(obs, _engaged_steps(arm, self.cfg.budget))
-            actions, success = [], False
-            while not shield.halted:
-                action = shield.select_action(obs)
-                actions.append(action.astype(np.float32))
-                obs, _, terminated, truncated, _ = env.step(action)
-                if terminated or truncated:
-                    success = bool(terminated)
-                    break
+            success, taken = continue_from(env, obs, shield.select_action, stop=lambda s=shield: s.halted)
+            actions = [a.astype(np.float32) for a in taken]
             trace = shield.trace[step:]
             same = len(actions) == len(stored) - step and np.allclose(
                 actions, stored[step:], atol=REPLAY_ATOL

@@ -14,7 +14,14 @@ from vlashield.policies.scripted import ScriptedExpert
 from vlashield.rollout.episode import Trajectory
 from vlashield.rollout.labels import EpisodeOutcome, LabelConfig, classify_episode, step_labels
 
-__all__ = ["REPLAY_ATOL", "CounterfactualReplayer", "label_trajectory", "replay_stored", "replayer_for"]
+__all__ = [
+    "REPLAY_ATOL",
+    "CounterfactualReplayer",
+    "continue_from",
+    "label_trajectory",
+    "replay_stored",
+    "replayer_for",
+]
 
 REPLAY_ATOL = 1e-5  # replayed vs stored float32 actions
 
@@ -37,6 +44,24 @@ def replay_stored(
             raise RuntimeError(f"the replay of {episode['id']} left the stored episode at step {t}")
         obs, *_ = env.step(action)
     return obs
+
+
+def continue_from(
+    env: Any,
+    obs: dict[str, Any],
+    act: Callable[[dict[str, Any]], np.ndarray],
+    stop: Callable[[], bool] = lambda: False,
+) -> tuple[bool, list[np.ndarray]]:
+    """Run ``act`` from ``obs`` (a restored state's observation) until success, the horizon, or ``stop()``
+    (checked before each step: a safe stop); returns (success, the actions taken)."""
+    actions = []
+    while not stop():
+        action = act(obs)
+        actions.append(action)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            return bool(terminated), actions
+    return False, actions
 
 
 class CounterfactualReplayer:
