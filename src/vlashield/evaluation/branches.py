@@ -45,7 +45,7 @@ from vlashield.envs.perturbations import FAMILIES
 from vlashield.evaluation.closed_loop import shield_id
 from vlashield.evaluation.stats import mcnemar_exact, paired_difference_interval, wilson_interval
 from vlashield.rollout.pool import map_on_workers
-from vlashield.rollout.store import EpisodeStore, StoreError
+from vlashield.rollout.store import EpisodeStore, read_json
 from vlashield.shield.actuators import ACTUATORS, COMBINABLE
 
 __all__ = [
@@ -278,20 +278,13 @@ def branch_manifest(out: str | Path) -> dict[str, Any]:
     path = Path(out) / "branches.json"
     if not path.exists():
         raise FileNotFoundError(f"{out} holds no branches (branches.json missing)")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise StoreError(f"{path} is corrupt ({err})") from err
+    return read_json(path)
 
 
 def _manifest(out: Path, made_with: dict[str, Any]) -> None:
     path = out / "branches.json"
     if path.exists():
-        try:
-            old = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise StoreError(f"{path} is corrupt ({err})") from err
-        if old != made_with:
+        if branch_manifest(out) != made_with:
             raise ValueError(f"{out} holds branches of another shield, dataset or config; use a new folder")
         return
     out.mkdir(parents=True, exist_ok=True)

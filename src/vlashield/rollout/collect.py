@@ -36,7 +36,7 @@ from vlashield.envs.perturbations import VARIANTS
 from vlashield.envs.tasks import DEFAULT_TASKS, canonical_task, task_liftable
 from vlashield.rollout.labels import LabelConfig
 from vlashield.rollout.pool import map_on_workers
-from vlashield.rollout.store import EpisodeStore, StoreError
+from vlashield.rollout.store import EpisodeStore, StoreError, read_json
 
 __all__ = ["PRESETS", "CollectConfig", "collect"]
 
@@ -215,10 +215,7 @@ def _check_manifest(
     }
     path = out / "dataset.json"
     if path.exists():
-        try:
-            old = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise StoreError(f"{path} is corrupt ({err})") from err
+        old = read_json(path)
         if old.get("policy_fingerprint") != fingerprint and not append:
             raise StoreError(
                 f"{out} was collected with another policy ({old.get('policy_fingerprint')}, this one "

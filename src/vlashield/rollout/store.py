@@ -27,7 +27,7 @@ import zarr
 
 from vlashield.config import atomic_write_text
 
-__all__ = ["EpisodeStore", "StoreError"]
+__all__ = ["EpisodeStore", "StoreError", "read_json"]
 
 STEP_CHUNK = 256  # steps per chunk along axis 0
 
@@ -55,6 +55,14 @@ class StoreError(RuntimeError):
     """The store on disk is missing, corrupt, or was made by a different config."""
 
 
+def read_json(path: Path) -> Any:
+    """A store's or dataset's JSON manifest; a corrupt one is a :class:`StoreError` naming it."""
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise StoreError(f"{path} is corrupt ({err})") from err
+
+
 class EpisodeStore:
     """Open (creating if needed) the store at ``path`` for ``schema``, produced by ``config``.
 
@@ -76,10 +84,7 @@ class EpisodeStore:
         self.schema, self.version, self.readonly = schema, version, readonly
         meta_path = self.path / "store.json"
         if meta_path.exists():
-            try:
-                meta = json.loads(meta_path.read_text())
-            except json.JSONDecodeError as err:
-                raise StoreError(f"{meta_path} is corrupt ({err})") from err
+            meta = read_json(meta_path)
             if meta.get("schema") != schema or meta.get("version") != version:
                 raise StoreError(
                     f"{self.path} holds schema {meta.get('schema')!r} v{meta.get('version')}, "
