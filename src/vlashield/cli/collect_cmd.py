@@ -7,7 +7,7 @@ import json
 
 from rich.table import Table
 
-from vlashield.cli.common import add_task_options, out, with_progress
+from vlashield.cli.common import add_pool_options, add_task_options, out, with_progress
 
 PRESET_NAMES = (
     "smoke",
@@ -31,8 +31,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     col.add_argument("--out", required=True, help="dataset folder")
     col.add_argument("--policy", help="override the config's policy (pretrained, a folder, smolvla:PATH)")
     add_task_options(col, "default: the config's")
-    col.add_argument("--workers", type=int, default=2, help="Ray workers (0: in-process, no Ray)")
-    col.add_argument("--ray-address", help="address of a running Ray cluster (default: start one locally)")
+    add_pool_options(col)
     col.add_argument("--append", action="store_true", help="add to a dataset made with another config/policy")
     col.set_defaults(run=run_collect)
 

@@ -42,6 +42,14 @@ def env_tasks(value: str) -> tuple[str, ...]:
     raise argparse.ArgumentTypeError(f"--env is metaworld or libero:SUITE[,SUITE], got {value!r}")
 
 
+def add_pool_options(parser: argparse.ArgumentParser) -> None:
+    """``--workers`` and ``--ray-address``: the shared worker pool (``rollout.pool.map_on_workers``)."""
+    parser.add_argument(
+        "--workers", type=int, default=2, help="worker processes (0: in this process, no Ray)"
+    )
+    parser.add_argument("--ray-address", help="a Ray cluster to run on (default: local workers)")
+
+
 def add_task_options(parser: argparse.ArgumentParser, default: str) -> None:
     """``--tasks`` (names) or ``--env`` (a whole suite), both setting ``args.tasks``."""
     group = parser.add_mutually_exclusive_group()

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vlashield.cli.common import add_task_options, console, out, with_progress
+from vlashield.cli.common import add_pool_options, add_task_options, console, out, with_progress
 
 
 def _family_list(value: str) -> tuple[str, ...]:
@@ -22,8 +22,7 @@ def _closed_loop_options(p: argparse.ArgumentParser, seed: int, episodes: int) -
     p.add_argument("--seed", type=int, default=seed, help=f"first seed (default {seed:,})")
     add_task_options(p, "default: the five-task suite")
     p.add_argument("--families", type=_family_list, help="comma-separated families (default: all five)")
-    p.add_argument("--workers", type=int, default=2, help="worker processes (0: in this process)")
-    p.add_argument("--ray-address", help="a Ray cluster to run on (default: local workers)")
+    add_pool_options(p)
     p.add_argument("--out", required=True, help="output folder")
 
 
@@ -94,8 +93,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     br.add_argument("--families", type=_family_list, help="comma-separated families (default: all five)")
     br.add_argument("--max-episodes", type=int, help="episodes to branch (default: every one of the split)")
     br.add_argument("--seed", type=int, default=0, help="seeds the choice of points")
-    br.add_argument("--workers", type=int, default=2, help="worker processes (0: in this process)")
-    br.add_argument("--ray-address", help="a Ray cluster to run on (default: local workers)")
+    add_pool_options(br)
     br.add_argument("--out", required=True, help="output folder")
     br.set_defaults(run=run_branch)
 
