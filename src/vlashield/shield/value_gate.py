@@ -204,13 +204,21 @@ class ValueGate:
         best = stacked.argmax(axis=1)
         return best, stacked[np.arange(len(best)), best]
 
+    def decisions(self, features: np.ndarray, tasks: Sequence[str]) -> tuple[list[str | None], np.ndarray]:
+        """Per state (S,): the actuator to engage (its gain above the threshold, at risk >= ``min_p``) or
+        None, and the best actuator's gain."""
+        best, gain = self.choices(features, tasks)
+        fired = gain > self.threshold
+        if "p" in self.names:
+            fired &= np.asarray(features)[:, self.names.index("p")] >= self.config.min_p
+        return [self.config.actuators[int(b)] if f else None for b, f in zip(best, fired)], gain
+
     def decide(self, features: Mapping[str, float], task: str) -> tuple[str | None, float]:
-        """The actuator to engage at one state (``state_features``' dict), or None; and its gain."""
+        """:meth:`decisions` at one state (``state_features``' dict)."""
         if sorted(features) != sorted(self.names):
             self._check_names(list(features))  # names the difference
-        best, gain = self.choices(np.array([[features[n] for n in self.names]]), [task])
-        arm = self.config.actuators[int(best[0])] if gain[0] > self.threshold else None
-        return arm, float(gain[0])
+        arms, gain = self.decisions(np.array([[features[n] for n in self.names]]), [task])
+        return arms[0], float(gain[0])
 
     def choose_threshold(self, val: Mapping[str, Any]) -> float:
         """The lowest threshold with false-trigger rate <= ``fpr_budget`` on ``val`` (module doc); sets
@@ -308,15 +316,8 @@ def engagement_value(arms: Sequence[str | None], table: Mapping[str, Any]) -> di
 
 
 def realised(gate: ValueGate, table: Mapping[str, Any]) -> dict[str, Any]:
-    """:func:`engagement_value` of ``gate``'s decisions at ``table``'s states, as the shield takes them
-    (no decision below ``min_p``)."""
-    best, gain = gate.choices(table["features"], table["tasks"])
-    fired = gain > gate.threshold
-    if "p" in gate.names:
-        fired &= np.asarray(table["features"])[:, gate.names.index("p")] >= gate.config.min_p
-    return engagement_value(
-        [gate.config.actuators[int(b)] if f else None for b, f in zip(best, fired)], table
-    )
+    """:func:`engagement_value` of ``gate``'s decisions at ``table``'s states, as the shield takes them."""
+    return engagement_value(gate.decisions(table["features"], table["tasks"])[0], table)
 
 
 def fit_from_branches(
