@@ -16,21 +16,17 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
 from vlashield.config import atomic_write_text
-from vlashield.correction.classes import class_masks
 from vlashield.risk.data import load_split
 from vlashield.rollout.dataset import RolloutDataset
-from vlashield.shield.routing import DomainRouter, RouterConfig, domain_labels, routing_quality
-
-
-def steps(data, which: str) -> tuple[dict, np.ndarray]:
-    family = data.per_step("family")
-    keep = family != "nominal"
-    if which == "heading_to_failure":
-        keep &= class_masks(data)["failure"]
-    return {s: a[keep] for s, a in data.acts.items()}, domain_labels(family[keep])
+from vlashield.shield.routing import (
+    STEP_SETS,
+    DomainRouter,
+    RouterConfig,
+    routing_quality,
+    routing_steps,
+    site_sets,
+)
 
 
 def main() -> None:
@@ -42,22 +38,16 @@ def main() -> None:
     args = parser.parse_args()
     dataset = RolloutDataset(args.data)
     splits = {name: load_split(dataset, name) for name in ("train", "val", "test")}
-    expert = tuple(s for s in dataset.sites if s.startswith("expert."))
-    vision = tuple(s for s in dataset.sites if s.startswith("vision."))
     result = {"data": dataset.provenance() | {"sites": list(dataset.sites)}, "step_sets": {}}
-    for which in ("perturbed_steps", "heading_to_failure"):
-        train, val, test = (steps(splits[n], which) for n in ("train", "val", "test"))
+    for which in STEP_SETS:
+        train, val, test = (routing_steps(splits[n], which) for n in ("train", "val", "test"))
         entry = {
             "steps_per_domain": {
                 n: {"action_expert": int((d == 0).sum()), "vision_upstream": int((d == 1).sum())}
                 for n, (_, d) in zip(("train", "val", "test"), (train, val, test))
             }
         }
-        for name, sites in (
-            ("expert_sites", expert),
-            ("vision_sites", vision),
-            ("all_sites", expert + vision),
-        ):
+        for name, sites in site_sets(dataset.sites).items():
             try:
                 router = DomainRouter(RouterConfig(sites=sites)).fit(*train, *val)
             except ValueError as err:

@@ -445,3 +445,80 @@ def test_make_shield_and_evaluate_commands(parts, tmp_path, tiny_policy_dir, cap
     assert "| all | nominal | 1 |" in capsys.readouterr().out
     assert main(["evaluate", "--shield", str(tmp_path), *common, "--out", str(tmp_path / "x")]) == 2
     assert "not a shield folder" in capsys.readouterr().err
+
+
+def _second_site_run(parts, tmp_path, site="expert.layer.3"):
+    """A copy of the tiny run whose corrector and conceptor flow sit at ``site`` (the same risk head)."""
+    import shutil
+
+    from vlashield.correction.conceptors import Conceptor
+    from vlashield.correction.configuration_correction import CorrectionConfig
+    from vlashield.correction.corrector import Corrector
+    from vlashield.correction.phase2 import run_train_flow
+    from vlashield.correction.subspace import PCASubspace
+    from vlashield.correction.training import FlowConfig
+    from vlashield.risk.data import load_split
+
+    ds, run, policy = parts
+    other = tmp_path / "other_run"
+    shutil.copytree(run, other)
+    shutil.rmtree(other / "corrector")
+    sub = PCASubspace(4).fit(load_split(ds, "train").acts[site])
+    a = sub.project(load_split(ds, "train").acts[site])
+    types = sorted({e["failure_type"] for e in ds.episodes})
+    conceptors = {"success": Conceptor(2.0).fit(a[: len(a) // 2]).C_}
+    conceptors |= {f"type.{t}": Conceptor(2.0).fit(a[len(a) // 2 :]).C_ for t in types}
+    Corrector(
+        CorrectionConfig(n_components=4), site, policy.fingerprint(), sub, 2.0, conceptors
+    ).save_pretrained(other / "corrector")
+    run_train_flow(ds, other, FlowConfig(hidden=16, layers=1, max_epochs=1), roles=("conceptor",))
+    return other
+
+
+def _constant_router(domain: str, routes: dict[str, str], width: int):
+    """A router over expert.layer.5 (``width`` wide) that always names ``domain``."""
+    from vlashield.shield.routing import DOMAINS, DomainRouter, RouterConfig
+
+    rng = np.random.default_rng(0)
+    acts = {"expert.layer.5": rng.normal(size=(40, width))}
+    labels = np.arange(40) % 2
+    router = DomainRouter(RouterConfig(routes=routes)).fit(acts, labels, acts, labels)
+    router._coef = np.zeros_like(router._coef)
+    router._intercept = 50.0 if domain == DOMAINS[1] else -50.0
+    return router
+
+
+def test_a_routed_shield_writes_the_routed_domains_correction_at_its_site(parts, tmp_path):
+    """Each residual entry asks the router; its domain's correction (and site) is written until the next
+    entry, traced; the folder round-trips; a route to a site its correction is not at is refused."""
+    from vlashield.shield import load_shield, route_shield, save_shield
+
+    _, run, policy = parts
+    width = policy.sites["expert.layer.5"].width
+    other = _second_site_run(parts, tmp_path)
+    routes = {"action_expert": "expert.layer.5", "vision_upstream": "expert.layer.3"}
+    gate = ShieldGateConfig(delta_high=0.0, delta_low=0.0, exit_steps=10**6)  # enters at the first reading
+    base = make_shield(parts, gate)
+    save_shield(base, tmp_path / "base", run)
+    env = env_for(policy)
+    runs = {}
+    for domain in ("action_expert", "vision_upstream"):
+        router = _constant_router(domain, routes, width)
+        assert router.widths == {"expert.layer.5": width}
+        shield = route_shield(tmp_path / "base", router, other, tmp_path / domain, policy)
+        runs[domain] = rollout(env, shield, steps=12)
+        entries = [e for e in shield.trace if "enter" in (e.get("event") or "")]
+        assert entries and all(e["domain"] == domain for e in entries)
+        assert shield.correction.site == routes[domain]
+        assert any("delta_norm" in e for e in shield.trace)
+        loaded = load_shield(tmp_path / domain, policy)
+        assert loaded.config.routed and loaded.router is not None
+        assert {d: c.site for d, c in loaded.corrections.items()} == routes
+        np.testing.assert_array_equal(rollout(env, loaded, steps=12), runs[domain])
+    np.testing.assert_array_equal(runs["action_expert"], rollout(env, make_shield(parts, gate), steps=12))
+    assert not np.array_equal(runs["action_expert"], runs["vision_upstream"])  # another site's residual
+    wrong = _constant_router(
+        "action_expert", {"action_expert": "expert.layer.8", "vision_upstream": "vision.out"}, width
+    )
+    with pytest.raises(ValueError, match=r"sends action_expert to expert\.layer\.8"):
+        route_shield(tmp_path / "base", wrong, other, tmp_path / "wrong", policy)

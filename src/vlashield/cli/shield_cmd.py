@@ -1,7 +1,8 @@
 """Phase 3 commands: ``make-shield`` (a shield folder from a run and a config), ``tune-shield`` (candidates
 closed loop on tuning seeds, the chosen one saved), ``evaluate`` (the paired closed-loop evaluation on
 held-out seeds), ``branch`` (counterfactual branches: the value of each actuator at sampled states) and
-``fit-value-gate`` (a shield whose gate is learned from branches).
+``fit-value-gate`` (a shield whose gate is learned from branches) and ``route-shield`` (a shield whose
+residual a failure-domain router sends to an expert or a vision-encoder site).
 docs/shield.md describes the folder, the gate, the actuators, the evaluation and the branches."""
 
 from __future__ import annotations
@@ -56,6 +57,13 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     tune.add_argument("--run", dest="run_dir", required=True, help="Phase 1/2 run folder")
     tune.add_argument(
         "--candidates", type=_family_list, default=CANDIDATES, help="comma-separated names (default: all)"
+    )
+    tune.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        metavar="NAME=DIR",
+        help="a shield folder made elsewhere (e.g. fit-value-gate's) as one more candidate; repeatable",
     )
     _closed_loop_options(tune, TUNE_SEED, 4)
     tune.set_defaults(run=run_tune)
@@ -121,6 +129,24 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     vg.add_argument("--out", required=True, help="shield folder to write")
     vg.set_defaults(run=run_fit_value_gate)
 
+    rs = commands.add_parser(
+        "route-shield",
+        help="a shield whose residual goes to the site of the failure domain a router reads",
+        description="Fit a failure-domain router (action-expert vs vision-upstream; logistic, its C and "
+        "site set chosen on val) on a collection with expert and vision sites, and save a copy of the "
+        "shield folder --shield whose residual entries write the routed domain's correction: the "
+        "shield's own for the action-expert domain, --vision-run's (a Phase 2 run at the vision route) "
+        "for the upstream one (OUT/router_fit.json: the validation figures).",
+    )
+    rs.add_argument("data", help="split collection with the router's sites (the `vision` preset)")
+    rs.add_argument("--shield", required=True, help="shield folder with a residual (its correction: expert)")
+    rs.add_argument("--vision-run", required=True, help="Phase 2 run whose corrector sits at --vision-site")
+    rs.add_argument("--expert-site", default="expert.layer.8", help="the shield's correction site")
+    rs.add_argument("--vision-site", default="vision.out", help="the upstream correction's site")
+    rs.add_argument("--policy", default="pretrained", help="policy spec (default: the shipped TinyVLA)")
+    rs.add_argument("--out", required=True, help="shield folder to write")
+    rs.set_defaults(run=run_route_shield)
+
 
 def _config(args: argparse.Namespace):
     from vlashield.envs.perturbations import FAMILIES
@@ -147,6 +173,17 @@ def run_make(args: argparse.Namespace) -> int:
     return 0
 
 
+def _named_folders(specs: list[str]) -> dict[str, str]:
+    """``["value=runs/v/shield"]`` -> ``{"value": "runs/v/shield"}``."""
+    named = {}
+    for spec in specs:
+        name, sep, folder = spec.partition("=")
+        if not sep or not name or not folder:
+            raise ValueError(f"--extra takes NAME=DIR, got {spec!r}")
+        named[name] = folder
+    return named
+
+
 def run_tune(args: argparse.Namespace) -> int:
     from vlashield.evaluation.tuning import tune_shield
     from vlashield.policies.factory import load_policy
@@ -160,6 +197,7 @@ def run_tune(args: argparse.Namespace) -> int:
             _config(args),
             args.out,
             names=tuple(args.candidates),
+            extra=_named_folders(args.extra),
             workers=args.workers,
             ray_address=args.ray_address,
             progress=lambda name, done, total: progress(done, total),
@@ -234,5 +272,27 @@ def run_fit_value_gate(args: argparse.Namespace) -> int:
         f"value gate: threshold {gate.threshold:.3f}, min p {gate.config.min_p:.3f}; on val "
         f"{v['triggers']} triggers ({v['false_triggers']} of {v['negatives']} y=0 states), mean value per "
         f"state {v['mean_value']:+.3f} ({v['rescues']} rescues, {v['harms']} harms) -> {args.out}"
+    )
+    return 0
+
+
+def run_route_shield(args: argparse.Namespace) -> int:
+    import json
+
+    from vlashield.config import atomic_write_text
+    from vlashield.policies.factory import load_policy
+    from vlashield.rollout.dataset import RolloutDataset
+    from vlashield.shield import RouterConfig, route_shield
+    from vlashield.shield.routing import fit_router
+
+    routes = {"action_expert": args.expert_site, "vision_upstream": args.vision_site}
+    router, figures = fit_router(RolloutDataset(args.data), RouterConfig(routes=routes))
+    route_shield(args.shield, router, args.vision_run, args.out, load_policy(args.policy))
+    atomic_write_text(Path(args.out) / "router_fit.json", json.dumps(figures, indent=2) + "\n")
+    chosen = figures["val"][figures["chosen"]]
+    out.print(
+        f"router on {figures['chosen']} sites ({len(chosen['sites'])}): val accuracy "
+        f"{chosen['accuracy']:.3f}, AUC {chosen['auc'] if chosen['auc'] is None else round(chosen['auc'], 3)}"
+        f" over {chosen['steps']} steps -> {args.out}"
     )
     return 0

@@ -24,7 +24,7 @@ class ResidualCorrection:
     """One role's flow (``conceptor``, ``gaussian``, ``own_encoder``) over ``corrector``'s subspace."""
 
     def __init__(self, corrector: Corrector, folder: str | Path, role: str = "conceptor"):
-        self.corrector, self.role = corrector, role
+        self.corrector, self.role, self.folder = corrector, role, Path(folder)  # folder: where it was read
         self.conditioner, self.flow, self.meta = load_flow(Path(folder), role)
         if self.meta.get("site") not in (None, corrector.site):
             raise ValueError(f"the {role} flow is for site {self.meta['site']}, not {corrector.site}")

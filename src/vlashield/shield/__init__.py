@@ -9,18 +9,21 @@ Three lines of Python::
 
 from vlashield.risk.monitor import RiskMonitor, RiskReading
 from vlashield.shield.actuators import ACTUATORS, ActuatorConfig
-from vlashield.shield.artifact import build_shield, load_shield, save_shield, with_value_gate
+from vlashield.shield.artifact import build_shield, load_shield, route_shield, save_shield, with_value_gate
 from vlashield.shield.gate import ForcedGate, GateEvent, ShieldGate, ShieldGateConfig, nominal_floor
+from vlashield.shield.routing import DomainRouter, RouterConfig
 from vlashield.shield.shield import Shield, ShieldConfig
 from vlashield.shield.value_gate import ValueGate, ValueGateConfig
 
 __all__ = [
     "ACTUATORS",
     "ActuatorConfig",
+    "DomainRouter",
     "ForcedGate",
     "GateEvent",
     "RiskMonitor",
     "RiskReading",
+    "RouterConfig",
     "Shield",
     "ShieldConfig",
     "ShieldGate",
@@ -30,6 +33,7 @@ __all__ = [
     "build_shield",
     "load_shield",
     "nominal_floor",
+    "route_shield",
     "save_shield",
     "with_value_gate",
 ]

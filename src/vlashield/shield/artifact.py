@@ -5,6 +5,9 @@
 ``DIR/corrector/corrector.{json,safetensors}``, ``DIR/corrector/flow_<role>.{json,safetensors}``
                               the correction (only when the residual actuator is used)
 ``DIR/value_gate.{json,safetensors}``      the learned value gate (only with ``config.value_gate``)
+``DIR/router.{json,safetensors}``, ``DIR/corrector.vision_upstream/...``
+                              a routed shield's domain router and its vision-upstream correction (the
+                              ``corrector/`` one is the action-expert domain's)
 
 Loading checks every part against the policy it is given and refuses another policy by name.
 """
@@ -19,13 +22,19 @@ from typing import Any
 from vlashield.config import atomic_write_bytes, atomic_write_text, config_from_dict, config_to_dict
 from vlashield.correction.corrector import Corrector
 from vlashield.correction.online import ResidualCorrection
+from vlashield.envs.perturbations import ACTION_EXPERT, VISION_UPSTREAM
 from vlashield.risk.training import load_risk_head
+from vlashield.shield.routing import DomainRouter
 from vlashield.shield.shield import Shield, ShieldConfig
 from vlashield.shield.value_gate import ValueGate
 
-__all__ = ["build_shield", "load_shield", "save_shield", "with_value_gate"]
+__all__ = ["build_shield", "load_shield", "route_shield", "save_shield", "with_value_gate"]
 
 SCHEMA = "vlashield.shield"
+CORRECTOR_DIRS = {
+    ACTION_EXPERT: "corrector",
+    VISION_UPSTREAM: "corrector.vision_upstream",
+}  # domain -> folder
 
 
 def _sites(policy: Any) -> dict[str, int]:
@@ -39,30 +48,45 @@ def build_shield(run: str | Path, policy: Any, config: ShieldConfig) -> Shield:
     run = Path(run)
     fingerprint = policy.fingerprint()
     head = load_risk_head(run, fingerprint)
-    correction = None
+    corrections = {}
     if config.actuators.uses("residual"):
-        corrector = Corrector.from_pretrained(run / "corrector", fingerprint, _sites(policy))
-        correction = ResidualCorrection(corrector, run / "corrector", config.actuators.role)
+        domains = CORRECTOR_DIRS if config.routed else {ACTION_EXPERT: CORRECTOR_DIRS[ACTION_EXPERT]}
+        for domain, name in domains.items():
+            corrector = Corrector.from_pretrained(run / name, fingerprint, _sites(policy))
+            corrections[domain] = ResidualCorrection(corrector, run / name, config.actuators.role)
     value_gate = ValueGate.from_pretrained(run) if config.value_gate else None
-    return Shield(policy, head, config, correction, value_gate=value_gate)
+    router = DomainRouter.from_pretrained(run) if config.routed else None
+    return Shield(
+        policy,
+        head,
+        config,
+        corrections.get(ACTION_EXPERT),
+        value_gate=value_gate,
+        router=router,
+        corrections=corrections if config.routed else None,
+    )
 
 
 def save_shield(shield: Shield, folder: str | Path, run: str | Path) -> None:
-    """Write ``shield`` to ``folder``, copying its parts from the run it was built from."""
+    """Write ``shield`` to ``folder``, copying its risk head from the run it was built from and each
+    correction from the folder it was read from."""
     folder, run = Path(folder), Path(run)
-    files = ["risk_head.json", "risk_head.safetensors"]
-    if shield.correction is not None:
-        role = shield.correction.role
-        files += [
-            f"corrector/{stem}.{ext}"
-            for stem in ("corrector", f"flow_{role}")
-            for ext in ("json", "safetensors")
-        ]
-    for name in files:
+    copies = {name: run / name for name in ("risk_head.json", "risk_head.safetensors")}
+    for domain, correction in shield.corrections.items():
+        if correction is not None:  # from the folder it was read from
+            for name in (
+                f"{stem}.{ext}"
+                for stem in ("corrector", f"flow_{correction.role}")
+                for ext in ("json", "safetensors")
+            ):
+                copies[f"{CORRECTOR_DIRS[domain]}/{name}"] = correction.folder / name
+    for name, source in copies.items():
         (folder / name).parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(folder / name, (run / name).read_bytes())
+        atomic_write_bytes(folder / name, source.read_bytes())
     if shield.value_gate is not None:
         shield.value_gate.save_pretrained(folder)
+    if shield.router is not None:
+        shield.router.save_pretrained(folder)
     meta = {
         "schema": SCHEMA,
         "version": 1,
@@ -70,6 +94,7 @@ def save_shield(shield: Shield, folder: str | Path, run: str | Path) -> None:
         "policy": shield.policy.name,
         "policy_fingerprint": shield.policy.fingerprint(),
         "correction_site": None if shield.correction is None else shield.correction.site,
+        "routes": shield.router.config.routes if shield.router is not None else None,
     }
     atomic_write_text(folder / "shield.json", json.dumps(meta, indent=2) + "\n")
 
@@ -109,3 +134,31 @@ def with_value_gate(base: str | Path, value_gate: ValueGate, out: str | Path, po
     Path(out).mkdir(parents=True, exist_ok=True)
     save_shield(gated, out, base)
     return gated
+
+
+def route_shield(
+    base: str | Path, router: DomainRouter, vision_run: str | Path, out: str | Path, policy: Any
+) -> Shield:
+    """A copy of the shield folder ``base`` (its residual the action-expert domain's correction) whose
+    residual is routed by ``router``: vision-upstream entries write the correction of ``vision_run``
+    (a Phase 2 run at the router's vision route, e.g. ``vision.out``, trained on the same risk head's
+    z_t); saved to ``out``; returns the new shield."""
+    base, vision_run, out = Path(base), Path(vision_run), Path(out)
+    shield = load_shield(base, policy)
+    if not shield.config.actuators.uses("residual"):
+        raise ValueError(f"{base} has no residual to route")
+    if (vision_run / "risk_head.safetensors").read_bytes() != (base / "risk_head.safetensors").read_bytes():
+        raise ValueError(
+            f"{vision_run}'s correction was trained on another risk head's z_t than {base}'s; train it on "
+            "a copy of the shield's run"
+        )
+    fingerprint, role = policy.fingerprint(), shield.config.actuators.role
+    corrector = Corrector.from_pretrained(vision_run / "corrector", fingerprint, _sites(policy))
+    corrections = {
+        ACTION_EXPERT: shield.correction,
+        VISION_UPSTREAM: ResidualCorrection(corrector, vision_run / "corrector", role),
+    }
+    config = dataclasses.replace(shield.config, routed=True)
+    routed = Shield(policy, shield.head, config, None, router=router, corrections=corrections)
+    save_shield(routed, out, base)
+    return routed

@@ -16,6 +16,7 @@ coefficients).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,10 +27,19 @@ import numpy as np
 from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
 from vlashield.envs.perturbations import ACTION_EXPERT, FAMILIES, VISION_UPSTREAM
 
-__all__ = ["DOMAINS", "DomainRouter", "RouterConfig", "domain_labels", "routing_quality"]
+__all__ = [
+    "DOMAINS",
+    "DomainRouter",
+    "RouterConfig",
+    "domain_labels",
+    "fit_router",
+    "routing_quality",
+    "routing_steps",
+]
 
 DOMAINS = (ACTION_EXPERT, VISION_UPSTREAM)  # class 0, class 1
 SCHEMA = "vlashield.router"
+STEP_SETS = ("perturbed_steps", "heading_to_failure")
 
 
 @dataclass
@@ -39,8 +49,11 @@ class RouterConfig:
         default_factory=lambda: {ACTION_EXPERT: "expert.layer.8", VISION_UPSTREAM: "vision.out"}
     )
     c_grid: tuple[float, ...] = (0.01, 0.1, 1.0)
+    steps: str = "perturbed_steps"  # fit_router's training steps (routing_steps)
 
     def validate(self) -> None:
+        if self.steps not in STEP_SETS:
+            raise ValueError(f"steps must be one of {STEP_SETS}, got {self.steps!r}")
         if set(self.routes) != set(DOMAINS):
             raise ValueError(
                 f"routes must name a site for each domain {list(DOMAINS)}, got {sorted(self.routes)}"
@@ -67,6 +80,7 @@ class DomainRouter:
         self.widths: dict[str, int] = {}
         self._mean = self._std = self._coef = np.zeros(0)
         self._intercept = 0.0
+        self.val_loss = float("nan")  # the chosen C's validation log loss (after fit)
 
     @property
     def sites(self) -> list[str]:
@@ -112,6 +126,7 @@ class DomainRouter:
             loss = -np.mean(val_domain * np.log(p) + (1 - val_domain) * np.log(1 - p))
             if best is None or loss < best[0]:
                 best = (loss, clf)
+        self.val_loss = float(best[0])
         self._coef, self._intercept = best[1].coef_[0], float(best[1].intercept_[0])
         return self
 
@@ -165,3 +180,50 @@ def routing_quality(router: DomainRouter, acts: Mapping[str, Any], domain: np.nd
         "auc": float(roc_auc_score(domain, p)) if len(set(domain.tolist())) == 2 else None,
         "upstream_fraction": float(domain.mean()),
     }
+
+
+def routing_steps(data: Any, which: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """A split's (site -> (N, D) records, (N,) domain) over ``which`` steps of its perturbed episodes:
+    every step (``perturbed_steps``) or the failed episodes' steps heading to failure
+    (``heading_to_failure``: y = 1, t <= t_f, where a shield's entries fall)."""
+    from vlashield.correction.classes import class_masks
+
+    if which not in STEP_SETS:
+        raise ValueError(f"step set {which!r} is not one of {STEP_SETS}")
+    family = data.per_step("family")
+    keep = family != "nominal"
+    if which == "heading_to_failure":
+        keep &= class_masks(data)["failure"]
+    return {s: a[keep] for s, a in data.acts.items()}, domain_labels(family[keep])
+
+
+def site_sets(sites: Sequence[str]) -> dict[str, tuple[str, ...]]:
+    """The site sets a router may read: ``expert``, ``vision`` and ``all`` (those ``sites`` have)."""
+    expert = tuple(s for s in sites if s.startswith("expert."))
+    vision = tuple(s for s in sites if s.startswith("vision."))
+    sets = {"expert": expert, "vision": vision, "all": expert + vision}
+    return {name: group for name, group in sets.items() if group}
+
+
+def fit_router(dataset: Any, config: RouterConfig | None = None) -> tuple[DomainRouter, dict[str, Any]]:
+    """A router fit on ``dataset``'s training split (``config.steps``), its C and (when ``config.sites``
+    is empty) its site set chosen on val by log loss; returns it and the validation figures per set."""
+    from vlashield.risk.data import load_split
+
+    config = config or RouterConfig()
+    splits = {name: load_split(dataset, name) for name in ("train", "val")}
+    train, val = (routing_steps(splits[n], config.steps) for n in ("train", "val"))
+    candidates = {"given": tuple(config.sites)} if config.sites else site_sets(dataset.sites)
+    routes = set(config.routes.values())
+    if not routes <= set(dataset.sites):
+        raise ValueError(f"{dataset.path} lacks the route sites {sorted(routes - set(dataset.sites))}")
+    fitted, figures = {}, {}
+    for name, sites in candidates.items():
+        router = DomainRouter(dataclasses.replace(config, sites=sites)).fit(*train, *val)
+        fitted[name] = router
+        figures[name] = routing_quality(router, *val) | {
+            "sites": list(sites),
+            "val_log_loss": router.val_loss,
+        }
+    chosen = min(fitted, key=lambda n: fitted[n].val_loss)
+    return fitted[chosen], {"chosen": chosen, "steps": config.steps, "val": figures}

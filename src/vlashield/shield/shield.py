@@ -23,6 +23,12 @@ step's action the unshielded one (the policy's state is put back first) and logs
 ``shield.faults``; the rest of the episode runs unshielded (fail-open, the default) or, with
 ``fail_closed``, halts. The control loop never sees the exception.
 
+**Routing** (``config.routed``, with a :class:`~vlashield.shield.routing.DomainRouter` and one correction
+per failure domain): at each entry that engages the residual, the router reads the latest chunk's
+record and names the active domain (action-expert or vision-upstream); that domain's correction, at its
+own site (an expert layer or the vision encoder's output), is the one written until the next entry
+(traced as ``domain``).
+
 Every step is traced in ``shield.trace``: p_t, TTF, the mode the action was taken in, the gate event and
 why, the actuators used, ||Delta||, the candidates' risks and the chosen one, chunk computations spent
 (``policy_calls``; N candidates count N) and the wall time in ms.
@@ -40,11 +46,13 @@ from typing import Any
 import numpy as np
 
 from vlashield.correction.online import ResidualCorrection
+from vlashield.envs.perturbations import ACTION_EXPERT
 from vlashield.risk.model import RiskHead
 from vlashield.risk.monitor import RiskMonitor
 from vlashield.shield.actuators import GRASP_FAILURES, ActuatorConfig, RetryMotion
 from vlashield.shield.features import state_features
 from vlashield.shield.gate import ForcedGate, ShieldGate, ShieldGateConfig
+from vlashield.shield.routing import DOMAINS, DomainRouter
 from vlashield.shield.value_gate import VALUE_GATE_ARMS, ValueGate
 
 __all__ = ["Shield", "ShieldConfig"]
@@ -59,9 +67,13 @@ class ShieldConfig:
     activation_dtype: str = "float16"  # as the risk head's training data stored activations
     # a learned ValueGate decides instead of `gate`: it engages ONE of `actuators.actuators` at a time
     value_gate: bool = False
+    # a DomainRouter picks, at each residual entry, the failure domain's correction (and so its site)
+    routed: bool = False
 
     def validate(self) -> None:
         self.gate.validate()
+        if self.routed and not self.actuators.uses("residual"):
+            raise ValueError("a routed shield routes the residual: its actuators must include it")
         self.actuators.validate(choice=self.value_gate)
         if self.value_gate and not set(self.actuators.actuators) <= set(VALUE_GATE_ARMS):
             raise ValueError(
@@ -71,6 +83,21 @@ class ShieldConfig:
             raise ValueError("an always-on gate only combines with residual, replan and resample")
         if self.time_budget_ms < 0:
             raise ValueError(f"time_budget_ms must be >= 0, got {self.time_budget_ms}")
+
+
+def _routes(
+    router: DomainRouter, corrections: dict[str, ResidualCorrection] | None
+) -> dict[str, ResidualCorrection]:
+    """The routed shield's domain -> correction, checked against the router's routes."""
+    if not corrections or set(corrections) != set(DOMAINS):
+        raise ValueError(f"a routed shield needs a DomainRouter and a correction for each of {list(DOMAINS)}")
+    for domain, correction in corrections.items():
+        if correction.site != router.config.routes[domain]:
+            raise ValueError(
+                f"the router sends {domain} to {router.config.routes[domain]}, but its correction is at "
+                f"{correction.site}"
+            )
+    return corrections
 
 
 def _note(entry: dict[str, Any], event: str) -> None:
@@ -86,11 +113,14 @@ class Shield:
     ``value_gate`` (with ``config.value_gate``): before each step taken in bare mode at risk >= its floor,
     the shield reads the state's features (:mod:`vlashield.shield.features`; N + 1 chunk computations,
     counted in the trace) and the learned gate picks the actuator to engage for its budget, or none
-    (:mod:`vlashield.shield.value_gate`)."""
+    (:mod:`vlashield.shield.value_gate`).
+
+    ``router`` and ``corrections`` (domain -> correction, each at the site the router's ``routes`` name
+    for it; with ``config.routed``): see the module doc; ``correction`` is then the action-expert one."""
 
     # per-episode fields besides the policy, monitor and gate: what get_state / set_state carry
     _EPISODE = ("seed", "trace", "faults", "halted", "_faulted", "_handover", "_retry", "_retries",
-                "_record", "_states", "_risks", "_last_action", "_engaged")  # fmt: skip
+                "_record", "_states", "_risks", "_last_action", "_engaged", "_domain")  # fmt: skip
 
     def __init__(
         self,
@@ -100,6 +130,8 @@ class Shield:
         correction: ResidualCorrection | None = None,
         gate: ShieldGate | ForcedGate | None = None,
         value_gate: ValueGate | None = None,
+        router: DomainRouter | None = None,
+        corrections: dict[str, ResidualCorrection] | None = None,
     ):
         config.validate()
         if config.value_gate != (value_gate is not None):
@@ -109,13 +141,20 @@ class Shield:
                 f"the value gate chooses among {value_gate.config.actuators}, the shield's actuators are "
                 f"{config.actuators.actuators}"
             )
+        if config.routed != (router is not None):
+            raise ValueError("config.routed and a DomainRouter go together: pass both or neither")
+        if config.routed:
+            correction = _routes(router, corrections)[ACTION_EXPERT]
         if config.actuators.uses("residual") and correction is None:
             raise ValueError("the residual actuator needs a ResidualCorrection (a trained flow)")
-        missing = [s for s in head.site_names if s not in policy.sites]
+        missing = [s for s in [*head.site_names, *(router.sites if router else [])] if s not in policy.sites]
         if missing:
-            raise ValueError(f"the risk head reads sites {missing} that this policy does not have")
-        self.policy, self.head, self.config, self.correction = policy, head, config, correction
-        extra = [correction.site] if correction is not None else []
+            raise ValueError(f"the risk head or router reads sites {missing} that this policy does not have")
+        self.policy, self.head, self.config, self.router = policy, head, config, router
+        self.corrections = dict(corrections) if config.routed else {ACTION_EXPERT: correction}
+        extra = [c.site for c in self.corrections.values() if c is not None] + (
+            router.sites if router else []
+        )
         self.monitor = RiskMonitor(head, extra, config.activation_dtype, policy.n_action_steps)
         self.value_gate = value_gate
         if gate is None:
@@ -142,6 +181,7 @@ class Shield:
         self._risks: list[float] = []
         self._last_action: np.ndarray | None = None
         self._engaged = self.config.actuators  # the actuators of the current (or next) engagement
+        self._domain = ACTION_EXPERT  # whose correction the residual writes (routing changes it)
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         started = time.perf_counter()
@@ -173,6 +213,11 @@ class Shield:
     @property
     def sites(self) -> list[str]:
         return self.monitor.sites
+
+    @property
+    def correction(self) -> ResidualCorrection | None:
+        """The correction the residual writes now (the routed domain's; the only one unrouted)."""
+        return self.corrections[self._domain]
 
     def get_state(self) -> dict[str, Any]:
         """The whole episode state (policy, monitor, gate, traces), for branches restored later."""
@@ -271,6 +316,9 @@ class Shield:
 
     def _on_enter(self, obs: dict[str, Any], reading) -> None:
         cfg = self._engaged
+        if self.router is not None and cfg.uses("residual") and self._record is not None:
+            self._domain = self.router.route({s: self._record[s] for s in self.router.sites})[0]
+            self._entry["domain"] = self._domain
         if cfg.remedies():
             self.policy.flush()  # the remedy acts on the very next step
         elif cfg.uses("halt"):
