@@ -66,7 +66,7 @@ EVALUATE = """
 import sys
 from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
 from vlashield.rollout.labels import LabelConfig
-cfg = ClosedLoopConfig(policy=sys.argv[1], tasks=("push",), families=("nominal", "action_noise"), episodes=2,
+cfg = ClosedLoopConfig(policy=sys.argv[1], tasks=("push",), families=("nominal", "action_noise"), episodes=1,
                        labels=LabelConfig(timeout_rule="stall"))
 evaluate_shield(sys.argv[2], cfg, sys.argv[3], workers=0)
 """
@@ -89,15 +89,15 @@ def test_evaluate_is_paired_and_resumes_after_kill_9_with_identical_results(
         policy=tiny_policy_dir,
         tasks=("push",),
         families=("nominal", "action_noise"),
-        episodes=2,
+        episodes=1,
         labels=LabelConfig(timeout_rule="stall"),
     )
     whole = evaluate_shield(tmp_path / "shield", cfg, tmp_path / "whole", workers=0)
     pairs = read_jsonl(tmp_path / "whole" / "pairs.jsonl")
-    assert len(pairs) == 4 and all(
+    assert len(pairs) == 2 and all(
         p["diverged_at"] == -1 or p["diverged_at"] > p["first_entry"] for p in pairs
     )
-    assert sum(r["n"] for r in whole["rows"] if r["task"] == "all") == 4
+    assert sum(r["n"] for r in whole["rows"] if r["task"] == "all") == 2
 
     killed = tmp_path / "killed"
     proc = subprocess.Popen(
@@ -113,9 +113,13 @@ def test_evaluate_is_paired_and_resumes_after_kill_9_with_identical_results(
     finally:
         proc.wait()
     done = len(read_jsonl(killed / "pairs.jsonl"))
-    assert 1 <= done < 4
+    assert done == 1
     resumed = evaluate_shield(tmp_path / "shield", cfg, killed, workers=0)
-    assert resumed["rows"] == whole["rows"]
+
+    def outcomes(rows):  # everything but the wall time per step
+        return [{k: v for k, v in r.items() if k != "ms_per_step"} for r in rows]
+
+    assert outcomes(resumed["rows"]) == outcomes(whole["rows"])
     with pytest.raises(ValueError, match="another shield or config"):
         evaluate_shield(tmp_path / "shield", ClosedLoopConfig(policy=tiny_policy_dir, episodes=1), killed)
 

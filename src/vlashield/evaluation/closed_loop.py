@@ -23,7 +23,9 @@ Rows of ``OUT/closed_loop.json``, one per task x family and one per family over 
 ``task, perturbation, n, shield_sr, base_sr, delta_sr, shield_ci95, base_ci95`` (Wilson),
 ``delta_ci95`` (Newcombe's paired score interval), ``rescues, harms, p_value`` (exact McNemar),
 ``trigger_rate, fpr, tpr, precision, halts, faults, policy_calls_per_step`` (chunk computations per
-control step of the shield arm; N candidates count N) and ``base_policy_calls_per_step``.
+control step of the shield arm; N candidates count N), ``base_policy_calls_per_step``, ``ms_per_step``
+(the shield arm's wall time per control step, policy included) and ``routed`` (a routed shield's
+entries per failure domain).
 
 Pairs are appended to ``OUT/pairs.jsonl`` as they finish (fsync'd; a torn last line is dropped), so a
 killed run resumes where it stopped with identical results. Runs on the shared worker pool.
@@ -51,6 +53,7 @@ from vlashield.evaluation.stats import (
 )
 from vlashield.rollout.labels import LabelConfig
 from vlashield.rollout.pool import map_on_workers
+from vlashield.shield.routing import DOMAINS
 
 __all__ = [
     "EVAL_SEED",
@@ -188,6 +191,7 @@ class PairWorker:
             "policy_calls": int(sum(e["policy_calls"] for e in trace)),
             "diverged_at": diverged,
             "ms_per_step": float(np.mean([e["ms"] for e in trace])),
+            "domains": [e["domain"] for e in trace if "domain" in e],  # a routed shield's entries
             "risk": [round(float(e["p"]), 4) if "p" in e else None for e in trace],  # p_t per step
             "acted": "".join(str(int(v)) for v in acted),
         }
@@ -251,6 +255,10 @@ def _cell(task: str, family: str, pairs: list[dict[str, Any]]) -> dict[str, Any]
         "base_policy_calls_per_step": _ratio(
             sum(p["base"]["policy_calls"] for p in pairs), sum(p["base"]["length"] for p in pairs)
         ),
+        "ms_per_step": _ratio(sum(p["ms_per_step"] * p["shield_length"] for p in pairs), steps)
+        if all("ms_per_step" in p for p in pairs)
+        else None,
+        "routed": {d: sum(p.get("domains", []).count(d) for p in pairs) for d in DOMAINS},
     }
 
 
