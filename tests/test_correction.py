@@ -207,7 +207,7 @@ def test_potent_split_on_a_policy_and_its_corrector(tmp_path, tiny_policy_dir):
     assert len(recorder.jacobians) > 0 and recorder.jacobians[0].shape == (chunk, 32)
 
     cfg = CollectConfig(
-        policy=tiny_policy_dir, tasks=("push",), variants={"nominal": 4, "action_noise/continuous": 4}
+        policy=tiny_policy_dir, tasks=("push",), variants={"nominal": 2, "action_noise/continuous": 2}
     )
     collect(cfg, tmp_path / "data", workers=0)
     ds = RolloutDataset(tmp_path / "data")

@@ -100,7 +100,14 @@ def test_smoke_demo_summary_matches_its_schema(smoke):
 
     summary = json.loads((smoke / "summary.json").read_text())
     jsonschema.validate(summary, load_schema())
-    assert set(summary["closed_loop"]) == {"chosen", "paper"}
+    assert set(summary["closed_loop"]) == {"chosen", "paper", "value"}  # value: the learned gate
+    assert summary["closed_loop"]["value"]["gate"] == "learned value"
+    assert summary["closed_loop"]["paper"]["gate"].startswith("hysteresis+nominal-aware+persistence")
+    assert "value" in summary["tuning"]["candidates"]
+    values = summary["branches"]["values"]
+    assert set(values) == {"train", "val"} and all(
+        set(v) == {"residual", "handover"} for v in values.values()
+    )
     assert summary["stages"]["collect"]["seconds"] > 0 and summary["wall_seconds"] > 0
     assert summary["ablation"] and set(summary["ablation"]) >= {"A", "B", "C", "D"}
     broken = json.loads(json.dumps(summary))

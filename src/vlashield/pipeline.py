@@ -9,8 +9,11 @@ stage          what it does                                                     
 ``phase1``     probes, risk head, calibration, gate sweep, SAFE baselines       phase1/ (summary.md)
 ``ablation``   the paper's Runs A-D and C with the step input (Table 3)         ablation/table3.json
 ``phase2``     subspace, conceptors, residual flows, potent split, rescue test  phase1/corrector/, flows
-``tune``       candidate shields paired against the base policy, tuning seeds   tuning/ (tuning.json)
-``evaluate``   chosen and paper-faithful shield, held-out seeds (paired)        closed_loop/<arm>/
+``branch``     counterfactual branches of train and val episodes (the paper     branches/ (value/shield)
+               shield's actuators); a learned value gate fit on them
+``tune``       candidate shields (the value gate among them) paired against     tuning/ (tuning.json)
+               the base policy, tuning seeds
+``evaluate``   chosen, paper-faithful and value-gated shield, held-out seeds    closed_loop/<arm>/
 ``report``     summary.json, figures, report.html, paired videos                summary.json, report.html
 =============  ===============================================================  ==========================
 
@@ -22,6 +25,7 @@ The policy check of earlier versions is gone: the closed-loop base arm measures 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import shutil
 import time
@@ -33,18 +37,25 @@ from typing import Any
 from vlashield.config import atomic_write_text, config_to_dict
 from vlashield.correction.rescue import RescueConfig
 from vlashield.correction.training import FlowConfig
+from vlashield.evaluation.branches import BranchConfig
 from vlashield.evaluation.closed_loop import EVAL_SEED, TUNE_SEED, ClosedLoopConfig
 from vlashield.evaluation.tuning import CANDIDATES
 from vlashield.risk.training import RiskTrainConfig
 from vlashield.rollout.check import CheckConfig
 from vlashield.rollout.collect import PRESETS as COLLECT_PRESETS
 from vlashield.rollout.collect import CollectConfig
+from vlashield.shield.value_gate import ValueGateConfig
 from vlashield.stages import StageRunner
 
-__all__ = ["ARMS", "PRESETS", "TUNING", "DemoConfig", "run_pipeline"]
+__all__ = ["ARMS", "BRANCHES", "PRESETS", "TUNING", "DemoConfig", "run_pipeline"]
 
 TUNING = "tuning"  # tune-shield's folder in DIR: the chosen shield in shield/, every candidate in candidates/
-ARMS = {"chosen": f"{TUNING}/shield", "paper": f"{TUNING}/candidates/paper/shield"}  # arm -> shield folder
+BRANCHES = "branches"  # the branch stage's folder: shield/ (branched with), train/, val/, value/shield
+ARMS = {  # arm -> shield folder evaluated on held-out seeds (value: when the demo fits a value gate)
+    "chosen": f"{TUNING}/shield",
+    "paper": f"{TUNING}/candidates/paper/shield",
+    "value": f"{TUNING}/candidates/value/shield",
+}
 
 
 @dataclass
@@ -59,6 +70,10 @@ class DemoConfig:
     flow: FlowConfig = field(default_factory=FlowConfig)
     potent_per_task: int = 1  # held-out episodes per task whose Jacobians give the potent split
     rescue: RescueConfig = field(default_factory=RescueConfig)
+    # branches per split (train: the value models, val: their C, threshold and floor); value_gate None:
+    # no branch stage and no value candidate
+    branch: BranchConfig = field(default_factory=lambda: BranchConfig(states=2, max_episodes=30))
+    value_gate: ValueGateConfig | None = field(default_factory=ValueGateConfig)
     candidates: tuple[str, ...] = CANDIDATES
     tune: ClosedLoopConfig = field(default_factory=lambda: ClosedLoopConfig(episodes=1, seed=TUNE_SEED))
     evaluate: ClosedLoopConfig = field(default_factory=lambda: ClosedLoopConfig(episodes=2, seed=EVAL_SEED))
@@ -87,7 +102,9 @@ PRESETS: dict[str, DemoConfig] = {
         intervals_resamples=50,
         flow=FlowConfig(hidden=32, layers=1, max_epochs=2),
         rescue=RescueConfig(budget=10, max_failed=2, max_successful=2),
-        candidates=("paper", "resample", "handover"),
+        branch=BranchConfig(actuators=("residual", "handover"), states=1, budget=10, max_episodes=1),
+        value_gate=ValueGateConfig(actuators=("residual",)),
+        candidates=("paper", "handover"),  # and the value gate
         tune=ClosedLoopConfig(
             tasks=SMOKE_TASKS, families=("nominal", "action_noise"), episodes=1, seed=TUNE_SEED
         ),
@@ -104,9 +121,10 @@ PRESETS: dict[str, DemoConfig] = {
         intervals_resamples=500,
         ablation=False,
         rescue=RescueConfig(max_successful=10),
+        branch=BranchConfig(states=2, max_episodes=6),
         candidates=("paper", "resample", "handover", "resample@fpr0.05"),
     ),
-    # the benchmark's sizes (benchmarks/closed_loop.py): hours on two cores
+    # the benchmark's sizes (benchmarks/closed_loop.py, benchmarks/value_gate.py): hours on two cores
     "full": DemoConfig(
         collect=copy.deepcopy(COLLECT_PRESETS["eval"]),
         phase1=RiskTrainConfig(threads=2),
@@ -159,7 +177,7 @@ def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[s
     for loop in (cfg.tune, cfg.evaluate):
         if loop.policy != policy_spec:
             raise ValueError(f"the closed-loop policy {loop.policy!r} is not the collected {policy_spec!r}")
-    total = 8
+    total = 9
 
     def stage(index, name, title, path, config, work, depends=(), outputs=()):
         ui.stage(index, total, title, path, runner.is_done(name, config, depends, outputs))
@@ -256,12 +274,56 @@ def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[s
         outputs=[phase1_dir / "corrector"],
     )
 
+    branch_dir = out / BRANCHES
+
+    def do_branch():
+        from vlashield.evaluation.branches import fit_value_shield, run_branches
+        from vlashield.evaluation.tuning import candidate_configs
+        from vlashield.shield.artifact import build_shield, save_shield
+
+        paper = candidate_configs(phase1_dir, dataset, ("paper",))["paper"]
+        save_shield(build_shield(phase1_dir, policy, paper), branch_dir / "shield", phase1_dir)
+        summaries = {}
+        for split in ("train", "val"):
+            summaries[split] = ui.progress(
+                f"{split} branch points",
+                lambda p, split=split: run_branches(
+                    data_dir,
+                    branch_dir / "shield",
+                    dataclasses.replace(cfg.branch, split=split),
+                    branch_dir / split,
+                    workers=workers,
+                    progress=p,
+                ),
+            )
+        gate, figures = fit_value_shield(
+            branch_dir / "train",
+            branch_dir / "val",
+            branch_dir / "shield",
+            branch_dir / "value" / "shield",
+            policy,
+            cfg.value_gate,
+        )
+        return {"val": figures["val"], "threshold": gate.threshold, "min_p": gate.config.min_p}
+
     stage(
         6,
+        "branch",
+        "counterfactual branches and the learned value gate",
+        branch_dir,
+        {"branch": config_to_dict(cfg.branch), "value_gate": config_to_dict(cfg.value_gate)},
+        do_branch if cfg.value_gate is not None else (lambda: {}),
+        depends=["phase2"],
+        outputs=[branch_dir] if cfg.value_gate is not None else [],
+    )
+    extra = {"value": branch_dir / "value" / "shield"} if cfg.value_gate is not None else {}
+
+    stage(
+        7,
         "tune",
         "shield tuning on tuning seeds",
         shield_dir,
-        {"closed_loop": config_to_dict(cfg.tune), "candidates": list(cfg.candidates)},
+        {"closed_loop": config_to_dict(cfg.tune), "candidates": [*cfg.candidates, *extra]},
         lambda: ui.progress(
             "tuning pairs (per candidate)",
             lambda p: tune_shield(
@@ -271,17 +333,20 @@ def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[s
                 cfg.tune,
                 shield_dir,
                 names=cfg.candidates,
+                extra=extra,
                 workers=workers,
                 progress=lambda name, done, n: p(done, n),
             ),
         ),
-        depends=["phase2"],
+        depends=["branch"],
         outputs=[shield_dir],
     )
 
     def do_evaluate():
         reports, evaluated = {}, {}  # shield id -> the arm that evaluated it
         for arm, folder in ARMS.items():
+            if not (out / folder).exists():  # no value gate in this config
+                continue
             sid = shield_id(out / folder)
             same = evaluated.get(sid)
             if same is not None:  # the same shield (tuning chose the paper-faithful one): same pairs
@@ -303,7 +368,7 @@ def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[s
         return {"shields": reports}
 
     stage(
-        7,
+        8,
         "evaluate",
         "paired closed-loop evaluation on held-out seeds",
         out / "closed_loop",
@@ -322,7 +387,7 @@ def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[s
         return {"videos": ui.progress("paired videos", lambda p: film_pairs(out, cfg.videos, progress=p))}
 
     stage(
-        8,
+        9,
         "report",
         "report (summary.json, figures, report.html, videos)",
         out / "report.html",

@@ -28,6 +28,10 @@ A level whose setting equals an earlier level's is dropped. Remedies:
                             (LIBERO beyond its bowl tasks)
 ==========================  ===========================================================================
 
+Besides these, ``extra`` candidates are shield folders made elsewhere and evaluated as they are, under
+their own name: ``value`` in the demo (``fit-value-gate``'s learned value gate, fit on branches of the
+training and validation splits), or any ``NAME=DIR`` given to ``tune-shield --extra``.
+
 Rule (recorded in ``tuning.json``): among the candidates other than handover whose nominal Delta SR is
 >= -0.02 (when nominal pairs are evaluated), the highest mean Delta SR over the perturbed families; ties
 go to fewer policy calls per step. Candidates share the base arms (``base_pairs.jsonl``).
@@ -44,7 +48,12 @@ from typing import Any
 import numpy as np
 
 from vlashield.config import atomic_write_text, config_to_dict
-from vlashield.evaluation.closed_loop import ClosedLoopConfig, closed_loop_markdown, evaluate_shield
+from vlashield.evaluation.closed_loop import (
+    ClosedLoopConfig,
+    closed_loop_markdown,
+    evaluate_shield,
+    shield_id,
+)
 from vlashield.shield.actuators import ActuatorConfig
 from vlashield.shield.gate import ShieldGateConfig, nominal_floor
 from vlashield.shield.shield import ShieldConfig
@@ -164,23 +173,31 @@ def tune_shield(
     out: str | Path,
     *,
     names: tuple[str, ...] = CANDIDATES,
+    extra: dict[str, str | Path] | None = None,
     workers: int = 2,
     ray_address: str | None = None,
     progress: Callable[[str, int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Evaluate every candidate on ``cfg``'s (tuning) seeds; write ``OUT/tuning.json``, ``tuning.md`` and
-    the chosen shield as ``OUT/shield`` (the paper-faithful one stays in ``OUT/candidates/paper/shield``)."""
+    the chosen shield as ``OUT/shield`` (the paper-faithful one stays in ``OUT/candidates/paper/shield``).
+    ``extra``: name -> a shield folder for ``policy``, copied to ``OUT/candidates/<name>/shield``."""
     from vlashield.policies.scripted import has_scripted_expert
-    from vlashield.shield.artifact import build_shield, save_shield
+    from vlashield.shield.artifact import build_shield, load_shield, save_shield
 
-    run, out = Path(run), Path(out)
+    run, out, extra = Path(run), Path(out), dict(extra or {})
     configs = candidate_configs(run, dataset, names)
     if not all(has_scripted_expert(task) for task in cfg.tasks):  # no expert to hand over to (LIBERO)
         configs = {n: c for n, c in configs.items() if split_name(n)[0] != "handover"}
+    clash = sorted(set(extra) & (set(configs) | {"paper"}))
+    if clash:
+        raise ValueError(f"extra candidates {clash} take the names of built-in ones")
+    shields = {n: (lambda c=c: build_shield(run, policy, c)) for n, c in configs.items()}
+    shields |= {n: (lambda d=d: load_shield(d, policy)) for n, d in extra.items()}  # another policy: refused
+    sources = dict.fromkeys(configs, run) | {n: Path(d) for n, d in extra.items()}
     summaries, tables = {}, []
-    for name, config in configs.items():
+    for name, make in shields.items():
         folder = out / "candidates" / name
-        save_shield(build_shield(run, policy, config), folder / "shield", run)
+        save_shield(make(), folder / "shield", sources[name])
         report = evaluate_shield(
             folder / "shield",
             cfg,
@@ -195,13 +212,14 @@ def tune_shield(
             closed_loop_markdown([r for r in report["rows"] if r["task"] == "all"], f"Candidate {name}")
         )
     chosen = choose(summaries)
-    save_shield(build_shield(run, policy, configs[chosen]), out / "shield", run)
+    save_shield(shields[chosen](), out / "shield", sources[chosen])
     result = {
         "rule": "max mean Delta SR over perturbed families, nominal Delta SR >= -0.02, handover excluded; "
         "ties: fewer policy calls per step",
         "seeds": {"first": cfg.seed, "pairs_per_cell": cfg.episodes},
         "levels": {lv: config_to_dict(g) for lv, g in gate_levels(run).items()},
         "candidates": summaries,
+        "extra": {n: shield_id(Path(d)) for n, d in extra.items()},  # the shields evaluated as they are
         "chosen": chosen,
         "chosen_level": split_name(chosen)[1],
     }

@@ -2,7 +2,9 @@
 validated against ``summary.schema.json``, shipped with the package).
 
 Built from the stored artifacts alone: the stage records (``DIR/stages/*.json``), Phase 1/2's
-``phase1/metrics.json``, ``shield/tuning.json`` and each arm's ``closed_loop/<arm>/closed_loop.json``.
+``phase1/metrics.json``, the branch summaries (``branches/<split>/branch_summary.json``),
+``tuning/tuning.json``, and each arm's ``closed_loop/<arm>/closed_loop.json`` with its shield folder's
+``shield.json`` (which gate, which correction sites).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from vlashield.config import atomic_write_text
-from vlashield.pipeline import TUNING
+from vlashield.pipeline import ARMS, BRANCHES, TUNING
 
 __all__ = ["PHASE1_KEYS", "build_summary", "load_schema", "validate_summary", "write_summary"]
 
@@ -37,7 +39,7 @@ PHASE1_KEYS = (
     "gate_chosen_on_val",
 )
 FLOW_KEYS = ("val_loss", "residual_norm", "nonzero_frac")
-STAGES = ("check", "collect", "phase1", "ablation", "phase2", "tune", "evaluate", "report")
+STAGES = ("check", "collect", "phase1", "ablation", "phase2", "branch", "tune", "evaluate", "report")
 
 
 def load_schema() -> dict[str, Any]:
@@ -89,6 +91,49 @@ def _flows(metrics: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def shield_kind(shield_dir: Path) -> dict[str, Any]:
+    """What gate decides and where the residual writes, from a shield folder's ``shield.json``:
+    ``gate`` (learned value / always on / hysteresis, with the Table 5 mechanisms switched on, e.g.
+    ``hysteresis+task-conditioned``), ``actuators`` and ``sites`` (the correction sites; a routed
+    shield's per domain)."""
+    meta = _json(shield_dir / "shield.json")
+    cfg, gate = meta["config"], meta["config"]["gate"]
+    if cfg.get("value_gate"):
+        kind = "learned value"
+    elif gate["always_on"]:
+        kind = "always on"
+    else:
+        mechanisms = {
+            "nominal-aware": gate["nominal_floor"] > 0,
+            "persistence": gate["persistence"] > 1,
+            "budget": gate["budget"] > 0,
+            "cooldown": gate["cooldown"] > 0,
+            "action gate": gate["min_action_change"] > 0 or gate["min_candidate_change"] > 0,
+            "task-conditioned": bool(gate["task_delta_high"]),
+            "stall exit": gate["stall_steps"] > 0,
+        }
+        kind = "+".join(["hysteresis", *(m for m, on in mechanisms.items() if on)])
+    routes = meta.get("routes")
+    sites = list(routes.values()) if routes else [s for s in [meta.get("correction_site")] if s]
+    if routes:
+        kind += ", domain-routed"
+    return {"gate": kind, "actuators": list(cfg["actuators"]["actuators"]), "sites": sites}
+
+
+def _branches(run: Path, result: dict[str, Any]) -> dict[str, Any] | None:
+    """The value of each actuator on the train and val branches, and the value gate's fit (or None)."""
+    if not result:
+        return None
+    values = {}
+    for split in ("train", "val"):
+        summary = _json(run / BRANCHES / split / "branch_summary.json")
+        values[split] = {
+            arm: {k: v["all"][k] for k in ("n", "value", "value_ci95", "rescues", "harms")}
+            for arm, v in summary["arms"].items()
+        }
+    return {"values": values, "value_gate": result}
+
+
 def build_summary(run: str | Path) -> dict[str, Any]:
     """summary.json's content for the demo folder ``run`` (module doc)."""
     run = Path(run)
@@ -102,7 +147,7 @@ def build_summary(run: str | Path) -> dict[str, Any]:
     arms = {}
     for arm in sorted(p.name for p in (run / "closed_loop").iterdir() if (p / "closed_loop.json").exists()):
         report = _json(run / "closed_loop" / arm / "closed_loop.json")
-        arms[arm] = {
+        arms[arm] = shield_kind(run / ARMS[arm]) | {
             "candidate": tuning["chosen"] if arm == "chosen" else arm,
             "shield_id": report["shield"],
             "first_seed": report["config"]["seed"],
@@ -138,6 +183,7 @@ def build_summary(run: str | Path) -> dict[str, Any]:
         "ablation": _json(run / "ablation" / "table3.json")
         if records["ablation"]["result"]["runs"]
         else None,
+        "branches": _branches(run, records["branch"]["result"]),
         "closed_loop": arms,
         "videos": records["report"]["result"].get("videos", []),
     }
