@@ -1,11 +1,13 @@
 """Issue 16's learned gate: fit on counterfactual branches, judged offline on held-out branches and closed
 loop on held-out seeds against the hysteresis gate on the same pairs.
 
-    python benchmarks/value_gate.py --branches DIR --shield BASE --out OUT [--episodes 20]
+    python benchmarks/value_gate.py --branches DIR [DIR ...] --shield BASE --out OUT [--episodes 20]
         [--eval-seed 6100000] [--base-cache FILE] [--compare NAME=PAIRS_DIR ...] [--workers 2]
 
-DIR holds ``train/``, ``val/`` and ``test/``: ``vla-shield branch`` of one collection's three splits (split
-by layout, so no layout is in two), all made with the shield folder BASE.
+Each DIR holds ``train/``, ``val/`` and ``test/``: ``vla-shield branch`` of one collection's three splits
+(split by layout, so no layout is in two), all made with the shield folder BASE; several DIRs are pooled
+split by split (e.g. a uniform run and a ``--points near_failure`` run) and step 2 is reported for the
+pool and for each DIR alone.
 
 1. **Fit** (``fit_from_branches``): value models on train branches; regularisation and the threshold for
    a per-state false-trigger budget of 0.05 on val branches; the shield BASE gated by it ->
@@ -140,7 +142,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--branches", required=True, help="folder with train/, val/, test/ branches")
+    parser.add_argument(
+        "--branches", required=True, nargs="+", help="folders with train/, val/, test/ branches (pooled)"
+    )
     parser.add_argument("--shield", required=True, help="the shield folder the branches were made with")
     parser.add_argument("--out", required=True, help="work folder (the value-gated shield, pairs)")
     parser.add_argument("--policy", default="pretrained")
@@ -152,21 +156,25 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--result", default="benchmarks/results/value_gate.json")
     args = parser.parse_args()
-    started, out, root = time.time(), Path(args.out), Path(args.branches)
+    started, out, roots = time.time(), Path(args.out), [Path(b) for b in args.branches]
     policy = load_policy(args.policy)
     base = load_shield(args.shield, policy)
     config = ValueGateConfig(actuators=tuple(args.actuators.split(",")))
+    splits = {s: [r / s for r in roots] for s in ("train", "val")}
     gate, fit = fit_value_shield(
-        root / "train", root / "val", args.shield, out / "value" / "shield", policy, config
+        splits["train"], splits["val"], args.shield, out / "value" / "shield", policy, config
     )
-    test = branch_table(
-        read_branches(root / "test"), tuple(branch_manifest(root / "test")["config"]["actuators"])
-    )
+    arms = tuple(branch_manifest(roots[0] / "test")["config"]["actuators"])
+    test = branch_table([row for r in roots for row in read_branches(r / "test")], arms)
     result = {
-        "branches": {s: branch_manifest(root / s)["config"] for s in ("train", "val", "test")},
+        "branches": [{s: branch_manifest(r / s)["config"] for s in ("train", "val", "test")} for r in roots],
         "fit": fit | {"min_p": gate.config.min_p},
         "offline_test": offline(gate, base, test),
     }
+    if len(roots) > 1:
+        result["offline_test_per_folder"] = [
+            offline(gate, base, branch_table(read_branches(r / "test"), arms)) for r in roots
+        ]
     plot(test, Path(args.result).with_suffix(".png"))
     print(json.dumps(result["offline_test"]["all"], indent=1), flush=True)
 

@@ -49,6 +49,20 @@ def test_branch_points_are_seeded_distinct_and_inside_the_episode():
     assert sorted(by["e1"]) == [1, 2] and by["e2"] == []  # as many as the episode has; none from length 1
 
 
+def test_near_failure_points_come_from_the_window_before_t_f_of_failed_episodes_only():
+    episodes = [
+        {"id": "ok", "seed": 0, "family": "nominal", "length": 80, "success": True, "t_f": -1},
+        {"id": "late", "seed": 1, "family": "image_blur", "length": 200, "success": False, "t_f": 150},
+        {"id": "early", "seed": 2, "family": "action_noise", "length": 200, "success": False, "t_f": 3},
+    ]
+    cfg = BranchConfig(states=5, points="near_failure", window=20)
+    by = {e["id"]: [t for p, t in branch_points(episodes, cfg) if p is e] for e in episodes}
+    assert by["ok"] == [] and len(set(by["late"])) == 5 and all(130 <= t <= 150 for t in by["late"])
+    assert sorted(by["early"]) == [1, 2, 3]  # clipped at step 1
+    with pytest.raises(ValueError, match="points must be one of"):
+        BranchConfig(points="random").validate()
+
+
 def test_branch_summary_counts_rescues_and_harms_against_the_bare_branch_of_the_same_state():
     def row(ep, arm, success, family="action_noise"):
         return {"episode": ep, "step": 5, "arm": arm, "success": success, "family": family}
@@ -301,6 +315,9 @@ def test_fit_value_gate_learns_from_one_split_chooses_on_another_and_refuses_for
     assert main([*fit, "--val", str(root / "out"), "--out", str(tmp_path / "gated")]) == 0
     figures = json.loads((tmp_path / "gated" / "value_gate_fit.json").read_text())
     assert figures["val"]["states"] == 2 and figures["fit_states"] == 2
+    pooled = [*fit, "--branches", str(tmp_path / "train"), "--val", str(root / "out")]  # the same rows twice
+    assert main([*pooled, "--val", str(root / "out"), "--out", str(tmp_path / "pooled")]) == 0
+    assert json.loads((tmp_path / "pooled" / "value_gate_fit.json").read_text())["fit_states"] == 2
     meta = json.loads((tmp_path / "gated" / "shield.json").read_text())
     assert meta["config"]["value_gate"] and meta["config"]["actuators"]["actuators"] == ["residual", "retry"]
     assert (

@@ -17,6 +17,20 @@ def small_config(policy, **kw):
     return C.CollectConfig(policy=policy, tasks=("button-press",), variants=variants, **kw)
 
 
+@pytest.fixture(scope="module")
+def small(tiny_policy_dir, tmp_path_factory):
+    """small_config's collection, made once: copy it (``copied``) before changing it."""
+    path = tmp_path_factory.mktemp("small") / "d"
+    C.collect(small_config(tiny_policy_dir), path, workers=0)
+    return path
+
+
+def copied(small, tmp_path):
+    import shutil
+
+    return shutil.copytree(small, tmp_path / "d")
+
+
 def snapshot(path):
     ds = RolloutDataset(path, verify=True)
     return {
@@ -25,9 +39,8 @@ def snapshot(path):
     }
 
 
-def test_collects_labelled_episodes_with_activations(tiny_policy_dir, tmp_path):
-    C.collect(small_config(tiny_policy_dir), tmp_path / "d", workers=0)
-    ds = RolloutDataset(tmp_path / "d", verify=True)
+def test_collects_labelled_episodes_with_activations(small):
+    ds = RolloutDataset(small, verify=True)
     assert len(ds.episodes) == 3 and set(ds.sites) == {f"expert.layer.{k}" for k in (1, 2, 3, 5, 6, 7)}
     for e in ds.episodes:
         act = ds.episode_steps(e, "act.expert.layer.5")
@@ -65,9 +78,8 @@ def test_the_vision_preset_names_sites_the_shipped_policy_has():
     assert set(C.PRESETS["vision"].sites) <= set(sites) and "vision.out" in C.PRESETS["vision"].sites
 
 
-def test_labels_agree_with_recomputation(tiny_policy_dir, tmp_path):
-    C.collect(small_config(tiny_policy_dir), tmp_path / "d", workers=0)
-    ds = RolloutDataset(tmp_path / "d")
+def test_labels_agree_with_recomputation(small):
+    ds = RolloutDataset(small)
     for e in ds.episodes:
         outcome = EpisodeOutcome(
             e["success"],
@@ -86,9 +98,8 @@ def test_labels_agree_with_recomputation(tiny_policy_dir, tmp_path):
         assert (e["behaviour"] == "failure") == (not e["success"])
 
 
-def test_resume_after_crash_loses_and_duplicates_nothing(tiny_policy_dir, tmp_path, monkeypatch):
+def test_resume_after_crash_loses_and_duplicates_nothing(tiny_policy_dir, small, tmp_path, monkeypatch):
     cfg = small_config(tiny_policy_dir)
-    C.collect(cfg, tmp_path / "ref", workers=0)
     calls = {"n": 0}
     real = EpisodeStore._commit
 
@@ -105,7 +116,7 @@ def test_resume_after_crash_loses_and_duplicates_nothing(tiny_policy_dir, tmp_pa
     assert len(RolloutDataset(tmp_path / "run").episodes) == 1
     rows = C.collect(cfg, tmp_path / "run", workers=0)
     assert len(rows) == 2
-    ref, run = snapshot(tmp_path / "ref"), snapshot(tmp_path / "run")
+    ref, run = snapshot(small), snapshot(tmp_path / "run")
     assert ref.keys() == run.keys()
     for key in ref:
         for name in ref[key]:
@@ -113,8 +124,8 @@ def test_resume_after_crash_loses_and_duplicates_nothing(tiny_policy_dir, tmp_pa
     assert C.collect(cfg, tmp_path / "run", workers=0) == []  # nothing left to do
 
 
-def test_other_config_or_policy_refused(tiny_policy_dir, tmp_path):
-    C.collect(small_config(tiny_policy_dir), tmp_path / "d", workers=0)
+def test_other_config_or_policy_refused(tiny_policy_dir, small, tmp_path):
+    copied(small, tmp_path)
     with pytest.raises(StoreError, match="different config"):
         C.collect(small_config(tiny_policy_dir, seed=5), tmp_path / "d", workers=0)
     other = tmp_path / "other_policy"
@@ -126,8 +137,8 @@ def test_other_config_or_policy_refused(tiny_policy_dir, tmp_path):
     assert len(rows) == 3 and len(RolloutDataset(tmp_path / "d").episodes) == 6
 
 
-def test_tampered_or_truncated_shard_detected(tiny_policy_dir, tmp_path):
-    C.collect(small_config(tiny_policy_dir), tmp_path / "d", workers=0)
+def test_tampered_or_truncated_shard_detected(small, tmp_path):
+    copied(small, tmp_path)
     shard = tmp_path / "d" / "shards" / "shard-000"
     store = EpisodeStore(shard, C.SHARD_SCHEMA, readonly=True)
     import zarr
@@ -193,7 +204,7 @@ def test_smoke_preset_with_ray_workers(tmp_path):
     assert {r["shard"] for r in rows} <= {"shard-000", "shard-001"}
 
 
-def test_kill_9_mid_collection_then_same_command_resumes(tiny_policy_dir, tmp_path):
+def test_kill_9_mid_collection_then_same_command_resumes(tiny_policy_dir, small, tmp_path):
     import os
     import signal
     import subprocess
@@ -226,8 +237,7 @@ def test_kill_9_mid_collection_then_same_command_resumes(tiny_policy_dir, tmp_pa
     proc.wait()
     assert 1 <= len(RolloutDataset(out).episodes) < 3
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    C.collect(cfg, tmp_path / "ref", workers=0)
-    ref, run = snapshot(tmp_path / "ref"), snapshot(out)
+    ref, run = snapshot(small), snapshot(out)
     assert ref.keys() == run.keys()
     for key in ref:
         np.testing.assert_array_equal(ref[key]["act.expert.layer.3"], run[key]["act.expert.layer.3"])

@@ -105,9 +105,8 @@ PRESETS: dict[str, DemoConfig] = {
         branch=BranchConfig(actuators=("residual", "handover"), states=1, budget=10, max_episodes=1),
         value_gate=ValueGateConfig(actuators=("residual",)),
         candidates=("paper", "handover"),  # and the value gate
-        tune=ClosedLoopConfig(
-            tasks=SMOKE_TASKS, families=("nominal", "action_noise"), episodes=1, seed=TUNE_SEED
-        ),
+        # tuning on the perturbed family only (the rule then has no nominal check: tested elsewhere)
+        tune=ClosedLoopConfig(tasks=SMOKE_TASKS, families=("action_noise",), episodes=1, seed=TUNE_SEED),
         evaluate=ClosedLoopConfig(tasks=SMOKE_TASKS, families=("nominal", "action_noise"), episodes=1),
         videos=0,
     ),

@@ -101,6 +101,13 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     br.add_argument("--families", type=_family_list, help="comma-separated families (default: all five)")
     br.add_argument("--max-episodes", type=int, help="episodes to branch (default: every one of the split)")
     br.add_argument("--seed", type=int, default=0, help="seeds the choice of points")
+    br.add_argument(
+        "--points",
+        choices=("uniform", "near_failure"),
+        default="uniform",
+        help="uniform over each episode, or the window before t_f of failed ones (see --window)",
+    )
+    br.add_argument("--window", type=int, default=BranchConfig.window, help="near_failure: steps before t_f")
     add_pool_options(br)
     br.add_argument("--out", required=True, help="output folder")
     br.set_defaults(run=run_branch)
@@ -113,8 +120,15 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         "and save the shield folder the branches were made with, gated by it, to OUT "
         "(OUT/value_gate_fit.json: the validation figures).",
     )
-    vg.add_argument("--branches", required=True, help="`vla-shield branch` output of the fitting split")
-    vg.add_argument("--val", required=True, help="`vla-shield branch` output of the validation split")
+    vg.add_argument(
+        "--branches",
+        required=True,
+        action="append",
+        help="`vla-shield branch` output of the fitting split (repeat to pool, e.g. uniform + near-failure)",
+    )
+    vg.add_argument(
+        "--val", required=True, action="append", help="`vla-shield branch` output of the validation split"
+    )
     vg.add_argument("--shield", required=True, help="the shield folder both were branched with")
     vg.add_argument(
         "--actuators",
@@ -240,6 +254,8 @@ def run_branch(args: argparse.Namespace) -> int:
         families=args.families or tuple(FAMILIES),
         max_episodes=args.max_episodes,
         seed=args.seed,
+        points=args.points,
+        window=args.window,
     )
     console.print(f"branching {args.data} ({args.split}) with {args.shield} -> {args.out}")
     with_progress(

@@ -18,8 +18,13 @@ time to outcome (steps from t to success or to the end) it is what a learned gat
 also records the gate's inputs at the state (:func:`vlashield.shield.features.state_features`, columns
 ``f.<name>``) and the stored label y_t (failure within H steps: a trigger at y = 0 is a false trigger).
 
-Points: ``states`` distinct steps per episode drawn uniformly from 1..length-1 (seeded by ``seed`` and the
-episode seed), for episodes of ``families`` (``max_episodes``: the first of a seeded shuffle).
+Points: ``states`` distinct steps per episode (seeded by ``seed`` and the episode seed), for episodes of
+``families`` (``max_episodes``: the first of a seeded shuffle), drawn by ``points``:
+
+- ``uniform``: from 1..length-1 of every episode (a gate's false triggers are judged on these);
+- ``near_failure``: from t_f - ``window``..t_f of the *failed* episodes only, where a gate that reads
+  rising risk is asked (uniform states fall mostly in episodes that succeed anyway). Meant to be pooled
+  with a uniform run's branches: ``fit-value-gate`` takes several folders per split.
 
 Storage (schema ``vlashield.branches``): ``OUT/branches.json`` (config, shield id, policy fingerprint,
 dataset provenance) and one :class:`~vlashield.rollout.store.EpisodeStore` shard per worker,
@@ -62,6 +67,7 @@ __all__ = [
 SCHEMA = "vlashield.branches"
 SHARD_SCHEMA = "vlashield.branches.shard"
 BARE = "bare"
+POINTS = ("uniform", "near_failure")
 
 
 @dataclass
@@ -73,6 +79,8 @@ class BranchConfig:
     families: tuple[str, ...] = tuple(FAMILIES)
     max_episodes: int | None = None
     seed: int = 0
+    points: str = "uniform"  # or "near_failure" (module doc)
+    window: int = 60  # near_failure: steps before t_f to draw from (2 H at the default horizon)
 
     def validate(self) -> None:
         unknown = sorted(set(self.actuators) - set(ACTUATORS))
@@ -85,6 +93,10 @@ class BranchConfig:
             raise ValueError("states and budget must be >= 1")
         if self.split not in ("train", "val", "test"):
             raise ValueError(f"split must be train, val or test, got {self.split!r}")
+        if self.points not in POINTS or self.window < 1:
+            raise ValueError(
+                f"points must be one of {POINTS} and window >= 1, got {self.points!r}, {self.window}"
+            )
 
     @property
     def arms(self) -> tuple[str, ...]:
@@ -94,12 +106,19 @@ class BranchConfig:
 def branch_points(episodes: list[dict[str, Any]], cfg: BranchConfig) -> list[tuple[dict[str, Any], int]]:
     """(episode row, step) restore points (module doc), in a fixed order."""
     chosen = [e for e in episodes if e["family"] in cfg.families and int(e["length"]) >= 2]
+    if cfg.points == "near_failure":
+        chosen = [e for e in chosen if not e["success"] and int(e["t_f"]) >= 1]
     order = np.random.default_rng(cfg.seed).permutation(len(chosen))
     chosen = [chosen[i] for i in order][: cfg.max_episodes]
     points = []
     for e in chosen:
         rng = np.random.default_rng([cfg.seed, int(e["seed"])])
-        steps = np.arange(1, int(e["length"]))
+        last = int(e["length"]) - 1
+        if cfg.points == "near_failure":
+            t_f = min(int(e["t_f"]), last)
+            steps = np.arange(max(1, t_f - cfg.window), t_f + 1)
+        else:
+            steps = np.arange(1, last + 1)
         picked = rng.choice(steps, size=min(cfg.states, len(steps)), replace=False)
         points += [(e, int(t)) for t in sorted(picked)]
     return points
@@ -363,19 +382,30 @@ def run_branches(
 
 
 def fit_value_shield(
-    fit: str | Path, val: str | Path, shield_dir: str | Path, out: str | Path, policy: Any, config: Any
+    fit: str | Path | list,
+    val: str | Path | list,
+    shield_dir: str | Path,
+    out: str | Path,
+    policy: Any,
+    config: Any,
 ) -> tuple[Any, dict[str, Any]]:
     """The shield folder ``shield_dir`` gated by a value gate fit on the branches in ``fit`` and chosen on
-    those in ``val`` (both made with that shield; its budget is theirs), saved to ``out``; returns the
-    gate and its validation figures (also ``OUT/value_gate_fit.json``)."""
+    those in ``val`` (a folder or a list of folders each, e.g. a uniform and a near-failure run, all made
+    with that shield and one budget), saved to ``out``; returns the gate and its validation figures (also
+    ``OUT/value_gate_fit.json``)."""
     from vlashield.shield.artifact import with_value_gate
     from vlashield.shield.value_gate import fit_from_branches
 
-    made = [branch_manifest(fit), branch_manifest(val)]
+    fit, val = ([fit] if isinstance(f, str | Path) else list(f) for f in (fit, val))
+    made = [branch_manifest(folder) for folder in [*fit, *val]]
     if any(m["shield"] != shield_id(Path(shield_dir)) for m in made):
         raise ValueError(f"the branches were made with another shield than {shield_dir}")
-    config = dataclasses.replace(config, budget=made[0]["config"]["budget"])
-    gate, figures = fit_from_branches(read_branches(fit), read_branches(val), config)
+    budgets = {m["config"]["budget"] for m in made}
+    if len(budgets) > 1:
+        raise ValueError(f"the branches were made with different remedy budgets {sorted(budgets)}")
+    config = dataclasses.replace(config, budget=budgets.pop())
+    rows = [[row for folder in folders for row in read_branches(folder)] for folders in (fit, val)]
+    gate, figures = fit_from_branches(*rows, config)
     with_value_gate(shield_dir, gate, out, policy)
     atomic_write_text(Path(out) / "value_gate_fit.json", json.dumps(figures, indent=2) + "\n")
     return gate, figures
