@@ -2,7 +2,7 @@
 failure-domain router names, on the same pairs of held-out seeds.
 
     python benchmarks/site_shielding.py --data DATA --work WORK --out OUT [--episodes 4]
-        [--eval-seed 6200000] [--families ...] [--workers 2]
+        [--eval-seed 6200000] [--families ...] [--arms expert,vision,routed] [--workers 2]
 
 DATA: a split collection with expert and vision sites (the ``vision`` preset); WORK: the folder
 ``benchmarks/vision_sites.py`` wrote, with a copy of DATA's Phase 1 run per correction site
@@ -74,6 +74,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=4, help="pairs per task and family")
     parser.add_argument("--eval-seed", type=int, default=6_200_000)
     parser.add_argument("--families", default=",".join(FAMILIES))
+    parser.add_argument("--arms", default="expert,vision,routed", help="which of the three to evaluate")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--result", default="benchmarks/results/site_shielding.json")
     args = parser.parse_args()
@@ -87,7 +88,7 @@ def main() -> None:
         families=tuple(args.families.split(",")),
     )
     arms = {}
-    for name in ("expert", "vision", "routed"):
+    for name in args.arms.split(","):
         report = evaluate_shield(
             out / name / "shield",
             cfg,
@@ -108,6 +109,7 @@ def main() -> None:
     result = {
         "data": RolloutDataset(args.data).provenance(),
         "seeds": {"first": args.eval_seed, "pairs_per_cell": args.episodes, "tasks": list(cfg.tasks)},
+        "families": list(cfg.families),
         "router": router,
         "arms": arms,
         "targets": {

@@ -149,7 +149,9 @@ def main() -> None:
     parser.add_argument("--out", required=True, help="work folder (the value-gated shield, pairs)")
     parser.add_argument("--policy", default="pretrained")
     parser.add_argument("--actuators", default=",".join(ValueGateConfig.actuators))
-    parser.add_argument("--episodes", type=int, default=20, help="pairs per task and family")
+    parser.add_argument(
+        "--episodes", type=int, default=20, help="pairs per task and family (0: offline only)"
+    )
     parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
     parser.add_argument("--base-cache", help="JSON-lines base arms shared with other evaluations")
     parser.add_argument("--compare", nargs="*", default=[], help="NAME=DIR: another arm's evaluate folder")
@@ -177,6 +179,9 @@ def main() -> None:
         ]
     plot(test, Path(args.result).with_suffix(".png"))
     print(json.dumps(result["offline_test"]["all"], indent=1), flush=True)
+    if args.episodes == 0:  # offline only
+        atomic_write_text(args.result, json.dumps(result, indent=2) + "\n")
+        return
 
     cfg = ClosedLoopConfig(policy=args.policy, episodes=args.episodes, seed=args.eval_seed)
     folder = out / f"eval_{args.eval_seed}" / "value"

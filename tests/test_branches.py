@@ -379,3 +379,29 @@ def test_domain_routing_sends_synthetic_cases_to_the_site_that_can_fix_them(tmp_
         back.p_upstream({"expert.layer.8": np.zeros(6), "vision.out": np.zeros(7)})
     with pytest.raises(ValueError, match="NaN"):
         back.p_upstream({"expert.layer.8": np.full(6, np.nan), "vision.out": np.zeros(8)})
+
+
+def test_fit_router_chooses_a_site_set_that_reads_the_domain_on_validation(tmp_path):
+    """On a collection whose failure domain only the vision site carries, fit_router's validation choice
+    reads the vision site and routes held-out steps right; told to read the expert site alone, it cannot."""
+    from vlashield.risk.data import load_split
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
+    from vlashield.shield.routing import RouterConfig, fit_router, routing_quality, routing_steps
+
+    ds = write_synthetic_rollouts(
+        tmp_path / "d",
+        n_episodes=48,
+        sites=("expert.layer.8", "vision.out"),
+        families=("action_noise", "image_blur", "joint_noise", "camera_shift"),
+    )
+    router, figures = fit_router(ds)
+    assert figures["chosen"] in ("vision", "all") and set(figures["val"]) == {"expert", "vision", "all"}
+    assert "vision.out" in router.sites
+    test = routing_steps(load_split(ds, "test"), "perturbed_steps")
+    assert set(test[1].tolist()) == {0, 1} and routing_quality(router, *test)["auc"] > 0.95
+    blind, _ = fit_router(ds, RouterConfig(sites=("expert.layer.8",)))
+    assert routing_quality(blind, *test)["auc"] < 0.7
+    with pytest.raises(ValueError, match="lacks the route sites"):
+        fit_router(
+            ds, RouterConfig(routes={"action_expert": "expert.layer.8", "vision_upstream": "vision.x"})
+        )

@@ -3,8 +3,10 @@ Phase 1/2 run of a policy too large to collect with here (benchmarks/smolvla_ove
 
 Episodes alternate success / failure (stall or drop, by turns); failed episodes' activations drift along
 one random direction from t_f - 40 on (more in later sites, more for drops), so risk is learnable but
-noisy. Activations are float16 (D,) per site and step, as collection stores them; the dataset is split
-50 / 25 / 25 %.
+noisy. Failed episodes take their perturbation family from ``families`` by turns (successful ones are
+nominal); those of a vision-upstream family are offset along a second direction at ``vision.*`` sites
+only, so the failure domain is readable there and not at expert sites (the router's test). Activations
+are float16 (D,) per site and step, as collection stores them; the dataset is split 50 / 25 / 25 %.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from vlashield.config import atomic_write_text, config_to_dict
+from vlashield.envs.perturbations import FAMILIES, VISION_UPSTREAM
 from vlashield.rollout.collect import DATASET_SCHEMA, SHARD_SCHEMA, CollectConfig
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.rollout.labels import EpisodeOutcome, FailureType, step_labels
@@ -31,6 +34,7 @@ def write_synthetic_rollouts(
     seed: int = 0,
     first_seed: int = 0,
     policy_fingerprint: str = "synthetic00000000",
+    families: tuple[str, ...] = ("nominal",),
 ) -> RolloutDataset:
     """A split rollout dataset with planted signal and no simulation (module doc)."""
     path = Path(path)
@@ -38,8 +42,11 @@ def write_synthetic_rollouts(
     cfg = config_to_dict(CollectConfig(tasks=("push",)))
     store = EpisodeStore(path / "shards" / "shard-000", SHARD_SCHEMA, cfg)
     direction = rng.normal(size=width)
+    # its own stream, so the other draws stay those of earlier versions; norm ~3 against unit noise
+    upstream = 3.0 * np.random.default_rng([seed, 1]).normal(size=width) / np.sqrt(width)
     for i in range(n_episodes):
         failed = i % 2 == 1
+        family = families[(i // 2) % len(families)] if failed else "nominal"
         ftype = (FailureType.STALL, FailureType.DROP)[(i // 2) % 2] if failed else FailureType.NONE
         length = 120 if failed else int(rng.integers(50, 90))
         t_f = int(rng.integers(60, 110)) if failed else None
@@ -57,11 +64,15 @@ def write_synthetic_rollouts(
             )
             for k, s in enumerate(sites)
         }
+        if FAMILIES[family].stage == VISION_UPSTREAM:
+            for s in sites:
+                if s.startswith("vision."):
+                    steps[f"act.{s}"] = (steps[f"act.{s}"] + upstream).astype(np.float16)
         steps |= {"step": t.astype(np.int32), **labels}
         row = {
             "task": "push",
-            "variant": "nominal",
-            "family": "nominal",
+            "variant": family if family == "nominal" else f"{family}/continuous",
+            "family": family,
             "seed": first_seed + i,
             "instruction": "push",
             "success": not failed,
