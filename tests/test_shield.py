@@ -167,6 +167,44 @@ def test_tuning_candidates_are_remedies_at_gate_levels_chosen_on_val(tiny_run, t
         "residual": {"perturbed_delta": 0.02, "nominal_delta": 0.0, "calls": 0.26},
     }
     assert choose(summaries) == "retry"  # handover never; nominal loss > 0.02 out; tie: fewer calls
+    task = candidate_configs(run, ds, ("resample@task",))["resample@task"].gate
+    assert (task.delta_low, task.exit_steps) == (levels["val"].delta_low, levels["val"].exit_steps)
+    assert set(task.task_delta_high) <= {"push"}
+
+
+def test_task_conditioned_thresholds_are_chosen_per_task_on_val(monkeypatch):
+    """Task a: its failure's risk rises to 0.9, its success stays at 0.3; task b: its success sits at
+    0.97. Each task gets the threshold its own val traces allow at per-step FPR <= 0.05."""
+    from vlashield.evaluation import tuning
+    from vlashield.risk.data import StepData
+
+    n = 60
+    rise = np.r_[np.full(30, 0.1), np.linspace(0.1, 0.9, 30)]
+    traces = {
+        ("a", True): np.full(n, 0.3),
+        ("a", False): rise,
+        ("b", True): np.full(n, 0.97),
+        ("b", False): rise,
+    }
+    episodes = [{"task": t, "success": ok, "t_f": -1 if ok else n - 1} for (t, ok) in traces]
+    y = np.concatenate([np.zeros(n) if ok else (np.arange(n) >= n - 31) for (_, ok) in traces]).astype(
+        np.int8
+    )
+    val = StepData(
+        acts={},
+        y=y,
+        ttf=np.zeros(len(y), np.float32),
+        failure_type=np.zeros(len(y), np.int8),
+        episode=np.repeat(np.arange(4), n).astype(np.int32),
+        step=np.tile(np.arange(n), 4).astype(np.int32),
+        episodes=episodes,
+    )
+    monkeypatch.setattr(
+        tuning, "_val_risk", lambda dataset, run: (val, np.concatenate(list(traces.values())))
+    )
+    thresholds = tuning.task_thresholds(None, None, ShieldGateConfig(0.5, 0.2, 1), 0.05)
+    assert 0.3 < thresholds["a"] <= 0.9  # above the success's risk, low enough to catch the failure
+    assert thresholds.get("b", 1.0) > 0.97  # nothing below the success's risk keeps the budget
 
 
 # ------------------------------------------------------------------------------ with a policy

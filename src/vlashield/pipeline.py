@@ -113,7 +113,8 @@ PRESETS: dict[str, DemoConfig] = {
     # ``make demo``, sized for <= 25 minutes with the install on two cores: Runs A-D off (five more heads,
     # ~15 minutes: --preset full or ablate-risk), early stopping after 3 epochs without a better checkpoint
     # (5 in the benchmark), at most 10 successful restore points in the rescue test, four candidates (in
-    # the benchmark's tuning, residual and replan at Phase 1's level changed no outcome and retry lost most)
+    # the benchmark's tuning, residual and replan at Phase 1's level changed no outcome and retry lost most;
+    # resample@task: the task-conditioned gate) and the value gate
     "quick": DemoConfig(
         check=CheckConfig(episodes=4, speed_steps=100),
         phase1=RiskTrainConfig(threads=2, patience=3),  # nothing else runs while a head trains
@@ -121,7 +122,7 @@ PRESETS: dict[str, DemoConfig] = {
         ablation=False,
         rescue=RescueConfig(max_successful=10),
         branch=BranchConfig(states=2, max_episodes=6),
-        candidates=("paper", "resample", "handover", "resample@fpr0.05"),
+        candidates=("paper", "resample", "handover", "resample@fpr0.05", "resample@task"),
     ),
     # the benchmark's sizes (benchmarks/closed_loop.py, benchmarks/value_gate.py): hours on two cores
     "full": DemoConfig(

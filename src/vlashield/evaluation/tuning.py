@@ -8,6 +8,9 @@ traces (``RUN/gate_sweep_val.json``), each the best episode TPR (then longest le
 ``val``        Phase 1's operating point (``gate_chosen_on_val``: episode FPR's Wilson bound <= 0.1)
 ``fpr0.02``    val per-step FPR <= 0.02 (earlier, more frequent entries)
 ``fpr0.05``    val per-step FPR <= 0.05 (the false-trigger budget of the paper's Tables 6-7)
+``task``       task-conditioned (Table 5): level ``val``'s setting with its own entry threshold per task,
+               the best episode TPR among that task's val traces at per-step FPR <= 0.05 (delta_low and K
+               kept; a task with none under the limit keeps the global one)
 =============  ============================================================================================
 
 A level whose setting equals an earlier level's is dropped. Remedies:
@@ -40,6 +43,7 @@ go to fewer policy calls per step. Candidates share the base arms (``base_pairs.
 from __future__ import annotations
 
 import copy
+import itertools
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -61,7 +65,7 @@ from vlashield.shield.shield import ShieldConfig
 __all__ = ["CANDIDATES", "candidate_configs", "candidate_names", "choose", "gate_levels", "tune_shield"]
 
 REMEDIES = ("residual", "replan", "resample", "residual+resample", "retry", "handover")
-LEVELS = {"val": None, "fpr0.02": 0.02, "fpr0.05": 0.05}  # level -> val per-step FPR limit
+LEVELS = {"val": None, "fpr0.02": 0.02, "fpr0.05": 0.05, "task": 0.05}  # level -> val per-step FPR limit
 NOMINAL_TOLERANCE = 0.02
 
 
@@ -92,6 +96,8 @@ def gate_levels(run: str | Path) -> dict[str, ShieldGateConfig]:
     rows = json.loads(sweep.read_text()) if sweep.exists() else []
     levels, seen = {}, set()
     for level, limit in LEVELS.items():
+        if level == "task":  # built from level val's setting with the data (task_thresholds)
+            continue
         row = setting if limit is None else best_at_fpr(rows, limit, per_step=True)
         if row is None:
             continue
@@ -102,12 +108,45 @@ def gate_levels(run: str | Path) -> dict[str, ShieldGateConfig]:
     return levels
 
 
-def _val_nominal_floor(dataset: Any, run: Path) -> float:
+def _val_risk(dataset: Any, run: Path) -> tuple[Any, np.ndarray]:
+    """The val split and the run's calibrated p on it."""
     from vlashield.risk.data import load_split
     from vlashield.risk.training import load_risk_head, predict
 
     val = load_split(dataset, "val")
-    p = predict(load_risk_head(run), val)["p"]
+    return val, predict(load_risk_head(run), val)["p"]
+
+
+def task_thresholds(dataset: Any, run: Path, base: ShieldGateConfig, max_fpr: float) -> dict[str, float]:
+    """task -> entry threshold: per task, the val sweep of delta_high at ``base``'s delta_low and K, the
+    best episode TPR at per-step FPR <= ``max_fpr`` (tasks with none under it are left out)."""
+    from vlashield.risk.gate import best_at_fpr, sweep_gate
+
+    val, p = _val_risk(dataset, run)
+    failed, t_f = val.episode_outcomes()
+    slices = val.episode_slices()
+    thresholds = {}
+    for task in sorted({e["task"] for e in val.episodes}):
+        mine = [i for i, e in enumerate(val.episodes) if e["task"] == task]
+        steps = np.concatenate([np.arange(slices[i].start, slices[i].stop) for i in mine])
+        bounds = np.cumsum([0] + [slices[i].stop - slices[i].start for i in mine])
+        rows = sweep_gate(
+            p[steps],
+            val.y[steps],
+            [slice(a, b) for a, b in itertools.pairwise(bounds)],
+            failed[mine],
+            t_f[mine],
+            delta_low=(base.delta_low,),
+            exit_steps=(base.exit_steps,),
+        )
+        row = best_at_fpr(rows, max_fpr, per_step=True)
+        if row is not None:
+            thresholds[task] = float(row["delta_high"])
+    return thresholds
+
+
+def _val_nominal_floor(dataset: Any, run: Path) -> float:
+    val, p = _val_risk(dataset, run)
     peaks = [
         float(p[sl].max())
         for e, sl in zip(val.episodes, val.episode_slices())
@@ -124,6 +163,10 @@ def candidate_configs(run: str | Path, dataset: Any, names: tuple[str, ...] = CA
         remedy, level = split_name(name)
         if name != "paper" and (remedy not in REMEDIES or level not in LEVELS):
             raise ValueError(f"unknown candidate {name!r}; valid: {CANDIDATES}")
+    if any(split_name(n)[1] == "task" for n in names) and "val" in levels:
+        task = copy.deepcopy(levels["val"])
+        task.task_delta_high = task_thresholds(dataset, run, task, LEVELS["task"])
+        levels["task"] = task
     configs = {}
     for name in names:
         remedy, level = split_name(name)
@@ -213,11 +256,13 @@ def tune_shield(
         )
     chosen = choose(summaries)
     save_shield(shields[chosen](), out / "shield", sources[chosen])
+    task_gates = [c.gate for n, c in configs.items() if split_name(n)[1] == "task"]
+    task_level = {"task": config_to_dict(task_gates[0])} if task_gates else {}
     result = {
         "rule": "max mean Delta SR over perturbed families, nominal Delta SR >= -0.02, handover excluded; "
         "ties: fewer policy calls per step",
         "seeds": {"first": cfg.seed, "pairs_per_cell": cfg.episodes},
-        "levels": {lv: config_to_dict(g) for lv, g in gate_levels(run).items()},
+        "levels": {lv: config_to_dict(g) for lv, g in gate_levels(run).items()} | task_level,
         "candidates": summaries,
         "extra": {n: shield_id(Path(d)) for n, d in extra.items()},  # the shields evaluated as they are
         "chosen": chosen,
