@@ -318,6 +318,19 @@ def test_fit_value_gate_learns_from_one_split_chooses_on_another_and_refuses_for
     pooled = [*fit, "--branches", str(tmp_path / "train"), "--val", str(root / "out")]  # the same rows twice
     assert main([*pooled, "--val", str(root / "out"), "--out", str(tmp_path / "pooled")]) == 0
     assert json.loads((tmp_path / "pooled" / "value_gate_fit.json").read_text())["fit_states"] == 2
+    from vlashield.evaluation.branches import fit_value_shield  # one folder each, as the demo passes them
+    from vlashield.policies.factory import load_policy
+    from vlashield.shield import ValueGateConfig
+
+    _, direct = fit_value_shield(
+        tmp_path / "train",
+        root / "out",
+        root / "shield",
+        tmp_path / "direct",
+        load_policy(ds.manifest["config"]["policy"]),
+        ValueGateConfig(actuators=("residual", "retry")),
+    )
+    assert direct["fit_states"] == 2 and direct["val"]["states"] == 2
     meta = json.loads((tmp_path / "gated" / "shield.json").read_text())
     assert meta["config"]["value_gate"] and meta["config"]["actuators"]["actuators"] == ["residual", "retry"]
     assert (

@@ -396,7 +396,7 @@ def fit_value_shield(
     from vlashield.shield.artifact import with_value_gate
     from vlashield.shield.value_gate import fit_from_branches
 
-    fit, val = ([fit] if isinstance(f, str | Path) else list(f) for f in (fit, val))
+    fit, val = ([f] if isinstance(f, str | Path) else list(f) for f in (fit, val))
     made = [branch_manifest(folder) for folder in [*fit, *val]]
     if any(m["shield"] != shield_id(Path(shield_dir)) for m in made):
         raise ValueError(f"the branches were made with another shield than {shield_dir}")
