@@ -196,14 +196,6 @@ def test_write_error_fails_loudly_and_keeps_committed_episodes(tiny_policy_dir, 
     assert len(C.collect(cfg, tmp_path / "d", workers=0)) == 2
 
 
-def test_smoke_preset_with_ray_workers(tmp_path):
-    cfg = C.PRESETS["smoke"]  # the shipped policy, as the CLI runs it
-    rows = C.collect(cfg, tmp_path / "d", workers=2)
-    ds = RolloutDataset(tmp_path / "d", verify=True)
-    assert len(rows) == len(cfg.episodes()) == len(ds.episodes)
-    assert {r["shard"] for r in rows} <= {"shard-000", "shard-001"}
-
-
 def test_kill_9_mid_collection_then_same_command_resumes(tiny_policy_dir, small, tmp_path):
     import os
     import signal

@@ -93,6 +93,15 @@ def test_the_chosen_and_paper_arms_share_one_evaluation_when_they_are_one_shield
     assert (pairs[0] == pairs[1]) == same and b"ms_per_step" in pairs[0]
 
 
+def test_the_smoke_collection_ran_on_ray_workers_one_shard_each(smoke):
+    from vlashield.pipeline import PRESETS
+    from vlashield.rollout.dataset import RolloutDataset
+
+    ds = RolloutDataset(smoke / "dataset", verify=True)
+    assert len(ds.episodes) == len(PRESETS["smoke"].collect.episodes())
+    assert {e["shard"] for e in ds.episodes} == {0, 1}  # both workers committed episodes
+
+
 def test_smoke_demo_summary_matches_its_schema(smoke):
     import jsonschema
 
