@@ -41,19 +41,23 @@ def _sites(policy: Any) -> dict[str, int]:
     return {name: spec.width for name, spec in policy.sites.items()}
 
 
+def _correction(folder: Path, policy: Any, role: str) -> ResidualCorrection:
+    """The correction (corrector and ``role``'s flow) saved in ``folder``, checked against ``policy``."""
+    corrector = Corrector.from_pretrained(folder, policy.fingerprint(), _sites(policy))
+    return ResidualCorrection(corrector, folder, role)
+
+
 def build_shield(run: str | Path, policy: Any, config: ShieldConfig) -> Shield:
     """A shield from ``RUN`` (Phase 1's risk head; Phase 2's corrector and flows when the residual is
     used; the value gate when the config has one) for ``policy``, which must be the policy the run was
     made with."""
     run = Path(run)
-    fingerprint = policy.fingerprint()
-    head = load_risk_head(run, fingerprint)
+    head = load_risk_head(run, policy.fingerprint())
     corrections = {}
     if config.actuators.uses("residual"):
         domains = CORRECTOR_DIRS if config.routed else {ACTION_EXPERT: CORRECTOR_DIRS[ACTION_EXPERT]}
         for domain, name in domains.items():
-            corrector = Corrector.from_pretrained(run / name, fingerprint, _sites(policy))
-            corrections[domain] = ResidualCorrection(corrector, run / name, config.actuators.role)
+            corrections[domain] = _correction(run / name, policy, config.actuators.role)
     value_gate = ValueGate.from_pretrained(run) if config.value_gate else None
     router = DomainRouter.from_pretrained(run) if config.routed else None
     return Shield(
@@ -152,11 +156,9 @@ def route_shield(
             f"{vision_run}'s correction was trained on another risk head's z_t than {base}'s; train it on "
             "a copy of the shield's run"
         )
-    fingerprint, role = policy.fingerprint(), shield.config.actuators.role
-    corrector = Corrector.from_pretrained(vision_run / "corrector", fingerprint, _sites(policy))
     corrections = {
         ACTION_EXPERT: shield.correction,
-        VISION_UPSTREAM: ResidualCorrection(corrector, vision_run / "corrector", role),
+        VISION_UPSTREAM: _correction(vision_run / "corrector", policy, shield.config.actuators.role),
     }
     config = dataclasses.replace(shield.config, routed=True)
     routed = Shield(policy, shield.head, config, None, router=router, corrections=corrections)
