@@ -249,6 +249,10 @@ class MetaWorldTaskEnv:
         """The episode's random layout vector (object and goal positions) drawn from the seed."""
         return np.array(self._mw._last_rand_vec, dtype=np.float64)
 
+    def camera_fovy(self, camera: str) -> float:
+        """The vertical field of view of ``camera`` (degrees)."""
+        return float(self.model.cam_fovy[self.model.camera(camera).id])
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()

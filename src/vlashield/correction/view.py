@@ -1,0 +1,304 @@
+"""View rectification: undo a rotation of a camera, estimated from the episode's first image.
+
+A camera whose pose change is a pure rotation R (a knocked wrist mount; a fixed camera panned or tilted
+in place) sees the scene through the homography K R K^-1, which a warp undoes exactly up to the pixels the
+turned view no longer covers. The episode's first image (taken at the task's standard initial pose) is
+aligned with a **reference**: the per-pixel median of nominal first images over fitting seeds, masked to
+the pixels whose spread across those layouts stays under ``mask_std`` grey levels (what moves with the
+layout, e.g. the object, is left out). The rotation (angles about the camera's x, y and z axes, radians)
+minimises the masked squared photometric error: a coarse grid over the three angles at Gaussian blur
+sigma 4 px, then Adam from the ``refine`` best grid points at sigma 4, 2 and 1 px. When the largest
+angle exceeds ``min_degrees`` the camera is taken as turned, and every image of the episode from that
+camera is warped back through R; pixels the turned view did not see are filled from the reference.
+
+What it cannot do: a camera that also moved (the benchmark's corner camera orbits the workspace under
+``camera_shift``) shows parallax that no homography undoes (docs/correction.md has the measurement), and
+images that do not look like the reference at reset (another initial pose, heavy blur) give no reliable
+angle; the threshold keeps such cameras unrectified.
+
+Saved as ``DIR/view.json`` (config, per camera the field of view) and ``DIR/view.safetensors``
+(``<task>/<camera>/reference`` (H, W, 3) uint8 and ``.../mask`` (H, W) uint8).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
+
+__all__ = [
+    "RectifiedImages",
+    "ViewConfig",
+    "ViewRectifier",
+    "fit_summary",
+    "fit_view",
+    "rotation_matrix",
+    "warp_rotation",
+]
+
+SCHEMA = "vlashield.view"
+
+
+@dataclass
+class ViewConfig:
+    cameras: tuple[str, ...] = ("gripperPOV",)  # the cameras to watch (the policy's)
+    fit_seed: int = 9_000_000  # nominal first images from seeds fit_seed .. fit_seed + fit_episodes - 1
+    fit_episodes: int = 12
+    mask_std: float = 8.0  # grey levels: reference pixels that vary more across layouts are ignored
+    min_degrees: float = 3.0  # a camera turned by less is left as it is
+    grid_degrees: float = 20.0  # the coarse grid spans +- this about each axis (5 points per axis)
+    refine: int = 2  # grid points refined by Adam
+    iterations: int = 50  # Adam steps per blur level
+
+    def validate(self) -> None:
+        if not self.cameras:
+            raise ValueError("ViewConfig.cameras names no camera")
+        if self.fit_episodes < 2 or self.refine < 1 or self.iterations < 1:
+            raise ValueError("fit_episodes must be >= 2, refine and iterations >= 1")
+        if self.min_degrees < 0 or self.mask_std <= 0 or self.grid_degrees <= 0:
+            raise ValueError("min_degrees must be >= 0, mask_std and grid_degrees > 0")
+
+
+def rotation_matrix(angles: torch.Tensor) -> torch.Tensor:
+    """(3,) angles about the camera's x, y, z axes (rad) -> (3, 3) R = Rz Ry Rx, differentiable."""
+    (cx, cy, cz), (sx, sy, sz) = torch.cos(angles), torch.sin(angles)
+    one, zero = torch.ones_like(cx), torch.zeros_like(cx)
+    rx = torch.stack([one, zero, zero, zero, cx, -sx, zero, sx, cx]).reshape(3, 3)
+    ry = torch.stack([cy, zero, sy, zero, one, zero, -sy, zero, cy]).reshape(3, 3)
+    rz = torch.stack([cz, -sz, zero, sz, cz, zero, zero, zero, one]).reshape(3, 3)
+    return rz @ ry @ rx
+
+
+def warp_rotation(
+    image: torch.Tensor, angles: torch.Tensor, fovy_deg: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``image`` (C, S, S) seen by the same camera turned by R(angles): output pixel with ray r samples
+    the input where R r projects. Returns the warped (C, S, S) image and the (S, S) bool mask of output
+    pixels that fall inside the input."""
+    size = image.shape[-1]
+    f = 1.0 / math.tan(math.radians(fovy_deg) / 2)  # focal length in normalised image units
+    lin = (torch.arange(size, dtype=torch.float32) + 0.5) / size * 2 - 1
+    yy, xx = torch.meshgrid(lin, lin, indexing="ij")
+    rays = torch.stack([xx / f, yy / f, torch.ones_like(xx)], -1) @ rotation_matrix(angles).T
+    src = rays[..., :2] / rays[..., 2:3] * f
+    inside = (src.abs() <= 1).all(-1) & (rays[..., 2] > 0)
+    return F.grid_sample(image[None], src[None], align_corners=False)[0], inside
+
+
+def _blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur of (C, S, S), replicate-padded."""
+    radius = int(3 * sigma)
+    x = torch.arange(-radius, radius + 1, dtype=torch.float32)
+    g = torch.exp(-(x**2) / (2 * sigma * sigma))
+    g = (g / g.sum()).repeat(image.shape[0], 1, 1, 1)
+    out = F.conv2d(F.pad(image[None], (radius, radius, 0, 0), mode="replicate"), g, groups=image.shape[0])
+    out = F.conv2d(
+        F.pad(out, (0, 0, radius, radius), mode="replicate"), g.transpose(2, 3), groups=image.shape[0]
+    )
+    return out[0]
+
+
+def _chw(image: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
+
+
+class ViewRectifier:
+    """``calibrate(task, images)`` -> ``{camera: angles}`` of the turned cameras; ``rectify(task, images,
+    angles)`` -> the images with those cameras turned back."""
+
+    def __init__(
+        self,
+        config: ViewConfig,
+        references: Mapping[str, Mapping[str, np.ndarray]],
+        masks: Mapping[str, Mapping[str, np.ndarray]],
+        fovy: Mapping[str, float],
+    ):
+        config.validate()
+        missing = [c for c in config.cameras if c not in fovy]
+        if missing:
+            raise ValueError(f"no field of view for cameras {missing}")
+        self.config, self.fovy = config, {c: float(fovy[c]) for c in config.cameras}
+        self.references = {
+            t: {c: np.asarray(refs[c], dtype=np.uint8) for c in config.cameras}
+            for t, refs in references.items()
+        }
+        self.masks = {t: {c: np.asarray(masks[t][c], dtype=bool) for c in config.cameras} for t in references}
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.references)
+
+    def _reference(self, task: str, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        if task not in self.references:
+            raise ValueError(f"the view rectifier has references for tasks {self.tasks}, not {task!r}")
+        return self.references[task][camera], self.masks[task][camera]
+
+    def estimate(self, task: str, camera: str, image: np.ndarray) -> tuple[np.ndarray, float]:
+        """The angles (3,) rad that turn ``image`` ((S, S, 3) uint8, this camera's) back onto its
+        reference, and the masked mean squared error left ((0-1 intensities)^2 summed over channels)."""
+        ref_img, ref_mask = self._reference(task, camera)
+        if image.shape != ref_img.shape:
+            raise ValueError(f"{camera}: image {image.shape} does not match the reference's {ref_img.shape}")
+        cfg, fovy = self.config, self.fovy[camera]
+        obs, ref, mask = _chw(image), _chw(ref_img), torch.from_numpy(ref_mask).float()
+        blurred = {s: (_blur(obs, s), _blur(ref, s)) for s in (4.0, 2.0, 1.0)}
+
+        def loss(angles: torch.Tensor, sigma: float) -> torch.Tensor:
+            o, r = blurred[sigma]
+            warped, inside = warp_rotation(o, angles, fovy)
+            weight = mask * inside
+            return (((warped - r) ** 2).sum(0) * weight).sum() / weight.sum().clamp(min=1.0)
+
+        span = np.radians(np.linspace(-cfg.grid_degrees, cfg.grid_degrees, 5))
+        grid = [torch.tensor([a, b, c], dtype=torch.float32) for a in span for b in span for c in span]
+        with torch.no_grad():
+            scored = sorted(grid, key=lambda a: loss(a, 4.0).item())
+        best: tuple[float, torch.Tensor] | None = None
+        for start in scored[: cfg.refine]:
+            angles = start.clone().requires_grad_(True)
+            opt = torch.optim.Adam([angles], lr=0.02)
+            for sigma in (4.0, 2.0, 1.0):
+                for _ in range(cfg.iterations):
+                    opt.zero_grad()
+                    loss(angles, sigma).backward()
+                    opt.step()
+            with torch.no_grad():
+                final = loss(angles, 1.0).item()
+            if best is None or final < best[0]:
+                best = (final, angles.detach())
+        return best[1].numpy().astype(np.float64), best[0]
+
+    def calibrate(self, task: str, images: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """``{camera: angles (3,) rad}`` for the watched cameras turned by more than ``min_degrees``."""
+        turned = {}
+        for camera in self.config.cameras:
+            angles, _ = self.estimate(task, camera, np.asarray(images[camera]))
+            if np.degrees(np.abs(angles).max()) > self.config.min_degrees:
+                turned[camera] = angles
+        return turned
+
+    def rectify(
+        self, task: str, images: Mapping[str, np.ndarray], turned: Mapping[str, np.ndarray]
+    ) -> RectifiedImages:
+        """``images`` with each camera in ``turned`` warped back (uncovered pixels from the reference),
+        computed on first access (images render lazily; so does this)."""
+        for camera in turned:
+            self._reference(task, camera)
+        return RectifiedImages(self, task, images, turned)
+
+    def turn_back(self, task: str, camera: str, image: np.ndarray, angles: np.ndarray) -> np.ndarray:
+        """One camera's (S, S, 3) uint8 image warped back by ``angles`` (3,) rad."""
+        ref_img, _ = self._reference(task, camera)
+        warped, inside = warp_rotation(
+            torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float(),  # 0-255, not _chw's 0-1
+            torch.as_tensor(angles, dtype=torch.float32),
+            self.fovy[camera],
+        )
+        fixed = warped.round().clamp(0, 255).byte().permute(1, 2, 0).numpy()
+        return np.where(inside.numpy()[..., None], fixed, ref_img)
+
+    # ---------------------------------------------------------------------------------- persistence
+    def save_pretrained(self, folder: str | Path) -> None:
+        tensors = {}
+        for task in self.tasks:
+            for camera in self.config.cameras:
+                tensors[f"{task}/{camera}/reference"] = torch.from_numpy(self.references[task][camera])
+                tensors[f"{task}/{camera}/mask"] = torch.from_numpy(self.masks[task][camera].astype(np.uint8))
+        meta = {
+            "schema": SCHEMA,
+            "config": config_to_dict(self.config),
+            "fovy": self.fovy,
+            "tasks": self.tasks,
+        }
+        save_artifact(folder, "view", tensors, meta)
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path) -> ViewRectifier:
+        tensors, meta = load_artifact(folder, "view", "view rectifier")
+        if meta.get("schema") != SCHEMA:
+            raise ValueError(f"{Path(folder) / 'view.json'}: schema {meta.get('schema')!r} is not {SCHEMA!r}")
+        config = config_from_dict(ViewConfig, meta["config"])
+        try:
+            refs = {
+                t: {c: tensors[f"{t}/{c}/reference"].numpy() for c in config.cameras} for t in meta["tasks"]
+            }
+            masks = {t: {c: tensors[f"{t}/{c}/mask"].numpy() for c in config.cameras} for t in meta["tasks"]}
+        except KeyError as err:
+            raise ValueError(f"{Path(folder) / 'view.safetensors'} lacks {err}") from err
+        return cls(config, refs, masks, meta["fovy"])
+
+
+class RectifiedImages(Mapping):
+    """``{camera: (S, S, 3) uint8}``: the turned cameras' images turned back on first access, the
+    others passed through."""
+
+    def __init__(self, rectifier: ViewRectifier, task: str, images: Mapping[str, np.ndarray], turned):
+        self._rectifier, self._task, self._images, self._turned = rectifier, task, images, dict(turned)
+        self._done: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, camera: str) -> np.ndarray:
+        if camera not in self._turned:
+            return self._images[camera]
+        if camera not in self._done:
+            image = np.asarray(self._images[camera])
+            self._done[camera] = self._rectifier.turn_back(self._task, camera, image, self._turned[camera])
+        return self._done[camera]
+
+    def __contains__(self, camera: object) -> bool:
+        return camera in self._images
+
+    def __iter__(self):
+        return iter(self._images)
+
+    def __len__(self) -> int:
+        return len(self._images)
+
+
+def fit_view(policy: Any, tasks: Sequence[str], config: ViewConfig | None = None) -> ViewRectifier:
+    """References from the nominal first images of ``policy``'s observation of each task (seeds
+    ``config.fit_seed`` + 0 .. fit_episodes - 1), with each camera's field of view from the simulator."""
+    from vlashield.rollout.episode import observed_env
+
+    config = config or ViewConfig()
+    config.validate()
+    references: dict[str, dict[str, np.ndarray]] = {}
+    masks: dict[str, dict[str, np.ndarray]] = {}
+    fovy: dict[str, float] = {}
+    for task in tasks:
+        env = observed_env(task, policy)
+        if not hasattr(env, "camera_fovy"):
+            raise ValueError(
+                f"{task}: view rectification needs a simulator that reports camera fields of view"
+            )
+        missing = [c for c in config.cameras if c not in env.config.cameras]
+        if missing:
+            raise ValueError(
+                f"{task}: the policy sees no camera {missing} (it sees {list(env.config.cameras)})"
+            )
+        fovy.update({c: env.camera_fovy(c) for c in config.cameras})
+        frames = []
+        for seed in range(config.fit_seed, config.fit_seed + config.fit_episodes):
+            obs, _ = env.reset(seed)
+            frames.append({c: np.asarray(obs["images"][c]) for c in config.cameras})
+        env.close()
+        references[task], masks[task] = {}, {}
+        for camera in config.cameras:
+            stack = np.stack([f[camera] for f in frames]).astype(np.float32)
+            references[task][camera] = np.median(stack, 0).round().astype(np.uint8)
+            masks[task][camera] = stack.std(0).max(-1) < config.mask_std
+    return ViewRectifier(config, references, masks, fovy)
+
+
+def fit_summary(rectifier: ViewRectifier) -> dict[str, Any]:
+    """Per task and camera the share of reference pixels kept by the mask."""
+    return {
+        t: {c: float(rectifier.masks[t][c].mean()) for c in rectifier.config.cameras} for t in rectifier.tasks
+    }
