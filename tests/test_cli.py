@@ -38,6 +38,8 @@ COMMANDS = [
     ["evaluate"],
     ["branch"],
     ["fit-value-gate"],
+    ["route-shield"],
+    ["view-shield"],
     ["report"],
 ]
 

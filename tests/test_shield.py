@@ -560,3 +560,38 @@ def test_a_routed_shield_writes_the_routed_domains_correction_at_its_site(parts,
     )
     with pytest.raises(ValueError, match=r"sends action_expert to expert\.layer\.8"):
         route_shield(tmp_path / "base", wrong, other, tmp_path / "wrong", policy)
+
+
+def test_a_view_shield_turns_a_turned_camera_back_and_leaves_a_nominal_run_paired(
+    parts, tmp_path, tiny_policy_dir
+):
+    """``view-shield`` fits on the env's nominal first images; nominal: no camera found turned, actions
+    equal the plain shield's; camera_shift: the wrist camera is found turned at step 0 and every step is
+    rectified (the policy sees other images, so it acts otherwise); a config without its rectifier is
+    refused."""
+    from vlashield.cli.main import main
+    from vlashield.correction.view import rotation_matrix
+    from vlashield.shield import Shield, load_shield, save_shield
+
+    _, run, policy = parts
+    base = make_shield(parts, NEVER)
+    save_shield(base, tmp_path / "base", run)
+    argv = ["view-shield", "--shield", str(tmp_path / "base"), "--tasks", "push", "--policy", tiny_policy_dir]
+    assert main([*argv, "--out", str(tmp_path / "view")]) == 0
+    viewed = load_shield(tmp_path / "view", policy)
+    assert viewed.config.view and viewed.view.tasks == ["push"] and viewed.view.fovy == {"gripperPOV": 90.0}
+    nominal = env_for(policy, "nominal")
+    np.testing.assert_array_equal(rollout(nominal, viewed, steps=8), rollout(nominal, base, steps=8))
+    assert viewed.trace[0]["view"] == {} and not any(e.get("rectified") for e in viewed.trace)
+    shifted = env_for(policy, "camera_shift/continuous")
+    actions = rollout(shifted, viewed, steps=8)
+    turn = rotation_matrix(
+        torch.tensor(np.radians(viewed.trace[0]["view"]["gripperPOV"]), dtype=torch.float32)
+    )
+    assert np.degrees(np.arccos((torch.trace(turn).item() - 1) / 2)) > 12  # seed 3: a 16.7-degree turn
+    assert all(e.get("rectified") for e in viewed.trace) and not viewed.faults
+    assert not np.array_equal(actions, rollout(shifted, base, steps=8))
+    np.testing.assert_array_equal(rollout(shifted, viewed, steps=8), actions)  # reset forgets the turn found
+    with pytest.raises(ValueError, match=r"config\.view and a ViewRectifier"):
+        Shield(policy, base.head, ShieldConfig(NEVER, ActuatorConfig(actuators=("residual",)), view=True),
+               base.correction)  # fmt: skip

@@ -1,8 +1,9 @@
 """Phase 3 commands: ``make-shield`` (a shield folder from a run and a config), ``tune-shield`` (candidates
 closed loop on tuning seeds, the chosen one saved), ``evaluate`` (the paired closed-loop evaluation on
 held-out seeds), ``branch`` (counterfactual branches: the value of each actuator at sampled states) and
-``fit-value-gate`` (a shield whose gate is learned from branches) and ``route-shield`` (a shield whose
-residual a failure-domain router sends to an expert or a vision-encoder site).
+``fit-value-gate`` (a shield whose gate is learned from branches), ``route-shield`` (a shield whose
+residual a failure-domain router sends to an expert or a vision-encoder site) and ``view-shield`` (a
+shield that turns back a camera found turned at the episode's first step).
 docs/shield.md describes the folder, the gate, the actuators, the evaluation and the branches."""
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ def _closed_loop_options(p: argparse.ArgumentParser, seed: int, episodes: int) -
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
+    from vlashield.correction.view import ViewConfig
     from vlashield.evaluation.branches import BranchConfig
     from vlashield.evaluation.closed_loop import EVAL_SEED, TUNE_SEED
     from vlashield.evaluation.tuning import CANDIDATES
@@ -160,6 +162,24 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     rs.add_argument("--policy", default="pretrained", help="policy spec (default: the shipped TinyVLA)")
     rs.add_argument("--out", required=True, help="shield folder to write")
     rs.set_defaults(run=run_route_shield)
+
+    vw = commands.add_parser(
+        "view-shield",
+        help="a shield that turns back a camera found turned at the episode's first step",
+        description="Fit view rectification (per task and camera the median of nominal first images, "
+        "masked to what layouts do not change) and save a copy of the shield folder --shield that aligns "
+        "each episode's first image of --cameras with it and, for a camera turned by more than "
+        "--min-degrees, warps every image of the episode back (docs/correction.md).",
+    )
+    vw.add_argument("--shield", required=True, help="shield folder to add view rectification to")
+    vw.add_argument("--cameras", type=_family_list, default=ViewConfig.cameras, help="cameras to watch")
+    add_task_options(vw, "default: the five-task suite")
+    vw.add_argument("--episodes", type=int, default=ViewConfig.fit_episodes, help="nominal first images")
+    vw.add_argument("--seed", type=int, default=ViewConfig.fit_seed, help="their first seed")
+    vw.add_argument("--min-degrees", type=float, default=ViewConfig.min_degrees, help="smaller turns stay")
+    vw.add_argument("--policy", default="pretrained", help="policy spec (default: the shipped TinyVLA)")
+    vw.add_argument("--out", required=True, help="shield folder to write")
+    vw.set_defaults(run=run_view_shield)
 
 
 def _config(args: argparse.Namespace):
@@ -311,4 +331,19 @@ def run_route_shield(args: argparse.Namespace) -> int:
         f"{chosen['accuracy']:.3f}, AUC {chosen['auc'] if chosen['auc'] is None else round(chosen['auc'], 3)}"
         f" over {chosen['steps']} steps -> {args.out}"
     )
+    return 0
+
+
+def run_view_shield(args: argparse.Namespace) -> int:
+    from vlashield.correction.view import ViewConfig, fit_summary, fit_view
+    from vlashield.envs.tasks import DEFAULT_TASKS
+    from vlashield.policies.factory import load_policy
+    from vlashield.shield import with_view
+
+    policy = load_policy(args.policy)
+    cfg = ViewConfig(tuple(args.cameras), args.seed, args.episodes, min_degrees=args.min_degrees)
+    view = fit_view(policy, args.tasks or DEFAULT_TASKS, cfg)
+    with_view(args.shield, view, args.out, policy)
+    kept = {t: {c: round(v, 2) for c, v in cams.items()} for t, cams in fit_summary(view).items()}
+    out.print(f"view rectification of {list(cfg.cameras)} (reference pixels kept: {kept}) -> {args.out}")
     return 0

@@ -24,8 +24,10 @@ Rows of ``OUT/closed_loop.json``, one per task x family and one per family over 
 ``delta_ci95`` (Newcombe's paired score interval), ``rescues, harms, p_value`` (exact McNemar),
 ``trigger_rate, fpr, tpr, precision, halts, faults, policy_calls_per_step`` (chunk computations per
 control step of the shield arm; N candidates count N), ``base_policy_calls_per_step``, ``ms_per_step``
-(the shield arm's wall time per control step, policy included) and ``routed`` (a routed shield's
-entries per failure domain).
+(the shield arm's wall time per control step, policy included), ``routed`` (a routed shield's
+entries per failure domain), ``rectified`` (pairs in which a view-rectifying shield turned a camera back)
+and ``fpr_any`` (the per-step FPR counting view-rectified steps as acting too; the pairing check counts
+them as the shield acting).
 
 Pairs are appended to ``OUT/pairs.jsonl`` as they finish (fsync'd; a torn last line is dropped), so a
 killed run resumes where it stopped with identical results. Runs on the shared worker pool.
@@ -156,7 +158,8 @@ class PairWorker:
         shield = self.shield
         traj = run_episode(self.envs(task, family), shield, seed, stop=lambda: shield.halted)
         trace = shield.trace
-        acted = np.array([e["mode"] not in ("bare", "unshielded") for e in trace])
+        gated = np.array([e["mode"] not in ("bare", "unshielded") for e in trace])
+        acted = gated | np.array([bool(e.get("rectified")) for e in trace])  # pairing: any change
         entries = [
             e["t"] for e in trace if any(ev.split(":")[0] == "enter" for ev in e.get("event", "").split(";"))
         ]
@@ -171,7 +174,7 @@ class PairWorker:
                 f"before the shield first acted ({first_acted}): the pair is not matched"
             )
         y = np.array([int(c) for c in base["y"][:common]], dtype=bool)
-        a = acted[:common]
+        a, v = gated[:common], acted[:common]
         return {
             "task": task,
             "family": family,
@@ -183,9 +186,11 @@ class PairWorker:
             "shield_length": traj.length,
             "entries": len(entries),
             "first_entry": entries[0] if entries else -1,
-            "acted_steps": int(acted.sum()),
+            "acted_steps": int(gated.sum()),
             "tp": int((a & y).sum()),
             "fp": int((a & ~y).sum()),
+            "fp_any": int((v & ~y).sum()),  # counting view-rectified steps as acting too
+            "rectified": bool(any(e.get("rectified") for e in trace)),
             "pos": int(y.sum()),
             "neg": int((~y).sum()),
             "policy_calls": int(sum(e["policy_calls"] for e in trace)),
@@ -193,7 +198,7 @@ class PairWorker:
             "ms_per_step": float(np.mean([e["ms"] for e in trace])),
             "domains": [e["domain"] for e in trace if "domain" in e],  # a routed shield's entries
             "risk": [round(float(e["p"]), 4) if "p" in e else None for e in trace],  # p_t per step
-            "acted": "".join(str(int(v)) for v in acted),
+            "acted": "".join(str(int(v)) for v in gated),
         }
 
 
@@ -259,6 +264,8 @@ def _cell(task: str, family: str, pairs: list[dict[str, Any]]) -> dict[str, Any]
         if all("ms_per_step" in p for p in pairs)
         else None,
         "routed": {d: sum(p.get("domains", []).count(d) for p in pairs) for d in DOMAINS},
+        "rectified": sum(p.get("rectified", False) for p in pairs),
+        "fpr_any": _ratio(sum(p.get("fp_any", p["fp"]) for p in pairs), sum(p["neg"] for p in pairs)),
     }
 
 
@@ -344,6 +351,8 @@ def evaluate_shield(
 
         if missing := [t for t in cfg.tasks if not has_scripted_expert(t)]:
             raise ValueError(f"the shield hands over to a scripted expert, which tasks {missing} do not have")
+    if shield.view is not None and (missing := [t for t in cfg.tasks if t not in shield.view.tasks]):
+        raise ValueError(f"the shield's view rectifier has no reference for tasks {missing}")
     out.mkdir(parents=True, exist_ok=True)
     made_with = {"config": config_to_dict(cfg), "shield": shield_id(shield_dir)}
     config_path = out / "closed_loop.config.json"

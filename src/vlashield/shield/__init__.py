@@ -9,7 +9,14 @@ Three lines of Python::
 
 from vlashield.risk.monitor import RiskMonitor, RiskReading
 from vlashield.shield.actuators import ACTUATORS, ActuatorConfig
-from vlashield.shield.artifact import build_shield, load_shield, route_shield, save_shield, with_value_gate
+from vlashield.shield.artifact import (
+    build_shield,
+    load_shield,
+    route_shield,
+    save_shield,
+    with_value_gate,
+    with_view,
+)
 from vlashield.shield.gate import ForcedGate, GateEvent, ShieldGate, ShieldGateConfig, nominal_floor
 from vlashield.shield.routing import DomainRouter, RouterConfig
 from vlashield.shield.shield import Shield, ShieldConfig
@@ -36,4 +43,5 @@ __all__ = [
     "route_shield",
     "save_shield",
     "with_value_gate",
+    "with_view",
 ]

@@ -8,6 +8,7 @@
 ``DIR/router.{json,safetensors}``, ``DIR/corrector.vision_upstream/...``
                               a routed shield's domain router and its vision-upstream correction (the
                               ``corrector/`` one is the action-expert domain's)
+``DIR/view.{json,safetensors}``           the view rectifier's references (only with ``config.view``)
 
 Loading checks every part against the policy it is given and refuses another policy by name.
 """
@@ -22,13 +23,14 @@ from typing import Any
 from vlashield.config import atomic_write_bytes, atomic_write_text, config_from_dict, config_to_dict
 from vlashield.correction.corrector import Corrector
 from vlashield.correction.online import ResidualCorrection
+from vlashield.correction.view import ViewRectifier
 from vlashield.envs.perturbations import ACTION_EXPERT, VISION_UPSTREAM
 from vlashield.risk.training import load_risk_head
 from vlashield.shield.routing import DomainRouter
 from vlashield.shield.shield import Shield, ShieldConfig
 from vlashield.shield.value_gate import ValueGate
 
-__all__ = ["build_shield", "load_shield", "route_shield", "save_shield", "with_value_gate"]
+__all__ = ["build_shield", "load_shield", "route_shield", "save_shield", "with_value_gate", "with_view"]
 
 SCHEMA = "vlashield.shield"
 CORRECTOR_DIRS = {
@@ -60,6 +62,7 @@ def build_shield(run: str | Path, policy: Any, config: ShieldConfig) -> Shield:
             corrections[domain] = _correction(run / name, policy, config.actuators.role)
     value_gate = ValueGate.from_pretrained(run) if config.value_gate else None
     router = DomainRouter.from_pretrained(run) if config.routed else None
+    view = ViewRectifier.from_pretrained(run) if config.view else None
     return Shield(
         policy,
         head,
@@ -68,6 +71,7 @@ def build_shield(run: str | Path, policy: Any, config: ShieldConfig) -> Shield:
         value_gate=value_gate,
         router=router,
         corrections=corrections if config.routed else None,
+        view=view,
     )
 
 
@@ -91,6 +95,8 @@ def save_shield(shield: Shield, folder: str | Path, run: str | Path) -> None:
         shield.value_gate.save_pretrained(folder)
     if shield.router is not None:
         shield.router.save_pretrained(folder)
+    if shield.view is not None:
+        shield.view.save_pretrained(folder)
     meta = {
         "schema": SCHEMA,
         "version": 1,
@@ -164,3 +170,23 @@ def route_shield(
     routed = Shield(policy, shield.head, config, None, router=router, corrections=corrections)
     save_shield(routed, out, base)
     return routed
+
+
+def with_view(base: str | Path, view: ViewRectifier, out: str | Path, policy: Any) -> Shield:
+    """A copy of the shield folder ``base`` that also turns back cameras ``view`` finds turned, saved to
+    ``out``; returns the new shield."""
+    shield = load_shield(base, policy)
+    config = dataclasses.replace(shield.config, view=True)
+    viewed = Shield(
+        policy,
+        shield.head,
+        config,
+        shield.corrections[ACTION_EXPERT],
+        value_gate=shield.value_gate,
+        router=shield.router,
+        corrections=shield.corrections if config.routed else None,
+        view=view,
+    )
+    Path(out).mkdir(parents=True, exist_ok=True)
+    save_shield(viewed, out, base)
+    return viewed

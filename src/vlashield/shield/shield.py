@@ -29,6 +29,12 @@ record and names the active domain (action-expert or vision-upstream); that doma
 own site (an expert layer or the vision encoder's output), is the one written until the next entry
 (traced as ``domain``).
 
+**View rectification** (``config.view``, with a :class:`~vlashield.correction.view.ViewRectifier`): at
+the first step of an episode the watched cameras' images are aligned with their references; a camera
+found turned (traced as ``view``: its angles in degrees) is warped back in every image the policy and
+the monitor see for the rest of the episode, and those steps are traced ``rectified``. A shield whose
+rectifier finds no camera turned passes the observation through untouched.
+
 Every step is traced in ``shield.trace``: p_t, TTF, the mode the action was taken in, the gate event and
 why, the actuators used, ||Delta||, the candidates' risks and the chosen one, chunk computations spent
 (``policy_calls``; N candidates count N) and the wall time in ms.
@@ -46,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from vlashield.correction.online import ResidualCorrection
+from vlashield.correction.view import ViewRectifier
 from vlashield.envs.perturbations import ACTION_EXPERT
 from vlashield.risk.model import RiskHead
 from vlashield.risk.monitor import RiskMonitor
@@ -69,6 +76,8 @@ class ShieldConfig:
     value_gate: bool = False
     # a DomainRouter picks, at each residual entry, the failure domain's correction (and so its site)
     routed: bool = False
+    # a ViewRectifier turns back cameras found turned at the episode's first step
+    view: bool = False
 
     def validate(self) -> None:
         self.gate.validate()
@@ -120,7 +129,7 @@ class Shield:
 
     # per-episode fields besides the policy, monitor and gate: what get_state / set_state carry
     _EPISODE = ("seed", "trace", "faults", "halted", "_faulted", "_handover", "_retry", "_retries",
-                "_record", "_states", "_risks", "_last_action", "_engaged", "_domain")  # fmt: skip
+                "_record", "_states", "_risks", "_last_action", "_engaged", "_domain", "_turned")  # fmt: skip
 
     def __init__(
         self,
@@ -132,8 +141,11 @@ class Shield:
         value_gate: ValueGate | None = None,
         router: DomainRouter | None = None,
         corrections: dict[str, ResidualCorrection] | None = None,
+        view: ViewRectifier | None = None,
     ):
         config.validate()
+        if config.view != (view is not None):
+            raise ValueError("config.view and a ViewRectifier go together: pass both or neither")
         if config.value_gate != (value_gate is not None):
             raise ValueError("config.value_gate and a ValueGate go together: pass both or neither")
         if value_gate is not None and set(value_gate.config.actuators) != set(config.actuators.actuators):
@@ -156,7 +168,7 @@ class Shield:
             router.sites if router else []
         )
         self.monitor = RiskMonitor(head, extra, config.activation_dtype, policy.n_action_steps)
-        self.value_gate = value_gate
+        self.value_gate, self.view = value_gate, view
         if gate is None:
             gate = ForcedGate() if value_gate is not None else ShieldGate(config.gate)
         self.gate = gate
@@ -182,6 +194,7 @@ class Shield:
         self._last_action: np.ndarray | None = None
         self._engaged = self.config.actuators  # the actuators of the current (or next) engagement
         self._domain = ACTION_EXPERT  # whose correction the residual writes (routing changes it)
+        self._turned: dict[str, np.ndarray] | None = None  # cameras found turned (None: not yet looked)
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         started = time.perf_counter()
@@ -192,7 +205,7 @@ class Shield:
         else:
             saved = self.policy.get_state()
             try:
-                action = self._shielded(obs, entry)
+                action = self._shielded(self._rectified(obs, entry), entry)
                 own_ms = 1000 * (time.perf_counter() - started - self._policy_s)
                 if self.config.time_budget_ms and own_ms > self.config.time_budget_ms:
                     raise TimeoutError(f"shield step took {own_ms:.1f} ms > {self.config.time_budget_ms} ms")
@@ -250,6 +263,18 @@ class Shield:
         self._enter(obs, self.trace[-1], self.config.actuators, steps, "forced")
 
     # ----------------------------------------------------------------------------------- one step
+    def _rectified(self, obs: dict[str, Any], entry: dict[str, Any]) -> dict[str, Any]:
+        """``obs`` with the cameras the view rectifier found turned at the first step turned back."""
+        if self.view is None:
+            return obs
+        if self._turned is None:
+            self._turned = self.view.calibrate(obs["task"], obs["images"])
+            entry["view"] = {c: np.degrees(a).round(2).tolist() for c, a in self._turned.items()}
+        if not self._turned:
+            return obs
+        entry["rectified"] = True
+        return {**obs, "images": self.view.rectify(obs["task"], obs["images"], self._turned)}
+
     def _shielded(self, obs: dict[str, Any], entry: dict[str, Any]) -> np.ndarray:
         if self.halted:
             entry["mode"] = "halt"
