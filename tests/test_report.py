@@ -109,8 +109,12 @@ def test_smoke_demo_summary_matches_its_schema(smoke):
 
     summary = json.loads((smoke / "summary.json").read_text())
     jsonschema.validate(summary, load_schema())
-    assert set(summary["closed_loop"]) == {"chosen", "paper", "value"}  # value: the learned gate
+    # value: the learned gate; view: the paper-faithful shield with view rectification
+    assert set(summary["closed_loop"]) == {"chosen", "paper", "value", "view"}
     assert summary["closed_loop"]["value"]["gate"] == "learned value"
+    view = summary["closed_loop"]["view"]
+    assert view["gate"].endswith(", view-rectified") and "paper+view" in summary["tuning"]["candidates"]
+    assert all(r["rectified"] == 0 for r in view["rows"])  # no camera turned: nominal and action noise
     assert summary["closed_loop"]["paper"]["gate"].startswith("hysteresis+nominal-aware+persistence")
     assert "value" in summary["tuning"]["candidates"]
     values = summary["branches"]["values"]

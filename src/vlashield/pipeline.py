@@ -11,9 +11,11 @@ stage          what it does                                                     
 ``phase2``     subspace, conceptors, residual flows, potent split, rescue test  phase1/corrector/, flows
 ``branch``     counterfactual branches of train and val episodes (the paper     branches/ (value/shield)
                shield's actuators); a learned value gate fit on them
-``tune``       candidate shields (the value gate among them) paired against     tuning/ (tuning.json)
-               the base policy, tuning seeds
-``evaluate``   chosen, paper-faithful and value-gated shield, held-out seeds    closed_loop/<arm>/
+``tune``       candidate shields (the value gate and the paper-faithful one     tuning/ (tuning.json)
+               with view rectification among them) paired against the base
+               policy, tuning seeds
+``evaluate``   chosen, paper-faithful, value-gated and view-rectifying shield,  closed_loop/<arm>/
+               held-out seeds
 ``report``     summary.json, figures, report.html, paired videos                summary.json, report.html
 =============  ===============================================================  ==========================
 
@@ -37,6 +39,7 @@ from typing import Any
 from vlashield.config import atomic_write_text, config_to_dict
 from vlashield.correction.rescue import RescueConfig
 from vlashield.correction.training import FlowConfig
+from vlashield.correction.view import ViewConfig
 from vlashield.evaluation.branches import BranchConfig
 from vlashield.evaluation.closed_loop import EVAL_SEED, TUNE_SEED, ClosedLoopConfig
 from vlashield.evaluation.tuning import CANDIDATES
@@ -51,10 +54,12 @@ __all__ = ["ARMS", "BRANCHES", "PRESETS", "TUNING", "DemoConfig", "run_pipeline"
 
 TUNING = "tuning"  # tune-shield's folder in DIR: the chosen shield in shield/, every candidate in candidates/
 BRANCHES = "branches"  # the branch stage's folder: shield/ (branched with), train/, val/, value/shield
-ARMS = {  # arm -> shield folder evaluated on held-out seeds (value: when the demo fits a value gate)
+VIEW = "paper+view"  # the tuning candidate: the paper-faithful shield with view rectification
+ARMS = {  # arm -> shield folder evaluated on held-out seeds (value, view: when the demo makes them)
     "chosen": f"{TUNING}/shield",
     "paper": f"{TUNING}/candidates/paper/shield",
     "value": f"{TUNING}/candidates/value/shield",
+    "view": f"{TUNING}/candidates/{VIEW}/shield",
 }
 
 
@@ -74,6 +79,8 @@ class DemoConfig:
     # no branch stage and no value candidate
     branch: BranchConfig = field(default_factory=lambda: BranchConfig(states=2, max_episodes=30))
     value_gate: ValueGateConfig | None = field(default_factory=ValueGateConfig)
+    # view rectification added to the paper-faithful shield as one more candidate; None: no such candidate
+    view: ViewConfig | None = field(default_factory=ViewConfig)
     candidates: tuple[str, ...] = CANDIDATES
     tune: ClosedLoopConfig = field(default_factory=lambda: ClosedLoopConfig(episodes=1, seed=TUNE_SEED))
     evaluate: ClosedLoopConfig = field(default_factory=lambda: ClosedLoopConfig(episodes=2, seed=EVAL_SEED))
@@ -276,13 +283,19 @@ def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[s
 
     branch_dir = out / BRANCHES
 
-    def do_branch():
-        from vlashield.evaluation.branches import fit_value_shield, run_branches
+    def save_paper_shield(folder: Path) -> Path:
+        """The paper-faithful shield of Phase 1/2's run (its settings from val), saved to ``folder``."""
         from vlashield.evaluation.tuning import candidate_configs
         from vlashield.shield.artifact import build_shield, save_shield
 
         paper = candidate_configs(phase1_dir, dataset, ("paper",))["paper"]
-        save_shield(build_shield(phase1_dir, policy, paper), branch_dir / "shield", phase1_dir)
+        save_shield(build_shield(phase1_dir, policy, paper), folder, phase1_dir)
+        return folder
+
+    def do_branch():
+        from vlashield.evaluation.branches import fit_value_shield, run_branches
+
+        save_paper_shield(branch_dir / "shield")
         summaries = {}
         for split in ("train", "val"):
             summaries[split] = ui.progress(
@@ -317,14 +330,19 @@ def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[s
         outputs=[branch_dir] if cfg.value_gate is not None else [],
     )
     extra = {"value": branch_dir / "value" / "shield"} if cfg.value_gate is not None else {}
+    view_dir = out / "view"  # paper/ (the paper-faithful shield), shield/ (with view rectification)
+    if cfg.view is not None:
+        extra[VIEW] = view_dir / "shield"
 
-    stage(
-        7,
-        "tune",
-        "shield tuning on tuning seeds",
-        shield_dir,
-        {"closed_loop": config_to_dict(cfg.tune), "candidates": [*cfg.candidates, *extra]},
-        lambda: ui.progress(
+    def do_tune():
+        if cfg.view is not None:
+            from vlashield.correction.view import fit_view
+            from vlashield.shield.artifact import with_view
+
+            tasks = tuple(dict.fromkeys([*cfg.tune.tasks, *cfg.evaluate.tasks]))
+            view = fit_view(policy, tasks, cfg.view)
+            with_view(save_paper_shield(view_dir / "paper"), view, view_dir / "shield", policy)
+        return ui.progress(
             "tuning pairs (per candidate)",
             lambda p: tune_shield(
                 phase1_dir,
@@ -337,15 +355,27 @@ def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[s
                 workers=workers,
                 progress=lambda name, done, n: p(done, n),
             ),
-        ),
+        )
+
+    stage(
+        7,
+        "tune",
+        "shield tuning on tuning seeds",
+        shield_dir,
+        {
+            "closed_loop": config_to_dict(cfg.tune),
+            "candidates": [*cfg.candidates, *extra],
+            "view": None if cfg.view is None else config_to_dict(cfg.view),
+        },
+        do_tune,
         depends=["branch"],
-        outputs=[shield_dir],
+        outputs=[shield_dir, view_dir] if cfg.view is not None else [shield_dir],
     )
 
     def do_evaluate():
         reports, evaluated = {}, {}  # shield id -> the arm that evaluated it
         for arm, folder in ARMS.items():
-            if not (out / folder).exists():  # no value gate in this config
+            if not (out / folder).exists():  # no value gate or view candidate in this config
                 continue
             sid = shield_id(out / folder)
             same = evaluated.get(sid)

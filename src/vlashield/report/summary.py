@@ -95,7 +95,7 @@ def shield_kind(shield_dir: Path) -> dict[str, Any]:
     """What gate decides and where the residual writes, from a shield folder's ``shield.json``:
     ``gate`` (learned value / always on / hysteresis, with the Table 5 mechanisms switched on, e.g.
     ``hysteresis+task-conditioned``), ``actuators`` and ``sites`` (the correction sites; a routed
-    shield's per domain)."""
+    shield's per domain); a view-rectifying shield's gate ends in ``, view-rectified``."""
     meta = _json(shield_dir / "shield.json")
     cfg, gate = meta["config"], meta["config"]["gate"]
     if cfg.get("value_gate"):
@@ -117,6 +117,8 @@ def shield_kind(shield_dir: Path) -> dict[str, Any]:
     sites = list(routes.values()) if routes else [s for s in [meta.get("correction_site")] if s]
     if routes:
         kind += ", domain-routed"
+    if cfg.get("view"):
+        kind += ", view-rectified"
     return {"gate": kind, "actuators": list(cfg["actuators"]["actuators"]), "sites": sites}
 
 
