@@ -592,6 +592,9 @@ def test_a_view_shield_turns_a_turned_camera_back_and_leaves_a_nominal_run_paire
     assert all(e.get("rectified") for e in viewed.trace) and not viewed.faults
     assert not np.array_equal(actions, rollout(shifted, base, steps=8))
     np.testing.assert_array_equal(rollout(shifted, viewed, steps=8), actions)  # reset forgets the turn found
+    viewed.config.time_budget_ms = 200.0  # the once-per-episode calibration is not charged to the budget
+    np.testing.assert_array_equal(rollout(shifted, viewed, steps=8), actions)
+    assert not viewed.faults and viewed.trace[0]["view_ms"] > 0
     with pytest.raises(ValueError, match=r"config\.view and a ViewRectifier"):
         Shield(policy, base.head, ShieldConfig(NEVER, ActuatorConfig(actuators=("residual",)), view=True),
                base.correction)  # fmt: skip

@@ -137,13 +137,9 @@ def with_value_gate(base: str | Path, value_gate: ValueGate, out: str | Path, po
     shield = load_shield(base, policy)
     actuators = dataclasses.replace(shield.config.actuators, actuators=tuple(value_gate.config.actuators))
     config = dataclasses.replace(shield.config, actuators=actuators, value_gate=True)
-    correction = shield.correction
-    if actuators.uses("residual") and correction is None:
+    if actuators.uses("residual") and shield.correction is None:
         raise ValueError(f"the value gate may engage the residual, but {base} has no corrector")
-    gated = Shield(policy, shield.head, config, correction, value_gate=value_gate)
-    Path(out).mkdir(parents=True, exist_ok=True)
-    save_shield(gated, out, base)
-    return gated
+    return _save_copy(base, shield, config, out, value_gate=value_gate)
 
 
 def route_shield(
@@ -167,26 +163,30 @@ def route_shield(
         VISION_UPSTREAM: _correction(vision_run / "corrector", policy, shield.config.actuators.role),
     }
     config = dataclasses.replace(shield.config, routed=True)
-    routed = Shield(policy, shield.head, config, None, router=router, corrections=corrections)
-    save_shield(routed, out, base)
-    return routed
+    return _save_copy(base, shield, config, out, router=router, corrections=corrections)
 
 
 def with_view(base: str | Path, view: ViewRectifier, out: str | Path, policy: Any) -> Shield:
     """A copy of the shield folder ``base`` that also turns back cameras ``view`` finds turned, saved to
     ``out``; returns the new shield."""
     shield = load_shield(base, policy)
-    config = dataclasses.replace(shield.config, view=True)
-    viewed = Shield(
-        policy,
-        shield.head,
-        config,
-        shield.corrections[ACTION_EXPERT],
-        value_gate=shield.value_gate,
-        router=shield.router,
-        corrections=shield.corrections if config.routed else None,
-        view=view,
-    )
+    return _save_copy(base, shield, dataclasses.replace(shield.config, view=True), out, view=view)
+
+
+def _save_copy(
+    base: str | Path, shield: Shield, config: ShieldConfig, out: str | Path, **parts: Any
+) -> Shield:
+    """``shield`` (loaded from ``base``) rebuilt with ``config`` and its own parts (correction, value
+    gate, router and per-domain corrections, view rectifier) except those ``parts`` replace; saved to
+    ``out`` and returned."""
+    own = {
+        "correction": shield.corrections[ACTION_EXPERT],
+        "value_gate": shield.value_gate,
+        "router": shield.router,
+        "corrections": shield.corrections if shield.config.routed else None,
+        "view": shield.view,
+    }
+    copy = Shield(shield.policy, shield.head, config, **(own | parts))
     Path(out).mkdir(parents=True, exist_ok=True)
-    save_shield(viewed, out, base)
-    return viewed
+    save_shield(copy, out, base)
+    return copy
