@@ -7,8 +7,11 @@ calls (the bare policy computes a chunk every n_action_steps of them), modes int
 one chunk so that every mode sees the same machine load; the median over rounds of the per-step mean.
 Modes: ``bare`` (the policy alone), ``inactive`` (shield, gate never enters: capture + streaming risk),
 ``residual`` (always on: the flow's correction for every chunk), ``replan`` (a chunk every step),
-``resample_N`` (best of N candidates for every chunk). Targets (issue 13): inactive <= 1.05 x bare,
-residual <= 1.20 x bare; resample reported per N.
+``resample_N`` (best of N candidates for every chunk), ``view`` (the inactive shield with view
+rectification of the wrist camera, which the observation shows turned: camera_shift's first image of the
+episode; its once-per-episode calibration falls in the warm-up, is left out of its own time, and is
+reported apart as ``view_calibration_ms``, the median over five more episodes' first steps).
+Targets (issue 13): inactive <= 1.05 x bare, residual <= 1.20 x bare; resample and view reported.
 """
 
 from __future__ import annotations
@@ -22,9 +25,10 @@ import numpy as np
 import torch
 
 from vlashield.config import atomic_write_text
-from vlashield.envs import EnvConfig, MetaWorldTaskEnv
+from vlashield.correction.view import ViewConfig, fit_view
 from vlashield.policies.factory import load_policy
-from vlashield.shield import ActuatorConfig, ShieldConfig, ShieldGateConfig, build_shield
+from vlashield.rollout.episode import EpisodeEnvs
+from vlashield.shield import ActuatorConfig, Shield, ShieldConfig, ShieldGateConfig, build_shield
 
 
 def main() -> None:
@@ -39,11 +43,10 @@ def main() -> None:
     torch.set_num_threads(1)
 
     policy = load_policy(args.policy)
-    seen = policy.observation
-    env = MetaWorldTaskEnv(EnvConfig(task="push", cameras=seen.cameras, image_size=seen.image_size))
+    env = EpisodeEnvs(policy)("push", "camera_shift")
     obs, _ = env.reset(0)
     obs = {**obs, "images": dict(obs["images"])}  # render once: the benchmark times the policy side only
-    env.close()
+    env.env.close()
 
     def shield(gate: ShieldGateConfig, actuators: tuple[str, ...], n: int = 4):
         return build_shield(
@@ -58,8 +61,20 @@ def main() -> None:
         "replan": shield(on, ("replan",)),
         **{f"resample_{n}": shield(on, ("resample",), n) for n in (2, 4, 8)},
     }
+    inactive = actors["inactive"]
+    config = ShieldConfig(never, inactive.config.actuators, view=True)
+    view = fit_view(policy, ["push"], ViewConfig())
+    actors["view"] = Shield(policy, inactive.head, config, inactive.correction, view=view)
     rounds = max(1, args.steps // policy.n_action_steps)
     result = time_modes(actors, obs, rounds, {"inactive": 1.05, "residual": 1.20})
+    viewer, calibrations = actors["view"], []
+    if not viewer.trace[0].get("rectified"):
+        raise RuntimeError("the view shield found no camera turned: it would have timed the inactive shield")
+    for seed in range(1, 6):  # the first calibration of a process is slower (warm-up): five more episodes
+        viewer.reset(seed)
+        viewer.select_action(obs)
+        calibrations.append(viewer.trace[0]["view_ms"])
+    result["view_calibration_ms"] = float(np.median(calibrations))
     print(json.dumps(result, indent=2))
     atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
 
@@ -91,7 +106,7 @@ def time_modes(
     step_ms = {m: 1e3 * float(np.median(v)) for m, v in per_step.items()}
     ratio = {m: step_ms[m] / step_ms["bare"] for m in step_ms}
     own_ms = {  # the shield's own work per step, outside the policy's calls (its hooks run inside them)
-        m: float(np.mean([e["ms"] - e["policy_ms"] for e in actor.trace]))
+        m: float(np.mean([e["ms"] - e["policy_ms"] - e.get("view_ms", 0.0) for e in actor.trace]))
         for m, actor in actors.items()
         if getattr(actor, "trace", None)
     }
