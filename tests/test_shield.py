@@ -567,10 +567,12 @@ def test_a_view_shield_turns_a_turned_camera_back_and_leaves_a_nominal_run_paire
 ):
     """``view-shield`` fits on the env's nominal first images; nominal: no camera found turned, actions
     equal the plain shield's; camera_shift: the wrist camera is found turned at step 0 and every step is
-    rectified (the policy sees other images, so it acts otherwise); a config without its rectifier is
+    rectified (the policy sees other images, so it acts otherwise), a time budget is not charged with
+    the calibration; evaluate refuses tasks without a reference; a config without its rectifier is
     refused."""
     from vlashield.cli.main import main
     from vlashield.correction.view import rotation_matrix
+    from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
     from vlashield.shield import Shield, load_shield, save_shield
 
     _, run, policy = parts
@@ -595,6 +597,10 @@ def test_a_view_shield_turns_a_turned_camera_back_and_leaves_a_nominal_run_paire
     viewed.config.time_budget_ms = 200.0  # the once-per-episode calibration is not charged to the budget
     np.testing.assert_array_equal(rollout(shifted, viewed, steps=8), actions)
     assert not viewed.faults and viewed.trace[0]["view_ms"] > 0
+    cfg = ClosedLoopConfig(policy=tiny_policy_dir, tasks=("pick-place",), families=("nominal",), episodes=1)
+    with pytest.raises(ValueError, match=r"no reference for tasks \['pick-place'\]"):
+        evaluate_shield(tmp_path / "view", cfg, tmp_path / "eval", workers=0)
+    assert not (tmp_path / "eval").exists()  # refused before anything was written
     with pytest.raises(ValueError, match=r"config\.view and a ViewRectifier"):
         Shield(policy, base.head, ShieldConfig(NEVER, ActuatorConfig(actuators=("residual",)), view=True),
                base.correction)  # fmt: skip
