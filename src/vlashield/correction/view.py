@@ -107,7 +107,8 @@ def _blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
 
 
 def _chw(image: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
+    """(S, S, 3) uint8 -> (3, S, S) float in grey levels 0-255."""
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float()
 
 
 class ViewRectifier:
@@ -148,7 +149,7 @@ class ViewRectifier:
         if image.shape != ref_img.shape:
             raise ValueError(f"{camera}: image {image.shape} does not match the reference's {ref_img.shape}")
         cfg, fovy = self.config, self.fovy[camera]
-        obs, ref, mask = _chw(image), _chw(ref_img), torch.from_numpy(ref_mask).float()
+        obs, ref, mask = _chw(image) / 255.0, _chw(ref_img) / 255.0, torch.from_numpy(ref_mask).float()
         blurred = {s: (_blur(obs, s), _blur(ref, s)) for s in (4.0, 2.0, 1.0)}
 
         def loss(angles: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -198,7 +199,7 @@ class ViewRectifier:
         """One camera's (S, S, 3) uint8 image warped back by ``angles`` (3,) rad."""
         ref_img, _ = self._reference(task, camera)
         warped, inside = warp_rotation(
-            torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float(),  # 0-255, not _chw's 0-1
+            _chw(image),
             torch.as_tensor(angles, dtype=torch.float32),
             self.fovy[camera],
         )

@@ -159,7 +159,8 @@ class PairWorker:
         traj = run_episode(self.envs(task, family), shield, seed, stop=lambda: shield.halted)
         trace = shield.trace
         gated = np.array([e["mode"] not in ("bare", "unshielded") for e in trace])
-        acted = gated | np.array([bool(e.get("rectified")) for e in trace])  # pairing: any change
+        rectified = np.array([bool(e.get("rectified")) for e in trace])  # a view-rectifying shield's steps
+        acted = gated | rectified  # pairing: any change
         entries = [
             e["t"] for e in trace if any(ev.split(":")[0] == "enter" for ev in e.get("event", "").split(";"))
         ]
@@ -174,7 +175,7 @@ class PairWorker:
                 f"before the shield first acted ({first_acted}): the pair is not matched"
             )
         y = np.array([int(c) for c in base["y"][:common]], dtype=bool)
-        a, v = gated[:common], acted[:common]
+        gated_seen, acted_seen = gated[:common], acted[:common]
         return {
             "task": task,
             "family": family,
@@ -187,10 +188,10 @@ class PairWorker:
             "entries": len(entries),
             "first_entry": entries[0] if entries else -1,
             "acted_steps": int(gated.sum()),
-            "tp": int((a & y).sum()),
-            "fp": int((a & ~y).sum()),
-            "fp_any": int((v & ~y).sum()),  # counting view-rectified steps as acting too
-            "rectified": bool(any(e.get("rectified") for e in trace)),
+            "tp": int((gated_seen & y).sum()),
+            "fp": int((gated_seen & ~y).sum()),
+            "fp_any": int((acted_seen & ~y).sum()),  # counting view-rectified steps as acting too
+            "rectified": bool(rectified.any()),
             "pos": int(y.sum()),
             "neg": int((~y).sum()),
             "policy_calls": int(sum(e["policy_calls"] for e in trace)),

@@ -200,14 +200,14 @@ class Shield:
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         started = time.perf_counter()
         entry: dict[str, Any] = {"t": len(self.trace), "mode": "bare", "policy_calls": 0, "fault": None}
-        self._entry, self._policy_s, self._view_s = entry, 0.0, 0.0
+        self._entry, self._policy_s = entry, 0.0
         if self._faulted:
             action = self._fallback(obs, entry)
         else:
             saved = self.policy.get_state()
             try:
                 action = self._shielded(self._rectified(obs, entry), entry)
-                own_ms = 1000 * (time.perf_counter() - started - self._policy_s - self._view_s)
+                own_ms = 1000 * (time.perf_counter() - started - self._policy_s) - entry.get("view_ms", 0.0)
                 if self.config.time_budget_ms and own_ms > self.config.time_budget_ms:
                     raise TimeoutError(f"shield step took {own_ms:.1f} ms > {self.config.time_budget_ms} ms")
                 if not np.all(np.isfinite(action)):
@@ -271,9 +271,8 @@ class Shield:
         if self._turned is None:  # once per episode, outside the per-step budget (like the policy's calls)
             started = time.perf_counter()
             self._turned = self.view.calibrate(obs["task"], obs["images"])
-            self._view_s = time.perf_counter() - started
+            entry["view_ms"] = 1000 * (time.perf_counter() - started)
             entry["view"] = {c: np.degrees(a).round(2).tolist() for c, a in self._turned.items()}
-            entry["view_ms"] = 1000 * self._view_s
         if not self._turned:
             return obs
         entry["rectified"] = True
