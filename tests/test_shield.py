@@ -562,14 +562,14 @@ def test_a_routed_shield_writes_the_routed_domains_correction_at_its_site(parts,
         route_shield(tmp_path / "base", wrong, other, tmp_path / "wrong", policy)
 
 
-def test_a_view_shield_turns_a_turned_camera_back_and_leaves_a_nominal_run_paired(
+def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_run_paired(
     parts, tmp_path, tiny_policy_dir
 ):
-    """``view-shield`` fits on the env's nominal first images; nominal: no camera found turned, actions
-    equal the plain shield's; camera_shift: the wrist camera is found turned at step 0 and every step is
-    rectified (the policy sees other images, so it acts otherwise), a time budget is not charged with
-    the calibration; evaluate refuses tasks without a reference; a config without its rectifier is
-    refused."""
+    """``view-shield`` fits on the env's nominal first images; nominal: no camera found turned or blurred,
+    actions equal the plain shield's; camera_shift: the wrist camera is found turned at step 0 and every
+    step is rectified (the policy sees other images, so it acts otherwise), a time budget is not charged
+    with the calibration; image_blur: every camera found blurred by about the true sigma (and not turned);
+    evaluate refuses tasks without a reference; a config without its rectifier is refused."""
     from vlashield.cli.main import main
     from vlashield.correction.view import rotation_matrix
     from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
@@ -588,15 +588,21 @@ def test_a_view_shield_turns_a_turned_camera_back_and_leaves_a_nominal_run_paire
     shifted = env_for(policy, "camera_shift/continuous")
     actions = rollout(shifted, viewed, steps=8)
     turn = rotation_matrix(
-        torch.tensor(np.radians(viewed.trace[0]["view"]["gripperPOV"]), dtype=torch.float32)
+        torch.tensor(np.radians(viewed.trace[0]["view"]["gripperPOV"]["degrees"]), dtype=torch.float32)
     )
     assert np.degrees(np.arccos((torch.trace(turn).item() - 1) / 2)) > 12  # seed 3: a 16.7-degree turn
     assert all(e.get("rectified") for e in viewed.trace) and not viewed.faults
+    assert set(viewed.trace[0]["view"]) == {"gripperPOV"}  # the orbiting corner camera: neither
     assert not np.array_equal(actions, rollout(shifted, base, steps=8))
     np.testing.assert_array_equal(rollout(shifted, viewed, steps=8), actions)  # reset forgets the turn found
     viewed.config.time_budget_ms = 200.0  # the once-per-episode calibration is not charged to the budget
     np.testing.assert_array_equal(rollout(shifted, viewed, steps=8), actions)
     assert not viewed.faults and viewed.trace[0]["view_ms"] > 0
+    rollout(env_for(policy, "image_blur/continuous"), viewed, steps=4)  # every camera blurred, sigma 12 px
+    found = viewed.trace[0]["view"]
+    assert set(found) == set(policy.observation.cameras)
+    assert all(abs(f["sigma"] - 12) <= 1 for f in found.values())
+    assert all(e.get("rectified") for e in viewed.trace) and "degrees" not in found["gripperPOV"]
     cfg = ClosedLoopConfig(policy=tiny_policy_dir, tasks=("pick-place",), families=("nominal",), episodes=1)
     with pytest.raises(ValueError, match=r"no reference for tasks \['pick-place'\]"):
         evaluate_shield(tmp_path / "view", cfg, tmp_path / "eval", workers=0)

@@ -1,10 +1,12 @@
-"""View rectification: the rotation warp, estimating a known turn, calibrate / rectify, the artifact."""
+"""View rectification: the rotation warp, estimating a known turn and a known blur, deblurring, calibrate /
+rectify, the artifact."""
 
 import numpy as np
 import pytest
 import torch
 from scipy.ndimage import gaussian_filter
 
+from vlashield.correction.deblur import detail, estimate_sigma, wiener_deblur
 from vlashield.correction.view import ViewConfig, ViewRectifier, rotation_matrix, warp_rotation
 
 FOVY = 90.0
@@ -26,8 +28,14 @@ def turned(image: np.ndarray, degrees) -> np.ndarray:
     return out.round().clamp(0, 255).byte().permute(1, 2, 0).numpy()
 
 
+def blurred(image: np.ndarray, sigma: float) -> np.ndarray:
+    """``image`` blurred as the ``image_blur`` perturbation does (reflect borders, rounded to uint8)."""
+    out = np.rint(gaussian_filter(image.astype(np.float32), (sigma, sigma, 0)))
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
 def rectifier(scene, **config) -> ViewRectifier:
-    cfg = ViewConfig(cameras=("cam",), **config)
+    cfg = ViewConfig(**({"cameras": ("cam",), "blur_cameras": ("cam",)} | config))
     return ViewRectifier(
         cfg, {"push": {"cam": scene}}, {"push": {"cam": np.ones((96, 96), bool)}}, {"cam": FOVY}
     )
@@ -77,10 +85,59 @@ def test_round_trip_and_bad_input(scene, tmp_path):
     with pytest.raises(ValueError, match="does not match the reference"):
         view.estimate("push", "cam", scene[:48])
     with pytest.raises(ValueError, match="no field of view"):
-        ViewRectifier(ViewConfig(cameras=("cam", "wrist")), {"push": {"cam": scene}}, {}, {"cam": FOVY})
-    with pytest.raises(ValueError, match="names no camera"):
-        ViewConfig(cameras=()).validate()
+        cfg = ViewConfig(cameras=("cam", "wrist"), blur_cameras=())
+        ViewRectifier(cfg, {"push": {"cam": scene}}, {}, {"cam": FOVY})
+    with pytest.raises(ValueError, match="name no camera"):
+        ViewConfig(cameras=(), blur_cameras=()).validate()
+    with pytest.raises(ValueError, match="min_sigma < max_sigma"):
+        ViewConfig(min_sigma=20.0).validate()
     weights = tmp_path / "v" / "view.safetensors"
     weights.write_bytes(weights.read_bytes()[:100])
     with pytest.raises(ValueError, match="corrupt or truncated"):
         ViewRectifier.from_pretrained(tmp_path / "v")
+
+
+@pytest.fixture(scope="module")
+def detailed():
+    """A (96, 96, 3) uint8 scene with detail at every scale: smooth noise plus fine noise."""
+    rng = np.random.default_rng(1)
+    coarse = gaussian_filter(rng.uniform(0, 255, (96, 96, 3)), sigma=(4, 4, 0))
+    fine = gaussian_filter(rng.uniform(-1, 1, (96, 96, 3)), sigma=(0.7, 0.7, 0))
+    image = (coarse - coarse.min()) / np.ptp(coarse) * 200 + 25 + 60 * fine
+    return np.clip(image, 0, 255).round().astype(np.uint8)
+
+
+@pytest.mark.parametrize("sigma", [3.0, 8.0, 12.0])
+def test_estimate_sigma_finds_a_known_blur_and_wiener_undoes_much_of_it(detailed, sigma):
+    mask = np.ones((96, 96), bool)
+    image = blurred(detailed, sigma)
+    assert abs(estimate_sigma(image, detailed, mask, 16.0) - sigma) <= 0.5
+    assert estimate_sigma(detailed, detailed, mask, 16.0) == 0.0
+    coarse = lambda x: gaussian_filter(x.astype(float), (4, 4, 0))  # noqa: E731 - the layout, not the detail
+    before = np.abs(coarse(image) - coarse(detailed)).mean()
+    after = np.abs(coarse(wiener_deblur(image, sigma, 1e-3)) - coarse(detailed)).mean()
+    assert after < 0.6 * before  # the coarse layout comes back (the finest detail cannot)
+    assert detail(image) < detail(detailed) / 20
+    with pytest.raises(ValueError, match="does not match the reference"):
+        estimate_sigma(image[:48], detailed, mask, 16.0)
+    with pytest.raises(ValueError, match="keeps no pixel"):
+        estimate_sigma(image, detailed, ~mask, 16.0)
+
+
+def test_calibrate_finds_a_blur_deblurs_blurred_images_only_and_not_a_sharp_turned_camera(detailed):
+    view = rectifier(detailed)
+    image = blurred(detailed, 12.0)
+    fixes = view.calibrate("push", {"cam": image})
+    assert set(fixes) == {"cam"} and fixes["cam"].angles is None and abs(fixes["cam"].sigma - 12.0) <= 0.5
+    assert fixes["cam"].describe() == {"sigma": fixes["cam"].sigma}
+    fixed = view.rectify("push", {"cam": image}, fixes)["cam"]
+    np.testing.assert_array_equal(fixed, wiener_deblur(image, fixes["cam"].sigma, view.config.wiener_nsr))
+    # a blur that comes and goes: the sharp images of the episode pass through untouched
+    np.testing.assert_array_equal(view.rectify("push", {"cam": detailed}, fixes)["cam"], detailed)
+    # a sharp image that does not line up is a turn, not a blur
+    found = view.calibrate("push", {"cam": turned(detailed, (0.0, 0.0, 12.0))})
+    assert set(found) == {"cam"} and found["cam"].sigma is None and found["cam"].angles is not None
+    assert view.calibrate("push", {"cam": blurred(detailed, 1.0)}) == {}  # below min_sigma
+    assert rectifier(detailed, blur_cameras=()).calibrate("push", {"cam": image}) == {}
+    with pytest.raises(ValueError, match="blur_cameras must name"):
+        rectifier(detailed, blur_cameras=None)

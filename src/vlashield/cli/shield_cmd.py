@@ -165,18 +165,23 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
 
     vw = commands.add_parser(
         "view-shield",
-        help="a shield that turns back a camera found turned at the episode's first step",
+        help="a shield that deblurs / turns back a camera found blurred / turned at the episode's first step",
         description="Fit view rectification (per task and camera the median of nominal first images, "
-        "masked to what layouts do not change) and save a copy of the shield folder --shield that aligns "
-        "each episode's first image of --cameras with it and, for a camera turned by more than "
-        "--min-degrees, warps every image of the episode back (docs/correction.md).",
+        "masked to what layouts do not change) and save a copy of the shield folder --shield that compares "
+        "each episode's first images with it: a camera of --blur-cameras blurred by more than --min-sigma "
+        "px is deconvolved, one of --cameras turned by more than --min-degrees is warped back, in every "
+        "image of the episode (docs/correction.md).",
     )
     vw.add_argument("--shield", required=True, help="shield folder to add view rectification to")
-    vw.add_argument("--cameras", type=_family_list, default=ViewConfig.cameras, help="cameras to watch")
+    vw.add_argument("--cameras", type=_family_list, default=ViewConfig.cameras, help="cameras to turn back")
+    vw.add_argument(
+        "--blur-cameras", type=_family_list, help="cameras to deblur (default: every camera the policy sees)"
+    )
     add_task_options(vw, "default: the five-task suite")
     vw.add_argument("--episodes", type=int, default=ViewConfig.fit_episodes, help="nominal first images")
     vw.add_argument("--seed", type=int, default=ViewConfig.fit_seed, help="their first seed")
     vw.add_argument("--min-degrees", type=float, default=ViewConfig.min_degrees, help="smaller turns stay")
+    vw.add_argument("--min-sigma", type=float, default=ViewConfig.min_sigma, help="smaller blurs stay (px)")
     vw.add_argument("--policy", default="pretrained", help="policy spec (default: the shipped TinyVLA)")
     vw.add_argument("--out", required=True, help="shield folder to write")
     vw.set_defaults(run=run_view_shield)
@@ -341,9 +346,19 @@ def run_view_shield(args: argparse.Namespace) -> int:
     from vlashield.shield import with_view
 
     policy = load_policy(args.policy)
-    cfg = ViewConfig(tuple(args.cameras), args.seed, args.episodes, min_degrees=args.min_degrees)
+    cfg = ViewConfig(
+        cameras=tuple(args.cameras),
+        blur_cameras=None if args.blur_cameras is None else tuple(args.blur_cameras),
+        fit_seed=args.seed,
+        fit_episodes=args.episodes,
+        min_degrees=args.min_degrees,
+        min_sigma=args.min_sigma,
+    )
     view = fit_view(policy, args.tasks or DEFAULT_TASKS, cfg)
     with_view(args.shield, view, args.out, policy)
     kept = {t: {c: round(v, 2) for c, v in cams.items()} for t, cams in fit_summary(view).items()}
-    out.print(f"view rectification of {list(cfg.cameras)} (reference pixels kept: {kept}) -> {args.out}")
+    out.print(
+        f"view rectification: turns of {list(cfg.cameras)}, blurs of {list(view.config.blur_cameras)} "
+        f"(reference pixels kept: {kept}) -> {args.out}"
+    )
     return 0

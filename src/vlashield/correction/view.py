@@ -1,4 +1,4 @@
-"""View rectification: undo a rotation of a camera, estimated from the episode's first image.
+"""View rectification: undo a blur and a rotation of a camera, estimated from the episode's first image.
 
 A camera whose pose change is a pure rotation R (a knocked wrist mount; a fixed camera panned or tilted
 in place) sees the scene through the homography K R K^-1, which a warp undoes exactly up to the pixels the
@@ -11,17 +11,24 @@ sigma 4 px, then Adam from the ``refine`` best grid points at sigma 4, 2 and 1 p
 angle exceeds ``min_degrees`` the camera is taken as turned, and every image of the episode from that
 camera is warped back through R; pixels the turned view did not see are filled from the reference.
 
+A **blur** (cameras ``blur_cameras``) is found the same way: the Gaussian sigma whose blur of the
+reference best matches the first image over the mask (:mod:`vlashield.correction.deblur`). Above
+``min_sigma`` the camera is taken as blurred, and every later image of it that holds less detail than
+halfway (geometrically) between the reference and its blurred version is Wiener-deconvolved before any
+turn is undone; so a blur that comes and goes (the intermittent variants) leaves the sharp images alone.
+
 What it cannot do: a camera that also moved (the benchmark's corner camera orbits the workspace under
 ``camera_shift``) shows parallax that no homography undoes (docs/correction.md has the measurement), and
-images that do not look like the reference at reset (another initial pose, heavy blur) give no reliable
-angle; the threshold keeps such cameras unrectified.
+images that do not look like the reference at reset (another initial pose) give no reliable estimate;
+the thresholds keep such cameras as they are. A blur gives back the coarse layout, not the detail.
 
-Saved as ``DIR/view.json`` (config, per camera the field of view) and ``DIR/view.safetensors``
-(``<task>/<camera>/reference`` (H, W, 3) uint8 and ``.../mask`` (H, W) uint8).
+Saved as ``DIR/view.json`` (config, per turned camera the field of view) and ``DIR/view.safetensors``
+(``<task>/<camera>/reference`` (H, W, 3) uint8 and ``.../mask`` (H, W) uint8, for every watched camera).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -33,8 +40,10 @@ import torch
 import torch.nn.functional as F
 
 from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
+from vlashield.correction.deblur import detail, estimate_sigma, gaussian_blur, wiener_deblur
 
 __all__ = [
+    "CameraFix",
     "RectifiedImages",
     "ViewConfig",
     "ViewRectifier",
@@ -49,7 +58,7 @@ SCHEMA = "vlashield.view"
 
 @dataclass
 class ViewConfig:
-    cameras: tuple[str, ...] = ("gripperPOV",)  # the cameras to watch (the policy's)
+    cameras: tuple[str, ...] = ("gripperPOV",)  # the cameras whose turn is undone (the policy's)
     fit_seed: int = 9_000_000  # nominal first images from seeds fit_seed .. fit_seed + fit_episodes - 1
     fit_episodes: int = 12
     mask_std: float = 8.0  # grey levels: reference pixels that vary more across layouts are ignored
@@ -57,14 +66,43 @@ class ViewConfig:
     grid_degrees: float = 20.0  # the coarse grid spans +- this about each axis (5 points per axis)
     refine: int = 2  # grid points refined by Adam
     iterations: int = 50  # Adam steps per blur level
+    blur_cameras: tuple[str, ...] | None = None  # the cameras whose blur is undone; None: all the policy's
+    min_sigma: float = 2.0  # px: a camera blurred by less is left as it is
+    max_sigma: float = 16.0  # px: the largest blur looked for (in steps of 0.5)
+    wiener_nsr: float = 1e-3  # the Wiener filter's noise-to-signal ratio (chosen on probe seeds 8,100,000+)
+
+    @property
+    def watched(self) -> tuple[str, ...]:
+        """Every camera with a reference: the turned and the blurred ones."""
+        return tuple(dict.fromkeys((*self.cameras, *(self.blur_cameras or ()))))
 
     def validate(self) -> None:
-        if not self.cameras:
-            raise ValueError("ViewConfig.cameras names no camera")
+        if not self.watched:
+            raise ValueError("ViewConfig.cameras and blur_cameras name no camera")
         if self.fit_episodes < 2 or self.refine < 1 or self.iterations < 1:
             raise ValueError("fit_episodes must be >= 2, refine and iterations >= 1")
         if self.min_degrees < 0 or self.mask_std <= 0 or self.grid_degrees <= 0:
             raise ValueError("min_degrees must be >= 0, mask_std and grid_degrees > 0")
+        if not 0 <= self.min_sigma < self.max_sigma or self.wiener_nsr <= 0:
+            raise ValueError("need 0 <= min_sigma < max_sigma and wiener_nsr > 0")
+
+
+@dataclass(frozen=True)
+class CameraFix:
+    """What to undo in one camera's images this episode."""
+
+    angles: np.ndarray | None = None  # (3,) rad: the turn back (None: not turned)
+    sigma: float | None = None  # px: the blur (None: not blurred)
+    sharp_detail: float = 0.0  # an image with more detail (:func:`detail`) than this is taken as sharp
+
+    def describe(self) -> dict[str, Any]:
+        """For the trace: the turn in degrees and the blur's sigma, where found."""
+        out: dict[str, Any] = {}
+        if self.angles is not None:
+            out["degrees"] = np.degrees(self.angles).round(2).tolist()
+        if self.sigma is not None:
+            out["sigma"] = self.sigma
+        return out
 
 
 def rotation_matrix(angles: torch.Tensor) -> torch.Tensor:
@@ -112,8 +150,8 @@ def _chw(image: np.ndarray) -> torch.Tensor:
 
 
 class ViewRectifier:
-    """``calibrate(task, images)`` -> ``{camera: angles}`` of the turned cameras; ``rectify(task, images,
-    angles)`` -> the images with those cameras turned back."""
+    """``calibrate(task, images)`` -> ``{camera: CameraFix}`` of the turned or blurred cameras;
+    ``rectify(task, images, fixes)`` -> the images with those fixes applied."""
 
     def __init__(
         self,
@@ -123,15 +161,17 @@ class ViewRectifier:
         fovy: Mapping[str, float],
     ):
         config.validate()
+        if config.blur_cameras is None:
+            raise ValueError("ViewConfig.blur_cameras must name the cameras (fit_view fills in the policy's)")
         missing = [c for c in config.cameras if c not in fovy]
         if missing:
             raise ValueError(f"no field of view for cameras {missing}")
         self.config, self.fovy = config, {c: float(fovy[c]) for c in config.cameras}
         self.references = {
-            t: {c: np.asarray(refs[c], dtype=np.uint8) for c in config.cameras}
+            t: {c: np.asarray(refs[c], dtype=np.uint8) for c in config.watched}
             for t, refs in references.items()
         }
-        self.masks = {t: {c: np.asarray(masks[t][c], dtype=bool) for c in config.cameras} for t in references}
+        self.masks = {t: {c: np.asarray(masks[t][c], dtype=bool) for c in config.watched} for t in references}
 
     @property
     def tasks(self) -> list[str]:
@@ -177,30 +217,58 @@ class ViewRectifier:
                 best = (final, angles.detach())
         return best[1].numpy().astype(np.float64), best[0]
 
-    def calibrate(self, task: str, images: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """``{camera: angles (3,) rad}`` for the watched cameras turned by more than ``min_degrees``."""
-        turned = {}
-        for camera in self.config.cameras:
-            angles, _ = self.estimate(task, camera, np.asarray(images[camera]))
-            if np.degrees(np.abs(angles).max()) > self.config.min_degrees:
-                turned[camera] = angles
-        return turned
+    def estimate_blur(self, task: str, camera: str, image: np.ndarray) -> float:
+        """The Gaussian sigma (px) that blurs this camera's reference into ``image`` ((S, S, 3) uint8)."""
+        ref_img, ref_mask = self._reference(task, camera)
+        return estimate_sigma(np.asarray(image), ref_img, ref_mask, self.config.max_sigma)
+
+    def sharp_detail(self, task: str, camera: str, sigma: float) -> float:
+        """The detail halfway (geometrically) between this camera's reference and the reference blurred by
+        ``sigma`` px and rounded to grey levels: images with more are taken as sharp."""
+        ref_img, _ = self._reference(task, camera)
+        return math.sqrt(detail(ref_img) * detail(np.rint(gaussian_blur(ref_img, sigma))))
+
+    def calibrate(self, task: str, images: Mapping[str, np.ndarray]) -> dict[str, CameraFix]:
+        """``{camera: CameraFix}`` for the watched cameras blurred by more than ``min_sigma`` or turned by
+        more than ``min_degrees`` (the turn estimated on the deblurred image)."""
+        cfg, fixes = self.config, {}
+        for camera in cfg.watched:
+            image, sigma, sharp_detail = np.asarray(images[camera]), None, 0.0
+            # a sharp image that does not line up (a turned camera) matches a blurred reference best, so
+            # only an image with less detail than the reference blurred by min_sigma is looked at for a blur
+            if camera in cfg.blur_cameras and detail(image) < self.sharp_detail(task, camera, cfg.min_sigma):
+                found = self.estimate_blur(task, camera, image)
+                if found > cfg.min_sigma:
+                    sigma, sharp_detail = found, self.sharp_detail(task, camera, found)
+                    image = wiener_deblur(image, sigma, cfg.wiener_nsr)
+            angles = None
+            if camera in cfg.cameras:
+                estimate, _ = self.estimate(task, camera, image)
+                angles = estimate if np.degrees(np.abs(estimate).max()) > cfg.min_degrees else None
+            if sigma is not None or angles is not None:
+                fixes[camera] = CameraFix(angles, sigma, sharp_detail)
+        return fixes
 
     def rectify(
-        self, task: str, images: Mapping[str, np.ndarray], turned: Mapping[str, np.ndarray]
+        self, task: str, images: Mapping[str, np.ndarray], fixes: Mapping[str, CameraFix]
     ) -> RectifiedImages:
-        """``images`` with each camera in ``turned`` warped back (uncovered pixels from the reference),
-        computed on first access (images render lazily; so does this)."""
-        for camera in turned:
+        """``images`` with each camera in ``fixes`` restored (:meth:`restore`), computed on first access
+        (images render lazily; so does this)."""
+        for camera in fixes:
             self._reference(task, camera)
-        return RectifiedImages(self, task, images, turned)
+        return RectifiedImages(self, task, images, fixes)
 
-    def turn_back(self, task: str, camera: str, image: np.ndarray, angles: np.ndarray) -> np.ndarray:
-        """One camera's (S, S, 3) uint8 image warped back by ``angles`` (3,) rad."""
+    def restore(self, task: str, camera: str, image: np.ndarray, fix: CameraFix) -> np.ndarray:
+        """One camera's (S, S, 3) uint8 image deblurred (unless it holds the detail of a sharp one), then
+        warped back (uncovered pixels from the reference)."""
         ref_img, _ = self._reference(task, camera)
+        if fix.sigma is not None and detail(image) < fix.sharp_detail:
+            image = wiener_deblur(image, fix.sigma, self.config.wiener_nsr)
+        if fix.angles is None:
+            return image
         warped, inside = warp_rotation(
             _chw(image),
-            torch.as_tensor(angles, dtype=torch.float32),
+            torch.as_tensor(fix.angles, dtype=torch.float32),
             self.fovy[camera],
         )
         fixed = warped.round().clamp(0, 255).byte().permute(1, 2, 0).numpy()
@@ -210,7 +278,7 @@ class ViewRectifier:
     def save_pretrained(self, folder: str | Path) -> None:
         tensors = {}
         for task in self.tasks:
-            for camera in self.config.cameras:
+            for camera in self.config.watched:
                 tensors[f"{task}/{camera}/reference"] = torch.from_numpy(self.references[task][camera])
                 tensors[f"{task}/{camera}/mask"] = torch.from_numpy(self.masks[task][camera].astype(np.uint8))
         meta = {
@@ -229,28 +297,28 @@ class ViewRectifier:
         config = config_from_dict(ViewConfig, meta["config"])
         try:
             refs = {
-                t: {c: tensors[f"{t}/{c}/reference"].numpy() for c in config.cameras} for t in meta["tasks"]
+                t: {c: tensors[f"{t}/{c}/reference"].numpy() for c in config.watched} for t in meta["tasks"]
             }
-            masks = {t: {c: tensors[f"{t}/{c}/mask"].numpy() for c in config.cameras} for t in meta["tasks"]}
+            masks = {t: {c: tensors[f"{t}/{c}/mask"].numpy() for c in config.watched} for t in meta["tasks"]}
         except KeyError as err:
             raise ValueError(f"{Path(folder) / 'view.safetensors'} lacks {err}") from err
         return cls(config, refs, masks, meta["fovy"])
 
 
 class RectifiedImages(Mapping):
-    """``{camera: (S, S, 3) uint8}``: the turned cameras' images turned back on first access, the
-    others passed through."""
+    """``{camera: (S, S, 3) uint8}``: the fixed cameras' images restored on first access, the others
+    passed through."""
 
-    def __init__(self, rectifier: ViewRectifier, task: str, images: Mapping[str, np.ndarray], turned):
-        self._rectifier, self._task, self._images, self._turned = rectifier, task, images, dict(turned)
+    def __init__(self, rectifier: ViewRectifier, task: str, images: Mapping[str, np.ndarray], fixes):
+        self._rectifier, self._task, self._images, self._fixes = rectifier, task, images, dict(fixes)
         self._done: dict[str, np.ndarray] = {}
 
     def __getitem__(self, camera: str) -> np.ndarray:
-        if camera not in self._turned:
+        if camera not in self._fixes:
             return self._images[camera]
         if camera not in self._done:
             image = np.asarray(self._images[camera])
-            self._done[camera] = self._rectifier.turn_back(self._task, camera, image, self._turned[camera])
+            self._done[camera] = self._rectifier.restore(self._task, camera, image, self._fixes[camera])
         return self._done[camera]
 
     def __contains__(self, camera: object) -> bool:
@@ -270,6 +338,8 @@ def fit_view(policy: Any, tasks: Sequence[str], config: ViewConfig | None = None
 
     config = config or ViewConfig()
     config.validate()
+    if config.blur_cameras is None:
+        config = dataclasses.replace(config, blur_cameras=tuple(policy.observation.cameras))
     references: dict[str, dict[str, np.ndarray]] = {}
     masks: dict[str, dict[str, np.ndarray]] = {}
     fovy: dict[str, float] = {}
@@ -279,7 +349,7 @@ def fit_view(policy: Any, tasks: Sequence[str], config: ViewConfig | None = None
             raise ValueError(
                 f"{task}: view rectification needs a simulator that reports camera fields of view"
             )
-        missing = [c for c in config.cameras if c not in env.config.cameras]
+        missing = [c for c in config.watched if c not in env.config.cameras]
         if missing:
             raise ValueError(
                 f"{task}: the policy sees no camera {missing} (it sees {list(env.config.cameras)})"
@@ -288,10 +358,10 @@ def fit_view(policy: Any, tasks: Sequence[str], config: ViewConfig | None = None
         frames = []
         for seed in range(config.fit_seed, config.fit_seed + config.fit_episodes):
             obs, _ = env.reset(seed)
-            frames.append({c: np.asarray(obs["images"][c]) for c in config.cameras})
+            frames.append({c: np.asarray(obs["images"][c]) for c in config.watched})
         env.close()
         references[task], masks[task] = {}, {}
-        for camera in config.cameras:
+        for camera in config.watched:
             stack = np.stack([f[camera] for f in frames]).astype(np.float32)
             references[task][camera] = np.median(stack, 0).round().astype(np.uint8)
             masks[task][camera] = stack.std(0).max(-1) < config.mask_std
@@ -301,5 +371,5 @@ def fit_view(policy: Any, tasks: Sequence[str], config: ViewConfig | None = None
 def fit_summary(rectifier: ViewRectifier) -> dict[str, Any]:
     """Per task and camera the share of reference pixels kept by the mask."""
     return {
-        t: {c: float(rectifier.masks[t][c].mean()) for c in rectifier.config.cameras} for t in rectifier.tasks
+        t: {c: float(rectifier.masks[t][c].mean()) for c in rectifier.config.watched} for t in rectifier.tasks
     }

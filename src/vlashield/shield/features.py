@@ -33,7 +33,7 @@ def state_features(shield: Any, obs: dict[str, Any], num_samples: int = 4) -> di
     reading = shield.monitor.reading
     if reading is None:
         raise RuntimeError("no risk reading yet: features need at least one step taken since reset")
-    risks = shield._risks
+    risks = shield.risks
     k = min(SLOPE_STEPS, len(risks) - 1)
     out = {
         "p": float(reading.p),

@@ -31,10 +31,11 @@ own site (an expert layer or the vision encoder's output), is the one written un
 (traced as ``domain``).
 
 **View rectification** (``config.view``, with a :class:`~vlashield.correction.view.ViewRectifier`): at
-the first step of an episode the watched cameras' images are aligned with their references; a camera
-found turned (traced as ``view``: its angles in degrees) is warped back in every image the policy and
-the monitor see for the rest of the episode, and those steps are traced ``rectified``. A shield whose
-rectifier finds no camera turned passes the observation through untouched.
+the first step of an episode the watched cameras' images are compared with their references; a camera
+found blurred or turned (traced as ``view``: the blur's sigma in px, the turn in degrees) is deblurred
+and warped back in every image the policy and the monitor see for the rest of the episode, and those
+steps are traced ``rectified``. A shield whose rectifier finds no camera blurred or turned passes the
+observation through untouched.
 
 Every step is traced in ``shield.trace``: p_t, TTF, the mode the action was taken in, the gate event and
 why, the actuators used, ||Delta||, the candidates' risks and the chosen one, chunk computations spent
@@ -53,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from vlashield.correction.online import ResidualCorrection
-from vlashield.correction.view import ViewRectifier
+from vlashield.correction.view import CameraFix, ViewRectifier
 from vlashield.envs.perturbations import ACTION_EXPERT
 from vlashield.risk.model import RiskHead
 from vlashield.risk.monitor import RiskMonitor
@@ -77,7 +78,7 @@ class ShieldConfig:
     value_gate: bool = False
     # a DomainRouter picks, at each residual entry, the failure domain's correction (and so its site)
     routed: bool = False
-    # a ViewRectifier turns back cameras found turned at the episode's first step
+    # a ViewRectifier deblurs / turns back cameras found blurred / turned at the episode's first step
     view: bool = False
 
     def validate(self) -> None:
@@ -128,10 +129,6 @@ class Shield:
     ``router`` and ``corrections`` (domain -> correction, each at the site the router's ``routes`` name
     for it; with ``config.routed``): see the module doc; ``correction`` is then the action-expert one."""
 
-    # per-episode fields besides the policy, monitor and gate: what get_state / set_state carry
-    _EPISODE = ("seed", "trace", "faults", "halted", "_faulted", "_handover", "_retry", "_retries",
-                "_record", "_states", "_risks", "_last_action", "_engaged", "_domain", "_turned")  # fmt: skip
-
     def __init__(
         self,
         policy: Any,
@@ -174,7 +171,10 @@ class Shield:
             gate = ForcedGate() if value_gate is not None else ShieldGate(config.gate)
         self.gate = gate
         self._experts: dict[str, Any] = {}
+        before = set(vars(self))
         self.reset()
+        # the per-episode fields (what reset() sets) besides the policy, monitor, gate: get_state carries them
+        self._episode_fields = tuple(name for name in vars(self) if name not in before)
 
     # ------------------------------------------------------------------------------------ policy API
     def reset(self, seed: int | None = None) -> None:
@@ -191,11 +191,11 @@ class Shield:
         self._retries = 0
         self._record: dict[str, np.ndarray] | None = None
         self._states: list[np.ndarray] = []
-        self._risks: list[float] = []
+        self.risks: list[float] = []  # calibrated p_t of every step so far
         self._last_action: np.ndarray | None = None
         self._engaged = self.config.actuators  # the actuators of the current (or next) engagement
         self._domain = ACTION_EXPERT  # whose correction the residual writes (routing changes it)
-        self._turned: dict[str, np.ndarray] | None = None  # cameras found turned (None: not yet looked)
+        self._fixes: dict[str, CameraFix] | None = None  # cameras found blurred / turned (None: not looked)
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         started = time.perf_counter()
@@ -240,7 +240,7 @@ class Shield:
                 "policy": self.policy.get_state(),
                 "monitor": self.monitor.get_state(),
                 "gate": self.gate.__dict__,
-                "episode": {name: getattr(self, name) for name in self._EPISODE},
+                "episode": {name: getattr(self, name) for name in self._episode_fields},
             }
         )
 
@@ -265,18 +265,18 @@ class Shield:
 
     # ----------------------------------------------------------------------------------- one step
     def _rectified(self, obs: dict[str, Any], entry: dict[str, Any]) -> dict[str, Any]:
-        """``obs`` with the cameras the view rectifier found turned at the first step turned back."""
+        """``obs`` with the cameras the view rectifier found blurred or turned at the first step fixed."""
         if self.view is None:
             return obs
-        if self._turned is None:  # once per episode, outside the per-step budget (like the policy's calls)
+        if self._fixes is None:  # once per episode, outside the per-step budget (like the policy's calls)
             started = time.perf_counter()
-            self._turned = self.view.calibrate(obs["task"], obs["images"])
+            self._fixes = self.view.calibrate(obs["task"], obs["images"])
             entry["view_ms"] = 1000 * (time.perf_counter() - started)
-            entry["view"] = {c: np.degrees(a).round(2).tolist() for c, a in self._turned.items()}
-        if not self._turned:
+            entry["view"] = {c: fix.describe() for c, fix in self._fixes.items()}
+        if not self._fixes:
             return obs
         entry["rectified"] = True
-        return {**obs, "images": self.view.rectify(obs["task"], obs["images"], self._turned)}
+        return {**obs, "images": self.view.rectify(obs["task"], obs["images"], self._fixes)}
 
     def _shielded(self, obs: dict[str, Any], entry: dict[str, Any]) -> np.ndarray:
         if self.halted:
@@ -301,7 +301,7 @@ class Shield:
         reading = self.monitor.push(record, fresh)
         entry |= {"p": reading.p, "ttf": reading.ttf}
         self._states.append(np.asarray(obs["state"], dtype=np.float64))
-        self._risks.append(reading.p)
+        self.risks.append(reading.p)
         change = float("inf")
         if self._last_action is not None and entry["mode"] == "bare":
             change = float(np.linalg.norm(action - self._last_action))
@@ -366,7 +366,7 @@ class Shield:
             grasp = bool(posterior) and max(posterior, key=posterior.get) in GRASP_FAILURES
             last_gripper = float(self._last_action[3]) if self._last_action is not None else -1.0
             self._retry = RetryMotion.plan(
-                self._states, self._risks, self.config.gate.delta_low, last_gripper, grasp, cfg
+                self._states, self.risks, self.config.gate.delta_low, last_gripper, grasp, cfg
             )
 
     def _hold(self) -> np.ndarray:

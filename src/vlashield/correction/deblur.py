@@ -1,0 +1,66 @@
+"""Undoing a Gaussian blur of a camera image: estimate its sigma against a reference, deconvolve it.
+
+A blur this strong (sigma 12 px on a 96 px image) keeps only the lowest spatial frequencies: the Gaussian's
+response exp(-2 pi^2 sigma^2 f^2) is 0.73, 0.29 and 0.06 at 1, 2 and 3 cycles per image, under the
+uint8 rounding noise above. A Wiener filter g / (g^2 + nsr) lifts those back to nearly their size and lets
+the rest go, which gives back the coarse layout (where the arm, the object and the fixture are) and none
+of the detail; that is what the embedded benchmark's policy needs (docs/correction.md has the probe).
+
+All images are (S, S, 3) uint8; sigma is in pixels.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import scipy.fft
+from scipy.ndimage import gaussian_filter, laplace
+
+__all__ = ["detail", "estimate_sigma", "gaussian_blur", "wiener_deblur"]
+
+
+def gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
+    """(S, S, 3) image blurred over its spatial axes, as float32 grey levels."""
+    return gaussian_filter(image.astype(np.float32), (sigma, sigma, 0))
+
+
+def detail(image: np.ndarray) -> float:
+    """Mean squared Laplacian of the grey image (grey levels^2): large for a sharp image, ~0 when blurred."""
+    return float(np.mean(laplace(image.astype(np.float32).mean(-1)) ** 2))
+
+
+def estimate_sigma(
+    image: np.ndarray, reference: np.ndarray, mask: np.ndarray, max_sigma: float, step: float = 0.5
+) -> float:
+    """The sigma in 0, step, ..., max_sigma whose blur of the (sharp) ``reference`` best matches ``image``
+    over ``mask`` ((S, S) bool): least mean squared error, both in grey levels."""
+    if image.shape != reference.shape:
+        raise ValueError(f"image {image.shape} does not match the reference's {reference.shape}")
+    if not mask.any():
+        raise ValueError("the reference's mask keeps no pixel")
+    obs = image.astype(np.float32)
+    sigmas = np.arange(0.0, max_sigma + step / 2, step)
+    errors = [float(((gaussian_blur(reference, s) - obs) ** 2).sum(-1)[mask].mean()) for s in sigmas]
+    return float(sigmas[int(np.argmin(errors))])
+
+
+@lru_cache(maxsize=64)
+def _wiener_filter(sigma: float, height: int, width: int, nsr: float) -> np.ndarray:
+    """(height, width // 2 + 1) float32 response g / (g^2 + nsr) of the Wiener filter of a Gaussian blur,
+    on the frequencies of a real FFT."""
+    fy, fx = np.fft.fftfreq(height)[:, None], np.fft.rfftfreq(width)[None, :]
+    g = np.exp(-2 * np.pi**2 * sigma**2 * (fx**2 + fy**2))
+    return (g / (g**2 + nsr)).astype(np.float32)
+
+
+def wiener_deblur(image: np.ndarray, sigma: float, nsr: float) -> np.ndarray:
+    """``image`` deconvolved of a Gaussian blur of ``sigma`` px with noise-to-signal ratio ``nsr``; the
+    image is reflect-padded by 3 sigma (at most the image size - 1) so its borders do not wrap around."""
+    height, width = image.shape[:2]
+    pad = min(int(np.ceil(3 * sigma)), height - 1, width - 1)
+    padded = np.pad(image.astype(np.float32), ((pad, pad), (pad, pad), (0, 0)), mode="reflect")
+    shape = padded.shape[:2]
+    response = _wiener_filter(float(sigma), *shape, float(nsr))
+    out = scipy.fft.irfft2(scipy.fft.rfft2(padded, axes=(0, 1)) * response[..., None], s=shape, axes=(0, 1))
+    return np.clip(np.rint(out[pad : pad + height, pad : pad + width]), 0, 255).astype(np.uint8)
