@@ -10,7 +10,8 @@ Modes: ``bare`` (the policy alone), ``inactive`` (shield, gate never enters: cap
 ``resample_N`` (best of N candidates for every chunk), ``view`` (the inactive shield with view
 rectification of the wrist camera, which the observation shows turned: camera_shift's first image of the
 episode; its once-per-episode calibration falls in the warm-up, is left out of its own time, and is
-reported apart as ``view_calibration_ms``, the median over five more episodes' first steps).
+reported apart as ``view_calibration_ms``, the median over five more episodes' first steps), ``view_blur``
+(the same shield on image_blur's first image: both cameras deblurred for every chunk).
 Targets (issue 13): inactive <= 1.05 x bare, residual <= 1.20 x bare; resample and view reported.
 """
 
@@ -43,10 +44,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     policy = load_policy(args.policy)
-    env = EpisodeEnvs(policy)("push", "camera_shift")
-    obs, _ = env.reset(0)
-    obs = {**obs, "images": dict(obs["images"])}  # render once: the benchmark times the policy side only
-    env.env.close()
+    obs, blurred = (first_observation(policy, family) for family in ("camera_shift", "image_blur"))
 
     def shield(gate: ShieldGateConfig, actuators: tuple[str, ...], n: int = 4):
         return build_shield(
@@ -65,11 +63,15 @@ def main() -> None:
     config = ShieldConfig(never, inactive.config.actuators, view=True)
     view = fit_view(policy, ["push"], ViewConfig())
     actors["view"] = Shield(policy, inactive.head, config, inactive.correction, view=view)
+    actors["view_blur"] = Shield(policy, inactive.head, config, inactive.correction, view=view)
     rounds = max(1, args.steps // policy.n_action_steps)
-    result = time_modes(actors, obs, rounds, {"inactive": 1.05, "residual": 1.20})
+    result = time_modes(actors, obs, rounds, {"inactive": 1.05, "residual": 1.20}, {"view_blur": blurred})
     viewer, calibrations = actors["view"], []
-    if not viewer.trace[0].get("rectified"):
-        raise RuntimeError("the view shield found no camera turned: it would have timed the inactive shield")
+    for mode, undone in (("view", "degrees"), ("view_blur", "sigma")):
+        if not any(undone in fix for fix in actors[mode].trace[0]["view"].values()):
+            raise RuntimeError(
+                f"the {mode} shield found no {undone}: it would have timed the inactive shield"
+            )
     for seed in range(1, 6):  # the first calibration of a process is slower (warm-up): five more episodes
         viewer.reset(seed)
         viewer.select_action(obs)
@@ -79,26 +81,41 @@ def main() -> None:
     atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
 
 
+def first_observation(policy: Any, family: str) -> dict[str, Any]:
+    """The first observation of push under ``family`` (seed 0), rendered once: the benchmark times the
+    policy side only."""
+    env = EpisodeEnvs(policy)("push", family)
+    obs, _ = env.reset(0)
+    env.env.close()
+    return {**obs, "images": dict(obs["images"])}
+
+
 def time_modes(
-    actors: dict[str, Any], obs: dict[str, Any], rounds: int, targets: dict[str, float]
+    actors: dict[str, Any],
+    obs: dict[str, Any],
+    rounds: int,
+    targets: dict[str, float],
+    own_obs: dict[str, dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """Per-step wall time of each actor (``actors["bare"]`` is the policy alone): after two chunks of
+    """Per-step wall time of each actor on ``obs`` (``own_obs``: mode -> another observation for that
+    mode; ``actors["bare"]`` is the policy alone): after two chunks of
     warm-up, ``rounds`` rounds in which every actor in turn runs one chunk's worth of ``select_action``
     calls (n_action_steps), so that every mode sees the same machine load; per mode the median over rounds
     of the per-step mean (ms), its ratio to bare, the shield's own time per step from its trace (outside
     the policy's calls, warm-up included) and whether each ``targets`` mode's ratio is <= its bound.
     Refuses to report a shield that faulted (it would have timed the bare policy)."""
     chunk = actors["bare"].n_action_steps
+    seen = {m: (own_obs or {}).get(m, obs) for m in actors}
     per_step: dict[str, list[float]] = {m: [] for m in actors}
-    for actor in actors.values():
+    for mode, actor in actors.items():
         actor.reset(0)
         for _ in range(2 * chunk):  # warm up
-            actor.select_action(obs)
+            actor.select_action(seen[mode])
     for _ in range(rounds):
         for mode, actor in actors.items():
             start = time.perf_counter()
             for _ in range(chunk):
-                actor.select_action(obs)
+                actor.select_action(seen[mode])
             per_step[mode].append((time.perf_counter() - start) / chunk)
     faults = {m: actor.faults for m, actor in actors.items() if getattr(actor, "faults", None)}
     if faults:  # a faulted shield falls back to the bare policy: its time would not be the shield's

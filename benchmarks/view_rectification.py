@@ -1,22 +1,24 @@
-"""A vision-upstream remedy, closed loop: the tuned shield with view rectification added, paired against the
-base policy on held-out seeds, beside the same shield without it.
+"""A vision-upstream remedy, closed loop: the tuned shield with view rectification (turns and blurs undone)
+added, paired against the base policy on held-out seeds, beside the same shield without it.
 
     python benchmarks/view_rectification.py --shield TUNE/shield --tuning TUNE --out DIR [--episodes 20]
-        [--eval-seed 6300000] [--workers 2]
+        [--eval-seed 6400000] [--workers 2]
 
-TUNE: a ``tune-shield`` folder (its tuning.json, base pairs and chosen shield). ``fit_view`` (references
-from nominal first images at seeds 9,000,000+) watches the wrist camera ``gripperPOV``; the corner camera
-is left alone, since its change under ``camera_shift`` is an orbit whose parallax no homography undoes.
-These settings (camera, fill from the reference, the 3 degree threshold) were chosen on probe seeds
-8,000,000+, none of the seeds below.
+TUNE: a ``tune-shield`` folder (its tuning.json, base pairs and chosen shield); SHIELD: a shield folder
+without view rectification (TUNE/shield, or the candidate the rectifier is added to). ``fit_view``
+(references from nominal first images at seeds 9,000,000+) turns back the wrist camera ``gripperPOV`` and
+deblurs every camera; the corner camera is not turned back, since its change under ``camera_shift`` is an
+orbit whose parallax no homography undoes. These settings were chosen on probe seeds (the turn's camera,
+fill and 3 degree threshold on 8,000,000+, the Wiener filter's noise-to-signal ratio on 8,100,000+), none
+of the seeds below.
 
 1. Tuning: the chosen shield + rectifier is evaluated on TUNE's tuning seeds (base arms from its cache)
    and put beside TUNE's candidates under tune-shield's rule (``choose``); the chosen name is recorded.
 2. Held-out seeds (``--eval-seed``+, ``--episodes`` pairs per task and family, base arms shared): ``view``
-   (the shield + rectifier) on every family; ``shield`` (the shield alone) on camera_shift, to attribute
-   the difference. Per family: Delta SR with Newcombe's interval, exact McNemar p, rescues / harms, the
-   gate's per-step FPR and ``fpr_any`` (view-rectified steps counted as acting), pairs rectified, calls and
-   ms per step. ``benchmarks/results/view_rectification.json``.
+   (the shield + rectifier) on every family; ``shield`` (the shield alone) on image_blur and camera_shift,
+   to attribute the difference. Per family: Delta SR with Newcombe's interval, exact McNemar p, rescues /
+   harms, the gate's per-step FPR and ``fpr_any`` (view-rectified steps counted as acting), pairs
+   rectified, calls and ms per step. ``benchmarks/results/view_rectification.json``.
 
 Targets (issue 16): vision-upstream Delta SR >= +0.05; over all perturbed families mean Delta SR >= +0.10
 at per-step FPR <= 0.05.
@@ -38,7 +40,7 @@ from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
 from vlashield.evaluation.tuning import choose, summarise
 from vlashield.policies.factory import load_policy
-from vlashield.shield import with_view
+from vlashield.shield import load_shield, with_view
 
 KEYS = ("n", "shield_sr", "base_sr", "delta_sr", "delta_ci95", "rescues", "harms", "p_value", "fpr",
         "fpr_any", "rectified", "policy_calls_per_step", "ms_per_step")  # fmt: skip
@@ -65,15 +67,18 @@ def main() -> None:
     parser.add_argument("--out", required=True)
     parser.add_argument("--policy", default="pretrained")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation pairs per task and family")
-    parser.add_argument("--eval-seed", type=int, default=6_300_000)
+    parser.add_argument("--eval-seed", type=int, default=6_400_000)
     parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--name", help="the view candidate's name at tuning (default: TUNE's choice + view)")
     parser.add_argument("--result", default="benchmarks/results/view_rectification.json")
     args = parser.parse_args()
     started, out, tuning_dir = time.time(), Path(args.out), Path(args.tuning)
     policy = load_policy(args.policy)
     tasks = tuple(args.tasks.split(","))
     view_dir = out / "view" / "shield"
+    if load_shield(args.shield, policy).view is not None:
+        raise SystemExit(f"{args.shield} rectifies views already: pass the shield without it")
     if not (view_dir / "shield.json").exists():
         with_view(args.shield, fit_view(policy, tasks, ViewConfig()), view_dir, policy)
     view = ViewRectifier.from_pretrained(view_dir)
@@ -86,7 +91,7 @@ def main() -> None:
         episodes=tuning["seeds"]["pairs_per_cell"],
         seed=tuning["seeds"]["first"],
     )
-    name = f"{tuning['chosen']}+view"
+    name = args.name or f"{tuning['chosen']}+view"
     tuned = evaluate(view_dir, tune_cfg, out / "tune", tuning_dir / "base_pairs.jsonl", args.workers, "tune")
     summaries = tuning["candidates"] | {name: summarise(tuned["rows"])}
     chosen = choose(summaries)
@@ -98,7 +103,7 @@ def main() -> None:
     arms: dict[str, dict[str, dict]] = {}
     for arm, shield_dir, families in (
         ("view", view_dir, cfg.families),
-        ("shield", Path(args.shield), ("camera_shift",)),
+        ("shield", Path(args.shield), ("image_blur", "camera_shift")),
     ):
         report = evaluate(
             shield_dir, dataclasses.replace(cfg, families=families), out / arm, cache, args.workers, arm
