@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from vlashield.evaluation.closed_loop import closed_loop_markdown, closed_loop_rows, read_jsonl
+from vlashield.evaluation.closed_loop import closed_loop_markdown, closed_loop_rows, read_jsonl, shield_id
 
 
 def pair(task, family, seed, base, shield, tp=0, fp=0, pos=10, neg=10, entries=0, halted=False):
@@ -54,6 +54,17 @@ def test_rows_count_rescues_harms_and_per_step_rates():
     assert family["n"] == 5 and family["halts"] == 1
     assert [r["perturbation"] for r in rows if r["task"] == "all"] == ["nominal", "action_noise"]
     assert "| all | action_noise | 5 |" in closed_loop_markdown(rows)
+
+
+def test_shield_id_follows_what_is_loaded_not_the_fit_reports(tmp_path):
+    (tmp_path / "corrector").mkdir()
+    (tmp_path / "shield.json").write_text("{}")
+    (tmp_path / "corrector" / "flow.safetensors").write_bytes(b"\x00\x01")
+    first = shield_id(tmp_path)
+    (tmp_path / "value_gate_fit.json").write_text('{"val": 1}')
+    assert shield_id(tmp_path) == first
+    (tmp_path / "corrector" / "flow.safetensors").write_bytes(b"\x00\x02")
+    assert shield_id(tmp_path) != first
 
 
 def test_read_jsonl_drops_a_torn_last_line(tmp_path):

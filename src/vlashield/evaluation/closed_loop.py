@@ -321,9 +321,10 @@ def closed_loop_markdown(
 
 
 def shield_id(shield_dir: Path) -> str:
-    """A content hash of a shield folder (every file's path and bytes): equal ids, equal shields."""
+    """A content hash of a shield folder (every file's path and bytes but the ``*_fit.json`` reports,
+    which are not loaded): equal ids, equal shields."""
     digest = hashlib.sha256()
-    for path in sorted(p for p in shield_dir.rglob("*") if p.is_file()):
+    for path in sorted(p for p in shield_dir.rglob("*") if p.is_file() and not p.name.endswith("_fit.json")):
         digest.update(path.relative_to(shield_dir).as_posix().encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()[:16]

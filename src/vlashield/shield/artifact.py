@@ -9,6 +9,8 @@
                               a routed shield's domain router and its vision-upstream correction (the
                               ``corrector/`` one is the action-expert domain's)
 ``DIR/view.{json,safetensors}``           the view rectifier's references (only with ``config.view``)
+``DIR/*_fit.json``                         reports of how a part was fit (validation figures): read by
+                              people, not loaded, and not part of the shield's id
 
 Loading checks every part against the policy it is given and refuses another policy by name.
 """
