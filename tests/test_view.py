@@ -1,6 +1,8 @@
 """View rectification: the rotation warp, estimating a known turn and a known blur, deblurring, calibrate /
 rectify, the artifact."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -80,6 +82,11 @@ def test_round_trip_and_bad_input(scene, tmp_path):
     loaded = ViewRectifier.from_pretrained(tmp_path / "v")
     np.testing.assert_array_equal(loaded.references["push"]["cam"], scene)
     assert loaded.fovy == {"cam": FOVY} and loaded.config == view.config
+    old = tmp_path / "v" / "view.json"  # saved before blurs were undone: no blur_cameras, none deblurred
+    meta = json.loads(old.read_text())
+    del meta["config"]["blur_cameras"]
+    old.write_text(json.dumps(meta))
+    assert ViewRectifier.from_pretrained(tmp_path / "v").config.blur_cameras == ()
     with pytest.raises(ValueError, match="not 'reach'"):
         view.estimate("reach", "cam", scene)
     with pytest.raises(ValueError, match="does not match the reference"):

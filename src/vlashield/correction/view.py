@@ -294,7 +294,8 @@ class ViewRectifier:
         tensors, meta = load_artifact(folder, "view", "view rectifier")
         if meta.get("schema") != SCHEMA:
             raise ValueError(f"{Path(folder) / 'view.json'}: schema {meta.get('schema')!r} is not {SCHEMA!r}")
-        config = config_from_dict(ViewConfig, meta["config"])
+        # a rectifier saved before blurs were undone names no blur cameras: it deblurs none
+        config = config_from_dict(ViewConfig, {"blur_cameras": [], **meta["config"]})
         try:
             refs = {
                 t: {c: tensors[f"{t}/{c}/reference"].numpy() for c in config.watched} for t in meta["tasks"]
