@@ -86,8 +86,9 @@ def first_observation(policy: Any, family: str) -> dict[str, Any]:
     policy side only."""
     env = EpisodeEnvs(policy)("push", family)
     obs, _ = env.reset(0)
+    obs = {**obs, "images": dict(obs["images"])}  # rendered here, before the renderer is closed
     env.env.close()
-    return {**obs, "images": dict(obs["images"])}
+    return obs
 
 
 def time_modes(
