@@ -131,6 +131,30 @@ def test_estimate_sigma_finds_a_known_blur_and_wiener_undoes_much_of_it(detailed
         estimate_sigma(image, detailed, ~mask, 16.0)
 
 
+def test_fit_view_deblurs_on_a_simulator_without_fields_of_view(detailed, monkeypatch):
+    """Deblurring needs only first images (LIBERO reports no field of view); turning back needs one."""
+    from types import SimpleNamespace
+
+    from vlashield.correction.view import fit_view
+
+    class Env:  # first images of a layout-free scene, no camera_fovy
+        config = SimpleNamespace(cameras=("cam",))
+
+        def reset(self, seed):
+            return {"images": {"cam": detailed}}, {}
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr("vlashield.rollout.episode.observed_env", lambda task, policy: Env())
+    policy = SimpleNamespace(observation=SimpleNamespace(cameras=("cam",)))
+    view = fit_view(policy, ["t"], ViewConfig(cameras=(), fit_episodes=2))
+    assert view.config.blur_cameras == ("cam",) and view.fovy == {}
+    assert abs(view.calibrate("t", {"cam": blurred(detailed, 8.0)})["cam"].sigma - 8.0) <= 0.5
+    with pytest.raises(ValueError, match="turning cameras back needs"):
+        fit_view(policy, ["t"], ViewConfig(cameras=("cam",), fit_episodes=2))
+
+
 def test_calibrate_finds_a_blur_deblurs_blurred_images_only_and_not_a_sharp_turned_camera(detailed):
     view = rectifier(detailed)
     image = blurred(detailed, 12.0)

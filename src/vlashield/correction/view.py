@@ -334,21 +334,23 @@ class RectifiedImages(Mapping):
 
 def fit_view(policy: Any, tasks: Sequence[str], config: ViewConfig | None = None) -> ViewRectifier:
     """References from the nominal first images of ``policy``'s observation of each task (seeds
-    ``config.fit_seed`` + 0 .. fit_episodes - 1), with each camera's field of view from the simulator."""
+    ``config.fit_seed`` + 0 .. fit_episodes - 1), with the field of view of each camera to turn back from
+    the simulator (deblurring alone, ``cameras=()``, needs none: any simulator, LIBERO included)."""
     from vlashield.rollout.episode import observed_env
 
     config = config or ViewConfig()
-    config.validate()
     if config.blur_cameras is None:
         config = dataclasses.replace(config, blur_cameras=tuple(policy.observation.cameras))
+    config.validate()
     references: dict[str, dict[str, np.ndarray]] = {}
     masks: dict[str, dict[str, np.ndarray]] = {}
     fovy: dict[str, float] = {}
     for task in tasks:
         env = observed_env(task, policy)
-        if not hasattr(env, "camera_fovy"):
+        if config.cameras and not hasattr(env, "camera_fovy"):
             raise ValueError(
-                f"{task}: view rectification needs a simulator that reports camera fields of view"
+                f"{task}: turning cameras back needs a simulator that reports camera fields of view "
+                "(deblurring alone does not: cameras=())"
             )
         missing = [c for c in config.watched if c not in env.config.cameras]
         if missing:
