@@ -37,8 +37,7 @@ import numpy as np
 from vlashield.config import atomic_write_text, config_to_dict
 from vlashield.correction.view import ViewConfig, ViewRectifier, fit_summary, fit_view
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
-from vlashield.evaluation.stats import mcnemar_exact, paired_difference_interval
+from vlashield.evaluation.closed_loop import PAIRS, ClosedLoopConfig, evaluate_shield, pairs_row, read_jsonl
 from vlashield.evaluation.tuning import choose, summarise
 from vlashield.policies.factory import load_policy
 from vlashield.shield import load_shield, with_view
@@ -57,21 +56,6 @@ def evaluate(shield_dir: Path, cfg: ClosedLoopConfig, out: Path, cache: Path, wo
         base_cache=cache,
         progress=lambda d, t: print(f"{label}: {d}/{t} ({time.time() - started:.0f} s)", flush=True),
     )
-
-
-def pooled_pairs(rows: list[dict]) -> dict:
-    """The family rows' pairs taken together: n, rescues, harms, Delta SR with Newcombe's interval, exact
-    McNemar p. With equal pairs per family its Delta SR is the mean of the families'."""
-    n, rescues, harms = (sum(r[k] for r in rows) for k in ("n", "rescues", "harms"))
-    both = sum(round(r["shield_sr"] * r["n"]) for r in rows) - rescues
-    return {
-        "n": n,
-        "rescues": rescues,
-        "harms": harms,
-        "delta_sr": (rescues - harms) / n,
-        "delta_ci95": list(paired_difference_interval(both, rescues, harms, n - both - rescues - harms)),
-        "p_value": mcnemar_exact(rescues, harms),
-    }
 
 
 def main() -> None:
@@ -130,7 +114,12 @@ def main() -> None:
             json.dumps({f: (r["delta_sr"], r["delta_ci95"], r["rectified"]) for f, r in arms[arm].items()}),
         )
     perturbed = [r for f, r in arms["view"].items() if f != "nominal"]
-    pooled = pooled_pairs(perturbed)
+    # the perturbed families' pairs as one paired comparison: with equal pairs per family its Delta SR is
+    # the mean of the families'
+    pooled_row = pairs_row(
+        "all", "perturbed", [p for p in read_jsonl(out / "view" / PAIRS) if p["family"] != "nominal"]
+    )
+    pooled = {k: pooled_row[k] for k in ("n", "rescues", "harms", "delta_sr", "delta_ci95", "p_value")}
     result = {
         "tuning": {"seeds": tuning["seeds"], "candidate": name, "summary": summaries[name], "chosen": chosen},
         "seeds": {"first": args.eval_seed, "pairs_per_cell": args.episodes, "tasks": list(tasks)},
@@ -141,7 +130,7 @@ def main() -> None:
         },
         "arms": arms,
         "mean_delta_perturbed": float(np.mean([r["delta_sr"] for r in perturbed])),
-        "pooled_perturbed": pooled,  # the mean over families as one paired comparison (equal n per family)
+        "pooled_perturbed": pooled,
         "mean_fpr_perturbed": float(np.mean([r["fpr"] or 0.0 for r in perturbed])),
         "mean_fpr_any_perturbed": float(np.mean([r["fpr_any"] or 0.0 for r in perturbed])),
         "wall_s": round(time.time() - started, 1),

@@ -348,7 +348,7 @@ def run_view_shield(args: argparse.Namespace) -> int:
     policy = load_policy(args.policy)
     cfg = ViewConfig(
         cameras=tuple(args.cameras),
-        blur_cameras=None if args.blur_cameras is None else tuple(args.blur_cameras),
+        blur_cameras=args.blur_cameras,
         fit_seed=args.seed,
         fit_episodes=args.episodes,
         min_degrees=args.min_degrees,

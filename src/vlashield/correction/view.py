@@ -261,11 +261,11 @@ class ViewRectifier:
     def restore(self, task: str, camera: str, image: np.ndarray, fix: CameraFix) -> np.ndarray:
         """One camera's (S, S, 3) uint8 image deblurred (unless it holds the detail of a sharp one), then
         warped back (uncovered pixels from the reference)."""
-        ref_img, _ = self._reference(task, camera)
         if fix.sigma is not None and detail(image) < fix.sharp_detail:
             image = wiener_deblur(image, fix.sigma, self.config.wiener_nsr)
         if fix.angles is None:
             return image
+        ref_img, _ = self._reference(task, camera)
         warped, inside = warp_rotation(
             _chw(image),
             torch.as_tensor(fix.angles, dtype=torch.float32),

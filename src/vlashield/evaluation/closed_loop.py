@@ -64,6 +64,7 @@ __all__ = [
     "closed_loop_markdown",
     "closed_loop_rows",
     "evaluate_shield",
+    "pairs_row",
     "read_jsonl",
     "shield_id",
 ]
@@ -229,7 +230,8 @@ def _ratio(num: int, den: int) -> float | None:
     return num / den if den else None
 
 
-def _cell(task: str, family: str, pairs: list[dict[str, Any]]) -> dict[str, Any]:
+def pairs_row(task: str, family: str, pairs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One row of closed_loop.json (module doc) over ``pairs``, labelled ``task`` and ``family``."""
     n = len(pairs)
     base = [p["base"]["success"] for p in pairs]
     shield = [p["shield_success"] for p in pairs]
@@ -276,12 +278,12 @@ def closed_loop_rows(pairs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     tasks = list(dict.fromkeys(p["task"] for p in pairs))
     families = [f for f in FAMILIES if any(p["family"] == f for p in pairs)]
     rows = [
-        _cell(t, f, cell)
+        pairs_row(t, f, cell)
         for t in tasks
         for f in families
         if (cell := [p for p in pairs if p["task"] == t and p["family"] == f])
     ]
-    rows += [_cell("all", f, [p for p in pairs if p["family"] == f]) for f in families]
+    rows += [pairs_row("all", f, [p for p in pairs if p["family"] == f]) for f in families]
     return rows
 
 
