@@ -192,3 +192,46 @@ def test_the_readme_commands_run_on_libero(libero_smolvla, tmp_path):
     rows = {(r["task"], r["perturbation"]): r for r in report["rows"]}
     assert rows[("all", "nominal")]["n"] == 2 and rows[("all", "action_noise")]["n"] == 2
     assert all(0.0 <= r["shield_sr"] <= 1.0 and 0.0 <= r["base_sr"] <= 1.0 for r in rows.values())
+    # view rectification on LIBERO (the README's command): the shifted wrist camera is turned back
+    view, viewed = str(tmp_path / "view"), str(tmp_path / "eval_view")
+    fit = ["view-shield", "--shield", f"{tuning}/shield", "--policy", libero_smolvla]
+    fit += ["--tasks", "libero_goal/1", "--cameras", "robot0_eye_in_hand", "--blur-cameras", "agentview"]
+    assert main([*fit, "--episodes", "8", "--out", view]) == 0
+    closed_loop[closed_loop.index("--families") + 1] = "nominal,camera_shift"
+    assert main(["evaluate", "--shield", view, "--episodes", "2", *closed_loop, "--out", viewed]) == 0
+    report = json.loads((tmp_path / "eval_view" / "closed_loop.json").read_text())
+    rows = {r["perturbation"]: r for r in report["rows"] if r["task"] == "all"}
+    assert rows["camera_shift"]["rectified"] == 2 and rows["nominal"]["rectified"] == 0
+
+
+@libero
+def test_the_view_rectifier_turns_libero_s_wrist_camera_back_and_finds_its_blur():
+    """On LIBERO renders larger than the working size (128 px, estimated at 96): a shifted wrist camera
+    is found turned and warped back to near its nominal render, a blur of the fixed camera is found at
+    its sigma, a nominal first image is left alone."""
+    from types import SimpleNamespace
+
+    from vlashield.correction.view import ViewConfig, fit_view
+    from vlashield.rollout.episode import EpisodeEnvs
+
+    cameras, wrist, task = ("agentview", "robot0_eye_in_hand"), "robot0_eye_in_hand", "libero_goal/1"
+    policy = SimpleNamespace(observation=SimpleNamespace(cameras=cameras, image_size=128))
+    view = fit_view(policy, [task], ViewConfig(cameras=(wrist,), fit_episodes=6))
+    envs = EpisodeEnvs(policy)
+
+    def first_images(family: str, seed: int = 5) -> dict[str, np.ndarray]:
+        obs, _ = envs(task, family).reset(seed)
+        return {c: np.asarray(obs["images"][c]) for c in cameras}
+
+    nominal, shifted, blurred = (first_images(f) for f in ("nominal", "camera_shift", "image_blur"))
+    assert view.calibrate(task, nominal) == {}
+    fixes = view.calibrate(task, shifted)
+    assert set(fixes) == {wrist} and fixes[wrist].sigma is None
+    assert 10 < np.degrees(np.abs(fixes[wrist].angles)).max() < 17  # a 15-degree shift, tilted per episode
+    restored = view.restore(task, wrist, shifted[wrist], fixes[wrist])
+
+    def error(image):
+        return np.abs(image.astype(float) - nominal[wrist]).mean()
+
+    assert error(restored) < 0.6 * error(shifted[wrist])
+    assert abs(view.calibrate(task, blurred)["agentview"].sigma - 12.0) <= 1.0  # the benchmark's 12 px

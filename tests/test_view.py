@@ -39,7 +39,7 @@ def blurred(image: np.ndarray, sigma: float) -> np.ndarray:
 def rectifier(scene, **config) -> ViewRectifier:
     cfg = ViewConfig(**({"cameras": ("cam",), "blur_cameras": ("cam",)} | config))
     return ViewRectifier(
-        cfg, {"push": {"cam": scene}}, {"push": {"cam": np.ones((96, 96), bool)}}, {"cam": FOVY}
+        cfg, {"push": {"cam": scene}}, {"push": {"cam": np.ones(scene.shape[:2], bool)}}, {"cam": FOVY}
     )
 
 
@@ -58,6 +58,16 @@ def test_estimate_recovers_a_known_turn(scene, degrees):
     error = rotation_matrix(torch.tensor(angles, dtype=torch.float32)) @ truth.T  # identity if exact
     assert np.degrees(np.arccos(np.clip((torch.trace(error).item() - 1) / 2, -1, 1))) < 0.5
     assert loss < 0.01
+
+
+def test_a_larger_image_is_turned_back_by_the_angles_estimated_at_the_working_size(scene):
+    """A 192 px view is estimated on its 96 px downsampling: the same turn, to within half a degree."""
+    big = np.repeat(np.repeat(scene, 2, axis=0), 2, axis=1)
+    angles, _ = rectifier(big).estimate("push", "cam", turned(big, (5.0, -4.0, 8.0)))
+    small, _ = rectifier(scene).estimate("push", "cam", turned(scene, (5.0, -4.0, 8.0)))
+    np.testing.assert_allclose(np.degrees(angles), np.degrees(small), atol=0.5)
+    full, _ = rectifier(big, work_size=192).estimate("push", "cam", turned(big, (5.0, -4.0, 8.0)))
+    np.testing.assert_allclose(np.degrees(angles), np.degrees(full), atol=0.5)
 
 
 def test_calibrate_leaves_an_unturned_camera_and_rectify_turns_a_turned_one_back(scene):

@@ -7,7 +7,9 @@ aligned with a **reference**: the per-pixel median of nominal first images over 
 the pixels whose spread across those layouts stays under ``mask_std`` grey levels (what moves with the
 layout, e.g. the object, is left out). The rotation (angles about the camera's x, y and z axes, radians)
 minimises the masked squared photometric error: a coarse grid over the three angles at Gaussian blur
-sigma 4 px, then Adam from the ``refine`` best grid points at sigma 4, 2 and 1 px. When the largest
+sigma 4 px, then Adam from the ``refine`` best grid points at sigma 4, 2 and 1 px, on images
+area-downsampled to at most ``work_size`` px (96: the benchmark's own size; LIBERO's 256 px renders
+cost 1.7-2.8 s per estimate at full size). When the largest
 angle exceeds ``min_degrees`` the camera is taken as turned, and every image of the episode from that
 camera is warped back through R; pixels the turned view did not see are filled from the reference.
 
@@ -66,6 +68,7 @@ class ViewConfig:
     grid_degrees: float = 20.0  # the coarse grid spans +- this about each axis (5 points per axis)
     refine: int = 2  # grid points refined by Adam
     iterations: int = 50  # Adam steps per blur level
+    work_size: int = 96  # px: a turn is estimated on images area-downsampled to at most this size
     blur_cameras: tuple[str, ...] | None = None  # the cameras whose blur is undone; None: all the policy's
     min_sigma: float = 2.0  # px: a camera blurred by less is left as it is
     max_sigma: float = 16.0  # px: the largest blur looked for (in steps of 0.5)
@@ -79,8 +82,8 @@ class ViewConfig:
     def validate(self) -> None:
         if not self.watched:
             raise ValueError("ViewConfig.cameras and blur_cameras name no camera")
-        if self.fit_episodes < 2 or self.refine < 1 or self.iterations < 1:
-            raise ValueError("fit_episodes must be >= 2, refine and iterations >= 1")
+        if self.fit_episodes < 2 or self.refine < 1 or self.iterations < 1 or self.work_size < 16:
+            raise ValueError("fit_episodes must be >= 2, refine and iterations >= 1, work_size >= 16 px")
         if self.min_degrees < 0 or self.mask_std <= 0 or self.grid_degrees <= 0:
             raise ValueError("min_degrees must be >= 0, mask_std and grid_degrees > 0")
         if not 0 <= self.min_sigma < self.max_sigma or self.wiener_nsr <= 0:
@@ -190,6 +193,9 @@ class ViewRectifier:
             raise ValueError(f"{camera}: image {image.shape} does not match the reference's {ref_img.shape}")
         cfg, fovy = self.config, self.fovy[camera]
         obs, ref, mask = _chw(image) / 255.0, _chw(ref_img) / 255.0, torch.from_numpy(ref_mask).float()
+        if obs.shape[-1] > cfg.work_size:  # the angles do not depend on the resolution; the cost does
+            obs, ref = (F.interpolate(x[None], size=cfg.work_size, mode="area")[0] for x in (obs, ref))
+            mask = F.interpolate(mask[None, None], size=cfg.work_size, mode="area")[0, 0]  # pixel weights
         blurred = {s: (_blur(obs, s), _blur(ref, s)) for s in (4.0, 2.0, 1.0)}
 
         def loss(angles: torch.Tensor, sigma: float) -> torch.Tensor:

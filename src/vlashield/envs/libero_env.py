@@ -39,7 +39,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from vlashield.envs.metaworld_env import EnvSnapshot, LazyImages, PhysicsSignals, pose_cameras
+from vlashield.envs.metaworld_env import EnvSnapshot, LazyImages, PhysicsSignals, camera_fovy, pose_cameras
 from vlashield.envs.tasks import LIBERO_HORIZONS
 
 __all__ = ["LIBERO_CAMERAS", "LiberoConfig", "LiberoTaskEnv"]
@@ -152,6 +152,8 @@ class LiberoTaskEnv:
     @property
     def data(self) -> Any:
         return self.inner.sim.data._data
+
+    camera_fovy = camera_fovy
 
     @property
     def robot(self) -> Any:

@@ -86,6 +86,12 @@ class EnvSnapshot:
     instruction: str
 
 
+def camera_fovy(env: Any, camera: str) -> float:
+    """The vertical field of view of ``env``'s ``camera`` (degrees), from its MuJoCo model (a method of
+    every task environment: the view rectifier turns cameras back with it)."""
+    return float(env.model.cam_fovy[env.model.camera(camera).id])
+
+
 def pose_cameras(env: Any, before_render: Callable[[], None] | None) -> None:
     """Put ``env``'s cameras at their nominal poses (``env.nominal_cam_*``), let ``before_render`` move
     them, and derive the camera frames rendering reads (data.cam_x*, from model.cam_*)."""
@@ -249,9 +255,7 @@ class MetaWorldTaskEnv:
         """The episode's random layout vector (object and goal positions) drawn from the seed."""
         return np.array(self._mw._last_rand_vec, dtype=np.float64)
 
-    def camera_fovy(self, camera: str) -> float:
-        """The vertical field of view of ``camera`` (degrees)."""
-        return float(self.model.cam_fovy[self.model.camera(camera).id])
+    camera_fovy = camera_fovy
 
     def close(self) -> None:
         if self._renderer is not None:

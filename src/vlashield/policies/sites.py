@@ -63,13 +63,16 @@ class SiteSpec:
 class Capture:
     """Activations read during a ``SiteHooks.read`` block: one record per action chunk.
 
-    ``records[i][site]`` is a ``(B, D)`` float tensor for chunk i.
+    ``records[i][site]`` is a ``(B, D)`` float32 CPU tensor for chunk i. Within a chunk the pooled
+    firings stay on the model's device: ``step="mean"`` keeps their running sum, an int step the firings,
+    and the record is copied to the host once per site when the chunk finishes.
     """
 
     sites: tuple[str, ...]
     step: int | str = "mean"
     records: list[dict[str, torch.Tensor]] = field(default_factory=list)
     _pending: dict[str, list[torch.Tensor]] = field(default_factory=dict, repr=False)
+    _fired: dict[str, int] = field(default_factory=dict, repr=False)
 
     def latest(self) -> dict[str, torch.Tensor]:
         if not self.records:
@@ -80,22 +83,31 @@ class Capture:
         """``(n_chunks, B, D)`` per site."""
         return {s: torch.stack([r[s] for r in self.records]) for s in self.sites}
 
+    def _add(self, site: str, h: torch.Tensor) -> None:
+        """One firing of ``site``: (B, T, D) pooled over tokens, (B, D) as it is (a copy either way)."""
+        pooled = h.detach().mean(dim=1) if h.dim() == 3 else h.detach()
+        pending = self._pending.get(site)
+        if pending is None:
+            self._pending[site] = [pooled.float().clone()]
+        elif self.step == "mean":
+            pending[0].add_(pooled)
+        else:
+            pending.append(pooled.float().clone())
+        self._fired[site] = self._fired.get(site, 0) + 1
+
     def _finish_chunk(self) -> None:
         record = {}
         for site in self.sites:
-            firings = self._pending.get(site, [])
-            if not firings:
+            pending = self._pending.get(site)
+            if not pending:
                 raise RuntimeError(f"site {site!r} did not fire during the chunk; is its hook point right?")
-            record[site] = torch.stack(firings).mean(0) if self.step == "mean" else firings[int(self.step)]
+            pooled = pending[0] / self._fired[site] if self.step == "mean" else pending[int(self.step)]
+            record[site] = pooled.cpu()
         self.records.append(record)
-        self._pending = {}
+        self._discard()
 
-
-def _pool(h: torch.Tensor) -> torch.Tensor:
-    """A firing's read on the CPU: (B, T, D) -> its mean over tokens (a new tensor); (B, D) -> a float32
-    copy."""
-    pooled = h.detach().mean(dim=1).float() if h.dim() == 3 else h.detach().float().clone()
-    return pooled.cpu()
+    def _discard(self) -> None:
+        self._pending, self._fired = {}, {}
 
 
 def _add(h: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
@@ -139,7 +151,7 @@ class SiteHooks:
     def discard_chunk(self) -> None:
         """Forget the reads of a chunk that was computed but not acted on (e.g. for a Jacobian)."""
         for capture in self._captures:
-            capture._pending = {}
+            capture._discard()
 
     def finish_chunk(self) -> None:
         for capture in self._captures:
@@ -177,11 +189,7 @@ class SiteHooks:
         handles = []
         try:
             for spec in specs:
-
-                def record(h, name=spec.name):
-                    capture._pending.setdefault(name, []).append(_pool(h))
-
-                handles.append(self._install(spec.read, record))
+                handles.append(self._install(spec.read, lambda h, name=spec.name: capture._add(name, h)))
             self._captures.append(capture)
             yield capture
         finally:
