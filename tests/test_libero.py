@@ -195,7 +195,7 @@ def test_the_readme_commands_run_on_libero(libero_smolvla, tmp_path):
     # view rectification on LIBERO (the README's command): the shifted wrist camera is turned back
     view, viewed = str(tmp_path / "view"), str(tmp_path / "eval_view")
     fit = ["view-shield", "--shield", f"{tuning}/shield", "--policy", libero_smolvla]
-    fit += ["--tasks", "libero_goal/1", "--cameras", "robot0_eye_in_hand", "--blur-cameras", "agentview"]
+    fit += ["--tasks", "libero_goal/1", "--cameras", "robot0_eye_in_hand"]
     assert main([*fit, "--episodes", "8", "--out", view]) == 0
     closed_loop[closed_loop.index("--families") + 1] = "nominal,camera_shift"
     assert main(["evaluate", "--shield", view, "--episodes", "2", *closed_loop, "--out", viewed]) == 0

@@ -8,7 +8,7 @@ import pytest
 import torch
 from scipy.ndimage import gaussian_filter
 
-from vlashield.correction.deblur import detail, estimate_sigma, wiener_deblur
+from vlashield.correction.deblur import detail, estimate_sigma, mask_interior, wiener_deblur
 from vlashield.correction.view import ViewConfig, ViewRectifier, rotation_matrix, warp_rotation
 
 FOVY = 90.0
@@ -139,6 +139,22 @@ def test_estimate_sigma_finds_a_known_blur_and_wiener_undoes_much_of_it(detailed
         estimate_sigma(image[:48], detailed, mask, 16.0)
     with pytest.raises(ValueError, match="keeps no pixel"):
         estimate_sigma(image, detailed, ~mask, 16.0)
+
+
+@pytest.mark.parametrize("outside", [0, 255])
+def test_estimate_sigma_is_not_pulled_by_what_the_mask_leaves_out(detailed, outside):
+    """Two thirds of the view changed with the layout (masked out, filled black or white): the blur
+    carries that into the masked pixels near the edge, which the estimate leaves out."""
+    scene, mask = detailed.copy(), np.ones((96, 96), bool)
+    scene[:, :62], mask[:, :62] = outside, False
+    for sigma in (3.0, 6.0, 12.0):
+        assert estimate_sigma(blurred(scene, sigma), detailed, mask, 16.0) == sigma
+    whole = ((gaussian_filter(detailed.astype(np.float32), (12, 12, 0)) - blurred(scene, 12)) ** 2).sum(-1)
+    assert whole[mask].mean() > 10 * whole[mask_interior(mask, 16.0)].mean()  # the edge is what misleads
+    np.testing.assert_array_equal(mask_interior(np.ones((96, 96), bool), 16.0), np.ones((96, 96), bool))
+    thin = np.zeros((96, 96), bool)
+    thin[:, :3] = True  # no pixel 99% inside at any reach: the whole mask
+    np.testing.assert_array_equal(mask_interior(thin, 16.0), thin)
 
 
 def test_fit_view_deblurs_on_a_simulator_without_fields_of_view(detailed, monkeypatch):

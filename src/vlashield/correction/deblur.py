@@ -17,7 +17,7 @@ import numpy as np
 import scipy.fft
 from scipy.ndimage import gaussian_filter, laplace
 
-__all__ = ["detail", "estimate_sigma", "gaussian_blur", "wiener_deblur"]
+__all__ = ["detail", "estimate_sigma", "gaussian_blur", "mask_interior", "wiener_deblur"]
 
 
 def gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
@@ -34,15 +34,31 @@ def estimate_sigma(
     image: np.ndarray, reference: np.ndarray, mask: np.ndarray, max_sigma: float, step: float = 0.5
 ) -> float:
     """The sigma in 0, step, ..., max_sigma whose blur of the (sharp) ``reference`` best matches ``image``
-    over ``mask`` ((S, S) bool): least mean squared error, both in grey levels."""
+    over the interior of ``mask`` ((S, S) bool, :func:`mask_interior`): least mean squared error, in grey
+    levels."""
     if image.shape != reference.shape:
         raise ValueError(f"image {image.shape} does not match the reference's {reference.shape}")
     if not mask.any():
         raise ValueError("the reference's mask keeps no pixel")
-    obs = image.astype(np.float32)
+    obs, keep = image.astype(np.float32), mask_interior(mask, max_sigma)
     sigmas = np.arange(0.0, max_sigma + step / 2, step)
-    errors = [float(((gaussian_blur(reference, s) - obs) ** 2).sum(-1)[mask].mean()) for s in sigmas]
+    errors = [float(((gaussian_blur(reference, s) - obs) ** 2).sum(-1)[keep].mean()) for s in sigmas]
     return float(sigmas[int(np.argmin(errors))])
+
+
+def mask_interior(mask: np.ndarray, reach: float, min_share: float = 0.02) -> np.ndarray:
+    """The pixels of ``mask`` ((S, S) bool) whose Gaussian neighbourhood of sigma ``reach`` px lies at least
+    99% inside it: outside the mask the reference does not know the scene (it changes with the layout),
+    and a blur carries that unknown into the masked pixels near the edge, the more the larger the blur.
+    Where fewer than ``min_share`` of the pixels qualify, of reach / 2, then / 4, then the whole mask.
+    (Over the whole mask, LIBERO's wrist camera, whose mask keeps a third of the view, had its 12 px blur
+    estimated at 13.5-16 px.)"""
+    inside = mask.astype(np.float32)
+    for sigma in (reach, reach / 2, reach / 4):
+        keep = mask & (gaussian_filter(inside, sigma) >= 0.99)
+        if keep.mean() >= min_share:
+            return keep
+    return mask
 
 
 @lru_cache(maxsize=64)

@@ -14,7 +14,7 @@ angle exceeds ``min_degrees`` the camera is taken as turned, and every image of 
 camera is warped back through R; pixels the turned view did not see are filled from the reference.
 
 A **blur** (cameras ``blur_cameras``) is found the same way: the Gaussian sigma whose blur of the
-reference best matches the first image over the mask (:mod:`vlashield.correction.deblur`). Above
+reference best matches the first image over the mask's interior (:mod:`vlashield.correction.deblur`). Above
 ``min_sigma`` the camera is taken as blurred, and every later image of it that holds less detail than
 halfway (geometrically) between the reference and its blurred version is Wiener-deconvolved before any
 turn is undone; so a blur that comes and goes (the intermittent variants) leaves the sharp images alone.
