@@ -158,7 +158,7 @@ def test_estimate_sigma_is_not_pulled_by_what_the_mask_leaves_out(detailed, outs
 
 
 def test_fit_view_deblurs_on_a_simulator_without_fields_of_view(detailed, monkeypatch):
-    """Deblurring needs only first images (LIBERO reports no field of view); turning back needs one."""
+    """Deblurring needs only first images (a simulator without fields of view); turning back needs one."""
     from types import SimpleNamespace
 
     from vlashield.correction.view import fit_view

@@ -341,7 +341,7 @@ class RectifiedImages(Mapping):
 def fit_view(policy: Any, tasks: Sequence[str], config: ViewConfig | None = None) -> ViewRectifier:
     """References from the nominal first images of ``policy``'s observation of each task (seeds
     ``config.fit_seed`` + 0 .. fit_episodes - 1), with the field of view of each camera to turn back from
-    the simulator (deblurring alone, ``cameras=()``, needs none: any simulator, LIBERO included)."""
+    the simulator (Meta-World's and LIBERO's report it; deblurring alone, ``cameras=()``, needs none)."""
     from vlashield.rollout.episode import observed_env
 
     config = config or ViewConfig()
