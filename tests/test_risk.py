@@ -139,6 +139,25 @@ def test_temporal_cnn_reads_exactly_its_receptive_field_and_matches_the_full_win
     assert not torch.allclose(cnn(oldest_read), cropped)
 
 
+@pytest.mark.parametrize("causal", [False, True])
+@pytest.mark.parametrize("length", [16, 8, 5, 1])
+def test_temporal_cnn_in_eval_computes_only_what_reaches_the_last_step_and_matches_the_dense_convolutions(
+    causal, length
+):
+    from vlashield.risk.model import TemporalCNN
+
+    torch.manual_seed(1)
+    cnn = TemporalCNN(16, dropout=0.0, causal=causal)
+    x = torch.randn(3, length, 16)
+    dense = cnn.train()(x)  # training convolves the whole crop (dropout 0: deterministic)
+    sparse = cnn.eval()(x)
+    torch.testing.assert_close(sparse, dense, rtol=1e-5, atol=1e-6)
+    _, plan = cnn._plans[min(length, cnn.receptive_field)]
+    assert [len(residual) for _, residual in plan][-1] == 1  # the last layer at the last step only
+    if length >= cnn.receptive_field and not causal:
+        assert [len(residual) for _, residual in plan] == [4, 2, 1]
+
+
 def test_risk_head_without_time_input_ignores_step():
     head = small_head(time_input=False)
     x = {"a": torch.randn(2, 5, 6), "b": torch.randn(2, 5, 4)}
@@ -155,8 +174,14 @@ def test_risk_head_refuses_mismatched_inputs():
         head({"a": good["a"], "b": torch.randn(2, 5, 7)}, step)
     bad = good["a"].clone()
     bad[0, 0, 0] = float("nan")
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(ValueError, match="site a: activations hold NaN"):
         head({"a": bad, "b": good["b"]}, step)
+    infinite = good["b"].clone()
+    infinite[1, 4, 0], infinite[1, 4, 1] = float("inf"), float("-inf")
+    with pytest.raises(ValueError, match="site b: activations hold NaN or inf"):
+        head({"a": good["a"], "b": infinite}, step)
+    huge = {"a": torch.full((2, 5, 6), 3e38), "b": good["b"]}  # finite, though a float32 sum overflows
+    assert head(huge, step)["logit"].shape == (2,)  # not refused
     with pytest.raises(ValueError, match="reads the episode step too"):
         head(good)
     with pytest.raises(ValueError, match=r"step must be \(B,\) = \(2,\)"):

@@ -61,7 +61,11 @@ class TemporalCNN(nn.Module):
     Centred convolutions (zero padding on both sides; the default) make the last step's output depend on
     the last ``receptive_field`` = 1 + 1 + 2 + 4 = 8 steps only; causal ones (``causal``: padding on the
     left only, each step sees itself and the past) on the last 1 + 2 (1 + 2 + 4) = 15. ``forward``
-    convolves just those (the same output as over the whole window, at a fraction of the cost).
+    convolves just those (the same output as over the whole window, at a fraction of the cost). In eval
+    mode it goes further and computes each layer only at the steps that reach the last one (centred: 4, 2
+    and 1 of the 8; the taps gathered and applied as one matrix product): the same output to float
+    rounding, about a third of the arithmetic (the shield's per-step cost). Training convolves the crop
+    whole, so that dropout draws what it always drew.
     """
 
     DILATIONS = (1, 2, 4)
@@ -76,13 +80,50 @@ class TemporalCNN(nn.Module):
         self.norm = nn.LayerNorm(channels)
         self.drop = nn.Dropout(dropout)
         self.receptive_field = 1 + (2 if causal else 1) * sum(self.DILATIONS)
+        self._plans: dict[int, tuple[list[int], list[tuple[torch.Tensor, torch.Tensor]]]] = {}
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = x[:, -self.receptive_field :].transpose(1, 2)  # (B, C, <= receptive_field)
+        h = x[:, -self.receptive_field :]  # (B, R, C), R <= receptive_field
+        if not self.training:
+            return self._last_step(h)
+        h = h.transpose(1, 2)
         for conv in self.convs:
             inputs = F.pad(h, (2 * conv.dilation[0], 0)) if self.causal else h
             h = h + self.drop(F.gelu(conv(inputs)))
         return self.norm(h[:, :, -1])
+
+    def _taps(self, dilation: int) -> tuple[int, int, int]:
+        """The input offsets of a kernel's three taps, in weight order."""
+        return (-2 * dilation, -dilation, 0) if self.causal else (-dilation, 0, dilation)
+
+    def _plan(self, length: int) -> tuple[list[int], list[tuple[torch.Tensor, torch.Tensor]]]:
+        """For a crop of ``length`` steps: the steps the first layer reads, and per layer the rows of its
+        (zero row + inputs) that each needed output's taps gather, (n_out, 3), and the rows of its
+        inputs that the residual adds, (n_out,). A tap outside the crop reads the zero row (the padding)."""
+        needed = [[length - 1]]  # the steps each layer's output is needed at, the last layer's first
+        for dilation in reversed(self.DILATIONS):
+            outputs = needed[0]
+            taps = {p + o for p in outputs for o in self._taps(dilation) if 0 <= p + o < length}
+            needed.insert(0, sorted(taps | set(outputs)))
+        plan = []
+        for dilation, inputs, outputs in zip(self.DILATIONS, needed[:-1], needed[1:], strict=True):
+            row = {p: i + 1 for i, p in enumerate(inputs)}  # row 0: the zero row
+            gather = [[row.get(p + o, 0) for o in self._taps(dilation)] for p in outputs]
+            plan.append((torch.tensor(gather), torch.tensor([row[p] - 1 for p in outputs])))
+        return needed[0], plan
+
+    def _last_step(self, h: torch.Tensor) -> torch.Tensor:
+        """The eval-mode forward on the crop (B, R, C): only the steps that reach the last one."""
+        if h.shape[1] not in self._plans:
+            self._plans[h.shape[1]] = self._plan(h.shape[1])
+        reads, plan = self._plans[h.shape[1]]
+        if len(reads) < h.shape[1]:
+            h = h[:, reads]
+        for conv, (gather, residual) in zip(self.convs, plan, strict=True):
+            taps = F.pad(h, (0, 0, 1, 0))[:, gather].flatten(2)  # (B, n_out, 3C), tap-major
+            weight = conv.weight.permute(0, 2, 1).flatten(1)  # (C, 3C), tap-major like ``taps``
+            h = h[:, residual] + F.gelu(F.linear(taps, weight, conv.bias))
+        return self.norm(h[:, -1])
 
 
 class TimeEmbedding(nn.Module):
@@ -148,8 +189,11 @@ class RiskHead(nn.Module):
                 raise ValueError(
                     f"site {site}: expected windows (B, {want[0]}, {want[1]}), got {tuple(x.shape)}"
                 )
-            if not torch.isfinite(x).all():
-                raise ValueError(f"site {site}: activations hold NaN or inf")
+        # a sum is finite when every term is (fast); only a sum that is not is looked into, site by site
+        if not torch.isfinite(sum(x.double().sum() for x in windows.values())):
+            for site, x in windows.items():
+                if not torch.isfinite(x).all():
+                    raise ValueError(f"site {site}: activations hold NaN or inf")
 
     def forward(
         self, windows: dict[str, torch.Tensor], step: torch.Tensor | None = None
@@ -157,8 +201,11 @@ class RiskHead(nn.Module):
         """windows: site -> (B, W, D_site), step: (B,) steps since reset (read with ``time_input``)
         -> {"logit": (B,), "log_ttf": (B,), "z": (B, z_dim)}."""
         self.check_inputs(windows, step)
+        reach = None if self.training else -self.temporal.receptive_field  # eval: only the steps it reads
         projected = [
-            self.inputs[i]((windows[site] - getattr(self, f"mean_{i}")) / getattr(self, f"std_{i}"))
+            self.inputs[i](
+                (windows[site][:, reach:] - getattr(self, f"mean_{i}")) / getattr(self, f"std_{i}")
+            )
             for i, site in enumerate(self.site_names)
         ]  # L x (B, W, C); the temporal CNN is shared, so all sites go through it as one batch
         tokens = self.temporal(torch.cat(projected)).unflatten(0, (len(projected), -1))  # (L, B, C)

@@ -116,11 +116,9 @@ class RiskMonitor:
         self._records.append(stored)
         self.step += 1
         n = self.lookahead if fresh else 1
-        windows = {}
-        for site in self.head.site_names:
-            h = self.history(site)  # step t + j's window: the last W rows of h and j repeats of its last
-            ahead = [np.concatenate([h, np.repeat(h[-1:], j, axis=0)])[-self.window :] for j in range(n)]
-            windows[site] = torch.as_tensor(np.stack(ahead))
+        # step t + j's window: the last W rows of h and j repeats of its last (row i: h[min(i + j, W - 1)])
+        rows = np.minimum(np.arange(self.window)[None] + np.arange(n)[:, None], self.window - 1)  # (n, W)
+        windows = {site: torch.from_numpy(self.history(site)[rows]) for site in self.head.site_names}
         steps = torch.arange(self.step, self.step + n) if self.head.config.time_input else None
         out = self.head(windows, steps)
         logit = out["logit"].double().numpy()
