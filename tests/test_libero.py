@@ -195,8 +195,10 @@ def test_the_readme_commands_run_on_libero(libero_smolvla, tmp_path):
     # view rectification on LIBERO (the README's command): the shifted wrist camera is turned back
     view, viewed = str(tmp_path / "view"), str(tmp_path / "eval_view")
     fit = ["view-shield", "--shield", f"{tuning}/shield", "--policy", libero_smolvla]
-    fit += ["--tasks", "libero_goal/1", "--cameras", "robot0_eye_in_hand"]
+    fit += ["--tasks", "libero_goal/1"]  # the wrist camera is turned back by default: it rides the hand
     assert main([*fit, "--episodes", "8", "--out", view]) == 0
+    saved = json.loads((tmp_path / "view" / "view.json").read_text())["config"]
+    assert saved["cameras"] == ["robot0_eye_in_hand"]
     closed_loop[closed_loop.index("--families") + 1] = "nominal,camera_shift"
     assert main(["evaluate", "--shield", view, "--episodes", "2", *closed_loop, "--out", viewed]) == 0
     report = json.loads((tmp_path / "eval_view" / "closed_loop.json").read_text())
@@ -216,7 +218,8 @@ def test_the_view_rectifier_turns_libero_s_wrist_camera_back_and_finds_its_blur(
 
     cameras, wrist, task = ("agentview", "robot0_eye_in_hand"), "robot0_eye_in_hand", "libero_goal/1"
     policy = SimpleNamespace(observation=SimpleNamespace(cameras=cameras, image_size=128))
-    view = fit_view(policy, [task], ViewConfig(cameras=(wrist,), fit_episodes=6))
+    view = fit_view(policy, [task], ViewConfig(fit_episodes=6))
+    assert view.config.cameras == (wrist,)  # by default: the cameras that ride a body
     envs = EpisodeEnvs(policy)
 
     def first_images(family: str, seed: int = 5) -> dict[str, np.ndarray]:

@@ -107,7 +107,7 @@ def test_round_trip_and_bad_input(scene, tmp_path):
     with pytest.raises(ValueError, match="name no camera"):
         ViewConfig(cameras=(), blur_cameras=()).validate()
     with pytest.raises(ValueError, match="min_sigma < max_sigma"):
-        ViewConfig(min_sigma=20.0).validate()
+        ViewConfig(cameras=("cam",), min_sigma=20.0).validate()
     weights = tmp_path / "v" / "view.safetensors"
     weights.write_bytes(weights.read_bytes()[:100])
     with pytest.raises(ValueError, match="corrupt or truncated"):
@@ -174,11 +174,44 @@ def test_fit_view_deblurs_on_a_simulator_without_fields_of_view(detailed, monkey
 
     monkeypatch.setattr("vlashield.rollout.episode.observed_env", lambda task, policy: Env())
     policy = SimpleNamespace(observation=SimpleNamespace(cameras=("cam",)))
-    view = fit_view(policy, ["t"], ViewConfig(cameras=(), fit_episodes=2))
-    assert view.config.blur_cameras == ("cam",) and view.fovy == {}
+    view = fit_view(policy, ["t"], ViewConfig(fit_episodes=2))  # a simulator that cannot say: no turns
+    assert view.config.blur_cameras == ("cam",) and view.config.cameras == () and view.fovy == {}
     assert abs(view.calibrate("t", {"cam": blurred(detailed, 8.0)})["cam"].sigma - 8.0) <= 0.5
     with pytest.raises(ValueError, match="turning cameras back needs"):
         fit_view(policy, ["t"], ViewConfig(cameras=("cam",), fit_episodes=2))
+
+
+def test_fit_view_turns_back_the_policy_s_mounted_cameras_by_default(detailed, monkeypatch):
+    """Unset, the cameras to turn back are those the simulator says ride a body (the wrist camera)."""
+    from types import SimpleNamespace
+
+    from vlashield.correction.view import fit_view
+
+    class Env:
+        config = SimpleNamespace(cameras=("fixed", "wrist"))
+
+        def reset(self, seed):
+            return {"images": {"fixed": detailed, "wrist": detailed}}, {}
+
+        def camera_mounted(self, camera):
+            return camera == "wrist"
+
+        def camera_fovy(self, camera):
+            return 45.0
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr("vlashield.rollout.episode.observed_env", lambda task, policy: Env())
+    policy = SimpleNamespace(observation=SimpleNamespace(cameras=("fixed", "wrist")))
+    view = fit_view(policy, ["t"], ViewConfig(fit_episodes=2))
+    assert view.config.cameras == ("wrist",) and view.fovy == {"wrist": 45.0}
+    assert view.config.blur_cameras == ("fixed", "wrist")
+    turned_wrist = {"fixed": detailed, "wrist": turned(detailed, (0.0, 0.0, 12.0))}
+    assert set(view.calibrate("t", turned_wrist)) == {"wrist"}
+    assert fit_view(policy, ["t"], ViewConfig(cameras=("fixed",), fit_episodes=2)).config.cameras == (
+        "fixed",
+    )
 
 
 def test_calibrate_finds_a_blur_deblurs_blurred_images_only_and_not_a_sharp_turned_camera(detailed):

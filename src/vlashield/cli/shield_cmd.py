@@ -173,7 +173,11 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         "image of the episode (docs/correction.md).",
     )
     vw.add_argument("--shield", required=True, help="shield folder to add view rectification to")
-    vw.add_argument("--cameras", type=_family_list, default=ViewConfig.cameras, help="cameras to turn back")
+    vw.add_argument(
+        "--cameras",
+        type=_family_list,
+        help="cameras to turn back (default: the policy's cameras that ride a moving body, e.g. a wrist's)",
+    )
     vw.add_argument(
         "--blur-cameras", type=_family_list, help="cameras to deblur (default: every camera the policy sees)"
     )
@@ -347,7 +351,7 @@ def run_view_shield(args: argparse.Namespace) -> int:
 
     policy = load_policy(args.policy)
     cfg = ViewConfig(
-        cameras=tuple(args.cameras),
+        cameras=args.cameras,
         blur_cameras=args.blur_cameras,
         fit_seed=args.seed,
         fit_episodes=args.episodes,
@@ -357,8 +361,9 @@ def run_view_shield(args: argparse.Namespace) -> int:
     view = fit_view(policy, args.tasks or DEFAULT_TASKS, cfg)
     with_view(args.shield, view, args.out, policy)
     kept = {t: {c: round(v, 2) for c, v in cams.items()} for t, cams in fit_summary(view).items()}
+    turns, blurs = list(view.config.cameras), list(view.config.blur_cameras)
     out.print(
-        f"view rectification: turns of {list(cfg.cameras)}, blurs of {list(view.config.blur_cameras)} "
+        f"view rectification: turns of {turns}, blurs of {blurs} "
         f"(reference pixels kept: {kept}) -> {args.out}"
     )
     return 0

@@ -60,7 +60,9 @@ SCHEMA = "vlashield.view"
 
 @dataclass
 class ViewConfig:
-    cameras: tuple[str, ...] = ("gripperPOV",)  # the cameras whose turn is undone (the policy's)
+    cameras: tuple[str, ...] | None = (
+        None  # the cameras whose turn is undone; None: the policy's mounted ones
+    )
     fit_seed: int = 9_000_000  # nominal first images from seeds fit_seed .. fit_seed + fit_episodes - 1
     fit_episodes: int = 12
     mask_std: float = 8.0  # grey levels: reference pixels that vary more across layouts are ignored
@@ -77,7 +79,7 @@ class ViewConfig:
     @property
     def watched(self) -> tuple[str, ...]:
         """Every camera with a reference: the turned and the blurred ones."""
-        return tuple(dict.fromkeys((*self.cameras, *(self.blur_cameras or ()))))
+        return tuple(dict.fromkeys((*(self.cameras or ()), *(self.blur_cameras or ()))))
 
     def validate(self) -> None:
         if not self.watched:
@@ -164,8 +166,10 @@ class ViewRectifier:
         fovy: Mapping[str, float],
     ):
         config.validate()
-        if config.blur_cameras is None:
-            raise ValueError("ViewConfig.blur_cameras must name the cameras (fit_view fills in the policy's)")
+        if config.cameras is None or config.blur_cameras is None:
+            raise ValueError(
+                "ViewConfig.cameras and blur_cameras must name the cameras (fit_view fills in the policy's)"
+            )
         missing = [c for c in config.cameras if c not in fovy]
         if missing:
             raise ValueError(f"no field of view for cameras {missing}")
@@ -341,18 +345,25 @@ class RectifiedImages(Mapping):
 def fit_view(policy: Any, tasks: Sequence[str], config: ViewConfig | None = None) -> ViewRectifier:
     """References from the nominal first images of ``policy``'s observation of each task (seeds
     ``config.fit_seed`` + 0 .. fit_episodes - 1), with the field of view of each camera to turn back from
-    the simulator (Meta-World's and LIBERO's report it; deblurring alone, ``cameras=()``, needs none)."""
+    the simulator (Meta-World's and LIBERO's report it; deblurring alone, ``cameras=()``, needs none).
+    Unset camera lists become the policy's cameras: all of them to deblur, those mounted on a moving body
+    (the wrist cameras, whose knocked mount a rotation undoes) to turn back; a simulator that cannot tell
+    which those are gets none."""
     from vlashield.rollout.episode import observed_env
 
     config = config or ViewConfig()
+    seen = tuple(policy.observation.cameras)
     if config.blur_cameras is None:
-        config = dataclasses.replace(config, blur_cameras=tuple(policy.observation.cameras))
-    config.validate()
+        config = dataclasses.replace(config, blur_cameras=seen)
     references: dict[str, dict[str, np.ndarray]] = {}
     masks: dict[str, dict[str, np.ndarray]] = {}
     fovy: dict[str, float] = {}
     for task in tasks:
         env = observed_env(task, policy)
+        if config.cameras is None:
+            mounted = getattr(env, "camera_mounted", lambda camera: False)
+            config = dataclasses.replace(config, cameras=tuple(c for c in seen if mounted(c)))
+        config.validate()
         if config.cameras and not hasattr(env, "camera_fovy"):
             raise ValueError(
                 f"{task}: turning cameras back needs a simulator that reports camera fields of view "

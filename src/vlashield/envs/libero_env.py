@@ -39,7 +39,14 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from vlashield.envs.metaworld_env import EnvSnapshot, LazyImages, PhysicsSignals, camera_fovy, pose_cameras
+from vlashield.envs.metaworld_env import (
+    EnvSnapshot,
+    LazyImages,
+    PhysicsSignals,
+    camera_fovy,
+    camera_mounted,
+    pose_cameras,
+)
 from vlashield.envs.tasks import LIBERO_HORIZONS
 
 __all__ = ["LIBERO_CAMERAS", "LiberoConfig", "LiberoTaskEnv"]
@@ -154,6 +161,7 @@ class LiberoTaskEnv:
         return self.inner.sim.data._data
 
     camera_fovy = camera_fovy
+    camera_mounted = camera_mounted
 
     @property
     def robot(self) -> Any:

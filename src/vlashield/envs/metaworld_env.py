@@ -92,6 +92,13 @@ def camera_fovy(env: Any, camera: str) -> float:
     return float(env.model.cam_fovy[env.model.camera(camera).id])
 
 
+def camera_mounted(env: Any, camera: str) -> bool:
+    """Whether ``env``'s ``camera`` rides a body (a wrist camera) rather than the world: a knock turns it
+    about its own mount, which a rotation of its image undoes (a method of every task environment; the
+    camera-shift perturbation orbits the others, the view rectifier turns these back by default)."""
+    return bool(env.model.cam_bodyid[env.model.camera(camera).id] != 0)
+
+
 def pose_cameras(env: Any, before_render: Callable[[], None] | None) -> None:
     """Put ``env``'s cameras at their nominal poses (``env.nominal_cam_*``), let ``before_render`` move
     them, and derive the camera frames rendering reads (data.cam_x*, from model.cam_*)."""
@@ -256,6 +263,7 @@ class MetaWorldTaskEnv:
         return np.array(self._mw._last_rand_vec, dtype=np.float64)
 
     camera_fovy = camera_fovy
+    camera_mounted = camera_mounted
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -219,7 +219,7 @@ class CameraShift(Perturbation):
                 # Follows a body at a world-frame offset with a constant world orientation (cam_mat0).
                 model.cam_mat0[cid] = (rot @ env.nominal_cam_mat0[cid].reshape(3, 3)).ravel()
                 continue
-            if model.cam_bodyid[cid] == 0:  # world-fixed: orbit the workspace centre
+            if not env.camera_mounted(cam):  # world-fixed: orbit the workspace centre
                 pivot = np.asarray(getattr(env, "camera_pivot", self.pivot))  # the env's own, if it has one
                 model.cam_pos[cid] = pivot + rot @ (env.nominal_cam_pos[cid] - pivot)
             out = np.empty(4)
