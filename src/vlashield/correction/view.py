@@ -137,16 +137,8 @@ def warp_rotation(
 
 
 def _blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Separable Gaussian blur of (C, S, S), replicate-padded."""
-    radius = int(3 * sigma)
-    x = torch.arange(-radius, radius + 1, dtype=torch.float32)
-    g = torch.exp(-(x**2) / (2 * sigma * sigma))
-    g = (g / g.sum()).repeat(image.shape[0], 1, 1, 1)
-    out = F.conv2d(F.pad(image[None], (radius, radius, 0, 0), mode="replicate"), g, groups=image.shape[0])
-    out = F.conv2d(
-        F.pad(out, (0, 0, radius, radius), mode="replicate"), g.transpose(2, 3), groups=image.shape[0]
-    )
-    return out[0]
+    """(C, S, S) blurred by :func:`gaussian_blur` (the blur estimator's own)."""
+    return torch.from_numpy(gaussian_blur(image.permute(1, 2, 0).numpy(), sigma)).permute(2, 0, 1)
 
 
 def _chw(image: np.ndarray) -> torch.Tensor:
