@@ -63,16 +63,15 @@ class SiteSpec:
 class Capture:
     """Activations read during a ``SiteHooks.read`` block: one record per action chunk.
 
-    ``records[i][site]`` is a ``(B, D)`` float32 CPU tensor for chunk i. Within a chunk the pooled
-    firings stay on the model's device: ``step="mean"`` keeps their running sum, an int step the firings,
-    and the record is copied to the host once per site when the chunk finishes.
+    ``records[i][site]`` is a ``(B, D)`` float32 CPU tensor for chunk i. Within a chunk each firing's
+    token mean stays on the model's device (one reduction per firing, a copy the model cannot edit later);
+    the chunk's record is pooled from them and copied to the host once per site when the chunk finishes.
     """
 
     sites: tuple[str, ...]
     step: int | str = "mean"
     records: list[dict[str, torch.Tensor]] = field(default_factory=list)
-    _pending: dict[str, list[torch.Tensor]] = field(default_factory=dict, repr=False)
-    _fired: dict[str, int] = field(default_factory=dict, repr=False)
+    _pending: dict[str, list[torch.Tensor]] = field(default_factory=dict, repr=False)  # per firing (B, D)
 
     def latest(self) -> dict[str, torch.Tensor]:
         if not self.records:
@@ -85,15 +84,9 @@ class Capture:
 
     def _add(self, site: str, h: torch.Tensor) -> None:
         """One firing of ``site``: (B, T, D) pooled over tokens, (B, D) as it is (a copy either way)."""
-        pooled = h.detach().mean(dim=1) if h.dim() == 3 else h.detach()
-        pending = self._pending.get(site)
-        if pending is None:
-            self._pending[site] = [pooled.float().clone()]
-        elif self.step == "mean":
-            pending[0].add_(pooled)
-        else:
-            pending.append(pooled.float().clone())
-        self._fired[site] = self._fired.get(site, 0) + 1
+        self._pending.setdefault(site, []).append(
+            h.detach().mean(dim=1) if h.dim() == 3 else h.detach().clone()
+        )
 
     def _finish_chunk(self) -> None:
         record = {}
@@ -101,13 +94,13 @@ class Capture:
             pending = self._pending.get(site)
             if not pending:
                 raise RuntimeError(f"site {site!r} did not fire during the chunk; is its hook point right?")
-            pooled = pending[0] / self._fired[site] if self.step == "mean" else pending[int(self.step)]
-            record[site] = pooled.cpu()
+            pooled = torch.stack(pending).float().mean(0) if self.step == "mean" else pending[int(self.step)]
+            record[site] = pooled.float().cpu()
         self.records.append(record)
         self._discard()
 
     def _discard(self) -> None:
-        self._pending, self._fired = {}, {}
+        self._pending = {}
 
 
 def _add(h: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
