@@ -60,9 +60,8 @@ SCHEMA = "vlashield.view"
 
 @dataclass
 class ViewConfig:
-    cameras: tuple[str, ...] | None = (
-        None  # the cameras whose turn is undone; None: the policy's mounted ones
-    )
+    # the cameras whose turn is undone; None: those of the policy's that ride a moving body (fit_view)
+    cameras: tuple[str, ...] | None = None
     fit_seed: int = 9_000_000  # nominal first images from seeds fit_seed .. fit_seed + fit_episodes - 1
     fit_episodes: int = 12
     mask_std: float = 8.0  # grey levels: reference pixels that vary more across layouts are ignored

@@ -207,7 +207,7 @@ class RiskHead(nn.Module):
                 (windows[site][:, reach:] - getattr(self, f"mean_{i}")) / getattr(self, f"std_{i}")
             )
             for i, site in enumerate(self.site_names)
-        ]  # L x (B, W, C); the temporal CNN is shared, so all sites go through it as one batch
+        ]  # L x (B, W or, in eval, the receptive field, C); the temporal CNN is shared: one batch
         tokens = self.temporal(torch.cat(projected)).unflatten(0, (len(projected), -1))  # (L, B, C)
         h = self.cross_layer(tokens.transpose(0, 1) + self.layer_embed)  # (B, L, C)
         fused, _ = self.pool(self.query.expand(len(h), -1, -1), h, h, need_weights=False)
