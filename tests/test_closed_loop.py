@@ -9,7 +9,13 @@ import time
 
 import pytest
 
-from vlashield.evaluation.closed_loop import closed_loop_markdown, closed_loop_rows, read_jsonl, shield_id
+from vlashield.evaluation.closed_loop import (
+    ClosedLoopConfig,
+    closed_loop_markdown,
+    closed_loop_rows,
+    read_jsonl,
+    shield_id,
+)
 
 
 def pair(task, family, seed, base, shield, tp=0, fp=0, pos=10, neg=10, entries=0, halted=False):
@@ -54,6 +60,18 @@ def test_rows_count_rescues_harms_and_per_step_rates():
     assert family["n"] == 5 and family["halts"] == 1
     assert [r["perturbation"] for r in rows if r["task"] == "all"] == ["nominal", "action_noise"]
     assert "| all | action_noise | 5 |" in closed_loop_markdown(rows)
+
+
+def test_a_variant_can_stand_in_for_a_family_with_rows_of_its_own():
+    ClosedLoopConfig(families=("nominal", "image_blur/intermittent50")).validate()
+    with pytest.raises(ValueError, match="unknown families \\['image_blur/sometimes'\\]"):
+        ClosedLoopConfig(families=("image_blur/sometimes",)).validate()
+    variant = "image_blur/intermittent50"
+    pairs = [pair("push", variant, 0, False, True), pair("push", variant, 1, True, True)]
+    rows = closed_loop_rows([*pairs, pair("push", "image_blur", 0, False, False)])
+    assert [r["perturbation"] for r in rows if r["task"] == "all"] == ["image_blur", variant]
+    row = next(r for r in rows if r["task"] == "all" and r["perturbation"] == variant)
+    assert (row["n"], row["rescues"], row["delta_sr"]) == (2, 1, 0.5)
 
 
 def test_shield_id_follows_what_is_loaded_not_the_fit_reports(tmp_path):

@@ -23,7 +23,11 @@ def _closed_loop_options(p: argparse.ArgumentParser, seed: int, episodes: int) -
     p.add_argument("--episodes", type=int, default=episodes, help=f"pairs per task and family ({episodes})")
     p.add_argument("--seed", type=int, default=seed, help=f"first seed (default {seed:,})")
     add_task_options(p, "default: the five-task suite")
-    p.add_argument("--families", type=_family_list, help="comma-separated families (default: all five)")
+    p.add_argument(
+        "--families",
+        type=_family_list,
+        help="comma-separated families or variants (image_blur/intermittent50; default: the five families)",
+    )
     add_pool_options(p)
     p.add_argument("--out", required=True, help="output folder")
 

@@ -4,8 +4,9 @@ A *pair* is one (task, perturbation family, seed): both arms reset the environme
 the same seed, so they see the same layout, instruction and perturbation realisation, and the policy
 draws the same chunk noise at the same step (keyed on (seed, step)); they differ only by what the shield
 does. Each pair's run checks this: the two trajectories must be identical up to the first step the shield
-acted (an error otherwise). A family is its continuous variant at the default strength; pair i of a cell
-uses seed ``seed + i``.
+acted (an error otherwise). A family is its continuous variant at the default strength; a variant name
+(``image_blur/intermittent50``) can stand in for a family, with rows of its own; pair i of a cell uses
+seed ``seed + i``.
 
 Seeds: tuning (``tune-shield``) uses ``TUNE_SEED`` + i, evaluation ``EVAL_SEED`` + i, disjoint from each
 other and from every seed used to train the policy (0-400,300), check the benchmark (10,000+), evaluate
@@ -46,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from vlashield.config import atomic_write_text, config_to_dict
-from vlashield.envs.perturbations import FAMILIES
+from vlashield.envs.perturbations import FAMILIES, VARIANTS
 from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.evaluation.stats import (
     mcnemar_exact,
@@ -78,15 +79,17 @@ PAIRS = "pairs.jsonl"
 class ClosedLoopConfig:
     policy: str = "pretrained"  # a load_policy spec
     tasks: tuple[str, ...] = DEFAULT_TASKS
-    families: tuple[str, ...] = tuple(FAMILIES)
+    families: tuple[str, ...] = tuple(FAMILIES)  # families (their continuous variant) or variant names
     episodes: int = 20  # pairs per task and family
     seed: int = EVAL_SEED
     labels: LabelConfig = field(default_factory=LabelConfig)
 
     def validate(self) -> None:
-        unknown = sorted(set(self.families) - set(FAMILIES))
+        unknown = sorted(set(self.families) - set(FAMILIES) - set(VARIANTS))
         if unknown:
-            raise ValueError(f"unknown families {unknown}; valid: {list(FAMILIES)}")
+            raise ValueError(
+                f"unknown families {unknown}; valid: {list(FAMILIES)} or variants {list(VARIANTS)}"
+            )
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
 
@@ -273,10 +276,11 @@ def pairs_row(task: str, family: str, pairs: list[dict[str, Any]]) -> dict[str, 
 
 
 def closed_loop_rows(pairs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The rows of closed_loop.json (module doc): per task x family, then per family over tasks."""
+    """The rows of closed_loop.json (module doc): per task x family, then per family over tasks (families,
+    then named variants, in the benchmark's order)."""
     pairs = sorted(pairs, key=lambda p: (p["task"], p["family"], p["seed"]))
     tasks = list(dict.fromkeys(p["task"] for p in pairs))
-    families = [f for f in FAMILIES if any(p["family"] == f for p in pairs)]
+    families = [f for f in dict.fromkeys((*FAMILIES, *VARIANTS)) if any(p["family"] == f for p in pairs)]
     rows = [
         pairs_row(t, f, cell)
         for t in tasks
