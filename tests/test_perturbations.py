@@ -21,8 +21,10 @@ def run_pair(make_env, variant, task="push", seed=3, actions=ACTIONS, strength=N
 
 def test_variants_cover_table1():
     families = {}
-    for name, spec in E.VARIANTS.items():
-        families.setdefault(spec.family, []).append(name)
+    for name in E.TABLE1_VARIANTS:
+        families.setdefault(E.VARIANTS[name].family, []).append(name)
+    assert set(E.VARIANTS) - set(E.TABLE1_VARIANTS) == {"image_blur/onset20"}  # past Table 1, not collected
+    assert E.make_variant("image_blur/onset20").schedule.start == 20
     assert {k: len(v) for k, v in families.items()} == {
         "nominal": 1,
         "action_noise": 4,

@@ -603,6 +603,17 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
     assert set(found) == set(policy.observation.cameras)
     assert all(abs(f["sigma"] - 12) <= 1 for f in found.values())
     assert all(e.get("rectified") for e in viewed.trace) and "degrees" not in found["gripperPOV"]
+    # a blur from step 20 on: looked for at chunk steps (--onset-ratio), found at step 20 (a chunk step);
+    # the run is the plain shield's until then
+    assert main([*argv, "--onset-ratio", "0.05", "--out", str(tmp_path / "onset")]) == 0
+    onset = load_shield(tmp_path / "onset", policy)
+    late = env_for(policy, "image_blur/onset20")
+    actions = rollout(late, onset, steps=28)
+    found = [e["t"] for e in onset.trace if e.get("view")]
+    assert found == [20] and set(onset.trace[20]["view"]) == set(policy.observation.cameras)
+    assert all(abs(f["sigma"] - 12) <= 1.5 for f in onset.trace[20]["view"].values())
+    assert not any(e.get("rectified") for e in onset.trace[:20]) and onset.trace[20]["rectified"]
+    np.testing.assert_array_equal(actions[:20], rollout(late, base, steps=20))
     cfg = ClosedLoopConfig(policy=tiny_policy_dir, tasks=("pick-place",), families=("nominal",), episodes=1)
     with pytest.raises(ValueError, match=r"no reference for tasks \['pick-place'\]"):
         evaluate_shield(tmp_path / "view", cfg, tmp_path / "eval", workers=0)

@@ -231,3 +231,29 @@ def test_calibrate_finds_a_blur_deblurs_blurred_images_only_and_not_a_sharp_turn
     assert rectifier(detailed, blur_cameras=()).calibrate("push", {"cam": image}) == {}
     with pytest.raises(ValueError, match="blur_cameras must name"):
         rectifier(detailed, blur_cameras=None)
+
+
+def test_a_blur_that_begins_mid_episode_is_found_against_the_last_sharp_image_though_the_scene_moved(
+    detailed,
+):
+    """The wrist camera moves between chunks: a pixel-aligned fit against the last sharp image is misled,
+    the ring power spectra are not; ``onset`` keeps the last sharp image, finds the drop in detail and the
+    blur, and leaves cameras already found blurred alone."""
+    from vlashield.correction.deblur import spectral_sigma
+
+    moved = np.roll(detailed, (3, -4), axis=(0, 1))  # the scene 4 steps later
+    for sigma in (6.0, 12.0):
+        assert abs(spectral_sigma(blurred(moved, sigma), detailed, 16.0) - sigma) <= 1.0
+    assert spectral_sigma(moved, detailed, 16.0) <= 1.0  # moved but sharp: no blur
+    assert estimate_sigma(blurred(moved, 6.0), detailed, np.ones((96, 96), bool), 16.0) > 7.0  # misled
+    view = rectifier(detailed, onset_ratio=0.05)
+    sharp: dict = {}
+    assert view.onset({"cam": detailed}, {}, sharp) == {} and sharp["cam"][0] is detailed
+    assert view.onset({"cam": moved}, {}, sharp) == {} and sharp["cam"][0] is moved  # sharp: kept as last
+    found = view.onset({"cam": blurred(moved, 12.0)}, {}, sharp)
+    assert set(found) == {"cam"} and abs(found["cam"].sigma - 12.0) <= 1.0 and found["cam"].angles is None
+    assert detail(blurred(moved, 12.0)) < found["cam"].sharp_detail < detail(moved)
+    assert sharp["cam"][0] is moved  # a blurred image never becomes the last sharp one
+    assert view.onset({"cam": blurred(moved, 12.0)}, found, sharp) == {}  # already known
+    with pytest.raises(ValueError, match="onset_ratio"):
+        ViewConfig(cameras=("cam",), onset_ratio=1.0).validate()

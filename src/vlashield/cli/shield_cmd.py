@@ -190,6 +190,13 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     vw.add_argument("--seed", type=int, default=ViewConfig.fit_seed, help="their first seed")
     vw.add_argument("--min-degrees", type=float, default=ViewConfig.min_degrees, help="smaller turns stay")
     vw.add_argument("--min-sigma", type=float, default=ViewConfig.min_sigma, help="smaller blurs stay (px)")
+    vw.add_argument(
+        "--onset-ratio",
+        type=float,
+        default=ViewConfig.onset_ratio,
+        help="also look for a blur that begins later, where a chunk's image keeps less than this share of "
+        "the last sharp one's detail (0.05 measured; default 0: off)",
+    )
     vw.add_argument("--policy", default="pretrained", help="policy spec (default: the shipped TinyVLA)")
     vw.add_argument("--out", required=True, help="shield folder to write")
     vw.set_defaults(run=run_view_shield)
@@ -361,6 +368,7 @@ def run_view_shield(args: argparse.Namespace) -> int:
         fit_episodes=args.episodes,
         min_degrees=args.min_degrees,
         min_sigma=args.min_sigma,
+        onset_ratio=args.onset_ratio,
     )
     view = fit_view(policy, args.tasks or DEFAULT_TASKS, cfg)
     with_view(args.shield, view, args.out, policy)

@@ -17,7 +17,7 @@ import numpy as np
 import scipy.fft
 from scipy.ndimage import gaussian_filter, laplace
 
-__all__ = ["detail", "estimate_sigma", "gaussian_blur", "mask_interior", "wiener_deblur"]
+__all__ = ["detail", "estimate_sigma", "gaussian_blur", "mask_interior", "spectral_sigma", "wiener_deblur"]
 
 
 def gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
@@ -43,6 +43,38 @@ def estimate_sigma(
     obs, keep = image.astype(np.float32), mask_interior(mask, max_sigma)
     sigmas = np.arange(0.0, max_sigma + step / 2, step)
     errors = [float(((gaussian_blur(reference, s) - obs) ** 2).sum(-1)[keep].mean()) for s in sigmas]
+    return float(sigmas[int(np.argmin(errors))])
+
+
+def _radial_power(image: np.ndarray) -> np.ndarray:
+    """The grey image's Hann-windowed power spectrum averaged over rings of integer radius 1 .. S/2 - 1
+    (cycles per image): (S/2 - 1,). Shifting the scene leaves it (nearly) as it is."""
+    grey = image.astype(np.float64).mean(-1)
+    size = grey.shape[0]
+    window = np.hanning(size)[:, None] * np.hanning(grey.shape[1])[None, :]
+    power = np.abs(np.fft.fft2((grey - grey.mean()) * window)) ** 2
+    fy, fx = np.meshgrid(np.fft.fftfreq(grey.shape[0]), np.fft.fftfreq(grey.shape[1]), indexing="ij")
+    ring = np.rint(np.hypot(fy, fx) * size).astype(int).ravel()
+    rings = np.arange(1, size // 2)
+    return np.bincount(ring, power.ravel())[rings] / np.bincount(ring)[rings]
+
+
+def spectral_sigma(
+    image: np.ndarray, sharp: np.ndarray, max_sigma: float, step: float = 0.5, max_frequency: float = 0.25
+) -> float:
+    """The sigma in 0, step, ..., max_sigma whose blur of ``sharp`` (an earlier image of the same camera,
+    the scene since moved a little) has the ring power spectrum closest to ``image``'s: least squared log
+    error over frequencies below ``max_frequency`` cycles per pixel. Unlike :func:`estimate_sigma` it
+    needs no pixel-aligned reference (a wrist camera moves between chunks)."""
+    if image.shape != sharp.shape:
+        raise ValueError(f"image {image.shape} does not match the sharp image's {sharp.shape}")
+    observed = np.log(_radial_power(image) + 1e-3)
+    low = np.arange(1, image.shape[0] // 2) / image.shape[0] < max_frequency
+    sigmas = np.arange(0.0, max_sigma + step / 2, step)
+    errors = [
+        float((((observed - np.log(_radial_power(np.rint(gaussian_blur(sharp, s))) + 1e-3)) ** 2)[low]).sum())
+        for s in sigmas
+    ]
     return float(sigmas[int(np.argmin(errors))])
 
 

@@ -18,6 +18,10 @@ reference best matches the first image over the mask's interior (:mod:`vlashield
 ``min_sigma`` the camera is taken as blurred, and every later image of it that holds less detail than
 halfway (geometrically) between the reference and its blurred version is Wiener-deconvolved before any
 turn is undone; so a blur that comes and goes (the intermittent variants) leaves the sharp images alone.
+A blur that begins later (``onset_ratio`` > 0; off by default) is looked for at every chunk: a camera's
+image that keeps less than ``onset_ratio`` of the detail of its last sharp image is taken as blurred, its
+sigma matched on ring power spectra against that image (the scene moved since, a wrist camera most), and
+it is deblurred from then on like a blur found at the first step (:meth:`ViewRectifier.onset`).
 
 What it cannot do: a camera that also moved (the benchmark's corner camera orbits the workspace under
 ``camera_shift``) shows parallax that no homography undoes (docs/correction.md has the measurement), and
@@ -42,7 +46,7 @@ import torch
 import torch.nn.functional as F
 
 from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
-from vlashield.correction.deblur import detail, estimate_sigma, gaussian_blur, wiener_deblur
+from vlashield.correction.deblur import detail, estimate_sigma, gaussian_blur, spectral_sigma, wiener_deblur
 
 __all__ = [
     "CameraFix",
@@ -74,6 +78,9 @@ class ViewConfig:
     min_sigma: float = 2.0  # px: a camera blurred by less is left as it is
     max_sigma: float = 16.0  # px: the largest blur looked for (in steps of 0.5)
     wiener_nsr: float = 1e-3  # the Wiener filter's noise-to-signal ratio (chosen on probe seeds 8,100,000+)
+    # a blur that begins after the first step: looked for where a chunk's image keeps less than this share
+    # of its camera's last sharp detail (0: off; nominal images keep >= 0.27, a 2 px blur <= 0.015)
+    onset_ratio: float = 0.0
 
     @property
     def watched(self) -> tuple[str, ...]:
@@ -89,6 +96,8 @@ class ViewConfig:
             raise ValueError("min_degrees must be >= 0, mask_std and grid_degrees > 0")
         if not 0 <= self.min_sigma < self.max_sigma or self.wiener_nsr <= 0:
             raise ValueError("need 0 <= min_sigma < max_sigma and wiener_nsr > 0")
+        if not 0 <= self.onset_ratio < 1:
+            raise ValueError(f"onset_ratio must be in [0, 1), got {self.onset_ratio}")
 
 
 @dataclass(frozen=True)
@@ -249,6 +258,31 @@ class ViewRectifier:
             if sigma is not None or angles is not None:
                 fixes[camera] = CameraFix(angles, sigma, sharp_detail)
         return fixes
+
+    def onset(
+        self, images: Mapping[str, np.ndarray], fixes: Mapping[str, CameraFix], sharp: dict[str, tuple]
+    ) -> dict[str, CameraFix]:
+        """The blur cameras without a blur in ``fixes`` whose image holds less than ``onset_ratio`` of the
+        detail of their last sharp image (``sharp``: camera -> (image, detail), updated in place with every
+        image that is not such a drop), with their blur estimated against that image
+        (:func:`spectral_sigma`): a blur that began after the first step. Call it on the steps a chunk is
+        computed; ``sharp`` starts empty each episode."""
+        cfg, found = self.config, {}
+        for camera in cfg.blur_cameras or ():
+            old = fixes.get(camera)
+            if old is not None and old.sigma is not None:
+                continue
+            image = np.asarray(images[camera])
+            now, last = detail(image), sharp.get(camera)
+            if last is not None and now < cfg.onset_ratio * last[1]:
+                sigma = spectral_sigma(image, last[0], cfg.max_sigma)
+                if sigma > cfg.min_sigma:
+                    blurred = detail(np.rint(gaussian_blur(last[0], sigma)))
+                    angles = None if old is None else old.angles
+                    found[camera] = CameraFix(angles, sigma, math.sqrt(last[1] * blurred))
+                    continue
+            sharp[camera] = (image, now)
+        return found
 
     def rectify(
         self, task: str, images: Mapping[str, np.ndarray], fixes: Mapping[str, CameraFix]

@@ -10,6 +10,7 @@ GL_BACKEND = ensure_gl_backend()
 from vlashield.envs.metaworld_env import EnvConfig, EnvSnapshot, MetaWorldTaskEnv, PhysicsSignals  # noqa: E402
 from vlashield.envs.perturbations import (  # noqa: E402
     FAMILIES,
+    TABLE1_VARIANTS,
     VARIANTS,
     Perturbation,
     PerturbedEnv,
@@ -22,6 +23,7 @@ __all__ = [
     "DEFAULT_TASKS",
     "FAMILIES",
     "GL_BACKEND",
+    "TABLE1_VARIANTS",
     "TASKS",
     "VARIANTS",
     "EnvConfig",

@@ -35,6 +35,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "FAMILIES",
+    "TABLE1_VARIANTS",
     "VARIANTS",
     "ActionNoise",
     "CameraShift",
@@ -291,6 +292,11 @@ VARIANTS: dict[str, VariantSpec] = {
     },
     "camera_shift/continuous": VariantSpec("camera_shift", CONTINUOUS, 15.0),
 }
+TABLE1_VARIANTS = tuple(VARIANTS)  # what collection mixes draw from
+# Past Table 1 (closed-loop evaluation only): a blur that begins mid-episode, as a lens that fogs or smears
+# (onset at step 20: of 20 / 30 / 50 the earliest of the two leaving the base policy most to lose on probe
+# seeds 8,500,400+ / 8,500,300+: success 0.84 / 0.84 / 0.94; past the start a blur costs less than at step 0)
+VARIANTS["image_blur/onset20"] = VariantSpec("image_blur", Schedule(start=20), 12.0)
 
 
 def make_variant(name: str, strength: float | None = None, task: str | None = None) -> Perturbation:

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from vlashield.config import atomic_write_text, config_to_dict
-from vlashield.envs.perturbations import VARIANTS
+from vlashield.envs.perturbations import TABLE1_VARIANTS, VARIANTS
 from vlashield.envs.tasks import DEFAULT_TASKS, canonical_task, task_liftable
 from vlashield.rollout.labels import LabelConfig
 from vlashield.rollout.pool import map_on_workers
@@ -46,7 +46,7 @@ SHARD_SCHEMA = "vlashield.rollouts.shard"
 
 
 def _mix(nominal: int, each: int) -> dict[str, int]:
-    return {name: (nominal if name == "nominal" else each) for name in VARIANTS}
+    return {name: (nominal if name == "nominal" else each) for name in TABLE1_VARIANTS}
 
 
 @dataclass

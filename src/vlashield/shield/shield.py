@@ -196,6 +196,7 @@ class Shield:
         self._engaged = self.config.actuators  # the actuators of the current (or next) engagement
         self._domain = ACTION_EXPERT  # whose correction the residual writes (routing changes it)
         self._fixes: dict[str, CameraFix] | None = None  # cameras found blurred / turned (None: not looked)
+        self._sharp: dict[str, tuple] = {}  # camera -> its last sharp image and detail (view.onset)
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         started = time.perf_counter()
@@ -273,6 +274,13 @@ class Shield:
             self._fixes = self.view.calibrate(obs["task"], obs["images"])
             entry["view_ms"] = 1000 * (time.perf_counter() - started)
             entry["view"] = {c: fix.describe() for c, fix in self._fixes.items()}
+        if self.view.config.onset_ratio and not self.policy.queued:  # a blur that began since (chunk steps)
+            started = time.perf_counter()
+            found = self.view.onset(obs["images"], self._fixes, self._sharp)
+            if found:  # its estimate is charged like the calibration's
+                self._fixes = {**self._fixes, **found}
+                entry["view_ms"] = entry.get("view_ms", 0.0) + 1000 * (time.perf_counter() - started)
+                entry["view"] = {c: fix.describe() for c, fix in found.items()}
         if not self._fixes:
             return obs
         entry["rectified"] = True
