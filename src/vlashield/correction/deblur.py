@@ -11,13 +11,22 @@ All images are (S, S, 3) uint8; sigma is in pixels.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
 import scipy.fft
 from scipy.ndimage import gaussian_filter, laplace
 
-__all__ = ["detail", "estimate_sigma", "gaussian_blur", "mask_interior", "spectral_sigma", "wiener_deblur"]
+__all__ = [
+    "detail",
+    "estimate_sigma",
+    "gaussian_blur",
+    "halfway_detail",
+    "mask_interior",
+    "spectral_sigma",
+    "wiener_deblur",
+]
 
 
 def gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
@@ -28,6 +37,18 @@ def gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
 def detail(image: np.ndarray) -> float:
     """Mean squared Laplacian of the grey image (grey levels^2): large for a sharp image, ~0 when blurred."""
     return float(np.mean(laplace(image.astype(np.float32).mean(-1)) ** 2))
+
+
+def halfway_detail(sharp: np.ndarray, sigma: float) -> float:
+    """The detail halfway (geometrically) between ``sharp`` and ``sharp`` blurred by ``sigma`` px and
+    rounded to grey levels: an image of the same camera with more is taken as sharp."""
+    return math.sqrt(detail(sharp) * detail(np.rint(gaussian_blur(sharp, sigma))))
+
+
+def _best_sigma(error, max_sigma: float, step: float) -> float:
+    """The sigma in 0, step, ..., max_sigma with the least ``error(sigma)``."""
+    sigmas = np.arange(0.0, max_sigma + step / 2, step)
+    return float(sigmas[int(np.argmin([error(s) for s in sigmas]))])
 
 
 def estimate_sigma(
@@ -41,21 +62,23 @@ def estimate_sigma(
     if not mask.any():
         raise ValueError("the reference's mask keeps no pixel")
     obs, keep = image.astype(np.float32), mask_interior(mask, max_sigma)
-    sigmas = np.arange(0.0, max_sigma + step / 2, step)
-    errors = [float(((gaussian_blur(reference, s) - obs) ** 2).sum(-1)[keep].mean()) for s in sigmas]
-    return float(sigmas[int(np.argmin(errors))])
+    return _best_sigma(
+        lambda s: float(((gaussian_blur(reference, s) - obs) ** 2).sum(-1)[keep].mean()), max_sigma, step
+    )
 
 
-def _radial_power(image: np.ndarray) -> np.ndarray:
-    """The grey image's Hann-windowed power spectrum averaged over rings of integer radius 1 .. S/2 - 1
-    (cycles per image): (S/2 - 1,). Shifting the scene leaves it (nearly) as it is."""
+def _radial_power(image: np.ndarray, max_frequency: float) -> np.ndarray:
+    """The (S, S, 3) image's grey Hann-windowed power spectrum averaged over the rings of integer radius 1,
+    2, ... (cycles per image) below ``max_frequency`` cycles per pixel. Shifting the scene leaves it
+    (nearly) as it is."""
     grey = image.astype(np.float64).mean(-1)
     size = grey.shape[0]
-    window = np.hanning(size)[:, None] * np.hanning(grey.shape[1])[None, :]
+    window = np.hanning(size)[:, None] * np.hanning(size)[None, :]
     power = np.abs(np.fft.fft2((grey - grey.mean()) * window)) ** 2
-    fy, fx = np.meshgrid(np.fft.fftfreq(grey.shape[0]), np.fft.fftfreq(grey.shape[1]), indexing="ij")
+    fy, fx = np.meshgrid(np.fft.fftfreq(size), np.fft.fftfreq(size), indexing="ij")
     ring = np.rint(np.hypot(fy, fx) * size).astype(int).ravel()
     rings = np.arange(1, size // 2)
+    rings = rings[rings / size < max_frequency]
     return np.bincount(ring, power.ravel())[rings] / np.bincount(ring)[rings]
 
 
@@ -68,14 +91,16 @@ def spectral_sigma(
     needs no pixel-aligned reference (a wrist camera moves between chunks)."""
     if image.shape != sharp.shape:
         raise ValueError(f"image {image.shape} does not match the sharp image's {sharp.shape}")
-    observed = np.log(_radial_power(image) + 1e-3)
-    low = np.arange(1, image.shape[0] // 2) / image.shape[0] < max_frequency
-    sigmas = np.arange(0.0, max_sigma + step / 2, step)
-    errors = [
-        float((((observed - np.log(_radial_power(np.rint(gaussian_blur(sharp, s))) + 1e-3)) ** 2)[low]).sum())
-        for s in sigmas
-    ]
-    return float(sigmas[int(np.argmin(errors))])
+
+    def log_power(x: np.ndarray) -> np.ndarray:
+        return np.log(_radial_power(x, max_frequency) + 1e-3)
+
+    observed = log_power(image)
+    return _best_sigma(
+        lambda s: float(((observed - log_power(np.rint(gaussian_blur(sharp, s)))) ** 2).sum()),
+        max_sigma,
+        step,
+    )
 
 
 def mask_interior(mask: np.ndarray, reach: float, min_share: float = 0.02) -> np.ndarray:

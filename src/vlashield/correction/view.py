@@ -46,7 +46,14 @@ import torch
 import torch.nn.functional as F
 
 from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
-from vlashield.correction.deblur import detail, estimate_sigma, gaussian_blur, spectral_sigma, wiener_deblur
+from vlashield.correction.deblur import (
+    detail,
+    estimate_sigma,
+    gaussian_blur,
+    halfway_detail,
+    spectral_sigma,
+    wiener_deblur,
+)
 
 __all__ = [
     "CameraFix",
@@ -233,10 +240,9 @@ class ViewRectifier:
         return estimate_sigma(np.asarray(image), ref_img, ref_mask, self.config.max_sigma)
 
     def sharp_detail(self, task: str, camera: str, sigma: float) -> float:
-        """The detail halfway (geometrically) between this camera's reference and the reference blurred by
-        ``sigma`` px and rounded to grey levels: images with more are taken as sharp."""
+        """:func:`halfway_detail` of this camera's reference: images with more are taken as sharp."""
         ref_img, _ = self._reference(task, camera)
-        return math.sqrt(detail(ref_img) * detail(np.rint(gaussian_blur(ref_img, sigma))))
+        return halfway_detail(ref_img, sigma)
 
     def calibrate(self, task: str, images: Mapping[str, np.ndarray]) -> dict[str, CameraFix]:
         """``{camera: CameraFix}`` for the watched cameras blurred by more than ``min_sigma`` or turned by
@@ -277,9 +283,8 @@ class ViewRectifier:
             if last is not None and now < cfg.onset_ratio * last[1]:
                 sigma = spectral_sigma(image, last[0], cfg.max_sigma)
                 if sigma > cfg.min_sigma:
-                    blurred = detail(np.rint(gaussian_blur(last[0], sigma)))
                     angles = None if old is None else old.angles
-                    found[camera] = CameraFix(angles, sigma, math.sqrt(last[1] * blurred))
+                    found[camera] = CameraFix(angles, sigma, halfway_detail(last[0], sigma))
                     continue
             sharp[camera] = (image, now)
         return found
