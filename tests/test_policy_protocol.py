@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -110,6 +112,25 @@ def test_unknown_site_lists_valid_ones(policy):
     with pytest.raises(KeyError, match=r"valid sites: vision\.layer\.0"):
         with policy.read(["expert.layer.99"]):
             pass
+
+
+@pytest.mark.parametrize("step", ["mean", 0, -1])
+def test_stable_sites_read_by_reference_match_the_copied_reads(policy, step):
+    sites = ["expert.layer.2", "vision.out", "text.layer.0"]
+    assert all(policy.hooks.sites[s].stable for s in sites)  # TinyVLA never edits a tensor in place
+    reads = []
+    for stable in (True, False):
+        policy.hooks.sites = {n: dataclasses.replace(v, stable=stable) for n, v in policy.sites.items()}
+        try:
+            with policy.read(sites, step=step) as cap:
+                policy.reset(3)
+                policy.predict_action_chunk(observation(), num_samples=2)
+        finally:
+            policy.hooks.sites = {n: dataclasses.replace(v, stable=True) for n, v in policy.sites.items()}
+        reads.append(cap.latest())
+    assert reads[0]["expert.layer.2"].shape == (2, 32)  # one row per candidate (the prefix: one)
+    for site in sites:
+        torch.testing.assert_close(reads[0][site], reads[1][site], rtol=1e-5, atol=1e-6)
 
 
 def test_capture_is_a_clone(policy):
@@ -271,6 +292,11 @@ def test_generic_adapter_with_split_read_and_write_points():
         policy.predict_action_chunk(x)
     torch.testing.assert_close(cap2.latest()["expert.layer.0"], h0 + delta)
     np.testing.assert_array_equal(policy.predict_action_chunk(x)[0], base)
+    # the toy edits its residual stream in place after the read: a site marked stable is refused by name
+    policy.hooks.sites = {n: dataclasses.replace(spec, stable=True) for n, spec in sites.items()}
+    with pytest.raises(RuntimeError, match=r"'expert\.layer\.0' is marked stable but the model edited"):
+        with policy.read(["expert.layer.0"]):
+            policy.predict_action_chunk(x)
     with pytest.raises(ValueError, match="does not exist"):
         HookedPolicy(
             model,

@@ -12,8 +12,11 @@ k+1's ``input_layernorm`` (a forward pre-hook) and *written* by adding to the ou
 Reading pools over tokens: the hooked tensor is ``(B, T, D)`` and a read keeps ``mean over T`` -> ``(B, D)``
 (a ``(B, D)`` tensor is kept as is). Sites of the action expert fire once per denoising step; a read keeps
 either the mean over the steps of one chunk (``step="mean"``) or the firing with index ``step`` (0 = the
-first Euler step, from pure noise; -1 = the last). Captured tensors are detached clones, so later in-place
-edits by the model cannot change them.
+first Euler step, from pure noise; -1 = the last). By default each firing is reduced at once into a copy,
+so that later in-place edits by the model (SmolVLA's residual stream) cannot change it. A site marked
+``stable`` (its tensor is never edited in place after the hook, as in TinyVLA's blocks) is kept by
+reference and pooled once at the chunk's end, one reduction per site instead of one per firing; its
+version counter is checked there, so a site wrongly marked stable is an error, not a silently edited read.
 
 Writing adds ``delta`` to the hooked tensor: a tensor broadcastable to it (``(D,)``, ``(B, D)`` ->
 ``(B, 1, D)``, or ``(B, T, D)``), or a callable ``delta(h, step) -> tensor`` evaluated at every firing, at
@@ -57,21 +60,24 @@ class SiteSpec:
     width: int
     per_denoise_step: bool  # True for action-expert sites (fire num_steps times per chunk)
     description: str = ""
+    stable: bool = False  # the read tensor is never edited in place after its hook: read by reference
 
 
 @dataclass
 class Capture:
     """Activations read during a ``SiteHooks.read`` block: one record per action chunk.
 
-    ``records[i][site]`` is a ``(B, D)`` float32 CPU tensor for chunk i. Within a chunk each firing's
-    token mean stays on the model's device (one reduction per firing, a copy the model cannot edit later);
-    the chunk's record is pooled from them and copied to the host once per site when the chunk finishes.
+    ``records[i][site]`` is a ``(B, D)`` float32 CPU tensor for chunk i. Within a chunk each firing stays
+    on the model's device: its token mean (a copy the model cannot edit later), or for a ``stable`` site
+    the tensor itself and its version; the chunk's record is pooled from them and copied to the host once
+    per site when the chunk finishes.
     """
 
     sites: tuple[str, ...]
     step: int | str = "mean"
     records: list[dict[str, torch.Tensor]] = field(default_factory=list)
-    _pending: dict[str, list[torch.Tensor]] = field(default_factory=dict, repr=False)  # per firing (B, D)
+    _pending: dict[str, list[torch.Tensor]] = field(default_factory=dict, repr=False)  # per firing
+    _versions: dict[str, list[int]] = field(default_factory=dict, repr=False)  # stable sites' firings
 
     def latest(self) -> dict[str, torch.Tensor]:
         if not self.records:
@@ -82,11 +88,15 @@ class Capture:
         """``(n_chunks, B, D)`` per site."""
         return {s: torch.stack([r[s] for r in self.records]) for s in self.sites}
 
-    def _add(self, site: str, h: torch.Tensor) -> None:
-        """One firing of ``site``: (B, T, D) pooled over tokens, (B, D) as it is (a copy either way)."""
-        self._pending.setdefault(site, []).append(
-            h.detach().mean(dim=1) if h.dim() == 3 else h.detach().clone()
-        )
+    def _add(self, site: str, h: torch.Tensor, stable: bool = False) -> None:
+        """One firing of ``site``, (B, T, D) or (B, D): kept as it is when ``stable`` (an inference
+        tensor has no version to check: reduced like the others), else its token mean (a copy)."""
+        h = h.detach()
+        if stable and not h.is_inference():
+            self._versions.setdefault(site, []).append(h._version)
+        else:
+            h = h.mean(dim=1) if h.dim() == 3 else h.clone()
+        self._pending.setdefault(site, []).append(h)
 
     def _finish_chunk(self) -> None:
         record = {}
@@ -94,13 +104,21 @@ class Capture:
             pending = self._pending.get(site)
             if not pending:
                 raise RuntimeError(f"site {site!r} did not fire during the chunk; is its hook point right?")
-            pooled = torch.stack(pending).float().mean(0) if self.step == "mean" else pending[int(self.step)]
-            record[site] = pooled.float().cpu()
+            kept = self._versions.get(site, [])
+            if any(h._version != v for h, v in zip(pending, kept)):
+                raise RuntimeError(
+                    f"site {site!r} is marked stable but the model edited its tensor in place after the "
+                    "hook: the read would not be what the hook saw (mark the site stable=False)"
+                )
+            chosen = pending if self.step == "mean" else [pending[int(self.step)]]
+            pooled = torch.stack(chosen).float()  # (F, B, T, D) or (F, B, D)
+            pooled = pooled.mean(dim=(0, 2)) if pooled.dim() == 4 else pooled.mean(0)
+            record[site] = pooled.cpu()
         self.records.append(record)
         self._discard()
 
     def _discard(self) -> None:
-        self._pending = {}
+        self._pending, self._versions = {}, {}
 
 
 def _add(h: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
@@ -182,7 +200,7 @@ class SiteHooks:
         handles = []
         try:
             for spec in specs:
-                handles.append(self._install(spec.read, lambda h, name=spec.name: capture._add(name, h)))
+                handles.append(self._install(spec.read, lambda h, s=spec: capture._add(s.name, h, s.stable)))
             self._captures.append(capture)
             yield capture
         finally:

@@ -21,11 +21,12 @@ PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 
 
 def tinyvla_sites(cfg: TinyVLAConfig) -> dict[str, SiteSpec]:
-    """Every residual stream of TinyVLA as a site (TinyVLA's blocks have their own forward)."""
+    """Every residual stream of TinyVLA as a site (TinyVLA's blocks have their own forward and never edit
+    a tensor in place: every site is read by reference, ``stable``)."""
 
     def site(name, module, width, per_step, text):
         point = HookPoint(module, "output")
-        return name, SiteSpec(name, point, point, width, per_step, text)
+        return name, SiteSpec(name, point, point, width, per_step, text, stable=True)
 
     entries = [
         site(
