@@ -614,6 +614,14 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
     assert all(abs(f["sigma"] - 12) <= 1.5 for f in onset.trace[20]["view"].values())
     assert not any(e.get("rectified") for e in onset.trace[:20]) and onset.trace[20]["rectified"]
     np.testing.assert_array_equal(actions[:20], rollout(late, base, steps=20))
+    obs, _ = late.reset(3)
+    onset.reset(3)
+    for _ in range(20):
+        obs, *_ = late.step(onset.select_action(obs))
+    onset.halted = True  # a halted episode never calls the policy: its images are not looked at
+    onset.select_action(obs)
+    assert onset.trace[-1]["mode"] == "halt" and "rectified" not in onset.trace[-1]
+    assert "view" not in onset.trace[-1]  # the blur beginning at this step was not looked for
     cfg = ClosedLoopConfig(policy=tiny_policy_dir, tasks=("pick-place",), families=("nominal",), episodes=1)
     with pytest.raises(ValueError, match=r"no reference for tasks \['pick-place'\]"):
         evaluate_shield(tmp_path / "view", cfg, tmp_path / "eval", workers=0)

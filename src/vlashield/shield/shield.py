@@ -267,8 +267,9 @@ class Shield:
     # ----------------------------------------------------------------------------------- one step
     def _rectified(self, obs: dict[str, Any], entry: dict[str, Any]) -> dict[str, Any]:
         """``obs`` with the cameras the view rectifier found blurred or turned fixed (at the first step; a
-        blur that begins later at the chunk step it is found, with ``onset_ratio``)."""
-        if self.view is None:
+        blur that begins later at the chunk step it is found, with ``onset_ratio``). A halted or handed-over
+        episode never calls the policy again: its images are left as they are."""
+        if self.view is None or self.halted or self._handover is not None:
             return obs
         if self._fixes is None:  # once per episode, outside the per-step budget (like the policy's calls)
             started = time.perf_counter()
