@@ -113,3 +113,30 @@ def test_demos_record_and_info(tmp_path, capsys):
     assert main(["demos", "info", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["button-press"]["kept"] == 1 and summary["button-press"]["steps"] > 20
+
+
+def test_progress_prints_plain_lines_where_the_console_is_not_a_terminal(monkeypatch):
+    """rich draws only a finished bar into a log file: a long job there prints a line now and then."""
+    import io
+    import time
+
+    from rich.console import Console
+
+    from vlashield.cli import common
+
+    def work(progress):
+        for done in range(1, 4):
+            time.sleep(0.02)
+            progress(done, 3)
+        return "result"
+
+    for terminal, lines in ((False, ["pairs: 1/3, ", "pairs: 2/3, "]), (True, [])):
+        log = io.StringIO()
+        monkeypatch.setattr(common, "console", Console(file=log, force_terminal=terminal, width=100))
+        monkeypatch.setattr(common, "LOG_EVERY_S", 0.01)
+        assert common.with_progress("pairs", work) == "result"
+        printed = [line for line in log.getvalue().splitlines() if line.startswith("pairs: ")]
+        assert [line[: len(want)] for line, want in zip(printed, lines)] == lines
+        assert len(printed) == len(lines)  # the finished task prints no line of its own (its bar shows it)
+        if not terminal:
+            assert "s left" in printed[0] and "3/3" in log.getvalue()  # the final bar

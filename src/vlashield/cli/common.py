@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 from vlashield.config import atomic_write_text
 
@@ -67,8 +67,35 @@ def add_task_options(parser: argparse.ArgumentParser, default: str) -> None:
     )
 
 
+LOG_EVERY_S = 30.0  # where the console is not a terminal: a plain progress line per task at most this often
+
+
+class LoggedProgress(Progress):
+    """rich's progress bar. Where its console is not a terminal (a log file, CI, ``nohup``) rich draws only
+    the final state, so a long job would look stuck: there each task also prints a plain line at most every
+    ``LOG_EVERY_S`` seconds while it runs, ``<description>: <done>/<total>, <elapsed> s[, ~<eta> s left]``."""
+
+    def __init__(self, *columns: Any, **kwargs: Any):
+        super().__init__(*columns, **kwargs)
+        self._logged: dict[TaskID, float] = {}  # task -> when its last line was printed (its elapsed s)
+
+    def update(self, task_id: TaskID, **kwargs: Any) -> None:
+        super().update(task_id, **kwargs)
+        if self.console.is_terminal:
+            return
+        task = next(t for t in self.tasks if t.id == task_id)
+        elapsed = task.elapsed or 0.0
+        if task.finished or elapsed - self._logged.get(task_id, 0.0) < LOG_EVERY_S:
+            return
+        self._logged[task_id] = elapsed
+        done, total = int(task.completed), task.total
+        left = f", ~{elapsed * (total - done) / done:.0f} s left" if total and done else ""
+        of = f"/{total:.0f}" if total else ""
+        self.console.print(f"{task.description}: {done}{of}, {elapsed:.0f} s{left}", highlight=False)
+
+
 def progress_bar() -> Progress:
-    return Progress(
+    return LoggedProgress(
         TextColumn("{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
