@@ -11,13 +11,16 @@ Modes: ``bare`` (the policy alone), ``inactive`` (shield, gate never enters: cap
 rectification of the wrist camera, which the observation shows turned: camera_shift's first image of the
 episode; its once-per-episode calibration falls in the warm-up, is left out of its own time, and is
 reported apart as ``view_calibration_ms``, the median over five more episodes' first steps), ``view_blur``
-(the same shield on image_blur's first image: both cameras deblurred for every chunk).
+(the same shield on image_blur's first image: both cameras deblurred for every chunk), ``view_onset``
+(the ``view`` shield looking for a blur's onset at every chunk step, ``ViewConfig.onset_ratio`` 0.05, on
+camera_shift's image: sharp, so only the check's cost).
 Targets (issue 13): inactive <= 1.05 x bare, residual <= 1.20 x bare; resample and view reported.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from typing import Any
@@ -26,7 +29,7 @@ import numpy as np
 import torch
 
 from vlashield.config import atomic_write_text
-from vlashield.correction.view import ViewConfig, fit_view
+from vlashield.correction.view import ViewConfig, ViewRectifier, fit_view
 from vlashield.policies.factory import load_policy
 from vlashield.rollout.episode import EpisodeEnvs
 from vlashield.shield import ActuatorConfig, Shield, ShieldConfig, ShieldGateConfig, build_shield
@@ -64,10 +67,14 @@ def main() -> None:
     view = fit_view(policy, ["push"], ViewConfig())
     actors["view"] = Shield(policy, inactive.head, config, inactive.correction, view=view)
     actors["view_blur"] = Shield(policy, inactive.head, config, inactive.correction, view=view)
+    onset = ViewRectifier(
+        dataclasses.replace(view.config, onset_ratio=0.05), view.references, view.masks, view.fovy
+    )
+    actors["view_onset"] = Shield(policy, inactive.head, config, inactive.correction, view=onset)
     rounds = max(1, args.steps // policy.n_action_steps)
     result = time_modes(actors, obs, rounds, {"inactive": 1.05, "residual": 1.20}, {"view_blur": blurred})
     viewer, calibrations = actors["view"], []
-    for mode, undone in (("view", "degrees"), ("view_blur", "sigma")):
+    for mode, undone in (("view", "degrees"), ("view_blur", "sigma"), ("view_onset", "degrees")):
         if not any(undone in fix for fix in actors[mode].trace[0]["view"].values()):
             raise RuntimeError(
                 f"the {mode} shield found no {undone}: it would have timed the inactive shield"
