@@ -67,19 +67,26 @@ def estimate_sigma(
     )
 
 
+@lru_cache(maxsize=8)
+def _rings(size: int, max_frequency: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For (size, size) spectra: the 2-D Hann window, each frequency's ring (its integer radius in cycles
+    per image, raveled), the rings 1, 2, ... below ``max_frequency`` cycles per pixel and their sizes."""
+    window = np.hanning(size)[:, None] * np.hanning(size)[None, :]
+    fy, fx = np.meshgrid(np.fft.fftfreq(size), np.fft.fftfreq(size), indexing="ij")
+    ring = np.rint(np.hypot(fy, fx) * size).astype(int).ravel()
+    rings = np.arange(1, size // 2)
+    rings = rings[rings / size < max_frequency]
+    return window, ring, rings, np.bincount(ring)[rings]
+
+
 def _radial_power(image: np.ndarray, max_frequency: float) -> np.ndarray:
     """The (S, S, 3) image's grey Hann-windowed power spectrum averaged over the rings of integer radius 1,
     2, ... (cycles per image) below ``max_frequency`` cycles per pixel. Shifting the scene leaves it
     (nearly) as it is."""
     grey = image.astype(np.float64).mean(-1)
-    size = grey.shape[0]
-    window = np.hanning(size)[:, None] * np.hanning(size)[None, :]
+    window, ring, rings, counts = _rings(grey.shape[0], max_frequency)
     power = np.abs(np.fft.fft2((grey - grey.mean()) * window)) ** 2
-    fy, fx = np.meshgrid(np.fft.fftfreq(size), np.fft.fftfreq(size), indexing="ij")
-    ring = np.rint(np.hypot(fy, fx) * size).astype(int).ravel()
-    rings = np.arange(1, size // 2)
-    rings = rings[rings / size < max_frequency]
-    return np.bincount(ring, power.ravel())[rings] / np.bincount(ring)[rings]
+    return np.bincount(ring, power.ravel())[rings] / counts
 
 
 def spectral_sigma(
