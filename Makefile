@@ -1,6 +1,7 @@
 # The two set-up commands of the README. Both create .venv and install what they need.
 #   make demo   - the main job: the shield pipeline on the embedded benchmark
-#   make test   - the test suite (make test-integration: the installed wheel and a browser, slower)
+#   make test   - the test suite (make test-fast: without the slow tests, for iteration; make
+#                 test-integration: the installed wheel and a browser, slower)
 # TORCH_SPEC is installed first so that `torch` resolves to a local CPU build instead of a CUDA wheel;
 # GPU users override it, e.g. `make demo TORCH_SPEC="torch==2.5.1 --index-url ..."`.
 PYTHON ?= python3
@@ -14,7 +15,7 @@ LEROBOT_VENV ?= .venv-lerobot
 LEROBOT_BIN := $(LEROBOT_VENV)/bin
 LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 
-.PHONY: demo test test-integration test-lerobot lint install clean
+.PHONY: demo test test-fast test-integration test-lerobot lint install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -44,6 +45,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# the suite without the tests marked slow (end-to-end runs, kill-and-resume): under 3 minutes
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow and not integration and not lerobot and not libero"
 
 # the wheel in a fresh venv runs the smoke demo outside the checkout; a headless browser opens the report;
 # SmolVLA (a tiny one built offline) through LeRobot, and LIBERO

@@ -21,9 +21,10 @@ import json
 import time
 from pathlib import Path
 
-from vlashield.config import atomic_write_text
-from vlashield.evaluation.closed_loop import EVAL_SEED, TUNE_SEED, ClosedLoopConfig, evaluate_shield
+from vlashield import seeds
+from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
 from vlashield.evaluation.tuning import tune_shield
+from vlashield.io import write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.shield import build_shield, load_shield, save_shield
@@ -98,7 +99,7 @@ def main() -> None:
     parser.add_argument(
         "--eval-seed",
         type=int,
-        default=EVAL_SEED,
+        default=seeds.EVALUATE.first,
         help="first evaluation seed; a re-measurement after a method change takes a fresh block",
     )
     parser.add_argument("--workers", type=int, default=2)
@@ -115,7 +116,7 @@ def main() -> None:
             f"{name}: {done}/{total} ({time.time() - started:.0f} s)", flush=True
         )
 
-    tune_cfg = ClosedLoopConfig(policy=args.policy, episodes=args.tune_episodes, seed=TUNE_SEED)
+    tune_cfg = ClosedLoopConfig(policy=args.policy, episodes=args.tune_episodes, seed=seeds.TUNE.first)
     tuning = tune_shield(
         args.run,
         RolloutDataset(args.data),
@@ -168,7 +169,7 @@ def main() -> None:
         "seconds_this_call": round(time.time() - started),  # a resumed call counts only its own work
     }
     print(json.dumps(result["targets"], indent=2))
-    atomic_write_text(args.result, json.dumps(result, indent=2) + "\n")
+    write_json(args.result, result)
 
 
 if __name__ == "__main__":

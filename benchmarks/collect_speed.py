@@ -16,7 +16,8 @@ import json
 import tempfile
 from collections import defaultdict
 
-from vlashield.config import atomic_write_text
+from vlashield import seeds
+from vlashield.io import write_json
 from vlashield.rollout.collect import CollectConfig, collect
 from vlashield.rollout.dataset import RolloutDataset
 
@@ -54,7 +55,10 @@ def main() -> None:
     }
     per_task = max(1, args.episodes // (len(tasks) * len(variants)))
     cfg = CollectConfig(
-        policy=args.policy, tasks=tasks, variants={v: per_task for v in variants}, seed=7_000_000
+        policy=args.policy,
+        tasks=tasks,
+        variants={v: per_task for v in variants},
+        seed=seeds.COLLECT_SPEED.first,
     )
     with tempfile.TemporaryDirectory() as tmp:
         one = measure(cfg, 1, f"{tmp}/w1")
@@ -77,7 +81,7 @@ def main() -> None:
         per_worker_one >= 40.0 and result["scaling_2_vs_1"] >= 1.7 and stored <= 1.1 * raw
     )
     print(json.dumps(result, indent=2))
-    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
 
 
 if __name__ == "__main__":

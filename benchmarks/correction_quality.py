@@ -25,9 +25,9 @@ from pathlib import Path
 
 import torch
 
-from vlashield.config import atomic_write_text
 from vlashield.correction.phase2 import run_fit_subspace, run_potent, run_train_flow
 from vlashield.correction.training import FlowConfig
+from vlashield.io import write_json
 from vlashield.rollout.dataset import RolloutDataset
 
 
@@ -80,7 +80,7 @@ def main() -> None:
             "rescue": "not measured here: vla-shield rescue-test on a larger collection (docstring)",
         },
     }
-    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
     print(json.dumps(result["targets"], indent=2))
     print(f"wrote {args.out}")
 

@@ -16,7 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from vlashield.config import atomic_write_text
+from vlashield.io import write_json
 from vlashield.risk.data import load_split
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.shield.routing import (
@@ -56,7 +56,7 @@ def main() -> None:
             entry[name] = routing_quality(router, *test)
         result["step_sets"][which] = entry
     print(json.dumps(result["step_sets"], indent=1))
-    atomic_write_text(Path(args.result), json.dumps(result, indent=2) + "\n")
+    write_json(Path(args.result), result)
 
 
 if __name__ == "__main__":

@@ -12,8 +12,8 @@ import argparse
 import json
 import platform
 
-from vlashield.config import atomic_write_text
 from vlashield.envs import DEFAULT_TASKS, GL_BACKEND, EnvConfig
+from vlashield.io import write_json
 from vlashield.rollout.check import measure_steps_per_s
 
 
@@ -48,7 +48,7 @@ def main() -> None:
         "meets_target": min(fast_all) >= 80.0,
     }
     print(json.dumps({k: v for k, v in result.items() if k != "per_task"}, indent=2))
-    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
 
 
 if __name__ == "__main__":

@@ -17,9 +17,10 @@ import argparse
 import json
 from pathlib import Path
 
-from vlashield.config import atomic_write_text
+from vlashield import seeds
 from vlashield.envs.perturbations import VARIANTS
 from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
+from vlashield.io import write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rollout.check import expert_success
 
@@ -41,7 +42,7 @@ def main() -> None:
     parser.add_argument(
         "--expert-episodes", type=int, default=10, help="expert episodes per task and strength"
     )
-    parser.add_argument("--seed", type=int, default=800_000)
+    parser.add_argument("--seed", type=int, default=seeds.STRENGTHS.first)
     parser.add_argument("--variants", default=",".join(GRID))
     parser.add_argument("--defaults-only", action="store_true", help="measure only the shipped defaults")
     parser.add_argument("--out", default="benchmarks/results/perturbation_strengths.json")
@@ -91,7 +92,7 @@ def main() -> None:
         "band": [0.3, 0.8],
         "expert_floor": 0.8,
     }
-    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
 
 
 if __name__ == "__main__":

@@ -16,8 +16,8 @@ import time
 import numpy as np
 import torch
 
-from vlashield.config import atomic_write_text
 from vlashield.envs import EnvConfig, MetaWorldTaskEnv
+from vlashield.io import write_json
 from vlashield.policies.tinyvla import PRETRAINED_DIR, TinyVLAPolicy
 
 
@@ -64,7 +64,7 @@ def main() -> None:
         "meets_target": step_ms["capture"] <= 15.0,
     }
     print(json.dumps(result, indent=2))
-    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import multiprocessing
 import tempfile
 import time
@@ -41,8 +40,11 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
-from vlashield.risk.phase1 import ABLATION_RUNS, BASELINES, HEAD_VARIANTS, table3_markdown, with_variant
+from vlashield.config import config_from_dict, config_to_dict
+from vlashield.io import write_json
+from vlashield.risk.baselines import BASELINES
+from vlashield.risk.phase1 import ABLATION_RUNS, HEAD_VARIANTS, with_variant
+from vlashield.risk.summary import table3_markdown
 from vlashield.risk.training import RiskTrainConfig
 from vlashield.rollout.dataset import RolloutDataset, with_fresh_test
 
@@ -251,7 +253,7 @@ def main() -> None:
         "targets": judge(rows),
         "table3": table3,
     }
-    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
     if table3:
         print(table3_markdown(table3))
     for key, t in result["targets"].items():

@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlashield.config import atomic_write_text
-from vlashield.correction.view import ViewConfig, ViewRectifier, fit_view
+from vlashield.io import write_json
 from vlashield.policies.factory import load_policy
+from vlashield.rectification.view import ViewConfig, ViewRectifier, fit_view
 from vlashield.rollout.episode import EpisodeEnvs
 from vlashield.shield import ActuatorConfig, Shield, ShieldConfig, ShieldGateConfig, build_shield
 
@@ -85,7 +85,7 @@ def main() -> None:
         calibrations.append(viewer.trace[0]["view_ms"])
     result["view_calibration_ms"] = float(np.median(calibrations))
     print(json.dumps(result, indent=2))
-    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
 
 
 def first_observation(policy: Any, family: str) -> dict[str, Any]:

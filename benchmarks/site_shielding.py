@@ -36,10 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
-from vlashield.config import atomic_write_text
+from vlashield import seeds
 from vlashield.envs.perturbations import FAMILIES, VISION_UPSTREAM
 from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
 from vlashield.evaluation.tuning import candidate_configs
+from vlashield.io import write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.shield import RouterConfig, build_shield, route_shield, save_shield
@@ -72,7 +73,7 @@ def main() -> None:
     parser.add_argument("--out", required=True, help="shields and pairs")
     parser.add_argument("--policy", default="pretrained")
     parser.add_argument("--episodes", type=int, default=4, help="pairs per task and family")
-    parser.add_argument("--eval-seed", type=int, default=6_200_000)
+    parser.add_argument("--eval-seed", type=int, default=seeds.EVALUATE.first + 200_000)
     parser.add_argument("--families", default=",".join(FAMILIES))
     parser.add_argument("--arms", default="expert,vision,routed", help="which of the three to evaluate")
     parser.add_argument("--workers", type=int, default=2)
@@ -123,7 +124,7 @@ def main() -> None:
         },
         "wall_s": round(time.time() - started, 1),
     }
-    atomic_write_text(Path(args.result), json.dumps(result, indent=2) + "\n")
+    write_json(Path(args.result), result)
 
 
 if __name__ == "__main__":

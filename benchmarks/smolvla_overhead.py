@@ -25,9 +25,9 @@ import numpy as np
 import torch
 
 from shield_overhead import time_modes
-from vlashield.config import atomic_write_text
 from vlashield.correction.phase2 import run_fit_subspace, run_train_flow
 from vlashield.correction.training import FlowConfig
+from vlashield.io import write_json
 from vlashield.policies.smolvla import BASE, TINY, offline_smolvla
 from vlashield.risk.phase1 import run_probe, run_train
 from vlashield.risk.training import RiskTrainConfig
@@ -106,7 +106,7 @@ def main() -> None:
         **result,
     }
     print(json.dumps(result, indent=2))
-    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
 
 
 if __name__ == "__main__":

@@ -37,14 +37,16 @@ from pathlib import Path
 
 import numpy as np
 
-from vlashield.config import atomic_write_text
+from vlashield import seeds
 from vlashield.envs.perturbations import FAMILIES
-from vlashield.evaluation.branches import branch_manifest, fit_value_shield, read_branches
-from vlashield.evaluation.closed_loop import EVAL_SEED, ClosedLoopConfig, evaluate_shield, read_jsonl
-from vlashield.evaluation.stats import mcnemar_exact
+from vlashield.evaluation.branches import branch_manifest, branch_sets, read_branches
+from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
+from vlashield.io import read_jsonl, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.shield import ValueGateConfig, load_shield
+from vlashield.shield.artifact import fit_value_shield
 from vlashield.shield.value_gate import branch_table, engagement_value, realised
+from vlashield.stats import mcnemar_exact
 
 PERTURBED = [f for f in FAMILIES if f != "nominal"]
 
@@ -152,7 +154,7 @@ def main() -> None:
     parser.add_argument(
         "--episodes", type=int, default=20, help="pairs per task and family (0: offline only)"
     )
-    parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
+    parser.add_argument("--eval-seed", type=int, default=seeds.EVALUATE.first)
     parser.add_argument("--base-cache", help="JSON-lines base arms shared with other evaluations")
     parser.add_argument("--compare", nargs="*", default=[], help="NAME=DIR: another arm's evaluate folder")
     parser.add_argument("--workers", type=int, default=2)
@@ -163,8 +165,9 @@ def main() -> None:
     base = load_shield(args.shield, policy)
     config = ValueGateConfig(actuators=tuple(args.actuators.split(",")))
     splits = {s: [r / s for r in roots] for s in ("train", "val")}
+    (fit_rows, val_rows), budget = branch_sets([splits["train"], splits["val"]], args.shield)
     gate, fit = fit_value_shield(
-        splits["train"], splits["val"], args.shield, out / "value" / "shield", policy, config
+        fit_rows, val_rows, budget, args.shield, out / "value" / "shield", policy, config
     )
     arms = tuple(branch_manifest(roots[0] / "test")["config"]["actuators"])
     test = branch_table([row for r in roots for row in read_branches(r / "test")], arms)
@@ -180,7 +183,7 @@ def main() -> None:
     plot(test, Path(args.result).with_suffix(".png"))
     print(json.dumps(result["offline_test"]["all"], indent=1), flush=True)
     if args.episodes == 0:  # offline only
-        atomic_write_text(args.result, json.dumps(result, indent=2) + "\n")
+        write_json(args.result, result)
         return
 
     cfg = ClosedLoopConfig(policy=args.policy, episodes=args.episodes, seed=args.eval_seed)
@@ -229,7 +232,7 @@ def main() -> None:
         "seconds_this_call": round(time.time() - started),
     }
     print(json.dumps(result["targets"], indent=1))
-    atomic_write_text(args.result, json.dumps(result, indent=2) + "\n")
+    write_json(args.result, result)
 
 
 if __name__ == "__main__":

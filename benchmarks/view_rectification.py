@@ -34,12 +34,14 @@ from pathlib import Path
 
 import numpy as np
 
-from vlashield.config import atomic_write_text, config_to_dict
-from vlashield.correction.view import ViewConfig, ViewRectifier, fit_summary, fit_view
+from vlashield import seeds
+from vlashield.config import config_to_dict
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.evaluation.closed_loop import PAIRS, ClosedLoopConfig, evaluate_shield, pairs_row, read_jsonl
+from vlashield.evaluation.closed_loop import PAIRS, ClosedLoopConfig, evaluate_shield, pairs_row
 from vlashield.evaluation.tuning import choose, summarise
+from vlashield.io import read_jsonl, write_json
 from vlashield.policies.factory import load_policy
+from vlashield.rectification.view import ViewConfig, ViewRectifier, fit_summary, fit_view
 from vlashield.shield import load_shield, with_view
 
 KEYS = ("n", "shield_sr", "base_sr", "delta_sr", "delta_ci95", "rescues", "harms", "p_value", "fpr",
@@ -67,7 +69,7 @@ def main() -> None:
     parser.add_argument("--out", required=True)
     parser.add_argument("--policy", default="pretrained")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation pairs per task and family")
-    parser.add_argument("--eval-seed", type=int, default=6_400_000)
+    parser.add_argument("--eval-seed", type=int, default=seeds.EVALUATE.first + 400_000)
     parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--name", help="the view candidate's name at tuning (default: TUNE's choice + view)")
@@ -143,7 +145,7 @@ def main() -> None:
         "the_same_with_its_interval_above_0.10": pooled["delta_ci95"][0] >= 0.10
         and result["mean_fpr_perturbed"] <= 0.05,
     }
-    atomic_write_text(Path(args.result), json.dumps(result, indent=2) + "\n")
+    write_json(Path(args.result), result)
     print(
         json.dumps(
             {

@@ -28,16 +28,15 @@ import shutil
 import time
 from pathlib import Path
 
-from vlashield.config import atomic_write_text
 from vlashield.correction.classes import class_masks
 from vlashield.correction.configuration_correction import CorrectionConfig
 from vlashield.correction.phase2 import layer_quotas, run_fit_subspace, run_train_flow
 from vlashield.correction.rescue import RescueConfig, run_rescue
 from vlashield.correction.training import FlowConfig
 from vlashield.envs.perturbations import FAMILIES
+from vlashield.io import read_metrics, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.risk.data import load_split
-from vlashield.risk.phase1 import read_metrics
 from vlashield.rollout.dataset import RolloutDataset
 
 UPSTREAM = ("image_blur", "camera_shift")
@@ -105,7 +104,7 @@ def main() -> None:
             indent=1,
         )
     )
-    atomic_write_text(args.result, json.dumps(result, indent=2) + "\n")
+    write_json(args.result, result)
 
 
 if __name__ == "__main__":

@@ -285,7 +285,7 @@ def test_a_value_gated_shield_decides_from_its_features_without_moving_the_polic
     assert always.config.value_gate and always.value_gate.threshold == float("-inf")
     assert always.config.actuators.actuators == arms
     first_40(always)
-    first = always.trace[1]["event"].split(";")[0]
+    first = always.trace[1]["events"][0]
     assert (
         first.startswith("enter:value:") and first.split(":")[2] in arms and always.trace[1]["mode"] != "bare"
     )
@@ -318,13 +318,16 @@ def test_fit_value_gate_learns_from_one_split_chooses_on_another_and_refuses_for
     pooled = [*fit, "--branches", str(tmp_path / "train"), "--val", str(root / "out")]  # the same rows twice
     assert main([*pooled, "--val", str(root / "out"), "--out", str(tmp_path / "pooled")]) == 0
     assert json.loads((tmp_path / "pooled" / "value_gate_fit.json").read_text())["fit_states"] == 2
-    from vlashield.evaluation.branches import fit_value_shield  # one folder each, as the demo passes them
+    from vlashield.evaluation.branches import branch_sets  # one folder each, as the demo passes them
     from vlashield.policies.factory import load_policy
     from vlashield.shield import ValueGateConfig
+    from vlashield.shield.artifact import fit_value_shield
 
+    (fit_rows, val_rows), budget = branch_sets([tmp_path / "train", root / "out"], root / "shield")
     _, direct = fit_value_shield(
-        tmp_path / "train",
-        root / "out",
+        fit_rows,
+        val_rows,
+        budget,
         root / "shield",
         tmp_path / "direct",
         load_policy(ds.manifest["config"]["policy"]),

@@ -1,3 +1,4 @@
+import argparse
 import json
 import subprocess
 import sys
@@ -6,42 +7,24 @@ import pytest
 
 from vlashield.cli.main import build_parser, main
 
-COMMANDS = [
-    [],
-    ["demo"],
-    ["env"],
-    ["env", "check"],
-    ["env", "list"],
-    ["demos"],
-    ["demos", "record"],
-    ["demos", "info"],
-    ["policy"],
-    ["policy", "train"],
-    ["policy", "eval"],
-    ["collect"],
-    ["dataset"],
-    ["dataset", "info"],
-    ["dataset", "split"],
-    ["probe"],
-    ["train-risk"],
-    ["ablate-risk"],
-    ["calibrate"],
-    ["sweep-gate"],
-    ["baselines"],
-    ["phase1"],
-    ["fit-subspace"],
-    ["potent"],
-    ["train-flow"],
-    ["rescue-test"],
-    ["make-shield"],
-    ["tune-shield"],
-    ["evaluate"],
-    ["branch"],
-    ["fit-value-gate"],
-    ["route-shield"],
-    ["view-shield"],
-    ["report"],
-]
+
+def commands(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()) -> list[list[str]]:
+    """Every command path of the real parser: the root, each subcommand and theirs, depth first."""
+    found = [list(prefix)]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                found += commands(sub, (*prefix, name))
+    return found
+
+
+COMMANDS = commands(build_parser())
+
+
+def test_the_walk_finds_the_commands_a_list_once_missed():
+    assert {("select-risk",), ("intervals",), ("demos", "record"), ("report",)} <= {
+        tuple(c) for c in COMMANDS
+    }
 
 
 @pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "root")

@@ -9,13 +9,9 @@ import time
 
 import pytest
 
-from vlashield.evaluation.closed_loop import (
-    ClosedLoopConfig,
-    closed_loop_markdown,
-    closed_loop_rows,
-    read_jsonl,
-    shield_id,
-)
+from vlashield.evaluation.closed_loop import ClosedLoopConfig, closed_loop_markdown, closed_loop_rows
+from vlashield.io import read_jsonl
+from vlashield.shield.artifact import shield_id
 
 
 def pair(task, family, seed, base, shield, tp=0, fp=0, pos=10, neg=10, entries=0, halted=False):

@@ -9,7 +9,7 @@ from vlashield.rollout.dataset import RolloutDataset
 from vlashield.rollout.labels import EpisodeOutcome, FailureType, step_labels
 from vlashield.rollout.store import EpisodeStore, StoreError
 
-from .conftest import tiny_vla_config
+from .helpers import tiny_vla_config
 
 
 def small_config(policy, **kw):

@@ -146,7 +146,7 @@ def test_fit_subspace_reads_training_episodes_only(tmp_path, monkeypatch):
     from vlashield.correction.phase2 import run_fit_subspace
     from vlashield.risk.data import load_split
 
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
     run = tmp_path / "run"
@@ -280,7 +280,7 @@ def test_train_flow_stage_writes_every_role_and_loads_back(tmp_path):
     from vlashield.risk.phase1 import run_train
     from vlashield.risk.training import RiskTrainConfig
 
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
     run = tmp_path / "run"
@@ -386,7 +386,7 @@ def test_rescue_test_replays_stored_episodes_and_branches_every_role(tmp_path, t
 def test_fit_subspace_command_and_its_error(tmp_path, capsys):
     from vlashield.cli.main import main
 
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
     data, run = str(tmp_path / "data"), tmp_path / "run"

@@ -35,7 +35,7 @@ def test_fresh_layout_per_seed(make_env):
 
 
 def test_goal_marker_rendered_at_new_position(make_env):
-    # FACTS: the first frame after a seeded reset shows the stale goal unless mj_forward runs.
+    # the first frame after a seeded reset shows the stale goal unless mj_forward runs.
     env = make_env("push")
     env.reset(1)
     first = env.reset(2)[0]["images"]["corner"]

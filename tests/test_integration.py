@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import build_wheel
+from .helpers import build_wheel
 
 pytestmark = pytest.mark.integration
 

@@ -78,7 +78,7 @@ def test_the_libero_expert_scripts_bowl_tasks_only():
 @libero
 def test_the_libero_expert_succeeds_and_its_demos_record(tmp_path):
     from vlashield.cli.main import main
-    from vlashield.rollout.demos import load_demos
+    from vlashield.training.demos import load_demos
 
     args = ["demos", "record", "--tasks", "libero_goal/1", "--episodes", "2", "--image-size", "32"]
     assert main([*args, "--cameras", "agentview,robot0_eye_in_hand", "--out", str(tmp_path / "demos")]) == 0
@@ -139,7 +139,8 @@ def libero_smolvla(tmp_path_factory):
     import dataclasses
 
     from vlashield.cli.main import main
-    from vlashield.policies.smolvla import TINY, SmolVLAAdapter, build_tiny_smolvla, finetune_smolvla
+    from vlashield.policies.smolvla import TINY, SmolVLAAdapter, build_tiny_smolvla
+    from vlashield.training.smolvla import finetune_smolvla
 
     root = tmp_path_factory.mktemp("libero_smolvla")
     demos = str(root / "demos")
@@ -213,7 +214,7 @@ def test_the_view_rectifier_turns_libero_s_wrist_camera_back_and_finds_its_blur(
     its sigma, a nominal first image is left alone."""
     from types import SimpleNamespace
 
-    from vlashield.correction.view import ViewConfig, fit_view
+    from vlashield.rectification.view import ViewConfig, fit_view
     from vlashield.rollout.episode import EpisodeEnvs
 
     cameras, wrist, task = ("agentview", "robot0_eye_in_hand"), "robot0_eye_in_hand", "libero_goal/1"

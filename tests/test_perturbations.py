@@ -4,7 +4,7 @@ import pytest
 import vlashield.envs as E
 from vlashield.envs.perturbations import Schedule
 
-from .conftest import rendered, rollout_actions
+from .helpers import rendered, rollout_actions
 
 ACTIONS = np.tile([0.2, 0.1, -0.1, 0.3], (12, 1))  # small, so noise never hits the clip at +-1
 

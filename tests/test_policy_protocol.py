@@ -8,7 +8,7 @@ from torch import nn
 from vlashield.policies import HookedPolicy, HookPoint, SitePolicy, SiteSpec
 from vlashield.policies.tinyvla import TinyVLA, TinyVLAPolicy
 
-from .conftest import tiny_vla_config
+from .helpers import tiny_vla_config
 
 
 @pytest.fixture(scope="module")

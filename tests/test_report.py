@@ -82,7 +82,7 @@ def _numeric_leaves(value, found):
 
 
 def test_the_chosen_and_paper_arms_share_one_evaluation_when_they_are_one_shield(smoke):
-    from vlashield.evaluation.closed_loop import shield_id
+    from vlashield.shield.artifact import shield_id
 
     tuning = smoke / "tuning"
     chosen = json.loads((tuning / "tuning.json").read_text())["chosen"]
@@ -200,7 +200,7 @@ def test_side_by_side_pads_the_shorter_run_and_moves_the_cursor():
 
 
 def test_the_wheel_ships_the_policy_weights_schema_and_template(tmp_path):
-    from .conftest import build_wheel
+    from .helpers import build_wheel
 
     wheel = build_wheel(tmp_path)
     names = set(zipfile.ZipFile(wheel).namelist())

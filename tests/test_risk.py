@@ -258,7 +258,7 @@ def test_phase1_pipeline_on_planted_signal(tmp_path):
     from vlashield.risk.phase1 import run_phase1
     from vlashield.risk.training import RiskTrainConfig
 
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data")
     cfg = RiskTrainConfig(
@@ -296,7 +296,7 @@ def test_phase1_pipeline_on_planted_signal(tmp_path):
 def test_phase1_commands_and_their_errors(tmp_path, capsys):
     from vlashield.cli.main import main
 
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     data = str(tmp_path / "data")
     write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
@@ -340,7 +340,7 @@ def test_phase1_commands_and_their_errors(tmp_path, capsys):
 def test_ablation_writes_table3_with_the_step_input_run(tmp_path, capsys):
     from vlashield.cli.main import main
 
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     data = str(tmp_path / "data")
     write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
@@ -402,7 +402,7 @@ def test_asking_for_tensorboard_without_it_says_what_to_install(tmp_path, monkey
 def test_split_order_does_not_depend_on_which_shard_holds_an_episode(tmp_path):
     from vlashield.risk.data import load_split
 
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data", n_episodes=12)
     first = load_split(ds, "train")
@@ -415,7 +415,7 @@ def test_split_order_does_not_depend_on_which_shard_holds_an_episode(tmp_path):
 def test_too_small_for_phase1_names_the_short_split(tmp_path):
     from vlashield.risk.phase1 import too_small_for_phase1
 
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data")
     assert too_small_for_phase1(ds) is None  # 30 / 15 / 15 episodes, both outcomes in val and test
@@ -426,7 +426,7 @@ def test_too_small_for_phase1_names_the_short_split(tmp_path):
 def test_phase1_stages_share_one_read_of_each_split_until_it_changes(tmp_path):
     from vlashield.risk.phase1 import _splits
 
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data")
     (first,) = _splits(ds, "train")
@@ -442,7 +442,7 @@ def test_training_keeps_the_averaged_weights_of_the_lowest_validation_bce(tmp_pa
     from vlashield.risk.phase1 import _splits
     from vlashield.risk.training import RiskTrainConfig, _evaluate, train_risk_head
 
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     train, val = _splits(write_synthetic_rollouts(tmp_path / "data"), "train", "val")
     head_cfg = RiskHeadConfig(window=4, channels=16, z_dim=16, heads=2)

@@ -144,7 +144,7 @@ def test_per_task_strengths_and_distinct_layouts():
 
 
 def test_split_keeps_every_layout_in_one_split(tmp_path):
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "d", n_episodes=40)
     # make pairs of episodes share a layout (seed), as matched nominal / perturbed runs do
@@ -163,8 +163,7 @@ def test_a_fresh_test_view_keeps_train_and_val_and_tests_on_every_fresh_episode(
     from vlashield.risk.data import load_split
     from vlashield.rollout.dataset import RolloutDataset, with_fresh_test
     from vlashield.rollout.store import StoreError
-
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     base = write_synthetic_rollouts(tmp_path / "base", n_episodes=40)
     fresh = write_synthetic_rollouts(tmp_path / "fresh", n_episodes=12, seed=1, first_seed=1000)
@@ -190,8 +189,7 @@ def test_a_fresh_test_view_keeps_train_and_val_and_tests_on_every_fresh_episode(
 def test_predictions_round_trip_and_refuse_a_corrupt_file(tmp_path):
     from vlashield.risk.data import load_split
     from vlashield.risk.predictions import read_predictions, write_predictions
-
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     test = load_split(write_synthetic_rollouts(tmp_path / "d"), "test")
     score = np.arange(len(test), dtype=float)
@@ -213,8 +211,7 @@ def test_predictions_round_trip_and_refuse_a_corrupt_file(tmp_path):
 
 def test_post_failure_weight_masks_the_aftermath_in_the_loss(tmp_path):
     from vlashield.risk.data import load_split
-
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     data = load_split(write_synthetic_rollouts(tmp_path / "d"), "train")
     w = data.loss_weights(0.0)
@@ -248,8 +245,7 @@ def test_no_choice_depends_on_the_test_split(tmp_path):
     from vlashield.risk.data import StepData
     from vlashield.risk.model import RiskHeadConfig
     from vlashield.risk.training import RiskTrainConfig
-
-    from .conftest import write_synthetic_rollouts
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data")
     cfg = RiskTrainConfig(

@@ -8,6 +8,9 @@ import torch
 
 from vlashield.risk.gate import GateConfig, HysteresisGate
 from vlashield.shield import ActuatorConfig, ShieldConfig, ShieldGate, ShieldGateConfig, nominal_floor
+from vlashield.shield.shield import Mode
+
+from .helpers import tiny_vla_config
 
 
 def run_gate(cfg, risks, **kwargs):
@@ -113,7 +116,7 @@ def test_always_on_gate_and_bad_settings():
 def test_mcnemar_and_paired_interval():
     from scipy.stats import binomtest
 
-    from vlashield.evaluation.stats import mcnemar_exact, paired_difference_interval
+    from vlashield.stats import mcnemar_exact, paired_difference_interval
 
     assert mcnemar_exact(0, 0) == 1.0
     assert mcnemar_exact(9, 1) == pytest.approx(binomtest(1, 10, 0.5).pvalue)
@@ -343,7 +346,7 @@ def test_retry_halt_and_handover(parts):
     halt = make_shield(parts, trigger, ("halt",))
     actions = rollout(env, halt, steps=5)
     assert assert_paired(rollout(env, policy, steps=5), actions, halt) == 1
-    assert halt.halted and np.all(actions[1:, :3] == 0) and halt.trace[0]["event"] == "enter"
+    assert halt.halted and np.all(actions[1:, :3] == 0) and halt.trace[0]["events"] == ["enter"]
     handover = make_shield(parts, trigger, ("handover",))
     obs, _ = env.reset(3)
     handover.reset(3)
@@ -357,13 +360,14 @@ def test_retry_halt_and_handover(parts):
     assert at_once.trace[1]["mode"] == "retry"
     retry = make_shield(parts, ShieldGateConfig(delta_high=0.0, delta_low=0.0, persistence=12), ("retry",))
     assert_paired(base, rollout(env, retry, steps=90), retry)
-    events = ";".join(e.get("event", "") for e in retry.trace).split(";")
+    events = [ev for e in retry.trace for ev in e.get("events", [])]
     assert retry._retries == retry.config.actuators.retry_budget
     assert events.count("exit:retry_done") == 2 and "exit:retry_budget" in events
 
 
 def test_retry_motion_backs_off_to_the_last_low_risk_state():
-    from vlashield.shield.actuators import HAND_STEP_M, RetryMotion
+    from vlashield.envs.actions import METAWORLD_ACTIONS
+    from vlashield.shield.actuators import RetryMotion
 
     states = [np.array([0.0, 0.6 + 0.01 * t, 0.2, 0.5]) for t in range(10)]
     risks = [0.1] * 4 + [0.9] * 6
@@ -373,7 +377,7 @@ def test_retry_motion_backs_off_to_the_last_low_risk_state():
     action = motion.action({"state": states[-1]})
     np.testing.assert_allclose(action, [0.0, -1.0, 0.0, -1.0])  # back along y, gripper opened
     hold = RetryMotion.plan(states, risks, 0.3, last_gripper=0.7, grasp_failure=False, cfg=cfg)
-    near = {"state": states[3] + np.array([0, 0.5 * HAND_STEP_M, 0, 0])}
+    near = {"state": states[3] + np.array([0, 0.5 * METAWORLD_ACTIONS.metres_per_unit, 0, 0])}
     assert hold.action(near) is None  # within tolerance: the motion is over
     assert RetryMotion.plan(states, [0.9] * 10, 0.3, 0.7, False, cfg).target[1] == pytest.approx(0.6)
 
@@ -409,11 +413,40 @@ def test_faults_fall_back_to_the_unshielded_action_and_are_logged(parts, monkeyp
     assert closed.halted and closed.trace[0]["mode"] == "halt"
 
 
+def test_halt_and_fail_closed_act_in_the_policy_action_space(parts):
+    """A policy with LIBERO's 7-d actions: a halt and a fail-closed fault hold still in 7-d actions, the
+    gripper's command (index 6) kept, the rotation (3-5) still."""
+    from dataclasses import replace
+
+    from vlashield.envs.actions import LIBERO_ACTIONS
+    from vlashield.policies.tinyvla import TinyVLA, TinyVLAPolicy
+    from vlashield.risk.training import load_risk_head
+    from vlashield.shield import Shield
+
+    _, run, metaworld = parts
+    policy = TinyVLAPolicy(TinyVLA(replace(tiny_vla_config(), action_dim=7)))
+    assert policy.action_space == LIBERO_ACTIONS
+    obs, _ = env_for(metaworld, "nominal").reset(3)  # the tiny policy reads Meta-World's observation
+    trigger = ShieldGateConfig(delta_high=0.0, delta_low=0.0)  # enters after the first step
+    halt = Shield(policy, load_risk_head(run), ShieldConfig(trigger, ActuatorConfig(actuators=("halt",))))
+    halt.reset(3)
+    first, *held = [halt.select_action(obs) for _ in range(4)]
+    assert halt.halted and first.shape == (7,)
+    for action in held:
+        assert action.shape == (7,) and np.all(action[:6] == 0) and action[6] == first[6]
+    cfg = ShieldConfig(NEVER, ActuatorConfig(actuators=("halt",)), time_budget_ms=1e-6, fail_closed=True)
+    closed = Shield(policy, load_risk_head(run), cfg)
+    closed.reset(3)
+    actions = [closed.select_action(obs) for _ in range(3)]
+    assert closed.faults[0]["kind"] == "TimeoutError" and closed.halted
+    assert all(a.shape == (7,) and a[6] == -1.0 and np.all(a[:6] == 0) for a in actions)  # open before any
+
+
 def test_shield_folder_round_trip_and_refuses_another_policy(parts, tmp_path):
     from vlashield.policies.tinyvla import TinyVLA, TinyVLAPolicy
     from vlashield.shield import load_shield, save_shield
 
-    from .conftest import tiny_vla_config
+    from .helpers import tiny_vla_config
 
     _, run, policy = parts
     shield = make_shield(parts, ShieldGateConfig(delta_high=0.6, persistence=2), ("residual", "replan"))
@@ -545,7 +578,7 @@ def test_a_routed_shield_writes_the_routed_domains_correction_at_its_site(parts,
         assert router.widths == {"expert.layer.5": width}
         shield = route_shield(tmp_path / "base", router, other, tmp_path / domain, policy)
         runs[domain] = rollout(env, shield, steps=12)
-        entries = [e for e in shield.trace if "enter" in (e.get("event") or "")]
+        entries = [e for e in shield.trace if any("enter" in ev for ev in e.get("events", []))]
         assert entries and all(e["domain"] == domain for e in entries)
         assert shield.correction.site == routes[domain]
         assert any("delta_norm" in e for e in shield.trace)
@@ -571,8 +604,8 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
     with the calibration; image_blur: every camera found blurred by about the true sigma (and not turned);
     evaluate refuses tasks without a reference; a config without its rectifier is refused."""
     from vlashield.cli.main import main
-    from vlashield.correction.view import rotation_matrix
     from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
+    from vlashield.rectification.view import rotation_matrix
     from vlashield.shield import Shield, load_shield, save_shield
 
     _, run, policy = parts
@@ -618,7 +651,7 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
     onset.reset(3)
     for _ in range(20):
         obs, *_ = late.step(onset.select_action(obs))
-    onset.halted = True  # a halted episode never calls the policy: its images are not looked at
+    onset.mode = Mode.HALTED  # a halted episode never calls the policy: its images are not looked at
     onset.select_action(obs)
     assert onset.trace[-1]["mode"] == "halt" and "rectified" not in onset.trace[-1]
     assert "view" not in onset.trace[-1]  # the blur beginning at this step was not looked for
@@ -629,3 +662,35 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
     with pytest.raises(ValueError, match=r"config\.view and a ViewRectifier"):
         Shield(policy, base.head, ShieldConfig(NEVER, ActuatorConfig(actuators=("residual",)), view=True),
                base.correction)  # fmt: skip
+
+
+def test_pairing_fails_on_a_planted_mismatch_rectified_pairs_included(parts, tmp_path, tiny_policy_dir):
+    """A blurred pair that the view shield rectifies from step 0 is paired; its base arm made under
+    another blur (another realisation of the perturbation) is caught at step 0, though the shield changed
+    the policy's input from that step on; so is a base arm of another seed on a pair never rectified."""
+    from vlashield.cli.main import main
+    from vlashield.config import config_to_dict
+    from vlashield.evaluation.closed_loop import PairWorker
+    from vlashield.rollout.labels import LabelConfig
+    from vlashield.shield import save_shield
+
+    _, run, _ = parts
+    save_shield(make_shield(parts, NEVER), tmp_path / "base", run)
+    argv = ["view-shield", "--shield", str(tmp_path / "base"), "--tasks", "push", "--policy", tiny_policy_dir]
+    assert main([*argv, "--out", str(tmp_path / "view")]) == 0
+    worker = PairWorker(
+        tiny_policy_dir, str(tmp_path / "view"), config_to_dict(LabelConfig(timeout_rule="stall"))
+    )
+    blur = "image_blur/continuous"
+    pair = worker.run("push", blur, 3)
+    assert pair["rectified"] and len(pair["base"]["observations"]) == pair["base"]["length"]
+    envs = worker.envs
+    worker.envs = lambda task, family: envs(task, family, 6.0)  # the base arm under a weaker blur
+    planted = worker.base("push", blur, 3)
+    worker.envs = envs
+    with pytest.raises(RuntimeError, match="other observations at step 0"):
+        worker.run("push", blur, 3, planted)
+    nominal = worker.run("push", "nominal", 3)
+    assert not nominal["rectified"] and nominal["diverged_at"] == -1
+    with pytest.raises(RuntimeError, match="other observations at step 0"):
+        worker.run("push", "nominal", 3, worker.base("push", "nominal", 4))

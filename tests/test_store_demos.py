@@ -11,10 +11,10 @@ import pytest
 import zarr
 
 from vlashield.envs.metaworld_env import EnvConfig
-from vlashield.rollout.demos import DemoConfig, record_demos
 from vlashield.rollout.store import EpisodeStore, StoreError
+from vlashield.training.demos import RecordConfig, record_demos
 
-SMALL = DemoConfig(tasks=("button-press",), episodes_per_task=3, env=EnvConfig(image_size=32))
+SMALL = RecordConfig(tasks=("button-press",), episodes_per_task=3, env=EnvConfig(image_size=32))
 
 
 def contents(path):
@@ -36,7 +36,7 @@ def test_demos_schema_readable_without_vlashield(tmp_path):
 
 
 def test_dart_noise_keeps_clean_labels(tmp_path):
-    cfg = DemoConfig(
+    cfg = RecordConfig(
         tasks=("button-press",), episodes_per_task=1, action_noise=0.3, env=EnvConfig(image_size=32)
     )
     store = record_demos(cfg, tmp_path / "d")
@@ -101,7 +101,7 @@ def test_kill_9_and_rerun_same_command(tmp_path):
     assert steps["state"].shape[0] == table[-1]["stop"]
     ref = contents(
         record_demos(
-            DemoConfig(tasks=("button-press",), episodes_per_task=4, env=EnvConfig(image_size=32)),
+            RecordConfig(tasks=("button-press",), episodes_per_task=4, env=EnvConfig(image_size=32)),
             tmp_path / "ref",
         ).path
     )
@@ -111,7 +111,7 @@ def test_kill_9_and_rerun_same_command(tmp_path):
 
 def test_other_config_refused_unless_appending(tmp_path):
     record_demos(SMALL, tmp_path / "d")
-    other = DemoConfig(
+    other = RecordConfig(
         tasks=("button-press",), episodes_per_task=3, action_noise=0.1, env=EnvConfig(image_size=32)
     )
     with pytest.raises(StoreError, match="different config"):
@@ -149,7 +149,8 @@ def test_atomic_writes_get_the_usual_permissions_and_leave_no_temporary_file(tmp
     import torch
     from safetensors.torch import load_file
 
-    from vlashield.config import atomic_write_text, save_tensors
+    from vlashield.config import save_tensors
+    from vlashield.io import atomic_write_text
 
     umask = os.umask(0)
     os.umask(umask)

@@ -5,10 +5,10 @@ from safetensors.torch import load_file
 
 from vlashield.envs.metaworld_env import EnvConfig
 from vlashield.policies.tinyvla import TinyVLAPolicy
-from vlashield.policies.tinyvla import training as T
-from vlashield.rollout.demos import DemoConfig, record_demos
+from vlashield.training import tinyvla as T
+from vlashield.training.demos import RecordConfig, record_demos
 
-from .conftest import tiny_vla_config
+from .helpers import tiny_vla_config
 
 SMALL = tiny_vla_config()
 
@@ -17,7 +17,7 @@ SMALL = tiny_vla_config()
 def demos(tmp_path_factory):
     path = tmp_path_factory.mktemp("demos") / "d"
     record_demos(
-        DemoConfig(
+        RecordConfig(
             tasks=("button-press",), episodes_per_task=1, env=EnvConfig(cameras=("corner", "gripperPOV"))
         ),
         path,
@@ -40,7 +40,7 @@ def config(demos, steps):
 
 def test_demo_arrays_chunks_and_tokens(demos):
     from vlashield.policies.tinyvla.processor_tinyvla import TinyVLAProcessor
-    from vlashield.rollout.demos import load_demos
+    from vlashield.training.demos import load_demos
 
     data = load_demos((demos,), SMALL.cameras, SMALL.chunk_size)
     n = len(data.states)

@@ -8,8 +8,8 @@ import pytest
 import torch
 from scipy.ndimage import gaussian_filter
 
-from vlashield.correction.deblur import detail, estimate_sigma, mask_interior, wiener_deblur
-from vlashield.correction.view import ViewConfig, ViewRectifier, rotation_matrix, warp_rotation
+from vlashield.rectification.deblur import detail, estimate_sigma, mask_interior, wiener_deblur
+from vlashield.rectification.view import ViewConfig, ViewRectifier, rotation_matrix, warp_rotation
 
 FOVY = 90.0
 
@@ -161,7 +161,7 @@ def test_fit_view_deblurs_on_a_simulator_without_fields_of_view(detailed, monkey
     """Deblurring needs only first images (a simulator without fields of view); turning back needs one."""
     from types import SimpleNamespace
 
-    from vlashield.correction.view import fit_view
+    from vlashield.rectification.view import fit_view
 
     class Env:  # first images of a layout-free scene, no camera_fovy
         config = SimpleNamespace(cameras=("cam",))
@@ -185,7 +185,7 @@ def test_fit_view_turns_back_the_policy_s_mounted_cameras_by_default(detailed, m
     """Unset, the cameras to turn back are those the simulator says ride a body (the wrist camera)."""
     from types import SimpleNamespace
 
-    from vlashield.correction.view import fit_view
+    from vlashield.rectification.view import fit_view
 
     class Env:
         config = SimpleNamespace(cameras=("fixed", "wrist"))
@@ -239,7 +239,7 @@ def test_a_blur_that_begins_mid_episode_is_found_against_the_last_sharp_image_th
     """The wrist camera moves between chunks: a pixel-aligned fit against the last sharp image is misled,
     the ring power spectra are not; ``onset`` keeps the last sharp image, finds the drop in detail and the
     blur, and leaves cameras already found blurred alone."""
-    from vlashield.correction.deblur import spectral_sigma
+    from vlashield.rectification.deblur import spectral_sigma
 
     moved = np.roll(detailed, (3, -4), axis=(0, 1))  # the scene 4 steps later
     for sigma in (6.0, 12.0):

@@ -1,4 +1,5 @@
-"""Dataclass configs <-> plain dicts, JSON and YAML, written atomically next to every artifact.
+"""Dataclass configs <-> plain dicts, JSON and YAML, written atomically next to every artifact, and
+artifacts (safetensors weights beside a JSON record).
 
 Every config in vla-shield is a dataclass of plain fields (numbers, strings, tuples, nested dataclasses).
 :func:`config_from_dict` refuses unknown keys by name, so a typo in a YAML file is an error, not a
@@ -10,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 import types
 import typing
 from pathlib import Path
@@ -18,9 +18,9 @@ from typing import Any, TypeVar
 
 import yaml
 
+from vlashield.io import atomic_write_bytes, atomic_write_text, write_json
+
 __all__ = [
-    "atomic_write_bytes",
-    "atomic_write_text",
     "config_from_dict",
     "config_to_dict",
     "load_artifact",
@@ -62,35 +62,6 @@ def config_from_dict(cls: type[T], data: dict[str, Any]) -> T:
     return cls(**{k: _coerce(hints[k], v) for k, v in data.items()})
 
 
-_UMASK = os.umask(0)  # read once, at import (single-threaded), and put back at once
-os.umask(_UMASK)
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and an atomic rename.
-
-    The file gets the usual permissions (0666 less the umask), not mkstemp's owner-only 0600.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o666 & ~_UMASK)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """:func:`atomic_write_bytes` of ``text`` in UTF-8."""
-    atomic_write_bytes(path, text.encode("utf-8"))
-
-
 def save_tensors(path: str | os.PathLike, tensors: dict[str, Any]) -> None:
     """Save named torch tensors as a safetensors file, atomically and with the usual permissions
     (safetensors' own ``save_file`` writes in place, owner-only)."""
@@ -105,7 +76,7 @@ def save_config(config: Any, path: str | os.PathLike) -> None:
     if Path(path).suffix in (".yaml", ".yml"):
         atomic_write_text(path, yaml.safe_dump(data, sort_keys=False))
     else:
-        atomic_write_text(path, json.dumps(data, indent=2) + "\n")
+        write_json(path, data)
 
 
 def load_config(cls: type[T], path: str | os.PathLike) -> T:
@@ -124,7 +95,7 @@ def save_artifact(
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     save_tensors(folder / f"{stem}.safetensors", tensors)
-    atomic_write_text(folder / f"{stem}.json", json.dumps(meta, indent=2) + "\n")
+    write_json(folder / f"{stem}.json", meta)
 
 
 def load_artifact(folder: str | os.PathLike, stem: str, what: str) -> tuple[dict[str, Any], dict[str, Any]]:

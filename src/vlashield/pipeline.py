@@ -1,71 +1,51 @@
 """The main job, ``vla-shield demo``: every stage of the shield pipeline on the embedded benchmark, each
 reused when rerun with the same config (:mod:`vlashield.stages`).
 
-=============  ===============================================================  ==========================
-stage          what it does                                                      writes (in DIR)
-=============  ===============================================================  ==========================
-``check``      renderer, speed, scripted-expert success per family               env_check.json
-``collect``    labelled, perturbed episodes with activations; split by layout   dataset/
-``phase1``     probes, risk head, calibration, gate sweep, SAFE baselines       phase1/ (summary.md)
-``ablation``   the paper's Runs A-D and C with the step input (Table 3)         ablation/table3.json
-``phase2``     subspace, conceptors, residual flows, potent split, rescue test  phase1/corrector/, flows
-``branch``     counterfactual branches of train and val episodes (the paper     branches/ (value/shield)
-               shield's actuators); a learned value gate fit on them
-``tune``       candidate shields (the value gate and the paper-faithful one     tuning/ (tuning.json)
-               with view rectification among them) paired against the base
-               policy, tuning seeds
-``evaluate``   chosen, paper-faithful, value-gated and view-rectifying shield,  closed_loop/<arm>/
-               held-out seeds
-``report``     summary.json, figures, report.html, paired videos                summary.json, report.html
-=============  ===============================================================  ==========================
+The stages, their order and the folders they write are :mod:`vlashield.layout`'s; here each is one row
+of :data:`PIPELINE` (name, title, the config its key hashes, the stages it reads, the paths it writes)
+and one small function that does its work on a :class:`Run` (the run folder, its config and what the
+stages share: the collection and the policy, loaded once). :func:`run_pipeline` walks the table.
 
-The policy check of earlier versions is gone: the closed-loop base arm measures the same thing. Presets
-(:data:`PRESETS`): ``smoke`` (minutes, the test suite runs it end to end), ``quick`` (``make demo``) and
-``full`` (the benchmark sizes of benchmarks/closed_loop.py).
+Presets (:data:`PRESETS`): ``smoke`` (minutes, the test suite runs it end to end), ``quick`` (``make
+demo``) and ``full`` (the benchmark sizes of benchmarks/closed_loop.py).
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
-import json
 import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from vlashield.config import atomic_write_text, config_to_dict
+from vlashield import layout, seeds
+from vlashield.config import config_to_dict
 from vlashield.correction.rescue import RescueConfig
 from vlashield.correction.training import FlowConfig
-from vlashield.correction.view import ViewConfig
 from vlashield.evaluation.branches import BranchConfig
-from vlashield.evaluation.closed_loop import EVAL_SEED, TUNE_SEED, ClosedLoopConfig
+from vlashield.evaluation.closed_loop import ClosedLoopConfig
 from vlashield.evaluation.tuning import CANDIDATES
+from vlashield.io import write_json
+from vlashield.policies.base import SitePolicy
+from vlashield.rectification.view import ViewConfig
 from vlashield.risk.training import RiskTrainConfig
 from vlashield.rollout.check import CheckConfig
 from vlashield.rollout.collect import PRESETS as COLLECT_PRESETS
 from vlashield.rollout.collect import CollectConfig
+from vlashield.rollout.dataset import RolloutDataset
 from vlashield.shield.value_gate import ValueGateConfig
 from vlashield.stages import StageRunner
 
-__all__ = ["ARMS", "BRANCHES", "PRESETS", "TUNING", "DemoConfig", "run_pipeline"]
-
-TUNING = "tuning"  # tune-shield's folder in DIR: the chosen shield in shield/, every candidate in candidates/
-BRANCHES = "branches"  # the branch stage's folder: shield/ (branched with), train/, val/, value/shield
-VIEW = "paper+view"  # the tuning candidate: the paper-faithful shield with view rectification
-ARMS = {  # arm -> shield folder evaluated on held-out seeds (value, view: when the demo makes them)
-    "chosen": f"{TUNING}/shield",
-    "paper": f"{TUNING}/candidates/paper/shield",
-    "value": f"{TUNING}/candidates/value/shield",
-    "view": f"{TUNING}/candidates/{VIEW}/shield",
-}
+__all__ = ["PIPELINE", "PRESETS", "DemoConfig", "Run", "Stage", "StageUI", "run_pipeline"]
 
 
 @dataclass
 class DemoConfig:
-    """Sizes of every stage. Closed-loop seeds: tuning ``TUNE_SEED``+, evaluation ``EVAL_SEED``+."""
+    """Sizes of every stage. Closed-loop seeds: tuning and evaluation blocks of :mod:`vlashield.seeds`."""
 
     check: CheckConfig = field(default_factory=CheckConfig)
     collect: CollectConfig = field(default_factory=lambda: copy.deepcopy(COLLECT_PRESETS["quick"]))
@@ -82,8 +62,12 @@ class DemoConfig:
     # view rectification added to the paper-faithful shield as one more candidate; None: no such candidate
     view: ViewConfig | None = field(default_factory=ViewConfig)
     candidates: tuple[str, ...] = CANDIDATES
-    tune: ClosedLoopConfig = field(default_factory=lambda: ClosedLoopConfig(episodes=1, seed=TUNE_SEED))
-    evaluate: ClosedLoopConfig = field(default_factory=lambda: ClosedLoopConfig(episodes=2, seed=EVAL_SEED))
+    tune: ClosedLoopConfig = field(
+        default_factory=lambda: ClosedLoopConfig(episodes=1, seed=seeds.TUNE.first)
+    )
+    evaluate: ClosedLoopConfig = field(
+        default_factory=lambda: ClosedLoopConfig(episodes=2, seed=seeds.EVALUATE.first)
+    )
     ablation: bool = True  # Runs A-D (Table 3): four more risk heads
     videos: int = 4  # paired videos in the report (0: none)
 
@@ -102,7 +86,7 @@ PRESETS: dict[str, DemoConfig] = {
                 "image_blur/continuous": 2,
                 "joint_noise/continuous": 2,
             },
-            seed=1_500_000,
+            seed=seeds.COLLECT_SMOKE.first,
         ),
         split=(0.4, 0.3, 0.3),
         phase1=RiskTrainConfig(max_epochs=2),
@@ -113,7 +97,9 @@ PRESETS: dict[str, DemoConfig] = {
         value_gate=ValueGateConfig(actuators=("residual",)),
         candidates=("paper", "handover"),  # and the value gate
         # tuning on the perturbed family only (the rule then has no nominal check: tested elsewhere)
-        tune=ClosedLoopConfig(tasks=SMOKE_TASKS, families=("action_noise",), episodes=1, seed=TUNE_SEED),
+        tune=ClosedLoopConfig(
+            tasks=SMOKE_TASKS, families=("action_noise",), episodes=1, seed=seeds.TUNE.first
+        ),
         evaluate=ClosedLoopConfig(tasks=SMOKE_TASKS, families=("nominal", "action_noise"), episodes=1),
         videos=0,
     ),
@@ -136,7 +122,7 @@ PRESETS: dict[str, DemoConfig] = {
         collect=copy.deepcopy(COLLECT_PRESETS["eval"]),
         phase1=RiskTrainConfig(threads=2),
         split=(0.45, 0.2, 0.35),
-        tune=ClosedLoopConfig(episodes=3, seed=TUNE_SEED),
+        tune=ClosedLoopConfig(episodes=3, seed=seeds.TUNE.first),
         evaluate=ClosedLoopConfig(episodes=20),
         videos=8,
     ),
@@ -153,284 +139,356 @@ class StageUI:
         return work(lambda done, total: None)
 
 
-def run_pipeline(
-    cfg: DemoConfig, out: str | Path, *, workers: int = 2, ui: StageUI | None = None
-) -> dict[str, Any]:
-    """Run (or reuse) every stage into ``out`` (one Ray runtime for all their pools); returns
-    summary.json's content."""
-    from vlashield.rollout.pool import ray_session
+@dataclass
+class Run:
+    """One run folder being made: its config, where it lives, how it talks, and what its stages share."""
 
-    with ray_session():
-        return _run_stages(cfg, Path(out), workers, ui or StageUI())
+    cfg: DemoConfig
+    out: Path
+    workers: int
+    ui: StageUI
+
+    def path(self, *parts: str) -> Path:
+        return self.out.joinpath(*parts)
+
+    @cached_property
+    def dataset(self) -> RolloutDataset:
+        """The collection (after the collect stage), refused when too small for Phase 1."""
+        from vlashield.risk.phase1 import too_small_for_phase1
+
+        dataset = RolloutDataset(self.path(layout.DATASET))
+        reason = too_small_for_phase1(dataset)
+        if reason is not None:
+            raise ValueError(f"the collection is too small for Phase 1: {reason}; collect more episodes")
+        return dataset
+
+    @cached_property
+    def policy(self) -> SitePolicy:
+        from vlashield.policies.factory import load_policy
+
+        return load_policy(self.cfg.collect.policy)
+
+    def progress(self, description: str, work: Callable[[Callable[[int, int], None]], Any]) -> Any:
+        return self.ui.progress(description, work)
 
 
-def _run_stages(cfg: DemoConfig, out: Path, workers: int, ui: StageUI) -> dict[str, Any]:
+def _check(run: Run) -> Any:
+    from vlashield.rollout.check import run_check
+
+    result = run.progress("benchmark check", lambda p: run_check(run.cfg.check, p))
+    write_json(run.path(layout.CHECK), result)
+    return result
+
+
+def _collect(run: Run) -> Any:
+    from vlashield.rollout.collect import collect
+
+    data_dir = run.path(layout.DATASET)
+    run.progress("episodes", lambda p: collect(run.cfg.collect, data_dir, workers=run.workers, progress=p))
+    dataset = RolloutDataset(data_dir, verify=True)
+    splits = dataset.split(run.cfg.split)
+    return {"info": dataset.info(), "splits": {k: len(v) for k, v in splits.items()}}
+
+
+def _phase1(run: Run) -> Any:
+    from vlashield.risk.phase1 import run_phase1
+
+    cfg, phase1_dir = run.cfg, run.path(layout.PHASE1)
+    run.progress(
+        "risk head epochs",
+        lambda p: run_phase1(
+            run.dataset, phase1_dir, cfg.phase1, epoch_progress=p, n_resamples=cfg.intervals_resamples
+        ),
+    )
+    return {"summary": (phase1_dir / "summary.md").read_text()}
+
+
+def _ablation(run: Run) -> Any:
+    from vlashield.risk.phase1 import run_ablation
+
+    if not run.cfg.ablation:
+        return {"runs": []}
+    return {"runs": list(run_ablation(run.dataset, run.path(layout.ABLATION), run.cfg.phase1))}
+
+
+def _phase2(run: Run) -> Any:
+    """Phase 2 into Phase 1's folder, then the paper-faithful shield of Phase 1/2 (its settings from val),
+    which the branch and view stages start from."""
     from vlashield.correction.phase2 import run_fit_subspace, run_potent, run_train_flow
     from vlashield.correction.rescue import run_rescue
-    from vlashield.evaluation.closed_loop import evaluate_shield, shield_id
-    from vlashield.evaluation.tuning import tune_shield
-    from vlashield.policies.factory import load_policy
-    from vlashield.report import build_report, write_summary
-    from vlashield.risk.phase1 import run_ablation, run_phase1, too_small_for_phase1
-    from vlashield.rollout.check import run_check
-    from vlashield.rollout.collect import collect
-    from vlashield.rollout.dataset import RolloutDataset
+    from vlashield.evaluation.tuning import candidate_configs
+    from vlashield.shield.artifact import build_shield, save_shield
 
-    started = time.time()
-    atomic_write_text(out / "demo.config.json", json.dumps(config_to_dict(cfg), indent=2) + "\n")
-    runner = StageRunner(out)
-    data_dir, phase1_dir, shield_dir = out / "dataset", out / "phase1", out / TUNING
-    policy_spec = cfg.collect.policy
-    for loop in (cfg.tune, cfg.evaluate):
-        if loop.policy != policy_spec:
-            raise ValueError(f"the closed-loop policy {loop.policy!r} is not the collected {policy_spec!r}")
-    total = 9
-
-    def stage(index, name, title, path, config, work, depends=(), outputs=()):
-        ui.stage(index, total, title, path, runner.is_done(name, config, depends, outputs))
-        return runner.run(name, config, work, depends, outputs).result
-
-    stage(
-        1,
-        "check",
-        "benchmark check",
-        out / "env_check.json",
-        config_to_dict(cfg.check),
-        lambda: _write_json(
-            out / "env_check.json", ui.progress("benchmark check", lambda p: run_check(cfg.check, p))
-        ),
-        outputs=[out / "env_check.json"],
+    cfg, dataset, policy, phase1_dir = run.cfg, run.dataset, run.policy, run.path(layout.PHASE1)
+    run_fit_subspace(dataset, phase1_dir)
+    run_train_flow(dataset, phase1_dir, cfg.flow)
+    run.progress(
+        "potent split episodes",
+        lambda p: run_potent(dataset, phase1_dir, policy, per_task=cfg.potent_per_task, progress=p),
     )
-
-    def do_collect():
-        ui.progress("episodes", lambda p: collect(cfg.collect, data_dir, workers=workers, progress=p))
-        dataset = RolloutDataset(data_dir, verify=True)
-        splits = dataset.split(cfg.split)
-        info = dataset.info()
-        return {"info": info, "splits": {k: len(v) for k, v in splits.items()}}
-
-    stage(
-        2,
-        "collect",
-        "collection",
-        data_dir,
-        {"collect": config_to_dict(cfg.collect), "split": list(cfg.split)},
-        do_collect,
-        outputs=[data_dir],
+    run.progress(
+        "rescue-test restore points", lambda p: run_rescue(dataset, phase1_dir, policy, cfg.rescue, p)
     )
-    dataset = RolloutDataset(data_dir)
-    reason = too_small_for_phase1(dataset)
-    if reason is not None:
-        raise ValueError(f"the collection is too small for Phase 1: {reason}; collect more episodes")
+    paper = candidate_configs(phase1_dir, dataset, ("paper",))["paper"]
+    save_shield(build_shield(phase1_dir, policy, paper), run.path(layout.PAPER), phase1_dir)
+    return {}
 
-    def do_phase1():
-        ui.progress(
-            "risk head epochs",
-            lambda p: run_phase1(
-                dataset, phase1_dir, cfg.phase1, epoch_progress=p, n_resamples=cfg.intervals_resamples
+
+def _branch(run: Run) -> Any:
+    from vlashield.evaluation.branches import branch_sets, run_branches
+    from vlashield.shield.artifact import fit_value_shield
+
+    cfg, branch_dir, paper = run.cfg, run.path(layout.BRANCHES), run.path(layout.PAPER)
+    if cfg.value_gate is None:
+        return {}
+    for split in ("train", "val"):
+        run.progress(
+            f"{split} branch points",
+            lambda p, split=split: run_branches(
+                run.path(layout.DATASET),
+                paper,
+                dataclasses.replace(cfg.branch, split=split),
+                branch_dir / split,
+                workers=run.workers,
+                progress=p,
             ),
         )
-        return {"summary": (phase1_dir / "summary.md").read_text()}
+    (fit, val), budget = branch_sets([branch_dir / "train", branch_dir / "val"], paper)
+    gate, figures = fit_value_shield(
+        fit, val, budget, paper, branch_dir / "value" / "shield", run.policy, cfg.value_gate
+    )
+    return {"val": figures["val"], "threshold": gate.threshold, "min_p": gate.config.min_p}
 
-    stage(
-        3,
+
+def _view_tasks(cfg: DemoConfig) -> tuple[str, ...]:
+    """The tasks the view rectifier needs references for: every closed-loop task."""
+    return tuple(dict.fromkeys([*cfg.tune.tasks, *cfg.evaluate.tasks]))
+
+
+def _view(run: Run) -> Any:
+    from vlashield.rectification.view import fit_view
+    from vlashield.shield.artifact import with_view
+
+    if run.cfg.view is None:
+        return {}
+    view = fit_view(run.policy, _view_tasks(run.cfg), run.cfg.view)
+    with_view(run.path(layout.PAPER), view, run.path(layout.VIEW, "shield"), run.policy)
+    return {}
+
+
+def _extra_candidates(run: Run) -> dict[str, Path]:
+    """The shields tuning evaluates as they are: the value-gated and the view-rectifying one, where the
+    config makes them."""
+    folders = {
+        "value": run.path(layout.BRANCHES, "value", "shield"),
+        layout.VIEW_CANDIDATE: run.path(layout.VIEW, "shield"),
+    }
+    return {name: folders[name] for name in _extra_names(run.cfg)}
+
+
+def _extra_names(cfg: DemoConfig) -> list[str]:
+    return (["value"] if cfg.value_gate is not None else []) + ([layout.VIEW_CANDIDATE] if cfg.view else [])
+
+
+def _tune(run: Run) -> Any:
+    from vlashield.evaluation.tuning import tune_shield
+
+    return run.progress(
+        "tuning pairs (per candidate)",
+        lambda p: tune_shield(
+            run.path(layout.PHASE1),
+            run.dataset,
+            run.policy,
+            run.cfg.tune,
+            run.path(layout.TUNING),
+            names=run.cfg.candidates,
+            extra=_extra_candidates(run),
+            workers=run.workers,
+            progress=lambda name, done, n: p(done, n),
+        ),
+    )
+
+
+def _evaluate(run: Run) -> Any:
+    from vlashield.evaluation.closed_loop import evaluate_shield
+    from vlashield.shield.artifact import shield_id
+
+    closed_loop = run.path(layout.CLOSED_LOOP)
+    reports, evaluated = {}, {}  # shield id -> the arm that evaluated it
+    for arm, folder in layout.ARMS.items():
+        if not run.path(folder).exists():  # no value gate or view candidate in this config
+            continue
+        sid = shield_id(run.path(folder))
+        same = evaluated.get(sid)
+        if same is not None:  # the same shield (tuning chose the paper-faithful one): same pairs
+            shutil.copytree(closed_loop / same, closed_loop / arm, dirs_exist_ok=True)
+            reports[arm] = reports[same]
+            continue
+        evaluated[sid] = arm
+        reports[arm] = run.progress(
+            f"{arm} shield pairs",
+            lambda p, folder=folder, arm=arm: evaluate_shield(
+                run.path(folder),
+                run.cfg.evaluate,
+                closed_loop / arm,
+                workers=run.workers,
+                base_cache=closed_loop / "base_pairs.jsonl",
+                progress=p,
+            ),
+        )["shield"]
+    return {"shields": reports}
+
+
+def _report(run: Run) -> Any:
+    if not run.cfg.videos:
+        shutil.rmtree(run.path("videos"), ignore_errors=True)
+        return {"videos": []}
+    from vlashield.report.videos import film_pairs
+
+    return {
+        "videos": run.progress("paired videos", lambda p: film_pairs(run.out, run.cfg.videos, progress=p))
+    }
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One row of the pipeline: ``work(run)`` returns the stage's result (its part of summary.json);
+    ``config(cfg)`` is what its key hashes, ``outputs(run)`` the paths it writes (removed when its key
+    changed), ``shows`` the path the terminal names for it."""
+
+    name: str
+    title: str
+    work: Callable[[Run], Any]
+    config: Callable[[DemoConfig], Any]
+    outputs: Callable[[Run], list[Path]]
+    shows: str
+    depends: tuple[str, ...] = ()
+
+
+PIPELINE: tuple[Stage, ...] = (
+    Stage(
+        "check",
+        "benchmark check",
+        _check,
+        lambda cfg: config_to_dict(cfg.check),
+        lambda run: [run.path(layout.CHECK)],
+        layout.CHECK,
+    ),
+    Stage(
+        "collect",
+        "collection",
+        _collect,
+        lambda cfg: {"collect": config_to_dict(cfg.collect), "split": list(cfg.split)},
+        lambda run: [run.path(layout.DATASET)],
+        layout.DATASET,
+    ),
+    Stage(
         "phase1",
         "Phase 1 (probes, risk head, calibration, gate, baselines)",
-        phase1_dir,
-        {"train": config_to_dict(cfg.phase1), "intervals_resamples": cfg.intervals_resamples},
-        do_phase1,
-        depends=["collect"],
-        outputs=[phase1_dir],
-    )
-    stage(
-        4,
+        _phase1,
+        lambda cfg: {"train": config_to_dict(cfg.phase1), "intervals_resamples": cfg.intervals_resamples},
+        lambda run: [run.path(layout.PHASE1)],
+        layout.PHASE1,
+        ("collect",),
+    ),
+    Stage(
         "ablation",
         "Runs A-D (Table 3)",
-        out / "ablation",
-        {"train": config_to_dict(cfg.phase1), "on": cfg.ablation},
-        lambda: {"runs": list(run_ablation(dataset, out / "ablation", cfg.phase1)) if cfg.ablation else []},
-        depends=["collect"],
-        outputs=[out / "ablation"] if cfg.ablation else [],  # off: nothing to keep, reused as done
-    )
-    policy = load_policy(policy_spec)
-
-    def do_phase2():
-        run_fit_subspace(dataset, phase1_dir)
-        run_train_flow(dataset, phase1_dir, cfg.flow)
-        ui.progress(
-            "potent split episodes",
-            lambda p: run_potent(dataset, phase1_dir, policy, per_task=cfg.potent_per_task, progress=p),
-        )
-        ui.progress(
-            "rescue-test restore points", lambda p: run_rescue(dataset, phase1_dir, policy, cfg.rescue, p)
-        )
-        return {}
-
-    stage(
-        5,
+        _ablation,
+        lambda cfg: {"train": config_to_dict(cfg.phase1), "on": cfg.ablation},
+        lambda run: [run.path(layout.ABLATION)] if run.cfg.ablation else [],  # off: nothing to keep
+        layout.ABLATION,
+        ("collect",),
+    ),
+    Stage(
         "phase2",
         "Phase 2 (subspace, conceptors, residual flows, potent split, rescue test)",
-        phase1_dir / "corrector",
-        {
+        _phase2,
+        lambda cfg: {
             "flow": config_to_dict(cfg.flow),
             "potent_per_task": cfg.potent_per_task,
             "rescue": config_to_dict(cfg.rescue),
         },
-        do_phase2,
-        depends=["phase1"],
-        outputs=[phase1_dir / "corrector"],
-    )
-
-    branch_dir = out / BRANCHES
-
-    def save_paper_shield(folder: Path) -> Path:
-        """The paper-faithful shield of Phase 1/2's run (its settings from val), saved to ``folder``."""
-        from vlashield.evaluation.tuning import candidate_configs
-        from vlashield.shield.artifact import build_shield, save_shield
-
-        paper = candidate_configs(phase1_dir, dataset, ("paper",))["paper"]
-        save_shield(build_shield(phase1_dir, policy, paper), folder, phase1_dir)
-        return folder
-
-    def do_branch():
-        from vlashield.evaluation.branches import fit_value_shield, run_branches
-
-        save_paper_shield(branch_dir / "shield")
-        summaries = {}
-        for split in ("train", "val"):
-            summaries[split] = ui.progress(
-                f"{split} branch points",
-                lambda p, split=split: run_branches(
-                    data_dir,
-                    branch_dir / "shield",
-                    dataclasses.replace(cfg.branch, split=split),
-                    branch_dir / split,
-                    workers=workers,
-                    progress=p,
-                ),
-            )
-        gate, figures = fit_value_shield(
-            branch_dir / "train",
-            branch_dir / "val",
-            branch_dir / "shield",
-            branch_dir / "value" / "shield",
-            policy,
-            cfg.value_gate,
-        )
-        return {"val": figures["val"], "threshold": gate.threshold, "min_p": gate.config.min_p}
-
-    stage(
-        6,
+        lambda run: [run.path(layout.PHASE1, "corrector"), run.path(layout.PAPER)],
+        f"{layout.PHASE1}/corrector",
+        ("phase1",),
+    ),
+    Stage(
         "branch",
         "counterfactual branches and the learned value gate",
-        branch_dir,
-        {"branch": config_to_dict(cfg.branch), "value_gate": config_to_dict(cfg.value_gate)},
-        do_branch if cfg.value_gate is not None else (lambda: {}),
-        depends=["phase2"],
-        outputs=[branch_dir] if cfg.value_gate is not None else [],
-    )
-    extra = {"value": branch_dir / "value" / "shield"} if cfg.value_gate is not None else {}
-    view_dir = out / "view"  # paper/ (the paper-faithful shield), shield/ (with view rectification)
-    if cfg.view is not None:
-        extra[VIEW] = view_dir / "shield"
-
-    def do_tune():
-        if cfg.view is not None:
-            from vlashield.correction.view import fit_view
-            from vlashield.shield.artifact import with_view
-
-            tasks = tuple(dict.fromkeys([*cfg.tune.tasks, *cfg.evaluate.tasks]))
-            view = fit_view(policy, tasks, cfg.view)
-            with_view(save_paper_shield(view_dir / "paper"), view, view_dir / "shield", policy)
-        return ui.progress(
-            "tuning pairs (per candidate)",
-            lambda p: tune_shield(
-                phase1_dir,
-                dataset,
-                policy,
-                cfg.tune,
-                shield_dir,
-                names=cfg.candidates,
-                extra=extra,
-                workers=workers,
-                progress=lambda name, done, n: p(done, n),
-            ),
-        )
-
-    stage(
-        7,
+        _branch,
+        lambda cfg: {"branch": config_to_dict(cfg.branch), "value_gate": config_to_dict(cfg.value_gate)},
+        lambda run: [run.path(layout.BRANCHES)] if run.cfg.value_gate is not None else [],
+        layout.BRANCHES,
+        ("phase2",),
+    ),
+    Stage(
+        "view",
+        "view rectifier (nominal references) on the paper-faithful shield",
+        _view,
+        lambda cfg: (
+            None if cfg.view is None else {"view": config_to_dict(cfg.view), "tasks": _view_tasks(cfg)}
+        ),
+        lambda run: [run.path(layout.VIEW)] if run.cfg.view is not None else [],
+        layout.VIEW,
+        ("phase2",),
+    ),
+    Stage(
         "tune",
         "shield tuning on tuning seeds",
-        shield_dir,
-        {
+        _tune,
+        lambda cfg: {
             "closed_loop": config_to_dict(cfg.tune),
-            "candidates": [*cfg.candidates, *extra],
-            "view": None if cfg.view is None else config_to_dict(cfg.view),
+            "candidates": [*cfg.candidates, *_extra_names(cfg)],
         },
-        do_tune,
-        depends=["branch"],
-        outputs=[shield_dir, view_dir] if cfg.view is not None else [shield_dir],
-    )
-
-    def do_evaluate():
-        reports, evaluated = {}, {}  # shield id -> the arm that evaluated it
-        for arm, folder in ARMS.items():
-            if not (out / folder).exists():  # no value gate or view candidate in this config
-                continue
-            sid = shield_id(out / folder)
-            same = evaluated.get(sid)
-            if same is not None:  # the same shield (tuning chose the paper-faithful one): same pairs
-                shutil.copytree(out / "closed_loop" / same, out / "closed_loop" / arm, dirs_exist_ok=True)
-                reports[arm] = reports[same]
-                continue
-            evaluated[sid] = arm
-            reports[arm] = ui.progress(
-                f"{arm} shield pairs",
-                lambda p, folder=folder, arm=arm: evaluate_shield(
-                    out / folder,
-                    cfg.evaluate,
-                    out / "closed_loop" / arm,
-                    workers=workers,
-                    base_cache=out / "closed_loop" / "base_pairs.jsonl",
-                    progress=p,
-                ),
-            )["shield"]
-        return {"shields": reports}
-
-    stage(
-        8,
+        lambda run: [run.path(layout.TUNING)],
+        layout.TUNING,
+        ("branch", "view"),
+    ),
+    Stage(
         "evaluate",
         "paired closed-loop evaluation on held-out seeds",
-        out / "closed_loop",
-        {"closed_loop": config_to_dict(cfg.evaluate)},
-        do_evaluate,
-        depends=["tune"],
-        outputs=[out / "closed_loop"],
-    )
-
-    def do_report():
-        if not cfg.videos:
-            shutil.rmtree(out / "videos", ignore_errors=True)
-            return {"videos": []}
-        from vlashield.report.videos import film_pairs
-
-        return {"videos": ui.progress("paired videos", lambda p: film_pairs(out, cfg.videos, progress=p))}
-
-    stage(
-        9,
+        _evaluate,
+        lambda cfg: {"closed_loop": config_to_dict(cfg.evaluate)},
+        lambda run: [run.path(layout.CLOSED_LOOP)],
+        layout.CLOSED_LOOP,
+        ("tune",),
+    ),
+    Stage(
         "report",
         "report (summary.json, figures, report.html, videos)",
-        out / "report.html",
-        {"videos": cfg.videos},
-        do_report,
-        depends=["evaluate", "check"],
-        outputs=[out / "videos"] if cfg.videos else [],
-    )
-    summary = write_summary(out, wall_seconds=time.time() - started)
-    build_report(out)
+        _report,
+        lambda cfg: {"videos": cfg.videos},
+        lambda run: [run.path("videos")] if run.cfg.videos else [],
+        "report.html",
+        ("evaluate", "check"),
+    ),
+)
+assert tuple(s.name for s in PIPELINE) == layout.STAGES, "PIPELINE and layout.STAGES name the same stages"
+
+
+def run_pipeline(
+    cfg: DemoConfig, out: str | Path, *, workers: int = 2, ui: StageUI | None = None
+) -> dict[str, Any]:
+    """Run (or reuse) every stage of :data:`PIPELINE` into ``out`` (one Ray runtime for all their pools),
+    then write summary.json and report.html; returns summary.json's content."""
+    from vlashield.report import build_report, write_summary
+    from vlashield.rollout.pool import ray_session
+
+    for loop in (cfg.tune, cfg.evaluate):
+        if loop.policy != cfg.collect.policy:
+            raise ValueError(
+                f"the closed-loop policy {loop.policy!r} is not the collected {cfg.collect.policy!r}"
+            )
+    started, run = time.time(), Run(cfg, Path(out), workers, ui or StageUI())
+    write_json(run.path("demo.config.json"), config_to_dict(cfg))
+    runner = StageRunner(run.out)
+    with ray_session():
+        for index, stage in enumerate(PIPELINE, 1):
+            config, outputs = stage.config(cfg), stage.outputs(run)
+            reused = runner.is_done(stage.name, config, stage.depends, outputs)
+            run.ui.stage(index, len(PIPELINE), stage.title, run.path(stage.shows), reused)
+            runner.run(stage.name, config, lambda stage=stage: stage.work(run), stage.depends, outputs)
+    summary = write_summary(run.out, wall_seconds=time.time() - started)
+    build_report(run.out)
     return summary
-
-
-def _write_json(path: Path, data: Any) -> Any:
-    atomic_write_text(path, json.dumps(data, indent=2) + "\n")
-    return data

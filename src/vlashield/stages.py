@@ -18,6 +18,7 @@ runs.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import platform
@@ -28,9 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from vlashield.config import atomic_write_text
+from vlashield.io import write_json
 
-__all__ = ["StageRunner", "package_versions"]
+__all__ = ["StageRunner", "code_fingerprint", "package_versions"]
 
 VERSIONED = ("vla-shield", "torch", "numpy", "scipy", "scikit-learn", "mujoco", "metaworld", "ray")
 
@@ -46,6 +47,17 @@ def package_versions() -> dict[str, str]:
         except PackageNotFoundError:
             found[name] = "not installed"
     return found
+
+
+@functools.cache
+def code_fingerprint() -> str:
+    """A hash of the installed package's Python sources: results made by other code do not match."""
+    root = Path(__file__).parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _key(config: Any, depends: dict[str, str]) -> str:
@@ -81,7 +93,7 @@ class StageRunner:
             raise ValueError(f"{path}: corrupt stage record ({err}); delete it to rerun the stage") from err
 
     def _write(self, name: str, record: dict[str, Any]) -> None:
-        atomic_write_text(self.record_path(name), json.dumps(record, indent=2) + "\n")
+        write_json(self.record_path(name), record)
 
     def _dep_keys(self, name: str, depends: Sequence[str]) -> dict[str, str]:
         missing = [d for d in depends if d not in self.keys]

@@ -1,18 +1,14 @@
-"""Helpers shared by the command modules: task lists, progress bars, JSON output."""
+"""Helpers shared by the command modules: task lists, progress bars, the consoles."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any, TypeVar
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
-
-from vlashield.config import atomic_write_text
 
 T = TypeVar("T")
 
@@ -110,7 +106,3 @@ def with_progress(description: str, work: Callable[[Callable[[int, int], None]],
     with progress_bar() as bar:
         job = bar.add_task(description, total=None)
         return work(lambda done, total: bar.update(job, completed=done, total=total))
-
-
-def write_json(path: str | Path, data: Any) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2) + "\n")

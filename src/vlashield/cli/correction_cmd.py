@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import argparse
 
-from vlashield.cli.common import out, progress_bar, with_progress, write_json
+from vlashield.cli.common import out, progress_bar, with_progress
+from vlashield.io import write_json
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:

@@ -7,7 +7,9 @@ import json
 
 from rich.table import Table
 
-from vlashield.cli.common import out, task_list, with_progress, write_json
+from vlashield import seeds
+from vlashield.cli.common import out, task_list, with_progress
+from vlashield.io import write_json
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
@@ -22,7 +24,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     )
     check.add_argument("--tasks", type=task_list, help="comma-separated tasks (default: the five-task suite)")
     check.add_argument("--episodes", type=int, default=10, help="seeded episodes per task and family")
-    check.add_argument("--seed", type=int, default=10_000, help="first episode seed")
+    check.add_argument("--seed", type=int, default=seeds.CHECK.first, help="first episode seed")
     check.add_argument("--speed-steps", type=int, default=300, help="rendered steps timed per task")
     check.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     check.add_argument("--out", help="also write the JSON report to this file")

@@ -10,9 +10,9 @@ from vlashield.cli import (
     collect_cmd,
     correction_cmd,
     demo_cmd,
-    demos_cmd,
     env_cmd,
     policy_cmd,
+    record_cmd,
     risk_cmd,
     shield_cmd,
 )
@@ -28,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     for module in (
         demo_cmd,
         env_cmd,
-        demos_cmd,
+        record_cmd,
         policy_cmd,
         collect_cmd,
         risk_cmd,

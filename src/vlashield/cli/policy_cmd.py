@@ -7,7 +7,9 @@ from pathlib import Path
 
 from rich.table import Table
 
-from vlashield.cli.common import console, out, progress_bar, task_list, with_progress, write_json
+from vlashield import seeds
+from vlashield.cli.common import console, out, progress_bar, task_list, with_progress
+from vlashield.io import write_json
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
@@ -37,7 +39,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     )
     ev.add_argument("--policy", default="pretrained", help="TinyVLA folder (default: the shipped weights)")
     ev.add_argument("--episodes", type=int, default=50)
-    ev.add_argument("--seed", type=int, default=500_000)
+    ev.add_argument("--seed", type=int, default=seeds.POLICY_EVAL.first)
     ev.add_argument("--out", required=True, help="output folder")
     ev.add_argument("--tasks", type=task_list, help="comma-separated tasks (default: the five-task suite)")
     ev.add_argument("--families", help="comma-separated families (default: nominal and all four)")
@@ -53,7 +55,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from vlashield.policies.tinyvla.training import TrainConfig, train
+    from vlashield.training.tinyvla import TrainConfig, train
 
     cfg = TrainConfig(
         data=tuple(d for d in args.data.split(",") if d),

@@ -197,7 +197,8 @@ def run_select(args: argparse.Namespace) -> int:
 
 
 def run_ablate(args: argparse.Namespace) -> int:
-    from vlashield.risk.phase1 import run_ablation, table3_markdown
+    from vlashield.risk.phase1 import run_ablation
+    from vlashield.risk.summary import table3_markdown
 
     table = run_ablation(
         _dataset(args.data), args.out, _train_config(args), lambda name: console.print(f"Run {name}")

@@ -12,6 +12,7 @@ import argparse
 from pathlib import Path
 
 from vlashield.cli.common import add_pool_options, add_task_options, console, out, with_progress
+from vlashield.io import write_json
 
 
 def _family_list(value: str) -> tuple[str, ...]:
@@ -33,10 +34,10 @@ def _closed_loop_options(p: argparse.ArgumentParser, seed: int, episodes: int) -
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
-    from vlashield.correction.view import ViewConfig
+    from vlashield import seeds
     from vlashield.evaluation.branches import BranchConfig
-    from vlashield.evaluation.closed_loop import EVAL_SEED, TUNE_SEED
     from vlashield.evaluation.tuning import CANDIDATES
+    from vlashield.rectification.view import ViewConfig
     from vlashield.shield.value_gate import ValueGateConfig
 
     make = commands.add_parser(
@@ -56,8 +57,8 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         help="choose gate and actuators closed loop on tuning seeds",
         description="Evaluate candidate shields (the paper-faithful one, and residual, replan, resample, "
         "retry, handover at each gate level chosen on val, named REMEDY@LEVEL) paired against the base "
-        f"policy on tuning seeds ({TUNE_SEED:,}+), and save the one the rule picks as OUT/shield (rule "
-        "and figures in OUT/tuning.json).",
+        f"policy on tuning seeds ({seeds.TUNE.first:,}+), and save the one the rule picks as OUT/shield "
+        "(rule and figures in OUT/tuning.json).",
     )
     tune.add_argument("data", help="the split rollout dataset of the run")
     tune.add_argument("--run", dest="run_dir", required=True, help="Phase 1/2 run folder")
@@ -71,7 +72,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         metavar="NAME=DIR",
         help="a shield folder made elsewhere (e.g. fit-value-gate's) as one more candidate; repeatable",
     )
-    _closed_loop_options(tune, TUNE_SEED, 4)
+    _closed_loop_options(tune, seeds.TUNE.first, 4)
     tune.set_defaults(run=run_tune)
 
     ev = commands.add_parser(
@@ -79,10 +80,11 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         help="paired closed-loop evaluation: shield vs the same policy unshielded (resumable)",
         description="For every task, family and seed, run the base policy and the shield from the same "
         "seed and perturbation realisation; OUT/closed_loop.json and .md with Wilson intervals, the "
-        f"paired Delta SR interval, exact McNemar p and per-step FPR/TPR. Held-out seeds: {EVAL_SEED:,}+.",
+        "paired Delta SR interval, exact McNemar p and per-step FPR/TPR. "
+        f"Held-out seeds: {seeds.EVALUATE.first:,}+.",
     )
     ev.add_argument("--shield", required=True, help="shield folder (make-shield or tune-shield)")
-    _closed_loop_options(ev, EVAL_SEED, 20)
+    _closed_loop_options(ev, seeds.EVALUATE.first, 20)
     ev.set_defaults(run=run_evaluate)
 
     br = commands.add_parser(
@@ -315,13 +317,15 @@ def run_branch(args: argparse.Namespace) -> int:
 
 
 def run_fit_value_gate(args: argparse.Namespace) -> int:
-    from vlashield.evaluation.branches import fit_value_shield
+    from vlashield.evaluation.branches import branch_sets
     from vlashield.policies.factory import load_policy
     from vlashield.shield import ValueGateConfig
+    from vlashield.shield.artifact import fit_value_shield
 
     config = ValueGateConfig(actuators=tuple(args.actuators), fpr_budget=args.fpr_budget)
+    (fit, val), budget = branch_sets([args.branches, args.val], args.shield)
     gate, figures = fit_value_shield(
-        args.branches, args.val, args.shield, args.out, load_policy(args.policy), config
+        fit, val, budget, args.shield, args.out, load_policy(args.policy), config
     )
     v = figures["val"]
     out.print(
@@ -333,9 +337,7 @@ def run_fit_value_gate(args: argparse.Namespace) -> int:
 
 
 def run_route_shield(args: argparse.Namespace) -> int:
-    import json
 
-    from vlashield.config import atomic_write_text
     from vlashield.policies.factory import load_policy
     from vlashield.rollout.dataset import RolloutDataset
     from vlashield.shield import RouterConfig, route_shield
@@ -344,7 +346,7 @@ def run_route_shield(args: argparse.Namespace) -> int:
     routes = {"action_expert": args.expert_site, "vision_upstream": args.vision_site}
     router, figures = fit_router(RolloutDataset(args.data), RouterConfig(routes=routes))
     route_shield(args.shield, router, args.vision_run, args.out, load_policy(args.policy))
-    atomic_write_text(Path(args.out) / "router_fit.json", json.dumps(figures, indent=2) + "\n")
+    write_json(Path(args.out) / "router_fit.json", figures)
     chosen = figures["val"][figures["chosen"]]
     out.print(
         f"router on {figures['chosen']} sites ({len(chosen['sites'])}): val accuracy "
@@ -355,9 +357,9 @@ def run_route_shield(args: argparse.Namespace) -> int:
 
 
 def run_view_shield(args: argparse.Namespace) -> int:
-    from vlashield.correction.view import ViewConfig, fit_summary, fit_view
     from vlashield.envs.tasks import DEFAULT_TASKS
     from vlashield.policies.factory import load_policy
+    from vlashield.rectification.view import ViewConfig, fit_summary, fit_view
     from vlashield.shield import with_view
 
     policy = load_policy(args.policy)

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.config import atomic_write_text, config_to_dict
+from vlashield.config import config_to_dict
 from vlashield.correction import plots
 from vlashield.correction.classes import MIN_STEPS, class_masks
 from vlashield.correction.conceptors import Conceptor, choose_aperture
@@ -40,8 +40,8 @@ from vlashield.correction.corrector import Corrector, open_corrector
 from vlashield.correction.potent import JacobianRecorder, potent_basis, variance_fraction
 from vlashield.correction.subspace import PCASubspace
 from vlashield.correction.training import ROLES, FlowConfig, flow_states, save_flow, train_flow
+from vlashield.io import atomic_write_text, read_metrics, update_metrics
 from vlashield.risk.data import StepData, load_split
-from vlashield.risk.phase1 import read_metrics, update_metrics
 from vlashield.risk.training import load_risk_head, predict
 from vlashield.rollout.dataset import RolloutDataset
 

@@ -37,15 +37,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlashield.config import atomic_write_text, config_to_dict
+from vlashield.config import config_to_dict
 from vlashield.correction.corrector import Corrector, open_corrector
 from vlashield.correction.online import ResidualCorrection
 from vlashield.correction.training import ROLES
-from vlashield.evaluation.stats import wilson_interval
+from vlashield.io import write_json
 from vlashield.risk.gate import GateConfig, gate_trace
 from vlashield.risk.model import RiskHead
 from vlashield.risk.monitor import RiskMonitor
 from vlashield.rollout.dataset import RolloutDataset
+from vlashield.stats import wilson_interval
 
 __all__ = ["RescueConfig", "rescue_points", "rescue_summary", "run_rescue"]
 
@@ -207,8 +208,8 @@ def run_rescue(
 ) -> dict[str, Any]:
     """The oracle-trigger rescue test on the test split (module doc); metrics under ``rescue``."""
     from vlashield.correction.phase2 import write_phase2_summary
+    from vlashield.io import read_metrics, update_metrics
     from vlashield.risk.data import load_split
-    from vlashield.risk.phase1 import read_metrics, update_metrics
     from vlashield.risk.training import load_risk_head, predict
     from vlashield.rollout.collect import CHUNK_NOISE
 
@@ -263,7 +264,7 @@ def run_rescue(
             for role in cfg.roles:
                 row[role] = brancher.branch(e, env, snapshot, state, role, pt["step"])
             rows.append(row)
-            atomic_write_text(path, json.dumps({"config": made_with, "rows": rows}, indent=1) + "\n")
+            write_json(path, {"config": made_with, "rows": rows}, indent=1)
         if progress is not None:
             progress(i + 1, len(points))
     summary = rescue_summary(rows, cfg.roles) | {"config": config_to_dict(cfg), "gate": setting}

@@ -4,7 +4,7 @@ The policy sees only what a VLA sees: camera images, proprioception (hand positi
 and a language instruction. The full Meta-World observation (object and goal positions) is kept under
 ``obs["privileged"]`` for the scripted expert and for failure labelling, never for the learned policy.
 
-Seeding follows FACTS.md: Meta-World's task-select wrapper recycles 50 pre-drawn layouts, so the raw
+Seeding: Meta-World's task-select wrapper recycles 50 pre-drawn layouts, so the raw
 environment class is built directly, its random vector unfrozen and seeded, giving a fresh object/goal
 layout for every seed.
 """

@@ -1,5 +1,2 @@
-"""Evaluation: success rates with confidence intervals (paired closed-loop runs land here later)."""
-
-from vlashield.evaluation.stats import SuccessRate, wilson_interval
-
-__all__ = ["SuccessRate", "wilson_interval"]
+"""Evaluation: the shield against the matched unshielded policy in closed loop (paired runs), its
+counterfactual branches, the tuning of candidate shields and the policy's own success rates."""

@@ -37,7 +37,6 @@ worker pool (Ray).
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,21 +44,22 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
+from vlashield.config import config_from_dict, config_to_dict
 from vlashield.envs.perturbations import FAMILIES
-from vlashield.evaluation.closed_loop import shield_id
-from vlashield.evaluation.stats import mcnemar_exact, paired_difference_interval, wilson_interval
+from vlashield.io import atomic_write_text, write_json
 from vlashield.rollout.pool import map_on_workers
 from vlashield.rollout.store import EpisodeStore, read_json
 from vlashield.shield.actuators import ACTUATORS, COMBINABLE
+from vlashield.shield.artifact import shield_id
+from vlashield.stats import mcnemar_exact, paired_difference_interval, wilson_interval
 
 __all__ = [
     "BranchConfig",
     "branch_manifest",
     "branch_markdown",
     "branch_points",
+    "branch_sets",
     "branch_summary",
-    "fit_value_shield",
     "read_branches",
     "run_branches",
 ]
@@ -307,7 +307,7 @@ def _manifest(out: Path, made_with: dict[str, Any]) -> None:
             raise ValueError(f"{out} holds branches of another shield, dataset or config; use a new folder")
         return
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(made_with, indent=2) + "\n")
+    write_json(path, made_with)
 
 
 def run_branches(
@@ -376,36 +376,22 @@ def run_branches(
         "config": config_to_dict(cfg),
         "shield": made_with["shield"],
     }
-    atomic_write_text(out / "branch_summary.json", json.dumps(summary, indent=2) + "\n")
+    write_json(out / "branch_summary.json", summary)
     atomic_write_text(out / "branch_summary.md", branch_markdown(summary))
     return summary
 
 
-def fit_value_shield(
-    fit: str | Path | list,
-    val: str | Path | list,
-    shield_dir: str | Path,
-    out: str | Path,
-    policy: Any,
-    config: Any,
-) -> tuple[Any, dict[str, Any]]:
-    """The shield folder ``shield_dir`` gated by a value gate fit on the branches in ``fit`` and chosen on
-    those in ``val`` (a folder or a list of folders each, e.g. a uniform and a near-failure run, all made
-    with that shield and one budget), saved to ``out``; returns the gate and its validation figures (also
-    ``OUT/value_gate_fit.json``)."""
-    from vlashield.shield.artifact import with_value_gate
-    from vlashield.shield.value_gate import fit_from_branches
-
-    fit, val = ([f] if isinstance(f, str | Path) else list(f) for f in (fit, val))
-    made = [branch_manifest(folder) for folder in [*fit, *val]]
+def branch_sets(
+    sets: list[str | Path | list[str | Path]], shield_dir: str | Path
+) -> tuple[list[list[dict[str, Any]]], int]:
+    """The branch rows of each set of folders in ``sets`` (a folder or a list of folders each, e.g. a
+    uniform and a near-failure run), checked to be made with the shield in ``shield_dir`` and one
+    remedy budget; returns the rows per set and that budget."""
+    folders = [[f] if isinstance(f, str | Path) else list(f) for f in sets]
+    made = [branch_manifest(folder) for group in folders for folder in group]
     if any(m["shield"] != shield_id(Path(shield_dir)) for m in made):
         raise ValueError(f"the branches were made with another shield than {shield_dir}")
     budgets = {m["config"]["budget"] for m in made}
     if len(budgets) > 1:
         raise ValueError(f"the branches were made with different remedy budgets {sorted(budgets)}")
-    config = dataclasses.replace(config, budget=budgets.pop())
-    rows = [[row for folder in folders for row in read_branches(folder)] for folders in (fit, val)]
-    gate, figures = fit_from_branches(*rows, config)
-    with_value_gate(shield_dir, gate, out, policy)
-    atomic_write_text(Path(out) / "value_gate_fit.json", json.dumps(figures, indent=2) + "\n")
-    return gate, figures
+    return [[row for folder in group for row in read_branches(folder)] for group in folders], budgets.pop()

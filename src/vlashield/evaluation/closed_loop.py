@@ -3,8 +3,12 @@
 A *pair* is one (task, perturbation family, seed): both arms reset the environment and the policy from
 the same seed, so they see the same layout, instruction and perturbation realisation, and the policy
 draws the same chunk noise at the same step (keyed on (seed, step)); they differ only by what the shield
-does. Each pair's run checks this: the two trajectories must be identical up to the first step the shield
-acted (an error otherwise). A family is its continuous variant at the default strength; a variant name
+does. Each pair's run checks this (:func:`pairing_error`; an error otherwise): what the environment gave
+(raw images and state, before the shield touched them) must be the same in both arms up to the first
+step at which the actions handed to it differ, and those actions the same up to the first step at which
+the shield changed the policy's input (a rectified image) or output (any step not taken by the bare
+policy). Base arms are shared through a cache keyed on the labels, the variant's spec and the policy's
+and code's fingerprints. A family is its continuous variant at the default strength; a variant name
 (``image_blur/intermittent50``) can stand in for a family, with rows of its own; pair i of a cell uses
 seed ``seed + i``.
 
@@ -36,9 +40,7 @@ killed run resumes where it stopped with identical results. Runs on the shared w
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,32 +48,28 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.config import atomic_write_text, config_to_dict
-from vlashield.envs.perturbations import FAMILIES, VARIANTS
+from vlashield import seeds
+from vlashield.config import config_to_dict
+from vlashield.envs.perturbations import FAMILIES, VARIANTS, make_variant
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.evaluation.stats import (
-    mcnemar_exact,
-    paired_difference_interval,
-    wilson_interval,
-)
+from vlashield.io import append_jsonl, atomic_write_text, read_jsonl, write_json, write_jsonl
+from vlashield.policies.base import SitePolicy
+from vlashield.rollout.episode import digest
 from vlashield.rollout.labels import LabelConfig
 from vlashield.rollout.pool import map_on_workers
+from vlashield.shield.artifact import load_shield, shield_id
 from vlashield.shield.routing import DOMAINS
+from vlashield.stages import code_fingerprint
+from vlashield.stats import mcnemar_exact, paired_difference_interval, wilson_interval
 
 __all__ = [
-    "EVAL_SEED",
-    "TUNE_SEED",
     "ClosedLoopConfig",
     "closed_loop_markdown",
     "closed_loop_rows",
     "evaluate_shield",
     "pairs_row",
-    "read_jsonl",
-    "shield_id",
 ]
 
-TUNE_SEED = 5_000_000
-EVAL_SEED = 6_000_000
 PAIRS = "pairs.jsonl"
 
 
@@ -81,7 +79,7 @@ class ClosedLoopConfig:
     tasks: tuple[str, ...] = DEFAULT_TASKS
     families: tuple[str, ...] = tuple(FAMILIES)  # families (their continuous variant) or variant names
     episodes: int = 20  # pairs per task and family
-    seed: int = EVAL_SEED
+    seed: int = seeds.EVALUATE.first
     labels: LabelConfig = field(default_factory=LabelConfig)
 
     def validate(self) -> None:
@@ -103,8 +101,32 @@ class ClosedLoopConfig:
 
 
 def _digest(actions: np.ndarray) -> list[str]:
-    """Per-step 8-hex digests of float32 actions: pairing is checked on these."""
-    return [hashlib.sha1(a.astype(np.float32).tobytes()).hexdigest()[:8] for a in actions]
+    """Per-step digests of float32 actions: pairing is checked on these."""
+    return [digest(a.astype(np.float32)) for a in actions]
+
+
+def _first_difference(a: Sequence[str], b: Sequence[str]) -> int:
+    """The first step at which two digest sequences differ; -1 when they are equal (one ending early
+    differs where it ends)."""
+    common = min(len(a), len(b))
+    differs = next((t for t in range(common) if a[t] != b[t]), None)
+    return differs if differs is not None else (-1 if len(a) == len(b) else common)
+
+
+def pairing_error(
+    base: dict[str, Any], observations: list[str], actions: list[str], changed: int
+) -> str | None:
+    """Why a shielded run (its observation and action digests, the first step it ``changed`` the
+    policy's input or output) is not paired with its ``base`` arm, or None: the raw observations must
+    agree up to and with the first step at which the actions differ, the actions up to ``changed``."""
+    diverged = _first_difference(actions, base["actions"])
+    seen = observations[: diverged + 1] if diverged != -1 else observations
+    raw = _first_difference(seen, base["observations"][: len(seen)])
+    if raw != -1:
+        return f"the environment gave the two arms other observations at step {raw} (another realisation?)"
+    if diverged != -1 and diverged < changed:
+        return f"the shielded run left the base run at step {diverged}, before the shield acted ({changed})"
+    return None
 
 
 class PairWorker:
@@ -138,6 +160,7 @@ class PairWorker:
             self.policy,
             seed,
             keep_snapshots=True,
+            keep_digests=True,
             on_step=lambda *a: calls.append(self.policy.new_chunk),
         )
         if task not in self._replayers:
@@ -152,6 +175,7 @@ class PairWorker:
             "t_f": -1 if outcome.t_f is None else int(outcome.t_f),
             "y": "".join(str(int(v)) for v in labels["y"]),
             "actions": _digest(traj.actions),
+            "observations": traj.observations,
             "policy_calls": int(sum(calls)),
         }
 
@@ -160,24 +184,21 @@ class PairWorker:
 
         base = base or self.base(task, family, seed)
         shield = self.shield
-        traj = run_episode(self.envs(task, family), shield, seed, stop=lambda: shield.halted)
+        traj = run_episode(
+            self.envs(task, family), shield, seed, keep_digests=True, stop=lambda: shield.halted
+        )
         trace = shield.trace
         gated = np.array([e["mode"] not in ("bare", "unshielded") for e in trace])
         rectified = np.array([bool(e.get("rectified")) for e in trace])  # a view-rectifying shield's steps
-        acted = gated | rectified  # pairing: any change
-        entries = [
-            e["t"] for e in trace if any(ev.split(":")[0] == "enter" for ev in e.get("event", "").split(";"))
-        ]
+        acted = gated | rectified  # any change of the policy's input or output
+        entries = [e["t"] for e in trace if any(ev.split(":")[0] == "enter" for ev in e.get("events", []))]
         digests = _digest(traj.actions)
-        common = min(len(digests), base["length"])
-        differs = [t for t in range(common) if digests[t] != base["actions"][t]]
-        diverged = differs[0] if differs else (-1 if len(digests) == base["length"] else common)
         first_acted = int(np.argmax(acted)) if acted.any() else len(trace)
-        if diverged != -1 and diverged < first_acted:
-            raise RuntimeError(
-                f"{task} {family} seed {seed}: the shielded run left the base run at step {diverged}, "
-                f"before the shield first acted ({first_acted}): the pair is not matched"
-            )
+        error = pairing_error(base, traj.observations, digests, first_acted)
+        if error is not None:
+            raise RuntimeError(f"{task} {family} seed {seed}: the pair is not matched: {error}")
+        common = min(len(digests), base["length"])
+        diverged = _first_difference(digests, base["actions"])
         y = np.array([int(c) for c in base["y"][:common]], dtype=bool)
         gated_seen, acted_seen = gated[:common], acted[:common]
         return {
@@ -205,27 +226,6 @@ class PairWorker:
             "risk": [round(float(e["p"]), 4) if "p" in e else None for e in trace],  # p_t per step
             "acted": "".join(str(int(v)) for v in gated),
         }
-
-
-def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """Rows of a JSON-lines file; a torn last line (a killed writer) is dropped."""
-    if not path.exists():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
-    return rows
-
-
-def append_jsonl(path: Path, row: dict[str, Any]) -> None:
-    """Append one row and fsync, so a kill loses at most the row being written."""
-    with open(path, "a") as f:
-        f.write(json.dumps(row) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
 
 
 def _ratio(num: int, den: int) -> float | None:
@@ -326,14 +326,21 @@ def closed_loop_markdown(
     return f"## {title}\n\n{head}{body}{note}"
 
 
-def shield_id(shield_dir: Path) -> str:
-    """A content hash of a shield folder (every file's path and bytes but the ``*_fit.json`` reports,
-    which are not loaded): equal ids, equal shields."""
-    digest = hashlib.sha256()
-    for path in sorted(p for p in shield_dir.rglob("*") if p.is_file() and not p.name.endswith("_fit.json")):
-        digest.update(path.relative_to(shield_dir).as_posix().encode())
-        digest.update(path.read_bytes())
-    return digest.hexdigest()[:16]
+def _base_provenance(cfg: ClosedLoopConfig, policy: SitePolicy) -> Callable[[str, str], dict[str, Any]]:
+    """``made(task, family)``: what a cached base arm of that cell was made with (the labels, the
+    variant's spec at the task's strength, the policy's and the code's fingerprints)."""
+    common = {
+        "labels": config_to_dict(cfg.labels),
+        "policy": cfg.policy,
+        "policy_fingerprint": policy.fingerprint(),
+        "code": code_fingerprint(),
+    }
+
+    def made(task: str, family: str) -> dict[str, Any]:
+        variant = make_variant(family, None, task)
+        return common | {"variant": {"family": variant.family, **config_to_dict(variant)}}
+
+    return made
 
 
 def evaluate_shield(
@@ -349,7 +356,6 @@ def evaluate_shield(
     """Run every pair of ``cfg`` not yet in ``OUT/pairs.jsonl`` and write closed_loop.json / .md.
     ``base_cache`` (a JSON-lines file) shares base arms between shields evaluated on the same seeds."""
     from vlashield.policies.factory import load_policy
-    from vlashield.shield.artifact import load_shield
 
     cfg.validate()
     shield_dir, out = Path(shield_dir), Path(out)
@@ -368,16 +374,16 @@ def evaluate_shield(
         if json.loads(config_path.read_text()) != made_with:
             raise ValueError(f"{out} holds an evaluation of another shield or config; use a new folder")
     else:
-        atomic_write_text(config_path, json.dumps(made_with, indent=2) + "\n")
+        write_json(config_path, made_with)
     pairs = read_jsonl(out / PAIRS)
-    atomic_write_text(out / PAIRS, "".join(json.dumps(p) + "\n" for p in pairs))  # drop a torn line
+    write_jsonl(out / PAIRS, pairs)  # drops a torn line
     done = {(p["task"], p["family"], p["seed"]) for p in pairs}
     cache_path = Path(base_cache) if base_cache is not None else None
-    labels_key = json.dumps(config_to_dict(cfg.labels), sort_keys=True)
+    made = _base_provenance(cfg, shield.policy)
     cached = {
         (b["task"], b["family"], b["seed"]): b["base"]
         for b in (read_jsonl(cache_path) if cache_path is not None else [])
-        if b.get("labels") == labels_key and b.get("policy") == cfg.policy
+        if b.get("made") == made(b["task"], b["family"])
     }
     todo = [(t, f, s, cached.get((t, f, s))) for t, f, s in cfg.pairs() if (t, f, s) not in done]
     for pair in map_on_workers(
@@ -398,13 +404,12 @@ def evaluate_shield(
                     "task": key[0],
                     "family": key[1],
                     "seed": key[2],
-                    "labels": labels_key,
-                    "policy": cfg.policy,
+                    "made": made(*key[:2]),
                     "base": pair["base"],
                 },
             )
     rows = closed_loop_rows(pairs)
     report = {"config": config_to_dict(cfg), "shield": made_with["shield"], "rows": rows}
-    atomic_write_text(out / "closed_loop.json", json.dumps(report, indent=2) + "\n")
+    write_json(out / "closed_loop.json", report)
     atomic_write_text(out / "closed_loop.md", closed_loop_markdown(rows))
     return report

@@ -14,10 +14,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from vlashield import seeds
 from vlashield.envs.perturbations import FAMILIES
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.evaluation.stats import SuccessRate
 from vlashield.rollout.pool import map_on_workers
+from vlashield.stats import SuccessRate
 
 __all__ = ["PolicyEvalConfig", "PolicyEvalWorker", "evaluate_policy"]
 
@@ -28,7 +29,7 @@ class PolicyEvalConfig:
     tasks: tuple[str, ...] = DEFAULT_TASKS
     families: tuple[str, ...] = tuple(FAMILIES)
     episodes: int = 50
-    seed: int = 500_000  # far from the demonstration seeds (0-300 + task offsets of 100,000)
+    seed: int = seeds.POLICY_EVAL.first
     workers: int = 2
     strengths: dict[str, float] = dataclasses.field(default_factory=dict)  # family -> override
 

@@ -51,14 +51,11 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.config import atomic_write_text, config_to_dict
-from vlashield.evaluation.closed_loop import (
-    ClosedLoopConfig,
-    closed_loop_markdown,
-    evaluate_shield,
-    shield_id,
-)
+from vlashield.config import config_to_dict
+from vlashield.evaluation.closed_loop import ClosedLoopConfig, closed_loop_markdown, evaluate_shield
+from vlashield.io import atomic_write_text, write_json
 from vlashield.shield.actuators import ActuatorConfig
+from vlashield.shield.artifact import shield_id
 from vlashield.shield.gate import ShieldGateConfig, nominal_floor
 from vlashield.shield.shield import ShieldConfig
 
@@ -85,8 +82,8 @@ def split_name(name: str) -> tuple[str, str]:
 
 def gate_levels(run: str | Path) -> dict[str, ShieldGateConfig]:
     """level -> the hysteresis setting of the module doc's table, distinct settings only."""
+    from vlashield.io import read_metrics
     from vlashield.risk.gate import best_at_fpr
-    from vlashield.risk.phase1 import read_metrics
 
     run = Path(run)
     setting = read_metrics(run, "gate_chosen_on_val", "vla-shield sweep-gate")["val"]
@@ -268,6 +265,6 @@ def tune_shield(
         "chosen": chosen,
         "chosen_level": split_name(chosen)[1],
     }
-    atomic_write_text(out / "tuning.json", json.dumps(result, indent=2) + "\n")
+    write_json(out / "tuning.json", result)
     atomic_write_text(out / "tuning.md", f"Chosen on tuning seeds: **{chosen}**\n\n" + "\n".join(tables))
     return result

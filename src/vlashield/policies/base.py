@@ -14,6 +14,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from vlashield.envs.actions import ActionSpec
 from vlashield.policies.sites import Capture, Delta, SiteSpec
 
 __all__ = ["ObservationSpec", "Policy", "SitePolicy"]
@@ -29,13 +30,14 @@ class ObservationSpec:
 
 @runtime_checkable
 class Policy(Protocol):
-    """Maps an observation dict (see ``MetaWorldTaskEnv``) to one (4,) action in [-1, 1]."""
+    """Maps an observation dict (see ``MetaWorldTaskEnv``) to one action in [-1, 1] (Meta-World (4,),
+    LIBERO (7,): :mod:`vlashield.envs.actions`)."""
 
     def reset(self, seed: int | None = None) -> None:
         """Clear per-episode state (action queue); ``seed`` fixes any sampling noise of the episode."""
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
-        """The action for this control step, shape (4,)."""
+        """The action for this control step, shape (A,)."""
 
 
 @runtime_checkable
@@ -53,5 +55,10 @@ class SitePolicy(Policy, Protocol):
     def write(
         self, name: str, delta: Delta, steps: Sequence[int] | None = None
     ) -> AbstractContextManager[None]: ...
+
+    @property
+    def action_space(self) -> ActionSpec:
+        """What one action is (its size, the hand's translation and the gripper's command)."""
+        ...
 
     def fingerprint(self) -> str: ...

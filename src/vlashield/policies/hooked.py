@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vlashield.envs.actions import ActionSpec, action_space_for
 from vlashield.policies.sites import Capture, Delta, SiteHooks, SiteSpec
 
 __all__ = ["HookedPolicy", "chunk_noise"]
@@ -68,6 +69,7 @@ class HookedPolicy:
         preprocess: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
         name: str = "custom",
         noise_shape: tuple[int, int] | None = None,
+        action_space: ActionSpec | None = None,
     ):
         if n_action_steps < 1:
             raise ValueError(f"n_action_steps must be >= 1, got {n_action_steps}")
@@ -75,6 +77,10 @@ class HookedPolicy:
         self.name = name
         self.chunk_shape = tuple(chunk_shape)
         self.noise_shape = tuple(noise_shape or chunk_shape)  # wider where the model pads its actions
+        # the simulator's action space of this size unless the caller names one
+        self.action_space = action_space or action_space_for(self.chunk_shape[1])
+        if self.action_space.dim != self.chunk_shape[1]:
+            raise ValueError(f"a {self.action_space.dim}-d action space for {self.chunk_shape[1]}-d chunks")
         self.n_action_steps = n_action_steps
         self._predict_chunk = predict_chunk
         self._preprocess = preprocess or (lambda obs: obs)

@@ -9,8 +9,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from vlashield.config import atomic_write_text
-from vlashield.pipeline import ARMS
+from vlashield.io import atomic_write_text
+from vlashield.layout import ARMS
 
 __all__ = ["FIGURES", "build_report", "draw_figures"]
 
@@ -31,7 +31,7 @@ def _figure_path(run: Path, name: str) -> Path:
 
 def draw_figures(run: str | Path, summary: dict[str, Any]) -> None:
     """The forest plot and the gate traces from the stored pairs of the chosen arm."""
-    from vlashield.evaluation.closed_loop import read_jsonl
+    from vlashield.io import read_jsonl
     from vlashield.report.figures import forest_plot, gate_trace_plot, select_pairs
 
     run = Path(run)

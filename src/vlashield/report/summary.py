@@ -14,8 +14,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from vlashield.config import atomic_write_text
-from vlashield.pipeline import ARMS, BRANCHES, TUNING
+from vlashield.io import json_ready, write_json
+from vlashield.layout import ARMS, BRANCHES, STAGES, TUNING
 
 __all__ = ["PHASE1_KEYS", "build_summary", "load_schema", "validate_summary", "write_summary"]
 
@@ -39,7 +39,6 @@ PHASE1_KEYS = (
     "gate_chosen_on_val",
 )
 FLOW_KEYS = ("val_loss", "residual_norm", "nonzero_frac")
-STAGES = ("check", "collect", "phase1", "ablation", "phase2", "branch", "tune", "evaluate", "report")
 
 
 def load_schema() -> dict[str, Any]:
@@ -64,17 +63,6 @@ def _json(path: Path) -> dict[str, Any]:
         return json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: corrupt JSON ({err})") from err
-
-
-def _finite(value: Any) -> Any:
-    """NaN / inf -> None (JSON has no NaN), recursively."""
-    if isinstance(value, float) and (value != value or value in (float("inf"), float("-inf"))):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
 
 
 def _flows(metrics: dict[str, Any]) -> dict[str, Any]:
@@ -189,7 +177,7 @@ def build_summary(run: str | Path) -> dict[str, Any]:
         "closed_loop": arms,
         "videos": records["report"]["result"].get("videos", []),
     }
-    return _finite(summary)
+    return json_ready(summary)
 
 
 def write_summary(run: str | Path, wall_seconds: float | None = None) -> dict[str, Any]:
@@ -202,5 +190,5 @@ def write_summary(run: str | Path, wall_seconds: float | None = None) -> dict[st
         if previous.exists():
             summary["wall_seconds"] = json.loads(previous.read_text()).get("wall_seconds")
     validate_summary(summary)
-    atomic_write_text(Path(run) / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_json(Path(run) / "summary.json", summary)
     return summary

@@ -69,8 +69,8 @@ def film_pairs(
     import imageio.v2 as imageio
     import torch
 
-    from vlashield.evaluation.closed_loop import read_jsonl
-    from vlashield.pipeline import ARMS
+    from vlashield.io import read_jsonl
+    from vlashield.layout import ARMS
     from vlashield.policies.factory import load_policy
     from vlashield.report.figures import select_pairs
     from vlashield.rollout.episode import EpisodeEnvs, run_episode

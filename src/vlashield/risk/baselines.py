@@ -42,7 +42,9 @@ from vlashield.risk.data import StepData
 from vlashield.risk.metrics import prefailure_mask, time_matched
 
 __all__ = [
+    "BASELINES",
     "BASELINE_GRIDS",
+    "LEARNED",
     "ClockBaseline",
     "ContextBaseline",
     "LinearProbeDetector",
@@ -51,6 +53,10 @@ __all__ = [
     "step_features",
     "tune",
 ]
+
+# The baselines every Phase 1 run trains, and those of them that read activations.
+BASELINES = ("clock", "context", "safe_mlp", "safe_lstm", "linear_probe")
+LEARNED = ("safe_mlp", "safe_lstm", "linear_probe")
 
 
 def step_features(step: np.ndarray, scale: float) -> np.ndarray:

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vlashield.evaluation.stats import wilson_interval
 from vlashield.risk.metrics import episode_detection
+from vlashield.stats import wilson_interval
 
 __all__ = [
     "DELTA_HIGH_GRID",

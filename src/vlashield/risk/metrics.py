@@ -31,8 +31,8 @@ import numpy as np
 from scipy.stats import rankdata
 from sklearn.metrics import average_precision_score, roc_auc_score, silhouette_score
 
-from vlashield.evaluation.stats import wilson_interval
 from vlashield.rollout.labels import FAILURE_TYPES
+from vlashield.stats import wilson_interval
 
 __all__ = [
     "brier",

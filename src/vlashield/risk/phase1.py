@@ -1,5 +1,5 @@
 """Phase 1 and 1b end to end, one function per command: probe, train, calibrate, sweep, baselines,
-intervals, ablate, select.
+intervals, ablate, select (their Markdown in :mod:`vlashield.risk.summary`).
 
 Every function reads a split rollout dataset (``vla-shield dataset split``), writes its artifacts into a
 run folder, and merges its figures into ``RUN/metrics.json`` (keys: docs/risk.md). **Every choice is made
@@ -23,10 +23,13 @@ from typing import Any
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
-from vlashield.config import atomic_write_text, config_from_dict, config_to_dict
+from vlashield.config import config_from_dict, config_to_dict
+from vlashield.io import atomic_write_text, json_ready, update_metrics, write_json
 from vlashield.risk import plots
 from vlashield.risk.baselines import (
     BASELINE_GRIDS,
+    BASELINES,
+    LEARNED,
     ClockBaseline,
     ContextBaseline,
     LinearProbeDetector,
@@ -55,6 +58,7 @@ from vlashield.risk.metrics import (
 from vlashield.risk.model import RiskHead
 from vlashield.risk.predictions import read_predictions, write_predictions
 from vlashield.risk.probes import choose_injection_site, lda_projection, probe_layers
+from vlashield.risk.summary import summary_markdown, table3_markdown
 from vlashield.risk.training import RiskTrainConfig, load_risk_head, predict, save_risk_head, train_risk_head
 from vlashield.rollout.dataset import RolloutDataset
 
@@ -62,7 +66,6 @@ __all__ = [
     "ABLATION_RUNS",
     "HEAD_VARIANTS",
     "evaluate_head",
-    "read_metrics",
     "run_ablation",
     "run_baselines",
     "run_calibrate",
@@ -72,7 +75,6 @@ __all__ = [
     "run_selection",
     "run_sweep",
     "run_train",
-    "update_metrics",
     "with_variant",
 ]
 
@@ -86,9 +88,6 @@ ABLATION_RUNS: dict[str, dict[str, Any]] = {
     "C+step": {"losses": ("bce", "ttf", "ntxent"), "time_input": True},
 }
 
-# The baselines every run trains (risk.baselines), and those of them that read activations.
-BASELINES = ("clock", "context", "safe_mlp", "safe_lstm", "linear_probe")
-LEARNED = ("safe_mlp", "safe_lstm", "linear_probe")
 
 # The head variants judged on validation by auc_time_matched (:func:`run_selection`): whether the loss
 # sees the steps after failure, and whether the head reads the episode step.
@@ -98,38 +97,6 @@ HEAD_VARIANTS: dict[str, dict[str, Any]] = {
     "all-steps-no-step": {"post_failure_weight": 1.0, "time_input": False},
     "mask-post-failure-no-step": {"post_failure_weight": 0.0, "time_input": False},
 }
-
-
-def _json_ready(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_ready(value.tolist())
-    if isinstance(value, (np.floating, float)):
-        return None if not np.isfinite(value) else float(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
-
-
-def update_metrics(run: str | Path, updates: dict[str, Any]) -> dict[str, Any]:
-    """Merge ``updates`` into ``RUN/metrics.json`` (atomically); returns the merged dict."""
-    path = Path(run) / "metrics.json"
-    metrics = json.loads(path.read_text()) if path.exists() else {}
-    metrics.update(_json_ready(updates))
-    atomic_write_text(path, json.dumps(metrics, indent=2) + "\n")
-    return metrics
-
-
-def read_metrics(run: str | Path, key: str, made_by: str) -> Any:
-    """``RUN/metrics.json[key]``, or an error saying which command writes it."""
-    path = Path(run) / "metrics.json"
-    metrics = json.loads(path.read_text()) if path.exists() else {}
-    if key not in metrics:
-        raise ValueError(f"{path} has no {key!r} yet: run `{made_by}` on this run folder first")
-    return metrics[key]
 
 
 # Splits read so far, per dataset object and split membership: the stages of one run (and the four
@@ -295,8 +262,8 @@ def run_sweep(dataset: RolloutDataset, run: str | Path, max_fpr: float = 0.1) ->
     head = _load(run, dataset)
     val, test = _splits(dataset, "val", "test")
     rows, val_rows = _sweep(head, test), _sweep(head, val)
-    atomic_write_text(run / "gate_sweep.json", json.dumps(_json_ready(rows), indent=2) + "\n")
-    atomic_write_text(run / "gate_sweep_val.json", json.dumps(_json_ready(val_rows), indent=2) + "\n")
+    write_json(run / "gate_sweep.json", json_ready(rows))
+    write_json(run / "gate_sweep_val.json", json_ready(val_rows))
     val_successes = int((~val.episode_outcomes()[0]).sum())
     bound = bound_reachable(val_successes, max_fpr)
     fpr_rule = "wilson upper bound" if bound else f"point estimate (val has {val_successes} successes)"
@@ -457,7 +424,7 @@ def run_selection(
         table[name] = {"spec": spec, "val_auc_time_matched": m["val_auc_time_matched"], "epochs": m["epochs"]}
     chosen = max(table, key=lambda k: np.nan_to_num(table[k]["val_auc_time_matched"], nan=-1.0))
     result = {"variants": table, "chosen": chosen, "chosen_on": "val auc_time_matched"}
-    atomic_write_text(out / "selection.json", json.dumps(_json_ready(result), indent=2) + "\n")
+    write_json(out / "selection.json", json_ready(result))
     return result | {"config": with_variant(cfg, table[chosen]["spec"])}
 
 
@@ -487,28 +454,9 @@ def run_ablation(
         m = run_train(dataset, out / f"run_{name}", run_cfg)
         keys = ("losses", "time_input", "auc_time_matched", "auc_prefailure", "wauc", "ap", "ttf_pearson")
         table[name] = {k: m[k] for k in (*keys, "ttf_pearson_prefailure", "silhouette", "auc")}
-    atomic_write_text(out / "table3.json", json.dumps(_json_ready(table), indent=2) + "\n")
+    write_json(out / "table3.json", json_ready(table))
     atomic_write_text(out / "table3.md", table3_markdown(table))
     return table
-
-
-def table3_markdown(table: dict[str, dict]) -> str:
-    def f(v):
-        return "n/a" if v is None or not np.isfinite(v) else f"{v:.3f}"
-
-    lines = [
-        "| Run | Losses | Inputs | AUC time-matched | AUC pre-failure | AUC all steps | AP all steps | "
-        "TTF r pre-failure | Silhouette |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for name, r in table.items():
-        inputs = "activations + step" if r["time_input"] else "activations"
-        lines.append(
-            f"| {name} | {' + '.join(r['losses'])} | {inputs} | {f(r['auc_time_matched'])} | "
-            f"{f(r['auc_prefailure'])} | {f(r['auc'])} | {f(r['ap'])} | {f(r['ttf_pearson_prefailure'])} | "
-            f"{f(r['silhouette'])} |"
-        )
-    return "\n".join(lines) + "\n"
 
 
 def too_small_for_phase1(dataset: RolloutDataset) -> str | None:
@@ -558,72 +506,3 @@ def run_phase1(
     update_metrics(run, {"config": config_to_dict(cfg or RiskTrainConfig())})
     atomic_write_text(Path(run) / "summary.md", summary_markdown(metrics))
     return metrics
-
-
-def _with_ci(m: dict[str, Any], key: str) -> str:
-    """``value [lo, hi]`` of a bootstrapped statistic, or n/a."""
-    stat = m.get("intervals", {}).get(key)
-    if not stat or stat["value"] is None:
-        return "n/a"
-    lo, hi = stat["ci95"]
-    return f"{stat['value']:.3f} [{lo:.3f}, {hi:.3f}]" if lo is not None else f"{stat['value']:.3f}"
-
-
-def _rate_with_ci(row: dict[str, Any], key: str) -> str:
-    lo, hi = row[f"{key}_ci95"]
-    return f"{row[key]:.2f} [{lo:.2f}, {hi:.2f}]"
-
-
-def summary_markdown(m: dict[str, Any]) -> str:
-    """A short human summary of a Phase 1 run's metrics.json: the shield's figures first (pre-failure
-    steps, with 95% bootstrap intervals over test episodes), then the all-step figures for reference."""
-
-    def f(key, src=m):
-        v = src.get(key)
-        return "n/a" if v is None else f"{v:.3f}"
-
-    chosen = (m.get("gate_chosen_on_val") or {}).get("test") or {}
-    baselines = "; ".join(
-        f"{b} {_with_ci(m, f'{b}.auc_time_matched')} "
-        f"(margin {_with_ci(m, f'margin_over_{b}.auc_time_matched')})"
-        for b in BASELINES
-        if b in m
-    )
-    head = (
-        f"- Risk head ({' + '.join(m.get('losses', []))}; post-failure weight "
-        f"{m.get('post_failure_weight')}; step input {m.get('time_input')}): "
-        f"**AUC time-matched {_with_ci(m, 'risk_head.auc_time_matched')}**, "
-        f"AUC pre-failure {_with_ci(m, 'risk_head.auc_prefailure')}, mean over failure types "
-        f"{f('wauc_types_mean')}, AP time-matched {f('ap_time_matched')}; TTF r pre-failure "
-        f"{f('ttf_pearson_prefailure')}."
-    )
-    rule = (m.get("gate_chosen_on_val") or {}).get("fpr_rule")
-    calibration = (m.get("calibration") or {}).get("method")
-    gate = (
-        f"delta_high {chosen['delta_high']}, delta_low {chosen['delta_low']}, K {chosen['exit_steps']}: "
-        f"episode TPR {_rate_with_ci(chosen, 'episode_tpr')}, FPR {_rate_with_ci(chosen, 'episode_fpr')}, "
-        f"median lead {chosen['median_lead_steps']} steps before t_f."
-        if chosen
-        else "no setting reaches it on val."
-    )
-    lines = [
-        "# Phase 1 summary",
-        "",
-        f"Dataset `{m.get('dataset')}` (policy {m.get('policy_fingerprint')}). Every choice on the "
-        "validation split; figures on the test split, [95% bootstrap interval over test episodes].",
-        "",
-        f"- Injection site: **{m['injection_site']['site']}** - {m['injection_site']['reason']}.",
-        head,
-        f"- Baselines, AUC time-matched (the head's margin over each): {baselines}.",
-        f"- Calibration: {calibration} map, chosen and fitted on the val steps "
-        f"the head is trained on; ECE after {_with_ci(m, 'ece_after.all')} on all steps, "
-        f"{_with_ci(m, 'ece_after.prefailure')} on pre-failure steps; Brier {f('brier_after')}.",
-        f"- Gate chosen on val at episode FPR <= 0.1 ({rule}), on test: {gate}",
-        "- All steps, for reference (they reward detecting failures after t_f, and the clock): "
-        f"AUC {f('auc')}, AP {f('ap')}; the clock alone {f('auc', m.get('clock', {}))}.",
-        "",
-        "Figures: figure2_probe_auc.png, figure3_lda.png, figure5_reliability.png, figure6_gate_sweep.png "
-        "(the test sweep, a figure only), training_curves.png. Per-step test predictions of every model: "
-        "predictions.parquet.",
-    ]
-    return "\n".join(lines) + "\n"

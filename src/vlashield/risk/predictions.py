@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from vlashield.config import atomic_write_bytes
+from vlashield.io import atomic_write_bytes
 from vlashield.risk.data import StepData
 
 __all__ = ["read_predictions", "write_predictions"]

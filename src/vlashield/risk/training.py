@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,13 +24,8 @@ import numpy as np
 import torch
 from sklearn.metrics import roc_auc_score
 
-from vlashield.config import (
-    atomic_write_text,
-    config_from_dict,
-    config_to_dict,
-    load_artifact,
-    save_artifact,
-)
+from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
+from vlashield.io import atomic_write_text, write_json
 from vlashield.risk.calibration import calibrator_from_dict
 from vlashield.risk.data import StepData, window_indices
 from vlashield.risk.losses import bce_loss, nt_xent_loss, ttf_loss
@@ -219,7 +213,7 @@ def train_risk_head(
     )
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run / "train_config.json", json.dumps(config_to_dict(cfg), indent=2) + "\n")
+    write_json(run / "train_config.json", config_to_dict(cfg))
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)

@@ -15,13 +15,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from vlashield import seeds
 from vlashield.envs import GL_BACKEND
 from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
 from vlashield.envs.perturbations import PerturbedEnv, make_variant
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.evaluation.stats import SuccessRate
 from vlashield.policies.scripted import ScriptedExpert
 from vlashield.rollout.episode import run_episode
+from vlashield.stats import SuccessRate
 
 __all__ = ["CHECK_VARIANTS", "CheckConfig", "expert_success", "measure_steps_per_s", "run_check"]
 
@@ -42,7 +43,7 @@ class CheckConfig:
     tasks: tuple[str, ...] = DEFAULT_TASKS
     variants: tuple[str, ...] = CHECK_VARIANTS
     episodes: int = 10  # seeded expert episodes per (task, variant)
-    seed: int = 10_000  # episodes use seeds seed, seed+1, ...
+    seed: int = seeds.CHECK.first  # episodes use seeds seed, seed+1, ...
     speed_steps: int = 300  # rendered control steps timed per task
     env: EnvConfig = field(default_factory=EnvConfig)
 

@@ -22,7 +22,6 @@ activations of the chunk that produced the step's action), ``new_chunk``, ``acti
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,9 +30,11 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.config import atomic_write_text, config_to_dict
+from vlashield import seeds
+from vlashield.config import config_to_dict
 from vlashield.envs.perturbations import TABLE1_VARIANTS, VARIANTS
 from vlashield.envs.tasks import DEFAULT_TASKS, canonical_task, task_liftable
+from vlashield.io import write_json
 from vlashield.rollout.labels import LabelConfig
 from vlashield.rollout.pool import map_on_workers
 from vlashield.rollout.store import EpisodeStore, StoreError, read_json
@@ -56,7 +57,7 @@ class CollectConfig:
     policy: str = "pretrained"  # a TinyVLA folder, or "pretrained" for the shipped weights
     tasks: tuple[str, ...] = DEFAULT_TASKS
     variants: dict[str, int] = field(default_factory=lambda: _mix(nominal=8, each=4))
-    seed: int = 1_000_000  # far from demonstration and evaluation seeds
+    seed: int = seeds.COLLECT.first
     layouts: str = "distinct"  # "distinct": one layout (seed) per episode; "matched": shared by variants
     sites: tuple[str, ...] = ()  # () = the policy's default capture sites
     read_step: int | str = "mean"  # which denoising step's activations (see policies.sites)
@@ -101,7 +102,7 @@ PRESETS: dict[str, CollectConfig] = {
     # the headline figures (benchmarks/risk_quality.py): 158 episodes per task (4 nominal + 14 of each
     # variant), 790 layouts, seeds from 3,000,000, disjoint from every seed used to train the policy, tune
     # strengths or collect ``quick``; split 45 / 20 / 35 % for >= 150 test episodes and >= 60 failures
-    "eval": CollectConfig(variants=_mix(nominal=4, each=14), seed=3_000_000),
+    "eval": CollectConfig(variants=_mix(nominal=4, each=14), seed=seeds.COLLECT_EVAL.first),
     # vision-encoder sites beside the expert ones (issue 16: conceptors, corrections and the rescue test at
     # the vision encoder), the continuous families weighted to the vision-upstream ones: 30 episodes per
     # task, seeds from 7,100,000 (benchmarks/vision_sites.py)
@@ -112,7 +113,7 @@ PRESETS: dict[str, CollectConfig] = {
             "image_blur/continuous": 10,
             "camera_shift/continuous": 10,
         },
-        seed=7_100_000,
+        seed=seeds.COLLECT_VISION.first,
         sites=(*(f"expert.layer.{k}" for k in (3, 4, 5, 8, 9, 10)), "vision.layer.1", "vision.out"),
     ),
     # the paper's scale, ~5,000 episodes (100 nominal + 82 of each variant per task), for a cluster
@@ -228,7 +229,7 @@ def _check_manifest(
         if not append:
             return
         manifest = {**old, "appended": [*old.get("appended", []), manifest["config"]]}
-    atomic_write_text(path, json.dumps(manifest, indent=2) + "\n")
+    write_json(path, manifest)
 
 
 def collect(

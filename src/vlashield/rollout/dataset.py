@@ -9,7 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.config import atomic_write_text, config_to_dict
+from vlashield.config import config_to_dict
+from vlashield.io import atomic_write_text, write_json
 from vlashield.rollout.collect import DATASET_SCHEMA, PRESETS, open_shards
 from vlashield.rollout.store import StoreError
 
@@ -190,8 +191,8 @@ def with_fresh_test(base: RolloutDataset, fresh: RolloutDataset, out: str | Path
         if not link.is_symlink():
             link.symlink_to(shard.path.resolve(), target_is_directory=True)
     manifest = base.manifest | {"test_from": str(fresh.path.resolve())}
-    atomic_write_text(out / "dataset.json", json.dumps(manifest, indent=2) + "\n")
+    write_json(out / "dataset.json", manifest)
     test = [e["id"] for e in fresh.episodes]
     view = {"fractions": None, "seed": None, "train": splits["train"], "val": splits["val"], "test": test}
-    atomic_write_text(out / "splits.json", json.dumps(view, indent=2) + "\n")
+    write_json(out / "splits.json", view)
     return RolloutDataset(out)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -13,7 +14,15 @@ from vlashield.envs.metaworld_env import EnvSnapshot, PhysicsSignals
 from vlashield.envs.perturbations import PerturbedEnv, make_variant
 from vlashield.policies.base import Policy
 
-__all__ = ["EpisodeEnvs", "Trajectory", "observed_env", "run_episode", "task_env"]
+__all__ = [
+    "EpisodeEnvs",
+    "Trajectory",
+    "digest",
+    "observation_digest",
+    "observed_env",
+    "run_episode",
+    "task_env",
+]
 
 
 @dataclass
@@ -38,6 +47,7 @@ class Trajectory:
     images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (T, H, W, 3) uint8
     snapshots: list[EnvSnapshot] | None = None
     max_steps: int = 0
+    observations: list[str] | None = None  # (if kept) digests of what the env gave at t (observation_digest)
 
     @property
     def length(self) -> int:
@@ -46,6 +56,23 @@ class Trajectory:
     def signal(self, name: str) -> np.ndarray:
         """One physics signal over the episode, stacked: ``(T, ...)``."""
         return np.array([getattr(s, name) for s in self.signals])
+
+
+def digest(*arrays: np.ndarray) -> str:
+    """An 8-hex digest of the arrays' bytes (pairing checks compare these, step by step)."""
+    h = hashlib.sha1()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:8]
+
+
+def observation_digest(obs: dict[str, Any]) -> str:
+    """The digest of an observation as the environment gave it: its state (float32) and every camera's
+    image, in camera order."""
+    images = obs["images"]
+    return digest(
+        np.asarray(obs["state"], dtype=np.float32), *(np.asarray(images[c]) for c in sorted(images))
+    )
 
 
 def task_env(task: str, config: Any):
@@ -94,6 +121,7 @@ def run_episode(
     *,
     keep_images: bool = False,
     keep_snapshots: bool = False,
+    keep_digests: bool = False,
     on_step: Callable[[int, dict[str, Any], np.ndarray], None] | None = None,
     stop: Callable[[], bool] | None = None,
 ) -> Trajectory:
@@ -101,15 +129,19 @@ def run_episode(
     step: a shield's safe stop ends the episode as not a success).
 
     ``on_step(t, obs, action)`` is called after the policy acted and before the simulator steps (capture
-    hooks attach here).
+    hooks attach here). ``keep_digests``: the digest of each observation, taken before the policy (or a
+    shield) sees it.
     """
     obs, _ = env.reset(seed)
     policy.reset(seed)
     states, actions, executed, perturbed, signals = [], [], [], [], []
     images: dict[str, list[np.ndarray]] = {cam: [] for cam in obs["images"]} if keep_images else {}
     snapshots: list[EnvSnapshot] | None = [] if keep_snapshots else None
+    observations: list[str] | None = [] if keep_digests else None
     success = False
     while True:
+        if observations is not None:
+            observations.append(observation_digest(obs))
         action = np.asarray(policy.select_action(obs), dtype=np.float64)
         if on_step is not None:
             on_step(env.env.t, obs, action)
@@ -142,4 +174,5 @@ def run_episode(
         images={cam: np.stack(frames) for cam, frames in images.items()},
         snapshots=snapshots,
         max_steps=env.env.max_steps,
+        observations=observations,
     )

@@ -25,7 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
-from vlashield.config import atomic_write_text
+from vlashield.io import atomic_write_text
 
 __all__ = ["EpisodeStore", "StoreError", "read_json"]
 

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vlashield.config import atomic_write_text, config_to_dict
+from vlashield.config import config_to_dict
 from vlashield.envs.perturbations import FAMILIES, VISION_UPSTREAM
+from vlashield.io import atomic_write_text
 from vlashield.rollout.collect import DATASET_SCHEMA, SHARD_SCHEMA, CollectConfig
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.rollout.labels import EpisodeOutcome, FailureType, step_labels

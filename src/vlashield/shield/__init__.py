@@ -3,7 +3,7 @@
 Three lines of Python::
 
     policy = load_policy("pretrained")
-    shield = load_shield("runs/demo/shield", policy)      # refuses another policy by name
+    shield = load_shield("runs/demo/tuning/shield", policy)  # refuses another policy by name
     action = shield.select_action(obs)                    # after shield.reset(seed), every control step
 """
 

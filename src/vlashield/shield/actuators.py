@@ -25,12 +25,13 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ACTUATORS", "GRASP_FAILURES", "HAND_STEP_M", "ActuatorConfig", "RetryMotion"]
+from vlashield.envs.actions import METAWORLD_ACTIONS, ActionSpec
+
+__all__ = ["ACTUATORS", "GRASP_FAILURES", "ActuatorConfig", "RetryMotion"]
 
 ACTUATORS = ("residual", "replan", "resample", "retry", "halt", "handover")
 COMBINABLE = {"residual", "replan", "resample"}
 GRASP_FAILURES = ("grasp_misalignment", "grasp_imprecision")
-HAND_STEP_M = 0.01  # Meta-World moves the hand by action * 1 cm per control step (action_scale 1/100)
 
 
 @dataclass
@@ -65,10 +66,14 @@ class ActuatorConfig:
 
 
 class RetryMotion:
-    """One back-off: drive the hand to ``target`` (3,) m, gripper open or held, for at most ``steps``."""
+    """One back-off: drive the hand to ``target`` (3,) m, gripper open or held, for at most ``steps``, in
+    the policy's action space ``actions``."""
 
-    def __init__(self, target: np.ndarray, gripper: float, steps: int, tolerance_m: float):
+    def __init__(
+        self, target: np.ndarray, gripper: float, steps: int, tolerance_m: float, actions: ActionSpec
+    ):
         self.target, self.gripper, self.left, self.tolerance = np.asarray(target), gripper, steps, tolerance_m
+        self.actions = actions
 
     @classmethod
     def plan(
@@ -79,6 +84,7 @@ class RetryMotion:
         last_gripper: float,
         grasp_failure: bool,
         cfg: ActuatorConfig,
+        actions: ActionSpec = METAWORLD_ACTIONS,
     ) -> RetryMotion:
         """Target the hand position of the most recent step within the lookback whose risk was below
         ``delta_low`` (the oldest step of the lookback if none was); open the gripper (-1) for a predicted
@@ -87,12 +93,12 @@ class RetryMotion:
         low = [t for t in range(first, len(risks)) if risks[t] < delta_low]
         target = states[low[-1] if low else first][:3]
         gripper = -1.0 if grasp_failure else last_gripper
-        return cls(target, gripper, cfg.retry_steps, cfg.retry_tolerance_m)
+        return cls(target, gripper, cfg.retry_steps, cfg.retry_tolerance_m, actions)
 
     def action(self, obs: dict[str, Any]) -> np.ndarray | None:
-        """The next back-off action (4,), or None when the motion is over."""
+        """The next back-off action (the action space's dim,), or None when the motion is over."""
         gap = self.target - np.asarray(obs["state"][:3], dtype=np.float64)
         if self.left <= 0 or np.linalg.norm(gap) < self.tolerance:
             return None
         self.left -= 1
-        return np.r_[np.clip(gap / HAND_STEP_M, -1.0, 1.0), self.gripper]
+        return self.actions.move(gap, self.gripper)

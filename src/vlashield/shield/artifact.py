@@ -18,21 +18,33 @@ Loading checks every part against the policy it is given and refuses another pol
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
 
-from vlashield.config import atomic_write_bytes, atomic_write_text, config_from_dict, config_to_dict
+from vlashield.config import config_from_dict, config_to_dict
 from vlashield.correction.corrector import Corrector
 from vlashield.correction.online import ResidualCorrection
-from vlashield.correction.view import ViewRectifier
 from vlashield.envs.perturbations import ACTION_EXPERT, VISION_UPSTREAM
+from vlashield.io import atomic_write_bytes, write_json
+from vlashield.policies.base import SitePolicy
+from vlashield.rectification.view import ViewRectifier
 from vlashield.risk.training import load_risk_head
 from vlashield.shield.routing import DomainRouter
 from vlashield.shield.shield import Shield, ShieldConfig
-from vlashield.shield.value_gate import ValueGate
+from vlashield.shield.value_gate import ValueGate, ValueGateConfig, fit_from_branches
 
-__all__ = ["build_shield", "load_shield", "route_shield", "save_shield", "with_value_gate", "with_view"]
+__all__ = [
+    "build_shield",
+    "fit_value_shield",
+    "load_shield",
+    "route_shield",
+    "save_shield",
+    "shield_id",
+    "with_value_gate",
+    "with_view",
+]
 
 SCHEMA = "vlashield.shield"
 CORRECTOR_DIRS = {
@@ -108,7 +120,7 @@ def save_shield(shield: Shield, folder: str | Path, run: str | Path) -> None:
         "correction_site": None if shield.correction is None else shield.correction.site,
         "routes": shield.router.config.routes if shield.router is not None else None,
     }
-    atomic_write_text(folder / "shield.json", json.dumps(meta, indent=2) + "\n")
+    write_json(folder / "shield.json", meta)
 
 
 def load_shield(folder: str | Path, policy: Any) -> Shield:
@@ -192,3 +204,31 @@ def _save_copy(
     Path(out).mkdir(parents=True, exist_ok=True)
     save_shield(copy, out, base)
     return copy
+
+
+def shield_id(shield_dir: Path) -> str:
+    """A content hash of a shield folder (every file's path and bytes but the ``*_fit.json`` reports,
+    which are not loaded): equal ids, equal shields."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in shield_dir.rglob("*") if p.is_file() and not p.name.endswith("_fit.json")):
+        digest.update(path.relative_to(shield_dir).as_posix().encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def fit_value_shield(
+    fit_rows: list[dict[str, Any]],
+    val_rows: list[dict[str, Any]],
+    budget: int,
+    shield_dir: str | Path,
+    out: str | Path,
+    policy: SitePolicy,
+    config: ValueGateConfig,
+) -> tuple[ValueGate, dict[str, Any]]:
+    """The shield folder ``shield_dir`` gated by a value gate fit on the branch rows ``fit_rows`` and
+    chosen on ``val_rows`` (all made with that shield and remedy ``budget``: ``branch_sets``), saved to
+    ``out``; returns the gate and its validation figures (also ``OUT/value_gate_fit.json``)."""
+    gate, figures = fit_from_branches(fit_rows, val_rows, dataclasses.replace(config, budget=budget))
+    with_value_gate(shield_dir, gate, out, policy)
+    write_json(Path(out) / "value_gate_fit.json", figures)
+    return gate, figures

@@ -30,7 +30,7 @@ record and names the active domain (action-expert or vision-upstream); that doma
 own site (an expert layer or the vision encoder's output), is the one written until the next entry
 (traced as ``domain``).
 
-**View rectification** (``config.view``, with a :class:`~vlashield.correction.view.ViewRectifier`): at
+**View rectification** (``config.view``, with a :class:`~vlashield.rectification.view.ViewRectifier`): at
 the first step of an episode the watched cameras' images are compared with their references; a camera
 found blurred or turned (traced as ``view``: the blur's sigma in px, the turn in degrees) is deblurred
 and warped back in every image the policy and the monitor see for the rest of the episode, and those
@@ -49,13 +49,14 @@ import dataclasses
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Any
 
 import numpy as np
 
 from vlashield.correction.online import ResidualCorrection
-from vlashield.correction.view import CameraFix, ViewRectifier
 from vlashield.envs.perturbations import ACTION_EXPERT
+from vlashield.rectification.view import CameraFix, ViewRectifier
 from vlashield.risk.model import RiskHead
 from vlashield.risk.monitor import RiskMonitor
 from vlashield.shield.actuators import GRASP_FAILURES, ActuatorConfig, RetryMotion
@@ -64,7 +65,19 @@ from vlashield.shield.gate import ForcedGate, ShieldGate, ShieldGateConfig
 from vlashield.shield.routing import DOMAINS, DomainRouter
 from vlashield.shield.value_gate import VALUE_GATE_ARMS, ValueGate
 
-__all__ = ["Shield", "ShieldConfig"]
+__all__ = ["Mode", "Shield", "ShieldConfig"]
+
+
+class Mode(str, Enum):
+    """What the shield is doing, one value at a time (``Shield.mode``); transitions in ``_on_enter``,
+    ``_on_exit`` and ``_fault``."""
+
+    BARE = "bare"  # the policy acts on its own, its sites read
+    RECOVERY = "recovery"  # a remedy (residual, replan, resample) changes how the policy is asked
+    RETRY = "retry"  # a back-off motion drives, then the policy tries again
+    HANDOVER = "handover"  # the fallback controller drives to the end of the episode
+    HALTED = "halted"  # holding still to the end of the episode (a safe stop; a fault when fail-closed)
+    FAULTED = "faulted"  # a fault: the policy acts unshielded to the end of the episode (fail-open)
 
 
 @dataclass
@@ -112,9 +125,9 @@ def _routes(
 
 
 def _note(entry: dict[str, Any], event: str) -> None:
-    """Add a gate event to a step's trace entry (``event``: events of the step joined by ";")."""
+    """Add a gate event to a step's trace entry (``events``: the step's events in order)."""
     if event:
-        entry["event"] = f"{entry['event']};{event}" if entry.get("event") else event
+        entry.setdefault("events", []).append(event)
 
 
 class Shield:
@@ -184,10 +197,10 @@ class Shield:
         self.seed = 0 if seed is None else int(seed)
         self.trace: list[dict[str, Any]] = []
         self.faults: list[dict[str, Any]] = []
-        self.halted = False
-        self._faulted = False
-        self._handover: Any | None = None
-        self._retry: RetryMotion | None = None
+        # an always-on gate is active from the first step, with no entry
+        self.mode = Mode.RECOVERY if self.gate.active and self.config.actuators.remedies() else Mode.BARE
+        self._handover: Any | None = None  # the fallback controller driving (Mode.HANDOVER)
+        self._retry: RetryMotion | None = None  # the back-off motion (Mode.RETRY)
         self._retries = 0
         self._record: dict[str, np.ndarray] | None = None
         self._states: list[np.ndarray] = []
@@ -202,7 +215,7 @@ class Shield:
         started = time.perf_counter()
         entry: dict[str, Any] = {"t": len(self.trace), "mode": "bare", "policy_calls": 0, "fault": None}
         self._entry, self._policy_s = entry, 0.0
-        if self._faulted:
+        if self.mode is Mode.FAULTED:
             action = self._fallback(obs, entry)
         else:
             saved = self.policy.get_state()
@@ -216,7 +229,7 @@ class Shield:
             except Exception as err:  # the fail-safe: never let the shield crash the control loop
                 self.faults.append({"t": entry["t"], "kind": type(err).__name__, "message": str(err)})
                 entry["fault"] = type(err).__name__
-                self._faulted = True
+                self.mode = Mode.HALTED if self.config.fail_closed else Mode.FAULTED
                 self.policy.set_state(saved)
                 action = self._fallback(obs, entry)
         entry["ms"] = 1000 * (time.perf_counter() - started)
@@ -224,6 +237,11 @@ class Shield:
         self.trace.append(entry)
         self._last_action = np.asarray(action, dtype=np.float64)
         return self._last_action
+
+    @property
+    def halted(self) -> bool:
+        """A safe stop: the episode ends here (not a success)."""
+        return self.mode is Mode.HALTED
 
     @property
     def sites(self) -> list[str]:
@@ -269,7 +287,7 @@ class Shield:
         """``obs`` with the cameras the view rectifier found blurred or turned fixed (at the first step; a
         blur that begins later at the chunk step it is found, with ``onset_ratio``). A halted or handed-over
         episode never calls the policy again: its images are left as they are."""
-        if self.view is None or self.halted or self._handover is not None:
+        if self.view is None or self.mode in (Mode.HALTED, Mode.HANDOVER):
             return obs
         if self._fixes is None:  # once per episode, outside the per-step budget (like the policy's calls)
             started = time.perf_counter()
@@ -289,24 +307,24 @@ class Shield:
         return {**obs, "images": self.view.rectify(obs["task"], obs["images"], self._fixes)}
 
     def _shielded(self, obs: dict[str, Any], entry: dict[str, Any]) -> np.ndarray:
-        if self.halted:
+        if self.mode is Mode.HALTED:
             entry["mode"] = "halt"
             return self._hold()
-        if self._handover is not None:
+        if self.mode is Mode.HANDOVER:
             entry["mode"] = "handover"
             return self._handover.select_action(obs)
-        if self.value_gate is not None and not self.gate.active and self._retry is None:
+        if self.value_gate is not None and self.mode is Mode.BARE:
             self._value_decision(obs, entry)
-        if self._retry is not None:
+        if self.mode is Mode.RETRY:
             action = self._retry.action(obs)
             if action is not None:
                 entry["mode"] = "retry"
                 return action
-            self._retry = None
+            self._on_exit()
             self.policy.flush()  # the policy tries again from here, with a new chunk
             entry["mode"] = "retry"  # the shield changed this step: the retry ended on it
             _note(entry, self.gate.release("retry_done").event)
-        remedy = self.gate.active and self._engaged.remedies()
+        remedy = self.mode is Mode.RECOVERY
         action, record, fresh = self._remedy(obs, entry) if remedy else self._bare(obs, entry)
         reading = self.monitor.push(record, fresh)
         entry |= {"p": reading.p, "ttf": reading.ttf}
@@ -319,7 +337,8 @@ class Shield:
         _note(entry, event.event)
         if event.event == "enter":
             self._on_enter(obs, reading)
-        elif event.event.startswith("exit") and self._engaged.remedies():
+        elif event.event.startswith("exit") and remedy:
+            self._on_exit()
             self.policy.flush()  # the bare policy resumes at once
         return action
 
@@ -358,13 +377,15 @@ class Shield:
             self._domain = self.router.route({s: self._record[s] for s in self.router.sites})[0]
             self._entry["domain"] = self._domain
         if cfg.remedies():
+            self.mode = Mode.RECOVERY
             self.policy.flush()  # the remedy acts on the very next step
         elif cfg.uses("halt"):
-            self.halted = True
+            self.mode = Mode.HALTED
         elif cfg.uses("handover"):
             from vlashield.policies.scripted import scripted_expert
 
             task = obs["task"]
+            self.mode = Mode.HANDOVER
             self._handover = self._experts.setdefault(task, scripted_expert(task))
             self._handover.reset()  # a stateful expert (LIBERO) plans from the state it takes over
         elif cfg.uses("retry"):
@@ -374,18 +395,28 @@ class Shield:
             self._retries += 1
             posterior = self.correction.type_posterior(reading.z) if self.correction is not None else {}
             grasp = bool(posterior) and max(posterior, key=posterior.get) in GRASP_FAILURES
-            last_gripper = float(self._last_action[3]) if self._last_action is not None else -1.0
+            actions = self.policy.action_space
+            self.mode = Mode.RETRY
             self._retry = RetryMotion.plan(
-                self._states, self.risks, self.config.gate.delta_low, last_gripper, grasp, cfg
+                self._states,
+                self.risks,
+                self.config.gate.delta_low,
+                actions.gripper_command(self._last_action),
+                grasp,
+                cfg,
+                actions,
             )
 
+    def _on_exit(self) -> None:
+        """A remedy or a retry ended: the bare policy acts again."""
+        self.mode, self._retry = Mode.BARE, None
+
     def _hold(self) -> np.ndarray:
-        gripper = float(self._last_action[3]) if self._last_action is not None else -1.0
-        return np.array([0.0, 0.0, 0.0, gripper])
+        """Stand still in the policy's action space, the gripper's last command kept."""
+        return self.policy.action_space.hold(self._last_action)
 
     def _fallback(self, obs: dict[str, Any], entry: dict[str, Any]) -> np.ndarray:
-        if self.config.fail_closed:
-            self.halted = True
+        if self.mode is Mode.HALTED:  # a fault, fail-closed
             entry["mode"] = "halt"
             return self._hold()
         entry["mode"] = "unshielded"
@@ -431,7 +462,9 @@ class Shield:
             raise FloatingPointError("the correction is not finite")
         return delta
 
-    def _remedy(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def _remedy(
+        self, obs: dict[str, Any], entry: dict[str, Any]
+    ) -> tuple[np.ndarray, dict[str, np.ndarray], bool]:
         cfg = self._engaged
         entry["mode"] = "+".join(a for a in cfg.actuators)
         if cfg.uses("replan"):

@@ -293,7 +293,7 @@ def engagement_value(arms: Sequence[str | None], table: Mapping[str, Any]) -> di
     """What engaging ``arms[i]`` (None: nothing) at each of ``table``'s states realises: the mean value per
     state with Newcombe's paired interval (success with the rule vs bare), rescues, harms, triggers, false
     triggers (at y = 0 states) and triggers per actuator."""
-    from vlashield.evaluation.stats import paired_difference_interval
+    from vlashield.stats import paired_difference_interval
 
     bare = np.asarray(table["bare_success"], dtype=bool)
     value = np.array([table["value"][a][i] if a is not None else 0 for i, a in enumerate(arms)])

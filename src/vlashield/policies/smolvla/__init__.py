@@ -4,7 +4,6 @@ Importing this package does not import lerobot; :class:`SmolVLAAdapter` and the 
 (:mod:`~vlashield.policies.smolvla.offline`) check for it (``imports.require_lerobot``) when called.
 """
 
-from vlashield.policies.smolvla.finetune import finetune_smolvla
 from vlashield.policies.smolvla.imports import LEROBOT_RANGE, require_lerobot
 from vlashield.policies.smolvla.offline import (
     BASE,
@@ -22,7 +21,6 @@ __all__ = [
     "OfflineSmolVLAConfig",
     "SmolVLAAdapter",
     "build_tiny_smolvla",
-    "finetune_smolvla",
     "offline_smolvla",
     "require_lerobot",
     "smolvla_sites",

@@ -1,7 +1,7 @@
 """LeRobot's SmolVLA behind the site protocol: its pre/post processors, named sites, N candidate chunks
 from one prefix pass.
 
-Sites (``smolvla_sites``; module paths as in lerobot 0.4.4-0.6, FACTS.md). SmolVLA calls a decoder layer's
+Sites (``smolvla_sites``; module paths as in lerobot 0.4.4-0.6). SmolVLA calls a decoder layer's
 submodules, never the layer's own ``forward``, so a residual stream is read where the next module takes
 it in and written where the layer's MLP hands it back (the layer adds its residual to that output):
 

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from safetensors.torch import load_file
 
-from vlashield.config import atomic_write_text, config_from_dict, config_to_dict, save_tensors
+from vlashield.config import config_from_dict, config_to_dict, save_tensors
+from vlashield.io import write_json
 from vlashield.policies.base import ObservationSpec
 from vlashield.policies.hooked import HookedPolicy
 from vlashield.policies.sites import HookPoint, SiteSpec
@@ -88,7 +89,7 @@ class TinyVLAPolicy(HookedPolicy):
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         save_tensors(path / "model.safetensors", self.model.state_dict())
-        atomic_write_text(path / "config.json", json.dumps(config_to_dict(self.config), indent=2) + "\n")
+        write_json(path / "config.json", config_to_dict(self.config))
 
     @classmethod
     def from_pretrained(cls, path: str | Path = PRETRAINED_DIR) -> TinyVLAPolicy:

@@ -27,6 +27,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import zarr
 
+from vlashield import seeds
 from vlashield.config import config_to_dict
 from vlashield.envs.metaworld_env import EnvConfig
 from vlashield.envs.perturbations import ActionNoise, Nominal, PerturbedEnv
@@ -35,19 +36,19 @@ from vlashield.policies.scripted import scripted_expert
 from vlashield.rollout.episode import run_episode, task_env
 from vlashield.rollout.store import EpisodeStore
 
-__all__ = ["DemoArrays", "DemoConfig", "load_demos", "record_demos"]
+__all__ = ["DemoArrays", "RecordConfig", "load_demos", "record_demos"]
 
 DEMO_SCHEMA = "vlashield.demos"
 
 
 @dataclass
-class DemoConfig:
+class RecordConfig:
     """What to record: tasks, how many successful demos each, from which seeds, how observed."""
 
     tasks: tuple[str, ...] = DEFAULT_TASKS
     episodes_per_task: int = 50  # successful demonstrations kept per task
-    seed: int = 0  # task k tries seeds seed, seed+1, ... offset by k * seed_stride
-    seed_stride: int = 100_000  # keeps the seed ranges of different tasks apart
+    seed: int = seeds.DEMOS.first  # task k tries seeds seed, seed+1, ... offset by k * seed_stride
+    seed_stride: int = seeds.DEMOS.stride  # keeps the seed ranges of different tasks apart
     action_noise: float = 0.0  # std of noise on executed actions (labels stay clean)
     max_attempts_factor: int = 3  # give up on a task after this many attempts per wanted demo
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -61,7 +62,7 @@ class DemoConfig:
 
 
 def record_demos(
-    cfg: DemoConfig,
+    cfg: RecordConfig,
     out: str,
     *,
     allow_config_change: bool = False,

@@ -45,10 +45,12 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
 
 def run_record(args: argparse.Namespace) -> int:
     from vlashield.envs.metaworld_env import EnvConfig
-    from vlashield.rollout.demos import DemoConfig, record_demos
+    from vlashield.training.demos import RecordConfig, record_demos
 
     env = EnvConfig(image_size=args.image_size, cameras=tuple(c for c in args.cameras.split(",") if c))
-    cfg = DemoConfig(episodes_per_task=args.episodes, seed=args.seed, action_noise=args.action_noise, env=env)
+    cfg = RecordConfig(
+        episodes_per_task=args.episodes, seed=args.seed, action_noise=args.action_noise, env=env
+    )
     if args.tasks:
         cfg.tasks = args.tasks
     with progress_bar() as bar:

@@ -19,7 +19,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from vlashield.rollout.demos import load_demos
+from vlashield.training.demos import load_demos
 
 __all__ = ["finetune_smolvla"]
 

@@ -20,12 +20,13 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from vlashield.config import atomic_write_text, config_from_dict, config_to_dict, save_tensors
+from vlashield.config import config_from_dict, config_to_dict, save_tensors
+from vlashield.io import atomic_write_text, write_json
 from vlashield.policies.tinyvla.configuration_tinyvla import TinyVLAConfig
 from vlashield.policies.tinyvla.modeling_tinyvla import TinyVLA
 from vlashield.policies.tinyvla.policy_tinyvla import TinyVLAPolicy
 from vlashield.policies.tinyvla.processor_tinyvla import TinyVLAProcessor
-from vlashield.rollout.demos import DemoArrays, load_demos
+from vlashield.training.demos import DemoArrays, load_demos
 
 __all__ = ["TrainConfig", "demo_tokens", "train"]
 
@@ -130,7 +131,7 @@ def train(
             ),
         )
     if not config_path.exists():
-        atomic_write_text(config_path, json.dumps(config_to_dict(cfg), indent=2) + "\n")
+        write_json(config_path, config_to_dict(cfg))
     model = TinyVLA(cfg.policy).train()
     processor = TinyVLAProcessor(cfg.policy)
     tokens = demo_tokens(data, processor)

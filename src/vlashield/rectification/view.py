@@ -14,7 +14,7 @@ angle exceeds ``min_degrees`` the camera is taken as turned, and every image of 
 camera is warped back through R; pixels the turned view did not see are filled from the reference.
 
 A **blur** (cameras ``blur_cameras``) is found the same way: the Gaussian sigma whose blur of the
-reference best matches the first image over the mask's interior (:mod:`vlashield.correction.deblur`). Above
+reference best matches the first image over the mask's interior (:mod:`vlashield.rectification.deblur`). Above
 ``min_sigma`` the camera is taken as blurred, and every later image of it that holds less detail than
 halfway (geometrically) between the reference and its blurred version is Wiener-deconvolved before any
 turn is undone; so a blur that comes and goes (the intermittent variants) leaves the sharp images alone.
@@ -45,8 +45,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from vlashield import seeds
 from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
-from vlashield.correction.deblur import (
+from vlashield.rectification.deblur import (
     detail,
     estimate_sigma,
     gaussian_blur,
@@ -73,7 +74,9 @@ SCHEMA = "vlashield.view"
 class ViewConfig:
     # the cameras whose turn is undone; None: those of the policy's that ride a moving body (fit_view)
     cameras: tuple[str, ...] | None = None
-    fit_seed: int = 9_000_000  # nominal first images from seeds fit_seed .. fit_seed + fit_episodes - 1
+    fit_seed: int = (
+        seeds.VIEW_FIT.first
+    )  # nominal first images from seeds fit_seed .. fit_seed + fit_episodes - 1
     fit_episodes: int = 12
     mask_std: float = 8.0  # grey levels: reference pixels that vary more across layouts are ignored
     min_degrees: float = 3.0  # a camera turned by less is left as it is

@@ -1,0 +1,63 @@
+"""What an action is, per simulator: its size, where the hand's translation and the gripper's command
+sit, and how far one unit of translation moves the hand in a control step. The shield builds its own
+actions (hold still on a halt, back off on a retry) from this, whatever the policy's action size.
+
+==============  ====  ===========  =======  ==============================================================
+simulator       dim   translation  gripper  metres per unit and step
+==============  ====  ===========  =======  ==============================================================
+Meta-World      4     0, 1, 2      3        0.01 (its action_scale 1/100)
+LIBERO          7     0, 1, 2      6        0.05 (robosuite OSC_POSE's output_max; 3-5: rotation)
+==============  ====  ===========  =======  ==============================================================
+
+The gripper command is -1 open, +1 closed in both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["LIBERO_ACTIONS", "METAWORLD_ACTIONS", "ActionSpec", "action_space_for"]
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    """Actions of ``dim`` numbers in [-1, 1]: the hand's translation at indices ``translation``
+    (``metres_per_unit`` m per unit and control step), the gripper's command at ``gripper``; either None
+    where the action space has none (a generic policy's)."""
+
+    dim: int
+    translation: tuple[int, int, int] | None = None
+    gripper: int | None = None
+    metres_per_unit: float = 0.0
+
+    def gripper_command(self, last: np.ndarray | None) -> float:
+        """The gripper's command in ``last`` (an action of this space), open (-1) before any action."""
+        return -1.0 if last is None or self.gripper is None else float(last[self.gripper])
+
+    def hold(self, last: np.ndarray | None) -> np.ndarray:
+        """Stand still: no motion, the gripper's last command kept. Shape (dim,)."""
+        return self.move(np.zeros(3), self.gripper_command(last)) if self.translation else np.zeros(self.dim)
+
+    def move(self, gap_m: np.ndarray, gripper: float) -> np.ndarray:
+        """Drive the hand by ``gap_m`` (3,) m, as far as one step goes (each axis clipped to [-1, 1]),
+        with the gripper commanded ``gripper``. Shape (dim,)."""
+        if self.translation is None:
+            raise ValueError(f"this {self.dim}-d action space names no hand translation to move")
+        action = np.zeros(self.dim)
+        action[list(self.translation)] = np.clip(
+            np.asarray(gap_m, dtype=np.float64) / self.metres_per_unit, -1, 1
+        )
+        if self.gripper is not None:
+            action[self.gripper] = gripper
+        return action
+
+
+METAWORLD_ACTIONS = ActionSpec(4, translation=(0, 1, 2), gripper=3, metres_per_unit=0.01)
+LIBERO_ACTIONS = ActionSpec(7, translation=(0, 1, 2), gripper=6, metres_per_unit=0.05)
+
+
+def action_space_for(dim: int) -> ActionSpec:
+    """The simulator action space of size ``dim`` (module doc), or one that names no hand or gripper."""
+    return {4: METAWORLD_ACTIONS, 7: LIBERO_ACTIONS}.get(dim, ActionSpec(dim))
