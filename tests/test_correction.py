@@ -145,7 +145,6 @@ def test_corrector_round_trips_and_refuses_another_policy_site_or_width(tmp_path
 def test_fit_subspace_reads_training_episodes_only(tmp_path, monkeypatch):
     from vlashield.correction.phase2 import run_fit_subspace
     from vlashield.risk.data import load_split
-
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
@@ -279,7 +278,6 @@ def test_train_flow_stage_writes_every_role_and_loads_back(tmp_path):
     from vlashield.risk.model import RiskHeadConfig
     from vlashield.risk.phase1 import run_train
     from vlashield.risk.training import RiskTrainConfig
-
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data", n_episodes=40)
@@ -385,7 +383,6 @@ def test_rescue_test_replays_stored_episodes_and_branches_every_role(tmp_path, t
 
 def test_fit_subspace_command_and_its_error(tmp_path, capsys):
     from vlashield.cli.main import main
-
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     write_synthetic_rollouts(tmp_path / "data", n_episodes=40)

@@ -257,7 +257,6 @@ def test_conformal_band_bounds_false_alarms_on_exchangeable_successes():
 def test_phase1_pipeline_on_planted_signal(tmp_path):
     from vlashield.risk.phase1 import run_phase1
     from vlashield.risk.training import RiskTrainConfig
-
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data")
@@ -295,7 +294,6 @@ def test_phase1_pipeline_on_planted_signal(tmp_path):
 
 def test_phase1_commands_and_their_errors(tmp_path, capsys):
     from vlashield.cli.main import main
-
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     data = str(tmp_path / "data")
@@ -339,7 +337,6 @@ def test_phase1_commands_and_their_errors(tmp_path, capsys):
 
 def test_ablation_writes_table3_with_the_step_input_run(tmp_path, capsys):
     from vlashield.cli.main import main
-
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     data = str(tmp_path / "data")
@@ -401,7 +398,6 @@ def test_asking_for_tensorboard_without_it_says_what_to_install(tmp_path, monkey
 
 def test_split_order_does_not_depend_on_which_shard_holds_an_episode(tmp_path):
     from vlashield.risk.data import load_split
-
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data", n_episodes=12)
@@ -414,7 +410,6 @@ def test_split_order_does_not_depend_on_which_shard_holds_an_episode(tmp_path):
 
 def test_too_small_for_phase1_names_the_short_split(tmp_path):
     from vlashield.risk.phase1 import too_small_for_phase1
-
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data")
@@ -425,7 +420,6 @@ def test_too_small_for_phase1_names_the_short_split(tmp_path):
 
 def test_phase1_stages_share_one_read_of_each_split_until_it_changes(tmp_path):
     from vlashield.risk.phase1 import _splits
-
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data")
@@ -441,7 +435,6 @@ def test_training_keeps_the_averaged_weights_of_the_lowest_validation_bce(tmp_pa
 
     from vlashield.risk.phase1 import _splits
     from vlashield.risk.training import RiskTrainConfig, _evaluate, train_risk_head
-
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     train, val = _splits(write_synthetic_rollouts(tmp_path / "data"), "train", "val")
