@@ -97,6 +97,7 @@ def branched(tmp_path_factory, tiny_run, tiny_policy_dir):
     return ds, root, json.loads((root / "out" / "branch_summary.json").read_text())
 
 
+@pytest.mark.slow
 def test_a_bare_branch_reproduces_the_stored_episode_exactly_and_every_arm_is_recorded(branched):
     from vlashield.evaluation.branches import SHARD_SCHEMA
     from vlashield.rollout.store import EpisodeStore
@@ -125,6 +126,7 @@ def test_a_bare_branch_reproduces_the_stored_episode_exactly_and_every_arm_is_re
     assert (root / "out" / "branch_summary.md").read_text().startswith("## Counterfactual branches")
 
 
+@pytest.mark.slow
 def test_a_run_killed_mid_point_resumes_to_the_same_branches_and_another_config_is_refused(
     branched, monkeypatch
 ):
@@ -302,6 +304,7 @@ def test_a_value_gated_shield_decides_from_its_features_without_moving_the_polic
         Shield(policy, always.head, always.config, always.correction)
 
 
+@pytest.mark.slow
 def test_fit_value_gate_learns_from_one_split_chooses_on_another_and_refuses_foreign_branches(
     branched, tmp_path, capsys
 ):

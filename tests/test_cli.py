@@ -35,6 +35,7 @@ def test_every_command_has_help(command, capsys):
     assert "usage: vla-shield" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_env_check_json_report():
     proc = subprocess.run(
         [

@@ -97,6 +97,7 @@ evaluate_shield(sys.argv[2], cfg, sys.argv[3], workers=0)
 """
 
 
+@pytest.mark.slow
 def test_evaluate_is_paired_and_resumes_after_kill_9_with_identical_results(
     tmp_path, tiny_run, tiny_policy_dir
 ):

@@ -98,6 +98,7 @@ def test_labels_agree_with_recomputation(small):
         assert (e["behaviour"] == "failure") == (not e["success"])
 
 
+@pytest.mark.slow
 def test_resume_after_crash_loses_and_duplicates_nothing(tiny_policy_dir, small, tmp_path, monkeypatch):
     cfg = small_config(tiny_policy_dir)
     calls = {"n": 0}
@@ -124,6 +125,7 @@ def test_resume_after_crash_loses_and_duplicates_nothing(tiny_policy_dir, small,
     assert C.collect(cfg, tmp_path / "run", workers=0) == []  # nothing left to do
 
 
+@pytest.mark.slow
 def test_other_config_or_policy_refused(tiny_policy_dir, small, tmp_path):
     copied(small, tmp_path)
     with pytest.raises(StoreError, match="different config"):
@@ -152,6 +154,7 @@ def test_tampered_or_truncated_shard_detected(small, tmp_path):
         RolloutDataset(tmp_path / "d")
 
 
+@pytest.mark.slow
 def test_splits_are_episode_level_and_disjoint(tiny_policy_dir, tmp_path):
     cfg = C.CollectConfig(policy=tiny_policy_dir, tasks=("button-press",), variants={"nominal": 6})
     C.collect(cfg, tmp_path / "d", workers=0)
@@ -173,6 +176,7 @@ def test_bad_collect_configs(tiny_policy_dir):
         C.CollectConfig(tasks=("nope",)).validate()
 
 
+@pytest.mark.slow
 def test_write_error_fails_loudly_and_keeps_committed_episodes(tiny_policy_dir, tmp_path, monkeypatch):
     import pyarrow.parquet as pq
 
@@ -196,6 +200,7 @@ def test_write_error_fails_loudly_and_keeps_committed_episodes(tiny_policy_dir, 
     assert len(C.collect(cfg, tmp_path / "d", workers=0)) == 2
 
 
+@pytest.mark.slow
 def test_kill_9_mid_collection_then_same_command_resumes(tiny_policy_dir, small, tmp_path):
     import os
     import signal

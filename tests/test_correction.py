@@ -186,6 +186,7 @@ def test_potent_basis_recovers_the_directions_that_reach_the_action():
         potent_basis([np.zeros((8, 10)), np.zeros((8, 9))])
 
 
+@pytest.mark.slow
 def test_potent_split_on_a_policy_and_its_corrector(tmp_path, tiny_policy_dir):
     from vlashield.correction.phase2 import held_out_episodes, run_fit_subspace, run_potent
     from vlashield.correction.potent import JacobianRecorder
@@ -350,6 +351,7 @@ def test_rescue_points_and_summary():
     )
 
 
+@pytest.mark.slow
 def test_rescue_test_replays_stored_episodes_and_branches_every_role(tmp_path, tiny_run, tiny_policy_dir):
     """End to end on a random tiny policy: it fails everything, so the conceptors are written by hand."""
     import shutil

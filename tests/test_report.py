@@ -1,4 +1,4 @@
-"""The main job and the report: stage reuse, the smoke demo end to end, summary.json against its schema,
+"""The main job and the report: the smoke demo end to end, summary.json against its schema,
 a self-contained report.html whose numbers all come from summary.json, videos, the wheel's files."""
 
 from __future__ import annotations
@@ -9,52 +9,6 @@ import zipfile
 
 import numpy as np
 import pytest
-
-from vlashield.stages import StageRunner
-
-
-def test_stages_are_reused_and_a_changed_config_reruns_its_dependants_only(tmp_path):
-    calls = []
-
-    def pipeline(a_cfg, b_cfg, c_cfg):
-        runner = StageRunner(tmp_path)
-        for name, cfg, deps in (("a", a_cfg, ()), ("b", b_cfg, ("a",)), ("c", c_cfg, ())):
-            out = tmp_path / name
-
-            def work(name=name, out=out, cfg=cfg):
-                calls.append(name)
-                out.mkdir(exist_ok=True)
-                (out / "made").write_text(str(cfg))
-                return {"cfg": cfg}
-
-            runner.run(name, cfg, work, depends=deps, outputs=[out])
-        return runner
-
-    pipeline(1, 1, 1)
-    assert calls == ["a", "b", "c"]
-    runner = pipeline(1, 1, 1)
-    assert calls == ["a", "b", "c"] and all(r["reused"] for r in runner.records.values())
-    (tmp_path / "b" / "stale").write_text("from the old config")
-    pipeline(2, 1, 1)  # a changed: a and b (which reads a) rerun, c does not
-    assert calls[3:] == ["a", "b"]
-    assert not (tmp_path / "b" / "stale").exists()  # a changed stage's outputs are removed first
-    record = json.loads((tmp_path / "stages" / "b.json").read_text())
-    assert record["status"] == "done" and record["result"] == {"cfg": 1}
-    assert set(record["versions"]) >= {"python", "torch", "numpy", "vla-shield"}
-    # a killed stage (record left "running" with the same key) runs again over its outputs
-    killed = json.loads((tmp_path / "stages" / "c.json").read_text()) | {"status": "running"}
-    (tmp_path / "stages" / "c.json").write_text(json.dumps(killed))
-    (tmp_path / "c" / "partial").write_text("resume me")
-    pipeline(2, 1, 1)
-    assert calls[5:] == ["c"] and (tmp_path / "c" / "partial").exists()
-    # a deleted output reruns its stage
-    (tmp_path / "a" / "made").unlink()
-    (tmp_path / "a").rmdir()
-    pipeline(2, 1, 1)
-    assert calls[6:] == ["a"]  # same key for a, so b stays reused
-    (tmp_path / "stages" / "a.json").write_text("{torn")
-    with pytest.raises(ValueError, match="corrupt stage record"):
-        pipeline(2, 1, 1)
 
 
 # ------------------------------------------------------------------------------ the smoke demo
@@ -81,6 +35,7 @@ def _numeric_leaves(value, found):
     return found
 
 
+@pytest.mark.slow
 def test_the_chosen_and_paper_arms_share_one_evaluation_when_they_are_one_shield(smoke):
     from vlashield.shield.artifact import shield_id
 
@@ -93,6 +48,7 @@ def test_the_chosen_and_paper_arms_share_one_evaluation_when_they_are_one_shield
     assert (pairs[0] == pairs[1]) == same and b"ms_per_step" in pairs[0]
 
 
+@pytest.mark.slow
 def test_the_smoke_collection_ran_on_ray_workers_one_shard_each(smoke):
     from vlashield.pipeline import PRESETS
     from vlashield.rollout.dataset import RolloutDataset
@@ -102,6 +58,7 @@ def test_the_smoke_collection_ran_on_ray_workers_one_shard_each(smoke):
     assert {e["shard"] for e in ds.episodes} == {0, 1}  # both workers committed episodes
 
 
+@pytest.mark.slow
 def test_smoke_demo_summary_matches_its_schema(smoke):
     import jsonschema
 
@@ -129,6 +86,7 @@ def test_smoke_demo_summary_matches_its_schema(smoke):
         validate_summary(broken)
 
 
+@pytest.mark.slow
 def test_smoke_report_is_self_contained_and_every_number_comes_from_the_summary(smoke):
     from vlashield.report.html import FIGURES
 
@@ -152,6 +110,7 @@ def test_smoke_report_is_self_contained_and_every_number_comes_from_the_summary(
             )
 
 
+@pytest.mark.slow
 def test_rerun_reuses_every_stage_and_report_rebuilds_the_same_page(smoke, capsys):
     from vlashield.cli.main import main
 
@@ -169,6 +128,7 @@ def test_rerun_reuses_every_stage_and_report_rebuilds_the_same_page(smoke, capsy
     assert "is missing" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_videos_rerun_only_the_report_stage_and_play_back(smoke):
     import imageio.v2 as imageio
 

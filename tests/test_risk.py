@@ -254,6 +254,7 @@ def test_conformal_band_bounds_false_alarms_on_exchangeable_successes():
     assert res["tpr"] == pytest.approx(1 / 3) and res["fpr"] == 1.0 and res["lead_steps"] == 5
 
 
+@pytest.mark.slow
 def test_phase1_pipeline_on_planted_signal(tmp_path):
     from vlashield.risk.phase1 import run_phase1
     from vlashield.risk.training import RiskTrainConfig
@@ -292,6 +293,7 @@ def test_phase1_pipeline_on_planted_signal(tmp_path):
     assert set(m["calibration"]["val_ece_cross_fitted"]) == {"temperature", "isotonic"}
 
 
+@pytest.mark.slow
 def test_phase1_commands_and_their_errors(tmp_path, capsys):
     from vlashield.cli.main import main
     from vlashield.rollout.synthetic import write_synthetic_rollouts
@@ -335,6 +337,7 @@ def test_phase1_commands_and_their_errors(tmp_path, capsys):
     assert "subset of ('bce', 'ttf', 'ntxent')" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_ablation_writes_table3_with_the_step_input_run(tmp_path, capsys):
     from vlashield.cli.main import main
     from vlashield.rollout.synthetic import write_synthetic_rollouts
@@ -430,6 +433,7 @@ def test_phase1_stages_share_one_read_of_each_split_until_it_changes(tmp_path):
     assert again is not first and len(again.episodes) != len(first.episodes)
 
 
+@pytest.mark.slow
 def test_training_keeps_the_averaged_weights_of_the_lowest_validation_bce(tmp_path):
     import csv
 

@@ -239,6 +239,7 @@ def _chosen(m: dict) -> dict:
     }
 
 
+@pytest.mark.slow
 def test_no_choice_depends_on_the_test_split(tmp_path):
     """Replace the test split's activations with noise: every chosen setting stays the same."""
     from vlashield.risk import phase1

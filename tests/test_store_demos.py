@@ -46,6 +46,7 @@ def test_dart_noise_keeps_clean_labels(tmp_path):
     assert np.abs(executed - action).std() > 0.1
 
 
+@pytest.mark.slow
 def test_resume_after_crash_between_write_and_commit(tmp_path, monkeypatch):
     reference = contents(record_demos(SMALL, tmp_path / "ref").path)
     calls = {"n": 0}
@@ -69,6 +70,7 @@ def test_resume_after_crash_between_write_and_commit(tmp_path, monkeypatch):
         np.testing.assert_array_equal(steps[key], value)
 
 
+@pytest.mark.slow
 def test_kill_9_and_rerun_same_command(tmp_path):
     out = tmp_path / "demos"
     cmd = [

@@ -103,11 +103,10 @@ PRESETS: dict[str, DemoConfig] = {
         evaluate=ClosedLoopConfig(tasks=SMOKE_TASKS, families=("nominal", "action_noise"), episodes=1),
         videos=0,
     ),
-    # ``make demo``, sized for <= 25 minutes with the install on two cores: Runs A-D off (five more heads,
-    # ~15 minutes: --preset full or ablate-risk), early stopping after 3 epochs without a better checkpoint
-    # (5 in the benchmark), at most 10 successful restore points in the rescue test, four candidates (in
-    # the benchmark's tuning, residual and replan at Phase 1's level changed no outcome and retry lost most;
-    # resample@task: the task-conditioned gate) and the value gate
+    # ``make demo``, sized for <= 25 minutes with the install on two cores: Runs A-D off (five more heads:
+    # --preset full or ablate-risk), early stopping after 3 epochs without a better checkpoint (5 in the
+    # benchmark), at most 10 successful restore points in the rescue test, the candidates the benchmark's
+    # tuning left standing (docs/shield.md; resample@task: the task-conditioned gate) and the value gate
     "quick": DemoConfig(
         check=CheckConfig(episodes=4, speed_steps=100),
         phase1=RiskTrainConfig(threads=2, patience=3),  # nothing else runs while a head trains

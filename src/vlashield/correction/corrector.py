@@ -21,6 +21,7 @@ import torch
 from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
 from vlashield.correction.configuration_correction import CorrectionConfig
 from vlashield.correction.subspace import PCASubspace
+from vlashield.policies.base import SitePolicy
 
 __all__ = ["Corrector", "bounded", "open_corrector"]
 
@@ -133,7 +134,7 @@ class Corrector:
         return corrector
 
 
-def open_corrector(dataset: Any, run: str | Path, policy: Any | None = None) -> Corrector:
+def open_corrector(dataset: Any, run: str | Path, policy: SitePolicy | None = None) -> Corrector:
     """``RUN/corrector/`` for the policy and sites ``dataset`` was collected with; with ``policy`` (the
     one a stage will run), refuse it unless it is that policy."""
     fingerprint = dataset.manifest["policy_fingerprint"]

@@ -41,6 +41,7 @@ from vlashield.correction.potent import JacobianRecorder, potent_basis, variance
 from vlashield.correction.subspace import PCASubspace
 from vlashield.correction.training import ROLES, FlowConfig, flow_states, save_flow, train_flow
 from vlashield.io import atomic_write_text, read_metrics, update_metrics
+from vlashield.policies.base import SitePolicy
 from vlashield.risk.data import StepData, load_split
 from vlashield.risk.training import load_risk_head, predict
 from vlashield.rollout.dataset import RolloutDataset
@@ -156,7 +157,7 @@ def held_out_episodes(dataset: RolloutDataset, per_task: int, seed: int = 0) -> 
 def run_potent(
     dataset: RolloutDataset,
     run: str | Path,
-    policy: Any,
+    policy: SitePolicy,
     per_task: int = 2,
     energy: float = 0.99,
     progress: Callable[[int, int], None] | None = None,

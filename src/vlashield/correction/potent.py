@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from vlashield.policies.base import SitePolicy
+
 __all__ = ["JacobianRecorder", "potent_basis", "variance_fraction"]
 
 
@@ -50,7 +52,7 @@ def variance_fraction(basis: np.ndarray, cov: np.ndarray) -> float:
 class JacobianRecorder:
     """A policy that records ``chunk_jacobian(obs, site)`` before every ``every``-th new chunk."""
 
-    def __init__(self, policy: Any, site: str, every: int = 3):
+    def __init__(self, policy: SitePolicy, site: str, every: int = 3):
         if every < 1:
             raise ValueError(f"every must be >= 1, got {every}")
         self.policy, self.site, self.every = policy, site, every

@@ -42,6 +42,7 @@ from vlashield.correction.corrector import Corrector, open_corrector
 from vlashield.correction.online import ResidualCorrection
 from vlashield.correction.training import ROLES
 from vlashield.io import write_json
+from vlashield.policies.base import SitePolicy
 from vlashield.risk.gate import GateConfig, gate_trace
 from vlashield.risk.model import RiskHead
 from vlashield.risk.monitor import RiskMonitor
@@ -96,7 +97,13 @@ class _Brancher:
     """Replays episodes and runs branches for one policy, risk head, corrector and set of flows."""
 
     def __init__(
-        self, dataset: RolloutDataset, policy: Any, head: RiskHead, corrector: Corrector, run: Path, cfg
+        self,
+        dataset: RolloutDataset,
+        policy: SitePolicy,
+        head: RiskHead,
+        corrector: Corrector,
+        run: Path,
+        cfg,
     ):
         from vlashield.policies.scripted import ScriptedExpert
         from vlashield.rollout.episode import EpisodeEnvs
@@ -202,7 +209,7 @@ def rescue_summary(rows: list[dict[str, Any]], roles: tuple[str, ...]) -> dict[s
 def run_rescue(
     dataset: RolloutDataset,
     run: str | Path,
-    policy: Any,
+    policy: SitePolicy,
     cfg: RescueConfig | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:

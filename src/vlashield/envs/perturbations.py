@@ -263,7 +263,7 @@ _JOINT_KICKS = Schedule(start=20, stop=100, period=25, on=1)  # kicks at steps 2
 # The eleven variants of Table 1 plus nominal. Strengths: docs/benchmark.md records how they were tuned.
 VARIANTS: dict[str, VariantSpec] = {
     "nominal": VariantSpec("nominal", CONTINUOUS, 0.0),
-    # push: sigma 0.3 leaves the scripted expert at 0.7, so push gets 0.2 (expert 1.0)
+    # push gets a weaker noise, one its scripted expert still solves (docs/benchmark.md)
     "action_noise/continuous": VariantSpec("action_noise", CONTINUOUS, 0.3, _PUSH_ACTION_NOISE),
     **{
         f"action_noise/intermittent{c}": VariantSpec(
@@ -293,9 +293,8 @@ VARIANTS: dict[str, VariantSpec] = {
     "camera_shift/continuous": VariantSpec("camera_shift", CONTINUOUS, 15.0),
 }
 TABLE1_VARIANTS = tuple(VARIANTS)  # what collection mixes draw from
-# Past Table 1 (closed-loop evaluation only): a blur that begins mid-episode, as a lens that fogs or smears
-# (onset at step 20: of 20 / 30 / 50 the earliest of the two leaving the base policy most to lose on probe
-# seeds 8,500,400+ / 8,500,300+: success 0.84 / 0.84 / 0.94; past the start a blur costs less than at step 0)
+# Past Table 1 (closed-loop evaluation only): a blur that begins mid-episode, as a lens that fogs or smears;
+# its onset step was chosen on probe seeds (docs/benchmark.md)
 VARIANTS["image_blur/onset20"] = VariantSpec("image_blur", Schedule(start=20), 12.0)
 
 

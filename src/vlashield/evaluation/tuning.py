@@ -54,6 +54,7 @@ import numpy as np
 from vlashield.config import config_to_dict
 from vlashield.evaluation.closed_loop import ClosedLoopConfig, closed_loop_markdown, evaluate_shield
 from vlashield.io import atomic_write_text, write_json
+from vlashield.policies.base import SitePolicy
 from vlashield.shield.actuators import ActuatorConfig
 from vlashield.shield.artifact import shield_id
 from vlashield.shield.gate import ShieldGateConfig, nominal_floor
@@ -208,7 +209,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
 def tune_shield(
     run: str | Path,
     dataset: Any,
-    policy: Any,
+    policy: SitePolicy,
     cfg: ClosedLoopConfig,
     out: str | Path,
     *,

@@ -42,7 +42,13 @@ class Policy(Protocol):
 
 @runtime_checkable
 class SitePolicy(Policy, Protocol):
-    """A policy with named sites that can be read (captured) and written (a delta added)."""
+    """A policy with named sites that can be read (captured) and written (a delta added), and the action
+    queue the shield steers: everything the shield, the monitor and the evaluation ask of a policy
+    (:class:`~vlashield.policies.hooked.HookedPolicy` implements it for any torch module)."""
+
+    n_action_steps: int  # actions of a chunk executed before the next chunk is computed
+    chunk_shape: tuple[int, ...]  # (chunk_size, action_dim)
+    new_chunk: bool  # did the last select_action compute a new chunk?
 
     @property
     def sites(self) -> dict[str, SiteSpec]: ...
@@ -50,15 +56,36 @@ class SitePolicy(Policy, Protocol):
     @property
     def observation(self) -> ObservationSpec: ...
 
+    @property
+    def action_space(self) -> ActionSpec:
+        """What one action is (its size, the hand's translation and the gripper's command)."""
+        ...
+
+    @property
+    def queued(self) -> int:
+        """Actions left in the queue: 0 means the next ``select_action`` computes a new chunk."""
+        ...
+
     def read(self, names: Sequence[str], step: int | str = "mean") -> AbstractContextManager[Capture]: ...
 
     def write(
         self, name: str, delta: Delta, steps: Sequence[int] | None = None
     ) -> AbstractContextManager[None]: ...
 
-    @property
-    def action_space(self) -> ActionSpec:
-        """What one action is (its size, the hand's translation and the gripper's command)."""
+    def predict_action_chunk(self, obs: dict[str, Any], num_samples: int = 1) -> np.ndarray:
+        """``num_samples`` chunks for one observation at this step's noise: (N, chunk_size, action_dim)."""
         ...
+
+    def enqueue(self, chunk: np.ndarray) -> None:
+        """Act on ``chunk`` (chunk_size, action_dim) next instead of the queue."""
+
+    def flush(self) -> None:
+        """Drop the queued actions: the next ``select_action`` computes a new chunk."""
+
+    def get_state(self) -> dict[str, Any]:
+        """The per-episode state (queue, seed, step), for branches restored later."""
+        ...
+
+    def set_state(self, state: dict[str, Any]) -> None: ...
 
     def fingerprint(self) -> str: ...

@@ -44,8 +44,7 @@ class ScriptedExpert:
 
 
 # LIBERO tasks whose goal puts LIBERO's black bowl where the Panda reaches it with its gripper pointing
-# down. Measured on init states 0-4: 5/5 each, libero_spatial/2 4/5; left out: libero_spatial/4 (the
-# bowl in a drawer) 0/5, /6 1/5, /9 0/5, libero_goal/8 2/5 (its plate at the edge of the reach).
+# down: the ones this expert solves (its success per task and the tasks left out: docs/benchmark.md).
 LIBERO_BOWL_TASKS: tuple[str, ...] = (
     "libero_goal/1",
     "libero_goal/4",

@@ -47,6 +47,7 @@ import torch.nn.functional as F
 
 from vlashield import seeds
 from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
+from vlashield.policies.base import SitePolicy
 from vlashield.rectification.deblur import (
     detail,
     estimate_sigma,
@@ -74,9 +75,8 @@ SCHEMA = "vlashield.view"
 class ViewConfig:
     # the cameras whose turn is undone; None: those of the policy's that ride a moving body (fit_view)
     cameras: tuple[str, ...] | None = None
-    fit_seed: int = (
-        seeds.VIEW_FIT.first
-    )  # nominal first images from seeds fit_seed .. fit_seed + fit_episodes - 1
+    # nominal first images from seeds fit_seed .. fit_seed + fit_episodes - 1
+    fit_seed: int = seeds.VIEW_FIT.first
     fit_episodes: int = 12
     mask_std: float = 8.0  # grey levels: reference pixels that vary more across layouts are ignored
     min_degrees: float = 3.0  # a camera turned by less is left as it is
@@ -87,9 +87,9 @@ class ViewConfig:
     blur_cameras: tuple[str, ...] | None = None  # the cameras whose blur is undone; None: all the policy's
     min_sigma: float = 2.0  # px: a camera blurred by less is left as it is
     max_sigma: float = 16.0  # px: the largest blur looked for (in steps of 0.5)
-    wiener_nsr: float = 1e-3  # the Wiener filter's noise-to-signal ratio (chosen on probe seeds 8,100,000+)
+    wiener_nsr: float = 1e-3  # the Wiener filter's noise-to-signal ratio (chosen on probe seeds: docs)
     # a blur that begins after the first step: looked for where a chunk's image keeps less than this share
-    # of its camera's last sharp detail (0: off; nominal images keep >= 0.27, a 2 px blur <= 0.015)
+    # of its camera's last sharp detail (0: off; what nominal and blurred images keep: docs/correction.md)
     onset_ratio: float = 0.0
 
     @property
@@ -375,7 +375,7 @@ class RectifiedImages(Mapping):
         return len(self._images)
 
 
-def fit_view(policy: Any, tasks: Sequence[str], config: ViewConfig | None = None) -> ViewRectifier:
+def fit_view(policy: SitePolicy, tasks: Sequence[str], config: ViewConfig | None = None) -> ViewRectifier:
     """References from the nominal first images of ``policy``'s observation of each task (seeds
     ``config.fit_seed`` + 0 .. fit_episodes - 1), with the field of view of each camera to turn back from
     the simulator (Meta-World's and LIBERO's report it; deblurring alone, ``cameras=()``, needs none).

@@ -95,17 +95,16 @@ PRESETS: dict[str, CollectConfig] = {
     "smoke": CollectConfig(
         tasks=("button-press", "pick-place"), variants={"nominal": 1, "action_noise/intermittent50": 1}
     ),
-    # the main job: 52 episodes per task (8 nominal + 4 of each of the 11 variants), ~4.5 minutes here; split
-    # 180 / 40 / 40, so the test split holds ~12 failures (at half this size it held 6, too few to set a
-    # gate threshold at episode FPR <= 0.1 or to measure calibration)
+    # the main job: 52 episodes per task (8 nominal + 4 of each of the 11 variants), split 180 / 40 / 40, so
+    # that the test split holds enough failures to set a gate threshold and measure calibration
+    # (docs/datasets.md)
     "quick": CollectConfig(),
     # the headline figures (benchmarks/risk_quality.py): 158 episodes per task (4 nominal + 14 of each
-    # variant), 790 layouts, seeds from 3,000,000, disjoint from every seed used to train the policy, tune
-    # strengths or collect ``quick``; split 45 / 20 / 35 % for >= 150 test episodes and >= 60 failures
+    # variant), 790 layouts from their own seed block; split 45 / 20 / 35 % for >= 150 test episodes
     "eval": CollectConfig(variants=_mix(nominal=4, each=14), seed=seeds.COLLECT_EVAL.first),
-    # vision-encoder sites beside the expert ones (issue 16: conceptors, corrections and the rescue test at
-    # the vision encoder), the continuous families weighted to the vision-upstream ones: 30 episodes per
-    # task, seeds from 7,100,000 (benchmarks/vision_sites.py)
+    # vision-encoder sites beside the expert ones (conceptors, corrections and the rescue test at the
+    # vision encoder), the continuous families weighted to the vision-upstream ones: 30 episodes per task
+    # (benchmarks/vision_sites.py)
     "vision": CollectConfig(
         variants={
             "nominal": 6,

@@ -12,7 +12,7 @@ import numpy as np
 
 from vlashield.envs.metaworld_env import EnvSnapshot, PhysicsSignals
 from vlashield.envs.perturbations import PerturbedEnv, make_variant
-from vlashield.policies.base import Policy
+from vlashield.policies.base import Policy, SitePolicy
 
 __all__ = [
     "EpisodeEnvs",
@@ -92,7 +92,7 @@ def task_env(task: str, config: Any):
     return MetaWorldTaskEnv(dataclasses.replace(config, task=task))
 
 
-def observed_env(task: str, policy: Any):
+def observed_env(task: str, policy: SitePolicy):
     """The task's environment rendered the way ``policy`` sees it (its cameras and image size)."""
     from vlashield.envs.metaworld_env import EnvConfig
 
@@ -104,7 +104,7 @@ class EpisodeEnvs:
     """``envs(task, variant)``: the perturbed environment of an episode as ``policy`` sees it; one rendered
     task environment per task, made on first use and reused by every later episode of that task."""
 
-    def __init__(self, policy: Any):
+    def __init__(self, policy: SitePolicy):
         self.policy = policy
         self._tasks: dict[str, Any] = {}
 

@@ -53,17 +53,17 @@ CORRECTOR_DIRS = {
 }  # domain -> folder
 
 
-def _sites(policy: Any) -> dict[str, int]:
+def _sites(policy: SitePolicy) -> dict[str, int]:
     return {name: spec.width for name, spec in policy.sites.items()}
 
 
-def _correction(folder: Path, policy: Any, role: str) -> ResidualCorrection:
+def _correction(folder: Path, policy: SitePolicy, role: str) -> ResidualCorrection:
     """The correction (corrector and ``role``'s flow) saved in ``folder``, checked against ``policy``."""
     corrector = Corrector.from_pretrained(folder, policy.fingerprint(), _sites(policy))
     return ResidualCorrection(corrector, folder, role)
 
 
-def build_shield(run: str | Path, policy: Any, config: ShieldConfig) -> Shield:
+def build_shield(run: str | Path, policy: SitePolicy, config: ShieldConfig) -> Shield:
     """A shield from ``RUN`` (Phase 1's risk head; Phase 2's corrector and flows when the residual is
     used; the value gate when the config has one) for ``policy``, which must be the policy the run was
     made with."""
@@ -123,7 +123,7 @@ def save_shield(shield: Shield, folder: str | Path, run: str | Path) -> None:
     write_json(folder / "shield.json", meta)
 
 
-def load_shield(folder: str | Path, policy: Any) -> Shield:
+def load_shield(folder: str | Path, policy: SitePolicy) -> Shield:
     """The shield saved in ``folder``, wrapped around ``policy`` (refused unless it is the policy the
     shield was made for)."""
     folder = Path(folder)
@@ -145,7 +145,7 @@ def load_shield(folder: str | Path, policy: Any) -> Shield:
     return build_shield(folder, policy, config)
 
 
-def with_value_gate(base: str | Path, value_gate: ValueGate, out: str | Path, policy: Any) -> Shield:
+def with_value_gate(base: str | Path, value_gate: ValueGate, out: str | Path, policy: SitePolicy) -> Shield:
     """A copy of the shield folder ``base`` whose gate is ``value_gate`` (choosing among its actuators,
     with ``base``'s actuator settings), saved to ``out``; returns the new shield."""
     shield = load_shield(base, policy)
@@ -157,7 +157,7 @@ def with_value_gate(base: str | Path, value_gate: ValueGate, out: str | Path, po
 
 
 def route_shield(
-    base: str | Path, router: DomainRouter, vision_run: str | Path, out: str | Path, policy: Any
+    base: str | Path, router: DomainRouter, vision_run: str | Path, out: str | Path, policy: SitePolicy
 ) -> Shield:
     """A copy of the shield folder ``base`` (its residual the action-expert domain's correction) whose
     residual is routed by ``router``: vision-upstream entries write the correction of ``vision_run``
@@ -180,7 +180,7 @@ def route_shield(
     return _save_copy(base, shield, config, out, router=router, corrections=corrections)
 
 
-def with_view(base: str | Path, view: ViewRectifier, out: str | Path, policy: Any) -> Shield:
+def with_view(base: str | Path, view: ViewRectifier, out: str | Path, policy: SitePolicy) -> Shield:
     """A copy of the shield folder ``base`` that also turns back cameras ``view`` finds turned, saved to
     ``out``; returns the new shield."""
     shield = load_shield(base, policy)

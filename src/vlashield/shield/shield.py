@@ -56,6 +56,7 @@ import numpy as np
 
 from vlashield.correction.online import ResidualCorrection
 from vlashield.envs.perturbations import ACTION_EXPERT
+from vlashield.policies.base import SitePolicy
 from vlashield.rectification.view import CameraFix, ViewRectifier
 from vlashield.risk.model import RiskHead
 from vlashield.risk.monitor import RiskMonitor
@@ -144,7 +145,7 @@ class Shield:
 
     def __init__(
         self,
-        policy: Any,
+        policy: SitePolicy,
         head: RiskHead,
         config: ShieldConfig,
         correction: ResidualCorrection | None = None,

@@ -2,14 +2,10 @@
 
 For the embedded benchmark: ``vla-shield demos record`` stores (at the checkpoint's cameras and image
 size) become SmolVLA batches through the adapter's own preprocessor, and ``SmolVLAPolicy.forward`` (the
-flow-matching loss over action chunks) trains every parameter with AdamW. Measured: the tiny offline
-SmolVLA reaches 7 / 10 on button-press after 600 steps on 12 demonstrations (~40 s on 2 CPU cores), which
-is what the pipeline test needs (successes and failures from one policy). On LIBERO (libero_goal/1, 20
-scripted demonstrations recorded with ``--action-noise 0.3``, both cameras at 64 px) 1200 steps give 6 /
-12 successes in the LIBERO pipeline test's collection (nominal 4 / 6, action noise 2 / 6); 12 noise-free
-demonstrations gave 1 / 6 nominal after 600 steps and 0 / 12 after 1500, in 150-step episodes (the clean
-demonstrations never leave the expert's path, so the clone cannot find its way back to it). A SmolVLA
-checkpoint for real work is fine-tuned with LeRobot's trainer on a LeRobot dataset instead.
+flow-matching loss over action chunks) trains every parameter with AdamW. It makes the tiny offline
+SmolVLAs the LeRobot and LIBERO tests need (successes and failures from one policy; what they reach:
+docs/lerobot-training.md). A SmolVLA checkpoint for real work is fine-tuned with LeRobot's trainer on a
+LeRobot dataset instead.
 """
 
 from __future__ import annotations

@@ -1,0 +1,54 @@
+"""Every seed block of the project is named in vlashield.seeds: no two overlap, and no module or
+benchmark writes a seed block's first seed of its own."""
+
+import ast
+from pathlib import Path
+
+import vlashield
+from vlashield.seeds import BLOCKS, SeedBlock, overlapping
+
+ROOT = Path(vlashield.__file__).parent
+SOURCES = [*ROOT.rglob("*.py"), *(ROOT.parents[1] / "benchmarks").glob("*.py")]
+
+
+def test_no_two_blocks_overlap_and_a_planted_overlap_is_found():
+    assert overlapping() == []
+    planted = BLOCKS | {"planted": SeedBlock("planted", 6_400_000, 10, "inside evaluate")}
+    assert overlapping(planted) == [("evaluate", "planted")]
+    assert 100_250 in BLOCKS["demos"] and 100_250 not in BLOCKS["check"]
+
+
+def literal_seeds(path: Path) -> list[str]:
+    """``name = <int literal>`` or ``name=<int literal>`` (argparse's ``default=`` beside a ``--...seed``
+    flag too) with a seed-like name and a literal of 10,000 or more: a seed block written by hand."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        pairs = []
+        if isinstance(node, ast.AnnAssign | ast.Assign):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            pairs += [
+                (t.id if isinstance(t, ast.Name) else getattr(t, "attr", ""), node.value) for t in targets
+            ]
+        if isinstance(node, ast.Call):
+            flags = [a.value for a in node.args if isinstance(a, ast.Constant) and isinstance(a.value, str)]
+            pairs += [(k.arg or "", k.value) for k in node.keywords if "seed" in (k.arg or "")]
+            if any("seed" in f for f in flags):
+                pairs += [("default", k.value) for k in node.keywords if k.arg == "default"]
+        for name, value in pairs:
+            if (
+                ("seed" in name.lower() or name == "default")
+                and isinstance(value, ast.Constant)
+                and isinstance(value.value, int)
+                and value.value >= 10_000
+            ):
+                found.append(f"{path.name}:{value.lineno} {name} = {value.value}")
+    return found
+
+
+def test_every_module_takes_its_seeds_from_the_seed_blocks(tmp_path):
+    assert [hit for path in SOURCES for hit in literal_seeds(path)] == []
+    planted = tmp_path / "planted.py"
+    planted.write_text(
+        "EVAL_SEED = 6_000_000\nparser.add_argument('--eval-seed', type=int, default=6_400_000)\n"
+    )
+    assert literal_seeds(planted) == ["planted.py:1 EVAL_SEED = 6000000", "planted.py:2 default = 6400000"]
