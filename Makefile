@@ -61,6 +61,7 @@ test-lerobot: $(LEROBOT_STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
+	$(BIN)/mypy src/vlashield
 
 clean:
 	rm -rf $(VENV) $(LEROBOT_VENV) runs

@@ -40,14 +40,14 @@ def config_to_dict(config: Any) -> dict[str, Any]:
 
 def _coerce(tp: Any, value: Any) -> Any:
     origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp) and isinstance(value, dict):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp) and isinstance(value, dict):
         return config_from_dict(tp, value)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         return value if value is None or len(args) != 1 else _coerce(args[0], value)
     if origin is tuple and isinstance(value, list):
-        args = typing.get_args(tp)
-        item = args[0] if args else Any
+        items = typing.get_args(tp)
+        item = items[0] if items else Any
         return tuple(_coerce(item, v) for v in value)
     return value
 

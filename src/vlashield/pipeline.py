@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from vlashield import layout, seeds
 from vlashield.config import config_to_dict
@@ -40,7 +41,7 @@ from vlashield.rollout.dataset import RolloutDataset
 from vlashield.shield.value_gate import ValueGateConfig
 from vlashield.stages import StageRunner
 
-__all__ = ["PIPELINE", "PRESETS", "DemoConfig", "Run", "Stage", "StageUI", "run_pipeline"]
+__all__ = ["PIPELINE", "PRESETS", "DemoConfig", "Run", "SilentUI", "Stage", "StageUI", "run_pipeline"]
 
 
 @dataclass
@@ -128,13 +129,25 @@ PRESETS: dict[str, DemoConfig] = {
 }
 
 
-class StageUI:
-    """How the pipeline talks (silent by default): ``stage(i, n, title, path, reused)`` as each stage
-    starts, ``progress(description, work)`` runs ``work(progress(done, total))``."""
+Progress = Callable[[int, int], None]  # progress(done, total)
+
+
+class StageUI(Protocol):
+    """How the pipeline talks: ``stage(i, n, title, path, reused)`` as each stage starts,
+    ``progress(description, work)`` runs ``work(progress)``."""
 
     def stage(self, index: int, total: int, title: str, path: Path, reused: bool) -> None: ...
 
-    def progress(self, description: str, work: Callable[[Callable[[int, int], None]], Any]) -> Any:
+    def progress(self, description: str, work: Callable[[Progress], Any]) -> Any: ...
+
+
+class SilentUI:
+    """The default :class:`StageUI`: says nothing."""
+
+    def stage(self, index: int, total: int, title: str, path: Path, reused: bool) -> None:
+        pass
+
+    def progress(self, description: str, work: Callable[[Progress], Any]) -> Any:
         return work(lambda done, total: None)
 
 
@@ -167,7 +180,7 @@ class Run:
 
         return load_policy(self.cfg.collect.policy)
 
-    def progress(self, description: str, work: Callable[[Callable[[int, int], None]], Any]) -> Any:
+    def progress(self, description: str, work: Callable[[Progress], Any]) -> Any:
         return self.ui.progress(description, work)
 
 
@@ -241,17 +254,13 @@ def _branch(run: Run) -> Any:
     if cfg.value_gate is None:
         return {}
     for split in ("train", "val"):
-        run.progress(
-            f"{split} branch points",
-            lambda p, split=split: run_branches(
-                run.path(layout.DATASET),
-                paper,
-                dataclasses.replace(cfg.branch, split=split),
-                branch_dir / split,
-                workers=run.workers,
-                progress=p,
-            ),
-        )
+
+        def branch(p: Progress, split: str = split) -> Any:
+            config = dataclasses.replace(cfg.branch, split=split)
+            data = run.path(layout.DATASET)
+            return run_branches(data, paper, config, branch_dir / split, workers=run.workers, progress=p)
+
+        run.progress(f"{split} branch points", branch)
     (fit, val), budget = branch_sets([branch_dir / "train", branch_dir / "val"], paper)
     gate, figures = fit_value_shield(
         fit, val, budget, paper, branch_dir / "value" / "shield", run.policy, cfg.value_gate
@@ -275,7 +284,7 @@ def _view(run: Run) -> Any:
     return {}
 
 
-def _extra_candidates(run: Run) -> dict[str, Path]:
+def _extra_candidates(run: Run) -> dict[str, str | Path]:
     """The shields tuning evaluates as they are: the value-gated and the view-rectifying one, where the
     config makes them."""
     folders = {
@@ -313,7 +322,8 @@ def _evaluate(run: Run) -> Any:
     from vlashield.shield.artifact import shield_id
 
     closed_loop = run.path(layout.CLOSED_LOOP)
-    reports, evaluated = {}, {}  # shield id -> the arm that evaluated it
+    reports: dict[str, Any] = {}
+    evaluated: dict[str, str] = {}  # shield id -> the arm that evaluated it
     for arm, folder in layout.ARMS.items():
         if not run.path(folder).exists():  # no value gate or view candidate in this config
             continue
@@ -324,17 +334,18 @@ def _evaluate(run: Run) -> Any:
             reports[arm] = reports[same]
             continue
         evaluated[sid] = arm
-        reports[arm] = run.progress(
-            f"{arm} shield pairs",
-            lambda p, folder=folder, arm=arm: evaluate_shield(
+
+        def pairs(p: Progress, folder: str = folder, arm: str = arm) -> Any:
+            return evaluate_shield(
                 run.path(folder),
                 run.cfg.evaluate,
                 closed_loop / arm,
                 workers=run.workers,
                 base_cache=closed_loop / "base_pairs.jsonl",
                 progress=p,
-            ),
-        )["shield"]
+            )
+
+        reports[arm] = run.progress(f"{arm} shield pairs", pairs)["shield"]
     return {"shields": reports}
 
 
@@ -479,7 +490,7 @@ def run_pipeline(
             raise ValueError(
                 f"the closed-loop policy {loop.policy!r} is not the collected {cfg.collect.policy!r}"
             )
-    started, run = time.time(), Run(cfg, Path(out), workers, ui or StageUI())
+    started, run = time.time(), Run(cfg, Path(out), workers, ui or SilentUI())
     write_json(run.path("demo.config.json"), config_to_dict(cfg))
     runner = StageRunner(run.out)
     with ray_session():
@@ -487,7 +498,7 @@ def run_pipeline(
             config, outputs = stage.config(cfg), stage.outputs(run)
             reused = runner.is_done(stage.name, config, stage.depends, outputs)
             run.ui.stage(index, len(PIPELINE), stage.title, run.path(stage.shows), reused)
-            runner.run(stage.name, config, lambda stage=stage: stage.work(run), stage.depends, outputs)
+            runner.run(stage.name, config, functools.partial(stage.work, run), stage.depends, outputs)
     summary = write_summary(run.out, wall_seconds=time.time() - started)
     build_report(run.out)
     return summary

@@ -68,7 +68,9 @@ TUNE = SeedBlock("tune", 5_000_000, 1_000_000, "closed-loop tuning of candidate 
 EVALUATE = SeedBlock("evaluate", 6_000_000, 1_000_000, "closed-loop evaluation on held-out seeds")
 COLLECT_SPEED = SeedBlock("collect_speed", 7_000_000, 100_000, "collection speed (benchmarks/collect_speed)")
 COLLECT_VISION = SeedBlock("collect_vision", 7_100_000, 400_000, "the vision preset's collection")
-VIEW_PROBE = SeedBlock("view_probe", 8_000_000, 1_000_000, "probes of the view rectifier's settings and the onset")
+VIEW_PROBE = SeedBlock(
+    "view_probe", 8_000_000, 1_000_000, "probes of the view rectifier's settings and the onset"
+)
 VIEW_FIT = SeedBlock("view_fit", 9_000_000, 1_000_000, "the view rectifier's nominal reference images")
 
 BLOCKS: dict[str, SeedBlock] = {

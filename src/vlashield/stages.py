@@ -127,7 +127,7 @@ class StageRunner:
         dep_keys = self._dep_keys(name, depends)
         key = _key(config, dep_keys)
         previous = self._read(name)
-        if self.is_done(name, config, depends, outputs):
+        if previous is not None and self.is_done(name, config, depends, outputs):
             self.keys[name] = key
             self.records[name] = previous | {"reused": True}
             return StageOutcome(previous["result"], True, previous["seconds"])

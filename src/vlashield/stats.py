@@ -63,7 +63,7 @@ def paired_difference_interval(
     l1, u1 = wilson_interval(both + rescues, n, confidence)
     l2, u2 = wilson_interval(both + harms, n, confidence)
     margins = (both + rescues) * (harms + neither) * (both + harms) * (rescues + neither)
-    cross = both * neither - rescues * harms
+    cross: float = both * neither - rescues * harms
     if cross > 0:  # Newcombe's continuity correction of the correlation
         cross = max(cross - n / 2, 0.0)
     phi = cross / math.sqrt(margins) if margins else 0.0

@@ -112,7 +112,7 @@ def run_info(args: argparse.Namespace) -> int:
 def run_split(args: argparse.Namespace) -> int:
     from vlashield.rollout.dataset import RolloutDataset
 
-    fractions = tuple(float(f) for f in args.fractions.split(","))
-    splits = RolloutDataset(args.dir).split(fractions, seed=args.seed)
+    train, val, test = (float(f) for f in args.fractions.split(","))
+    splits = RolloutDataset(args.dir).split((train, val, test), seed=args.seed)
     out.print(", ".join(f"{k}: {len(v)} episodes" for k, v in splits.items()))
     return 0

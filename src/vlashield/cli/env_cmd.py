@@ -82,9 +82,9 @@ def run_list(args: argparse.Namespace) -> int:
     variants = Table(title="Perturbation variants")
     for col in ("variant", "stage", "strength", "schedule"):
         variants.add_column(col)
-    for name, spec in VARIANTS.items():
-        stage = FAMILIES[spec.family].stage or "-"
-        per_task = "".join(f", {task} {value:g}" for task, value in spec.task_strengths)
-        variants.add_row(name, stage, f"{spec.strength:g}{per_task}", str(spec.schedule))
+    for name, variant in VARIANTS.items():
+        stage = FAMILIES[variant.family].stage or "-"
+        per_task = "".join(f", {task} {value:g}" for task, value in variant.task_strengths)
+        variants.add_row(name, stage, f"{variant.strength:g}{per_task}", str(variant.schedule))
     out.print(tasks, variants)
     return 0

@@ -375,7 +375,7 @@ def run_view_shield(args: argparse.Namespace) -> int:
     view = fit_view(policy, args.tasks or DEFAULT_TASKS, cfg)
     with_view(args.shield, view, args.out, policy)
     kept = {t: {c: round(v, 2) for c, v in cams.items()} for t, cams in fit_summary(view).items()}
-    turns, blurs = list(view.config.cameras), list(view.config.blur_cameras)
+    turns, blurs = list(view.config.cameras or ()), list(view.config.blur_cameras or ())
     out.print(
         f"view rectification: turns of {turns}, blurs of {blurs} "
         f"(reference pixels kept: {kept}) -> {args.out}"

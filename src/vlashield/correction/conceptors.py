@@ -17,6 +17,8 @@ The pseudo-inverse form keeps projectors (eigenvalues exactly 0 or 1) exact: P A
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 __all__ = ["Conceptor", "choose_aperture", "conceptor_and", "conceptor_not", "conceptor_or", "quota"]
@@ -105,7 +107,7 @@ class Conceptor:
         if not aperture > 0:
             raise ValueError(f"aperture must be > 0, got {aperture}")
         self.aperture = float(aperture)
-        self.C_: np.ndarray | None = None
+        self.C_: Any = None  # fitted (None until fit): (D, D)
 
     def fit(self, x: np.ndarray) -> Conceptor:
         x = _check_states(x)

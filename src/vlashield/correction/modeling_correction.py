@@ -24,6 +24,8 @@ __all__ = ["ResidualFlow"]
 
 
 class ResidualFlow(nn.Module):
+    frequencies: torch.Tensor  # a buffer
+
     def __init__(self, dim: int, cond_dim: int, hidden: int = 256, layers: int = 3, noise_scale: float = 1.0):
         super().__init__()
         if dim < 1 or cond_dim < 0 or hidden < 1 or layers < 1:

@@ -216,13 +216,15 @@ def run_train_flow(
     corrector = open_corrector(dataset, run)
     head = load_risk_head(run, fingerprint)
     tasks = sorted({e["task"] for e in dataset.episodes})
-    states, site_std = {}, None
+    states: dict[str, Any] = {}
+    site_std: np.ndarray | None = None
     for split in ("train", "val"):
         data = load_split(dataset, split)
         if site_std is None:  # the training split's, for both
             site_std = np.maximum(data.acts[corrector.site].std(0), 1e-4)
         z = predict(head, data)["z"]
         states[split] = flow_states(data, z, corrector, tasks, head.config.window, site_std)
+    assert site_std is not None  # set from the training split
     path = run / "metrics.json"
     flows = (json.loads(path.read_text()) if path.exists() else {}).get("flows", {})  # other roles kept
     norms: dict[str, np.ndarray] = {}

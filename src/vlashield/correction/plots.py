@@ -67,7 +67,7 @@ def plot_residual_norms(norms: dict[str, np.ndarray], val, corrector, path: Path
     fig, ax = plt.subplots(figsize=(7, 3.5))
     target = np.linalg.norm(corrector.subspace.lift(val.target), axis=1)
     top = max([target.max(), *(n.max() for n in norms.values())])
-    bins = np.linspace(0, top, 40)
+    bins = np.linspace(0, top, 40).tolist()
     ax.hist(target, bins=bins, histtype="step", color="k", linestyle="--", label="conceptor target")
     for role, n in norms.items():
         ax.hist(n, bins=bins, histtype="step", label=role)

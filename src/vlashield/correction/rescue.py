@@ -132,6 +132,7 @@ class _Brancher:
         if fresh:
             latest = capture.latest()
             self._record = {s: latest[s][0].numpy() for s in self.monitor.sites}
+        assert self._record is not None  # the first step computes a chunk
         self.monitor.push(self._record, fresh)
         return action
 

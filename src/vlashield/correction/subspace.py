@@ -10,6 +10,8 @@ PCA (full SVD, deterministic).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from sklearn.decomposition import PCA
 
@@ -21,9 +23,10 @@ class PCASubspace:
         if n_components < 1:
             raise ValueError(f"n_components must be >= 1, got {n_components}")
         self.n_components = n_components
-        self.mean_: np.ndarray | None = None
-        self.basis_: np.ndarray | None = None
-        self.explained_variance_ratio_: np.ndarray | None = None
+        # fitted (None until fit): mean (D,), basis (D, k), explained variance ratio (k,)
+        self.mean_: Any = None
+        self.basis_: Any = None
+        self.explained_variance_ratio_: Any = None
 
     @staticmethod
     def _check(h: np.ndarray, width: int | None = None, name: str = "activations") -> np.ndarray:
@@ -46,7 +49,7 @@ class PCASubspace:
         return self
 
     def _fitted(self) -> tuple[np.ndarray, np.ndarray]:
-        if self.basis_ is None:
+        if self.basis_ is None or self.mean_ is None:
             raise RuntimeError("PCASubspace is not fitted: call fit(H) first")
         return self.mean_, self.basis_
 

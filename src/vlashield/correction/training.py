@@ -117,6 +117,8 @@ def flow_states(
 
 
 class Conditioner(nn.Module):
+    z_mean: torch.Tensor  # buffers: the standardisation of z
+    z_std: torch.Tensor
     """cond for a role: [standardised z, task, softmax(posterior(z))] or [encoder(window), task]."""
 
     def __init__(self, role: str, z_dim: int, n_types: int, window_shape: tuple[int, int]):
@@ -206,7 +208,8 @@ def train_flow(
             gen = torch.Generator().manual_seed(cfg.seed + 7)
             return float(flow.loss(val_batch[0], conditioner(*val_batch[1:]), gen))
 
-    best, best_epoch, best_state = float("inf"), 0, None
+    best, best_epoch = float("inf"), 0
+    best_state: tuple[dict[str, Any], dict[str, Any]] | None = None
     for epoch in range(1, cfg.max_epochs + 1):
         flow.train()
         order = rng.permutation(len(train.a))
@@ -228,6 +231,7 @@ def train_flow(
             progress(epoch, cfg.max_epochs)
         if epoch - best_epoch >= cfg.patience:
             break
+    assert best_state is not None  # the first epoch's validation loss is finite
     flow.load_state_dict(best_state[0])
     conditioner.load_state_dict(best_state[1])
     figures, norms = _figures(cfg, flow, conditioner, val, corrector, max_norm)

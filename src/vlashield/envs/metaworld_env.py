@@ -113,7 +113,7 @@ def pose_cameras(env: Any, before_render: Callable[[], None] | None) -> None:
 class LazyImages(Mapping):
     """``{camera: (H, W, 3) uint8}`` rendered on first access, for the state the observation was made in."""
 
-    def __init__(self, env: MetaWorldTaskEnv, version: int, before_render, after_render):
+    def __init__(self, env: Any, version: int, before_render, after_render):  # Meta-World's or LIBERO's
         self._env, self._version = env, version
         self._hooks = (before_render, after_render)
         self._images: dict[str, np.ndarray] | None = None
@@ -249,7 +249,9 @@ class MetaWorldTaskEnv:
 
     def _render(self, before_render, after_render) -> dict[str, np.ndarray]:
         pose_cameras(self, before_render)
-        images = {cam: self._renderer.render(self.data, cam) for cam in self.config.cameras}
+        renderer = self._renderer
+        assert renderer is not None  # observe() renders only an env made with render=True
+        images = {cam: renderer.render(self.data, cam) for cam in self.config.cameras}
         return images if after_render is None else after_render(images)
 
     def refresh_privileged(self) -> None:

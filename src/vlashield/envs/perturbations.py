@@ -254,7 +254,7 @@ class VariantSpec:
     task_strengths: tuple[tuple[str, float], ...] = ()  # (task, strength) overrides
 
     def strength_for(self, task: str | None) -> float:
-        return dict(self.task_strengths).get(task, self.strength)
+        return self.strength if task is None else dict(self.task_strengths).get(task, self.strength)
 
 
 _PUSH_ACTION_NOISE = (("push", 0.2),)

@@ -37,6 +37,7 @@ worker pool (Ray).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -178,7 +179,8 @@ class BranchWorker:
             shield.set_state(state)
             if arm != BARE:
                 shield.engage(obs, _engaged_steps(arm, self.cfg.budget))
-            success, taken = continue_from(env, obs, shield.select_action, stop=lambda s=shield: s.halted)
+            stop = functools.partial(getattr, shield, "halted")  # a halt ends the branch as a safe stop
+            success, taken = continue_from(env, obs, shield.select_action, stop=stop)
             actions = [a.astype(np.float32) for a in taken]
             trace = shield.trace[step:]
             same = len(actions) == len(stored) - step and np.allclose(

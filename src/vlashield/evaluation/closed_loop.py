@@ -194,6 +194,7 @@ class PairWorker:
         entries = [e["t"] for e in trace if any(ev.split(":")[0] == "enter" for ev in e.get("events", []))]
         digests = _digest(traj.actions)
         first_acted = int(np.argmax(acted)) if acted.any() else len(trace)
+        assert traj.observations is not None  # kept: keep_digests
         error = pairing_error(base, traj.observations, digests, first_acted)
         if error is not None:
             raise RuntimeError(f"{task} {family} seed {seed}: the pair is not matched: {error}")

@@ -80,9 +80,9 @@ def evaluate_policy(
         results.setdefault((family, task), []).extend(successes)
     report: dict[str, Any] = {"config": dataclasses.asdict(cfg)}
     for family in cfg.families:
-        cells = {
+        rates = {
             task: SuccessRate(sum(results[family, task]), len(results[family, task])) for task in cfg.tasks
         }
-        report[family] = {task: rate.to_dict() for task, rate in cells.items()}
-        report[family]["mean"] = sum(r.rate for r in cells.values()) / len(cells)
+        report[family] = {task: rate.to_dict() for task, rate in rates.items()}
+        report[family]["mean"] = sum(r.rate for r in rates.values()) / len(rates)
     return report

@@ -43,6 +43,7 @@ go to fewer policy calls per step. Candidates share the base arms (``base_pairs.
 from __future__ import annotations
 
 import copy
+import functools
 import itertools
 import json
 from collections.abc import Callable
@@ -63,7 +64,13 @@ from vlashield.shield.shield import ShieldConfig
 __all__ = ["CANDIDATES", "candidate_configs", "candidate_names", "choose", "gate_levels", "tune_shield"]
 
 REMEDIES = ("residual", "replan", "resample", "residual+resample", "retry", "handover")
-LEVELS = {"val": None, "fpr0.02": 0.02, "fpr0.05": 0.05, "task": 0.05}  # level -> val per-step FPR limit
+TASK_FPR = 0.05  # the task-conditioned level's per-step FPR limit on val
+LEVELS: dict[str, float | None] = {
+    "val": None,
+    "fpr0.02": 0.02,
+    "fpr0.05": 0.05,
+    "task": TASK_FPR,
+}  # val FPR limit
 NOMINAL_TOLERANCE = 0.02
 
 
@@ -163,7 +170,7 @@ def candidate_configs(run: str | Path, dataset: Any, names: tuple[str, ...] = CA
             raise ValueError(f"unknown candidate {name!r}; valid: {CANDIDATES}")
     if any(split_name(n)[1] == "task" for n in names) and "val" in levels:
         task = copy.deepcopy(levels["val"])
-        task.task_delta_high = task_thresholds(dataset, run, task, LEVELS["task"])
+        task.task_delta_high = task_thresholds(dataset, run, task, TASK_FPR)
         levels["task"] = task
     configs = {}
     for name in names:
@@ -246,7 +253,7 @@ def tune_shield(
             workers=workers,
             ray_address=ray_address,
             base_cache=out / "base_pairs.jsonl",
-            progress=None if progress is None else (lambda d, t, n=name: progress(n, d, t)),
+            progress=None if progress is None else functools.partial(progress, name),
         )
         summaries[name] = summarise(report["rows"])
         tables.append(

@@ -46,6 +46,7 @@ class SitePolicy(Policy, Protocol):
     queue the shield steers: everything the shield, the monitor and the evaluation ask of a policy
     (:class:`~vlashield.policies.hooked.HookedPolicy` implements it for any torch module)."""
 
+    name: str  # what the policy is (e.g. "tinyvla", "smolvla"), recorded in shield folders
     n_action_steps: int  # actions of a chunk executed before the next chunk is computed
     chunk_shape: tuple[int, ...]  # (chunk_size, action_dim)
     new_chunk: bool  # did the last select_action compute a new chunk?
@@ -81,6 +82,10 @@ class SitePolicy(Policy, Protocol):
 
     def flush(self) -> None:
         """Drop the queued actions: the next ``select_action`` computes a new chunk."""
+
+    def chunk_jacobian(self, obs: dict[str, Any], site: str) -> np.ndarray:
+        """d chunk / d delta at ``site``: (chunk_size * action_dim, D) (the potent / null split)."""
+        ...
 
     def get_state(self) -> dict[str, Any]:
         """The per-episode state (queue, seed, step), for branches restored later."""

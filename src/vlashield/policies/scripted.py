@@ -31,7 +31,8 @@ class ScriptedExpert:
         from metaworld.policies import ENV_POLICY_MAP  # after vlashield.envs chose the GL backend
 
         self.task = get_task(task)
-        self._expert = ENV_POLICY_MAP[self.task.env_name]()
+        policy_class: Any = ENV_POLICY_MAP[self.task.env_name]  # metaworld's own policy for the task
+        self._expert = policy_class()
 
     def reset(self, seed: int | None = None) -> None:
         pass
@@ -106,7 +107,7 @@ class LiberoBowlExpert:
         else:
             error = goal - eef
             action[:3] = np.clip(self.GAIN * error, -1.0, 1.0)
-            done = np.linalg.norm(error) < tolerance or (self.phase == 5 and bowl[2] < target[2] + 0.02)
+            done = bool(np.linalg.norm(error) < tolerance or (self.phase == 5 and bowl[2] < target[2] + 0.02))
         if done:
             self.phase, self.waited = self.phase + 1, 0
         return action

@@ -26,6 +26,7 @@ All hook handles live in context managers that remove them on exit, exceptions i
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -130,6 +131,11 @@ def _add(h: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     return h + delta
 
 
+def _add_to(capture: Capture, spec: SiteSpec, h: torch.Tensor) -> None:
+    """The read hook of ``spec``: one firing of its tensor ``h`` into ``capture``."""
+    capture._add(spec.name, h, spec.stable)
+
+
 class SiteHooks:
     """Installs read/write hooks on ``root`` for a fixed site table, and counts denoising steps."""
 
@@ -200,7 +206,7 @@ class SiteHooks:
         handles = []
         try:
             for spec in specs:
-                handles.append(self._install(spec.read, lambda h, s=spec: capture._add(s.name, h, s.stable)))
+                handles.append(self._install(spec.read, functools.partial(_add_to, capture, spec)))
             self._captures.append(capture)
             yield capture
         finally:

@@ -235,6 +235,7 @@ class ViewRectifier:
                 final = loss(angles, 1.0).item()
             if best is None or final < best[0]:
                 best = (final, angles.detach())
+        assert best is not None  # at least one grid point was refined
         return best[1].numpy().astype(np.float64), best[0]
 
     def estimate_blur(self, task: str, camera: str, image: np.ndarray) -> float:
@@ -255,13 +256,15 @@ class ViewRectifier:
             image, sigma, sharp_detail = np.asarray(images[camera]), None, 0.0
             # a sharp image that does not line up (a turned camera) matches a blurred reference best, so
             # only an image with less detail than the reference blurred by min_sigma is looked at for a blur
-            if camera in cfg.blur_cameras and detail(image) < self.sharp_detail(task, camera, cfg.min_sigma):
+            if camera in (cfg.blur_cameras or ()) and detail(image) < self.sharp_detail(
+                task, camera, cfg.min_sigma
+            ):
                 found = self.estimate_blur(task, camera, image)
                 if found > cfg.min_sigma:
                     sigma, sharp_detail = found, self.sharp_detail(task, camera, found)
                     image = wiener_deblur(image, sigma, cfg.wiener_nsr)
             angles = None
-            if camera in cfg.cameras:
+            if camera in (cfg.cameras or ()):
                 estimate, _ = self.estimate(task, camera, image)
                 angles = estimate if np.degrees(np.abs(estimate).max()) > cfg.min_degrees else None
             if sigma is not None or angles is not None:
@@ -407,7 +410,7 @@ def fit_view(policy: SitePolicy, tasks: Sequence[str], config: ViewConfig | None
             raise ValueError(
                 f"{task}: the policy sees no camera {missing} (it sees {list(env.config.cameras)})"
             )
-        fovy.update({c: env.camera_fovy(c) for c in config.cameras})
+        fovy.update({c: env.camera_fovy(c) for c in config.cameras or ()})
         frames = []
         for seed in range(config.fit_seed, config.fit_seed + config.fit_episodes):
             obs, _ = env.reset(seed)

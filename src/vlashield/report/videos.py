@@ -4,11 +4,15 @@ evaluation itself keeps no frames. MP4 (H.264) through imageio's ffmpeg writer."
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
 
 __all__ = ["film_pairs", "side_by_side"]
 
@@ -38,7 +42,7 @@ def _strip(risk: list[float | None], acted: str, length: int, width: int, gate: 
     ax.set_ylim(0, 1)
     ax.axis("off")
     fig.canvas.draw()
-    image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    image = np.asarray(cast("FigureCanvasAgg", fig.canvas).buffer_rgba())[..., :3].copy()
     plt.close(fig)
     return image
 
@@ -57,6 +61,11 @@ def side_by_side(base: list[np.ndarray], shield: list[np.ndarray], strip: np.nda
         under[:, max(x - 1, 0) : x + 1] = 0
         frames.append(np.concatenate([top, under], axis=0))
     return frames
+
+
+def _halted(actor: Any) -> bool:
+    """A shield's safe stop (the bare policy never halts)."""
+    return bool(getattr(actor, "halted", False))
 
 
 def film_pairs(
@@ -96,7 +105,7 @@ def film_pairs(
                 actor,
                 seed,
                 keep_images=True,
-                stop=lambda a=actor: bool(getattr(a, "halted", False)),
+                stop=functools.partial(_halted, actor),
             )
             camera = next(iter(traj.images))
             frames[arm] = list(traj.images[camera])
@@ -106,6 +115,7 @@ def film_pairs(
         strip = _strip(pair["risk"], pair["acted"], max(map(len, frames.values())), width, gate)
         name = f"{i:02d}_{why}_{task}_{family}_{seed}.mp4".replace("/", "-")
         path = out_dir / name
+        writer: Any  # imageio's ffmpeg writer
         with imageio.get_writer(path, fps=FPS, codec="libx264", quality=7, macro_block_size=16) as writer:
             for frame in side_by_side(frames["base"], frames["shield"], strip):
                 writer.append_data(frame)

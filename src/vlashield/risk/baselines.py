@@ -198,7 +198,8 @@ class SafeDetector:
             ema_fn = torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema_decay)
             averaged = torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=ema_fn)
         judged = model if averaged is None else averaged.module
-        best, best_state, since = float("inf"), None, 0
+        best, since = float("inf"), 0
+        best_state: dict[str, Any] | None = None
         for _ in range(cfg.epochs):
             model.train()
             order = rng.permutation(len(tr))
@@ -219,6 +220,7 @@ class SafeDetector:
                 since += 1
                 if since >= cfg.patience:
                     break
+        assert best_state is not None  # the first epoch's validation loss is finite
         judged.load_state_dict(best_state)
         self.model_ = judged.eval()
         return self

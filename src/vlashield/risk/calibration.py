@@ -33,14 +33,18 @@ __all__ = [
 ]
 
 
-def _check(logits: np.ndarray, y: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+def _check_logits(logits: np.ndarray) -> np.ndarray:
     logits = np.asarray(logits, dtype=np.float64)
     if logits.ndim != 1 or not np.isfinite(logits).all():
         raise ValueError(f"logits must be a finite 1-D array, got shape {logits.shape}")
-    if y is not None:
-        y = np.asarray(y, dtype=np.float64)
-        if y.shape != logits.shape or not np.isin(y, (0.0, 1.0)).all():
-            raise ValueError("y must be 0/1 labels of the same length as logits")
+    return logits
+
+
+def _check(logits: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    logits = _check_logits(logits)
+    y = np.asarray(y, dtype=np.float64)
+    if y.shape != logits.shape or not np.isin(y, (0.0, 1.0)).all():
+        raise ValueError("y must be 0/1 labels of the same length as logits")
     return logits, y
 
 
@@ -71,7 +75,7 @@ class TemperatureScaler:
     def predict_proba(self, logits: np.ndarray) -> np.ndarray:
         if self.temperature_ is None:
             raise RuntimeError("TemperatureScaler is not fitted: call fit(logits, y) first")
-        logits, _ = _check(logits)
+        logits = _check_logits(logits)
         return expit(logits / self.temperature_)
 
     def to_dict(self) -> dict[str, Any]:
@@ -103,18 +107,18 @@ class IsotonicCalibrator:
         self.logit_knots_, self.p_knots_ = iso.X_thresholds_, iso.y_thresholds_
         return self
 
-    def predict_proba(self, logits: np.ndarray) -> np.ndarray:
-        if self.logit_knots_ is None:
+    def _knots(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.logit_knots_ is None or self.p_knots_ is None:
             raise RuntimeError("IsotonicCalibrator is not fitted: call fit(logits, y) first")
-        logits, _ = _check(logits)
-        return np.interp(logits, self.logit_knots_, self.p_knots_)
+        return self.logit_knots_, self.p_knots_
+
+    def predict_proba(self, logits: np.ndarray) -> np.ndarray:
+        knots = self._knots()
+        return np.interp(_check_logits(logits), *knots)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "method": self.method,
-            "logit_knots": self.logit_knots_.tolist(),
-            "p_knots": self.p_knots_.tolist(),
-        }
+        logit_knots, p_knots = self._knots()
+        return {"method": self.method, "logit_knots": logit_knots.tolist(), "p_knots": p_knots.tolist()}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> IsotonicCalibrator:
@@ -157,12 +161,12 @@ def choose_calibrator(
         raise ValueError(f"choosing a calibration needs >= 4 episodes, got {len(groups)}")
     fold = np.random.default_rng(seed).permutation(len(groups)) % 2
     fold_of_step = fold[group_of_step]
-    cv_ece = {}
+    cv_ece: dict[str, float] = {}
     for method, cls in CALIBRATORS.items():
         p = np.empty_like(logits)
         for k in (0, 1):
             fit_on, judge_on = fold_of_step != k, fold_of_step == k
             p[judge_on] = cls().fit(logits[fit_on], y[fit_on]).predict_proba(logits[judge_on])
         cv_ece[method] = ece(p, y)
-    best = min(cv_ece, key=cv_ece.get)
+    best = min(cv_ece, key=lambda method: cv_ece[method])
     return CALIBRATORS[best]().fit(logits, y), cv_ece

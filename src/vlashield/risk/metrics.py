@@ -158,7 +158,7 @@ def brier(p: np.ndarray, y: np.ndarray) -> float:
     return float(np.mean((p - y) ** 2))
 
 
-def score_metrics(score: np.ndarray, y: np.ndarray, failure_type: np.ndarray) -> dict[str, float]:
+def score_metrics(score: np.ndarray, y: np.ndarray, failure_type: np.ndarray) -> dict[str, Any]:
     """``auc``, ``wauc``, ``ap`` and per-type AUCs of a per-step score against horizon labels."""
     both = len(np.unique(y)) == 2
     return {

@@ -20,6 +20,7 @@ Three outputs branch from z_t:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import torch
@@ -82,12 +83,16 @@ class TemporalCNN(nn.Module):
         self.receptive_field = 1 + (2 if causal else 1) * sum(self.DILATIONS)
         self._plans: dict[int, tuple[list[int], list[tuple[torch.Tensor, torch.Tensor]]]] = {}
 
+    @property
+    def _conv_layers(self) -> list[nn.Conv1d]:
+        return cast("list[nn.Conv1d]", list(self.convs))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = x[:, -self.receptive_field :]  # (B, R, C), R <= receptive_field
         if not self.training:
             return self._last_step(h)
         h = h.transpose(1, 2)
-        for conv in self.convs:
+        for conv in self._conv_layers:
             inputs = F.pad(h, (2 * conv.dilation[0], 0)) if self.causal else h
             h = h + self.drop(F.gelu(conv(inputs)))
         return self.norm(h[:, :, -1])
@@ -119,7 +124,7 @@ class TemporalCNN(nn.Module):
         reads, plan = self._plans[h.shape[1]]
         if len(reads) < h.shape[1]:
             h = h[:, reads]
-        for conv, (gather, residual) in zip(self.convs, plan, strict=True):
+        for conv, (gather, residual) in zip(self._conv_layers, plan, strict=True):
             taps = F.pad(h, (0, 0, 1, 0))[:, gather].flatten(2)  # (B, n_out, 3C), tap-major
             weight = conv.weight.permute(0, 2, 1).flatten(1)  # (C, 3C), tap-major like ``taps``
             h = h[:, residual] + F.gelu(F.linear(taps, weight, conv.bias))
@@ -127,6 +132,7 @@ class TemporalCNN(nn.Module):
 
 
 class TimeEmbedding(nn.Module):
+    freqs: torch.Tensor  # a buffer
     """(B,) episode steps -> (B, C): an MLP over [u, sin(pi k u), cos(pi k u)], u = step / scale, k = 1..4."""
 
     def __init__(self, channels: int, scale: int):
@@ -190,7 +196,7 @@ class RiskHead(nn.Module):
                     f"site {site}: expected windows (B, {want[0]}, {want[1]}), got {tuple(x.shape)}"
                 )
         # a sum is finite when every term is (fast); only a sum that is not is looked into, site by site
-        if not torch.isfinite(sum(x.double().sum() for x in windows.values())):
+        if not torch.isfinite(torch.stack([x.double().sum() for x in windows.values()]).sum()):
             for site, x in windows.items():
                 if not torch.isfinite(x).all():
                     raise ValueError(f"site {site}: activations hold NaN or inf")

@@ -218,7 +218,7 @@ def run_calibrate(dataset: RolloutDataset, run: str | Path) -> dict[str, Any]:
     p_before, p_after = 1 / (1 + np.exp(-logits)), head.calibrated(logits)
     save_risk_head(head, run)
     pre = prefailure_mask(test.step, test.per_step("t_f"))
-    figures = {
+    figures: dict[str, Any] = {
         "calibration": {
             "method": head.calibration.method,
             "fitted_on": "val steps with loss weight > 0",
@@ -329,13 +329,16 @@ def run_baselines(dataset: RolloutDataset, run: str | Path, alpha: float = 0.1) 
     site = list(dataset.sites)[-1]
     metrics = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").exists() else {}
     probe_site = metrics.get("probe_best", {}).get("site", site)
-    like_head = {"time_input": cfg.head.time_input, "post_failure_weight": cfg.post_failure_weight}
-    grids = {
+    like_head: dict[str, Any] = {
+        "time_input": cfg.head.time_input,
+        "post_failure_weight": cfg.post_failure_weight,
+    }
+    grids: dict[str, Callable[..., Any]] = {
         "safe_mlp": safe_factory("mlp", site, ema_decay=cfg.ema_decay, seed=cfg.seed, **like_head),
         "safe_lstm": safe_factory("lstm", site, ema_decay=cfg.ema_decay, seed=cfg.seed, **like_head),
         "linear_probe": lambda **s: LinearProbeDetector(probe_site, **like_head, **s),
     }
-    detectors = {
+    detectors: dict[str, Any] = {
         "clock": ClockBaseline().fit(train, val),
         "context": ContextBaseline(cfg.seed).fit(train, val),
     }

@@ -17,7 +17,7 @@ import numpy as np
 from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
 from sklearn.linear_model import LogisticRegression
 from sklearn.metrics import roc_auc_score
-from sklearn.pipeline import make_pipeline
+from sklearn.pipeline import Pipeline, make_pipeline
 from sklearn.preprocessing import StandardScaler
 
 from vlashield.risk.data import StepData
@@ -27,7 +27,7 @@ from vlashield.rollout.labels import FAILURE_TYPES
 __all__ = ["choose_injection_site", "lda_projection", "probe_layers"]
 
 
-def _probe() -> object:
+def _probe() -> Pipeline:
     return make_pipeline(StandardScaler(), LogisticRegression(C=0.1, max_iter=500))
 
 
@@ -74,7 +74,7 @@ def choose_injection_site(probes: dict[str, dict], split: str = "val", tie_toler
             f"no site has a finite probe wAUC on the {split} split: it needs both positive (y = 1) and "
             "negative steps; collect more episodes or change the split fractions"
         )
-    best_site = max(finite, key=finite.get)
+    best_site = max(finite, key=lambda site: finite[site])
     tied = [s for s in probes if s in finite and finite[s] >= finite[best_site] - tie_tolerance]
     site = tied[0]
     reason = (

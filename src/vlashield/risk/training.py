@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -154,7 +155,7 @@ class _Curves:
     def __init__(self, run: Path, kind: str, config: dict):
         self.path, self.kind = run / "train_log.csv", kind
         self.rows: list[dict[str, float]] = []
-        self.writer = None
+        self.writer: Any = None  # a SummaryWriter or a wandb run
         if kind == "tensorboard":
             try:
                 from torch.utils.tensorboard import SummaryWriter
@@ -228,7 +229,7 @@ def train_risk_head(
     if cfg.ema_decay:
         ema_fn = torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema_decay)
         averaged = torch.optim.swa_utils.AveragedModel(head, multi_avg_fn=ema_fn)
-    judged = head if averaged is None else averaged.module
+    judged = head if averaged is None else cast(RiskHead, averaged.module)
     try:
         for epoch in range(1, cfg.max_epochs + 1):
             head.train()

@@ -48,11 +48,13 @@ def map_on_workers(
             ray.init(num_cpus=workers, include_dashboard=False, runtime_env=runtime, log_to_driver=False)
         if _holds:
             _holds[-1] = True  # the enclosing ray_session shuts it down
-    remote = ray.remote(num_cpus=1)(worker)
+    remote: Any = ray.remote(num_cpus=1)(worker)
     actors = [remote.remote(*args(i)) for i in range(min(workers, len(jobs)))]
     try:
         pool = ActorPool(actors)
-        for i, result in enumerate(pool.map_unordered(lambda a, job: a.run.remote(*job), jobs), start=1):
+        for i, result in enumerate(
+            pool.map_unordered(lambda a, job: a.run.remote(*job), list(jobs)), start=1
+        ):
             yield result
             if progress is not None:
                 progress(i, len(jobs))

@@ -102,7 +102,7 @@ class EpisodeStore:
             self.path.mkdir(parents=True, exist_ok=True)
             atomic_write_text(meta_path, json.dumps({"schema": schema, "version": version, "config": config}))
             self.config = config
-        self.steps = zarr.open_group(str(self.path / "steps.zarr"), mode="r" if readonly else "a")
+        self.steps: Any = zarr.open_group(str(self.path / "steps.zarr"), mode="r" if readonly else "a")
         self.episodes = self._read_episodes()
         self._truncate_to_committed()
 

@@ -56,7 +56,7 @@ def write_synthetic_rollouts(
         )
         labels = step_labels(outcome, length, horizon=30)
         t = np.arange(length)
-        drift = np.clip((t - (t_f - 40)) / 40, 0, 1.5) if failed else np.zeros(length)
+        drift = np.clip((t - (t_f - 40)) / 40, 0, 1.5) if t_f is not None else np.zeros(length)
         if ftype is FailureType.DROP:
             drift = drift * 1.3
         steps = {

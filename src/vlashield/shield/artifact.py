@@ -193,7 +193,7 @@ def _save_copy(
     """``shield`` (loaded from ``base``) rebuilt with ``config`` and its own parts (correction, value
     gate, router and per-domain corrections, view rectifier) except those ``parts`` replace; saved to
     ``out`` and returned."""
-    own = {
+    own: dict[str, Any] = {
         "correction": shield.corrections[ACTION_EXPERT],
         "value_gate": shield.value_gate,
         "router": shield.router,

@@ -68,7 +68,8 @@ class ShieldGateConfig:
         return GateConfig(self.delta_high, self.delta_low, self.exit_steps)
 
     def entry_threshold(self, task: str | None) -> float:
-        return max(self.task_delta_high.get(task, self.delta_high), self.nominal_floor)
+        high = self.delta_high if task is None else self.task_delta_high.get(task, self.delta_high)
+        return max(high, self.nominal_floor)
 
 
 @dataclass(frozen=True)

@@ -119,13 +119,14 @@ class DomainRouter:
         raw = np.concatenate([np.asarray(acts[s], dtype=np.float64) for s in sites], axis=1)
         self._mean, self._std = raw.mean(0), np.maximum(raw.std(0), 1e-6)
         x, xv = self._inputs(acts), self._inputs(val_acts)
-        best = None
+        best: tuple[float, LogisticRegression] | None = None
         for c in self.config.c_grid:
             clf = LogisticRegression(C=c, max_iter=5000).fit(x, domain)
             p = np.clip(clf.predict_proba(xv)[:, 1], 1e-12, 1 - 1e-12)
             loss = -np.mean(val_domain * np.log(p) + (1 - val_domain) * np.log(1 - p))
             if best is None or loss < best[0]:
                 best = (loss, clf)
+        assert best is not None  # c_grid is not empty (validated)
         self.val_loss = float(best[0])
         self._coef, self._intercept = best[1].coef_[0], float(best[1].intercept_[0])
         return self

@@ -53,6 +53,7 @@ from enum import Enum
 from typing import Any
 
 import numpy as np
+import torch
 
 from vlashield.correction.online import ResidualCorrection
 from vlashield.envs.perturbations import ACTION_EXPERT
@@ -67,6 +68,8 @@ from vlashield.shield.routing import DOMAINS, DomainRouter
 from vlashield.shield.value_gate import VALUE_GATE_ARMS, ValueGate
 
 __all__ = ["Mode", "Shield", "ShieldConfig"]
+
+Record = dict[str, np.ndarray]  # site -> (D,) pooled activations of the latest chunk
 
 
 class Mode(str, Enum):
@@ -111,10 +114,10 @@ class ShieldConfig:
 
 
 def _routes(
-    router: DomainRouter, corrections: dict[str, ResidualCorrection] | None
+    router: DomainRouter | None, corrections: dict[str, ResidualCorrection] | None
 ) -> dict[str, ResidualCorrection]:
     """The routed shield's domain -> correction, checked against the router's routes."""
-    if not corrections or set(corrections) != set(DOMAINS):
+    if router is None or not corrections or set(corrections) != set(DOMAINS):
         raise ValueError(f"a routed shield needs a DomainRouter and a correction for each of {list(DOMAINS)}")
     for domain, correction in corrections.items():
         if correction.site != router.config.routes[domain]:
@@ -167,15 +170,18 @@ class Shield:
             )
         if config.routed != (router is not None):
             raise ValueError("config.routed and a DomainRouter go together: pass both or neither")
-        if config.routed:
-            correction = _routes(router, corrections)[ACTION_EXPERT]
+        routes = _routes(router, corrections) if config.routed else None
+        if routes is not None:
+            correction = routes[ACTION_EXPERT]
         if config.actuators.uses("residual") and correction is None:
             raise ValueError("the residual actuator needs a ResidualCorrection (a trained flow)")
         missing = [s for s in [*head.site_names, *(router.sites if router else [])] if s not in policy.sites]
         if missing:
             raise ValueError(f"the risk head or router reads sites {missing} that this policy does not have")
         self.policy, self.head, self.config, self.router = policy, head, config, router
-        self.corrections = dict(corrections) if config.routed else {ACTION_EXPERT: correction}
+        self.corrections: dict[str, ResidualCorrection | None] = (
+            dict(routes) if routes is not None else {ACTION_EXPERT: correction}
+        )
         extra = [c.site for c in self.corrections.values() if c is not None] + (
             router.sites if router else []
         )
@@ -253,6 +259,13 @@ class Shield:
         """The correction the residual writes now (the routed domain's; the only one unrouted)."""
         return self.corrections[self._domain]
 
+    def _residual(self) -> ResidualCorrection:
+        """:attr:`correction`, which a shield whose actuators write the residual always has."""
+        correction = self.correction
+        if correction is None:
+            raise ValueError("the residual needs a ResidualCorrection; this shield has none")
+        return correction
+
     def get_state(self) -> dict[str, Any]:
         """The whole episode state (policy, monitor, gate, traces), for branches restored later."""
         return copy.deepcopy(
@@ -313,10 +326,12 @@ class Shield:
             return self._hold()
         if self.mode is Mode.HANDOVER:
             entry["mode"] = "handover"
+            assert self._handover is not None  # set with the mode
             return self._handover.select_action(obs)
         if self.value_gate is not None and self.mode is Mode.BARE:
             self._value_decision(obs, entry)
         if self.mode is Mode.RETRY:
+            assert self._retry is not None  # set with the mode
             action = self._retry.action(obs)
             if action is not None:
                 entry["mode"] = "retry"
@@ -327,6 +342,7 @@ class Shield:
             _note(entry, self.gate.release("retry_done").event)
         remedy = self.mode is Mode.RECOVERY
         action, record, fresh = self._remedy(obs, entry) if remedy else self._bare(obs, entry)
+        assert record is not None  # the episode's first step computes a chunk
         reading = self.monitor.push(record, fresh)
         entry |= {"p": reading.p, "ttf": reading.ttf}
         self._states.append(np.asarray(obs["state"], dtype=np.float64))
@@ -347,6 +363,7 @@ class Shield:
         """The learned gate, before the step at ``obs`` is taken: engage the actuator with the highest
         predicted gain if it clears the threshold (the branches' engagement point, exactly)."""
         reading, gate = self.monitor.reading, self.value_gate
+        assert gate is not None  # asked only of a value-gated shield
         if reading is None or reading.p < gate.config.min_p or not gate.can_engage:
             return  # (a gate that cannot engage anywhere is not asked, and its features are not computed)
         n = self.config.actuators.num_samples
@@ -369,6 +386,7 @@ class Shield:
     ) -> None:
         """An entry the ForcedGate is told of (a branch's or the value gate's), traced in ``entry``."""
         self._entry, self._engaged = entry, actuators
+        assert isinstance(self.gate, ForcedGate)  # engage() and the value gate both bring one
         _note(entry, self.gate.engage(steps, why).event)
         self._on_enter(obs, self.monitor.reading)
 
@@ -395,7 +413,7 @@ class Shield:
                 return
             self._retries += 1
             posterior = self.correction.type_posterior(reading.z) if self.correction is not None else {}
-            grasp = bool(posterior) and max(posterior, key=posterior.get) in GRASP_FAILURES
+            grasp = bool(posterior) and max(posterior, key=lambda kind: posterior[kind]) in GRASP_FAILURES
             actions = self.policy.action_space
             self.mode = Mode.RETRY
             self._retry = RetryMotion.plan(
@@ -438,7 +456,7 @@ class Shield:
         latest = capture.latest()
         return {s: latest[s][row].numpy() for s in self.sites}
 
-    def _bare(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict, bool]:
+    def _bare(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, Record | None, bool]:
         """The policy's own action, the record behind it and whether that record is a new chunk's (the
         hooks are installed only for a step that computes a chunk)."""
         if self.policy.queued:
@@ -450,22 +468,20 @@ class Shield:
         self._record = self._latest(capture) if fresh else self._record
         return action, self._record, fresh
 
-    def _delta(self, task: str):
+    def _delta(self, task: str) -> torch.Tensor | None:
         """alpha * U_k f(z_t, c) from the latest reading, or None before the first one."""
-        if self.monitor.reading is None:
+        reading = self.monitor.reading
+        if reading is None:
             return None
+        correction = self._residual()
         key = (self.config.actuators.seed, self.seed, len(self.trace))
-        delta = self.correction.delta(
-            self.monitor.reading.z, self.monitor.history(self.correction.site), task, key
-        )
+        delta = correction.delta(reading.z, self.monitor.history(correction.site), task, key)
         delta = self.config.actuators.alpha * delta
         if not bool(delta.isfinite().all()):
             raise FloatingPointError("the correction is not finite")
         return delta
 
-    def _remedy(
-        self, obs: dict[str, Any], entry: dict[str, Any]
-    ) -> tuple[np.ndarray, dict[str, np.ndarray], bool]:
+    def _remedy(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, Record | None, bool]:
         cfg = self._engaged
         entry["mode"] = "+".join(a for a in cfg.actuators)
         if cfg.uses("replan"):
@@ -476,7 +492,7 @@ class Shield:
         n = cfg.num_samples if cfg.uses("resample") else 1
         with ExitStack() as stack:
             if delta is not None:
-                stack.enter_context(self.policy.write(self.correction.site, delta))
+                stack.enter_context(self.policy.write(self._residual().site, delta))
                 entry["delta_norm"] = float(delta.norm())
             capture = stack.enter_context(self.policy.read(self.sites))
             chunks = self._timed_policy(self.policy.predict_action_chunk, obs, n)
@@ -491,7 +507,7 @@ class Shield:
         self.policy.enqueue(chunks[chosen])
         return self.policy.select_action(obs), self._record, True
 
-    def _pop(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, dict, bool]:
+    def _pop(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, Record | None, bool]:
         """The next queued action of a chunk the remedy computed (its record stays the latest)."""
         return self.policy.select_action(obs), self._record, False
 
@@ -507,6 +523,9 @@ class Shield:
     def residual_change(self, obs: dict[str, Any], base: np.ndarray) -> float:
         """max |corrected chunk - ``base``| over the chunk, the corrected one computed at this observation
         and step's noise with the residual written at the correction site (one chunk computation)."""
-        with self.policy.write(self.correction.site, self._delta(obs["task"])):
+        delta = self._delta(obs["task"])
+        if delta is None:
+            raise RuntimeError("the residual needs a risk reading: take a step first")
+        with self.policy.write(self._residual().site, delta):
             corrected = self.policy.predict_action_chunk(obs)[0]
         return float(np.abs(corrected - base).max())

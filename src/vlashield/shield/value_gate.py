@@ -173,13 +173,14 @@ class ValueGate:
             if len(classes) == 1:
                 self._models[a] = _ValueModel(classes)
                 continue
-            best = None
+            best: tuple[float, _ValueModel] | None = None
             for c in self.config.c_grid if xv is not None else self.config.c_grid[:1]:
                 clf = LogisticRegression(C=c, max_iter=2000).fit(x, v)
                 model = _ValueModel(clf.classes_, clf.coef_, clf.intercept_)
-                loss = 0.0 if xv is None else _log_loss(clf, xv, np.asarray(val["value"][a]))
+                loss = 0.0 if xv is None or val is None else _log_loss(clf, xv, np.asarray(val["value"][a]))
                 if best is None or loss < best[0]:
                     best = (loss, model)
+            assert best is not None  # the grid has a first point
             self._models[a] = best[1]
         return self
 

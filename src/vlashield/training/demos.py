@@ -22,6 +22,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -131,7 +132,7 @@ def load_demos(paths: tuple[str, ...], cameras: tuple[str, ...], chunk_size: int
     images, states, chunks, instructions, tasks = [], [], [], [], []
     for path in paths:
         rows = [r for r in pq.read_table(Path(path) / "episodes.parquet").to_pylist() if r["kept"]]
-        steps = zarr.open_group(str(Path(path) / "steps.zarr"), mode="r")
+        steps: Any = zarr.open_group(str(Path(path) / "steps.zarr"), mode="r")
         missing = [c for c in cameras if f"image.{c}" not in steps]
         if missing:
             raise ValueError(f"{path} has no images for camera(s) {missing}")

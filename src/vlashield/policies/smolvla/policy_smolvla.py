@@ -99,6 +99,8 @@ def smolvla_sites(policy: Any) -> dict[str, SiteSpec]:
 
 
 class SmolVLAAdapter(HookedPolicy):
+    model: Any  # LeRobot's SmolVLAPolicy (its attributes are lerobot's, untyped here)
+
     """A frozen LeRobot ``SmolVLAPolicy`` with its processors: ``select_action(obs)`` on vla-shield's
     observation dicts (``images`` camera -> (H, W, 3) uint8, ``state``, ``instruction``) and named sites.
 

@@ -17,6 +17,7 @@ actions (B, chunk_size, 4) in [-1, 1].
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -39,7 +40,7 @@ class Attention(nn.Module):
 
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
         b, n, d = x.shape
-        if self.cross:
+        if self.q is not None:  # cross-attention
             q = self.q(x)
             k, v = self.qkv(context).chunk(2, dim=-1)
         else:
@@ -141,7 +142,7 @@ class TinyVLA(nn.Module):
         self.connector = nn.Sequential(nn.Linear(cfg.vision_channels[-1], cfg.width), nn.LayerNorm(cfg.width))
         self.text_embed = nn.Embedding(len(cfg.vocabulary), cfg.width)
         self.text_pos = nn.Parameter(torch.randn(cfg.max_text_tokens, cfg.width) * 0.02)
-        self.vlm = nn.Module()
+        self.vlm: Any = nn.Module()  # layers, norm (set below)
         self.vlm.layers = nn.ModuleList(
             Block(cfg.width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.vlm_layers)
         )
