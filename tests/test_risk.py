@@ -399,16 +399,31 @@ def test_asking_for_tensorboard_without_it_says_what_to_install(tmp_path, monkey
         _Curves(tmp_path, "tensorboard", {})
 
 
-def test_split_order_does_not_depend_on_which_shard_holds_an_episode(tmp_path):
+def test_split_order_does_not_depend_on_which_shard_holds_an_episode(tmp_path, monkeypatch):
+    """Shards and rows in another order (as other Ray workers would have written them): the same episode
+    order, the same split episodes and the same step data."""
     from vlashield.risk.data import load_split
+    from vlashield.rollout import dataset as D
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data", n_episodes=12)
-    first = load_split(ds, "train")
-    ds.episodes = ds.episodes[::-1]  # as if other workers had collected them in another order
-    again = load_split(ds, "train")
-    np.testing.assert_array_equal(first.acts["expert.layer.1"], again.acts["expert.layer.1"])
-    np.testing.assert_array_equal(first.y, again.y)
+    first, ids = load_split(ds, "train"), [e["id"] for e in ds.split_episodes("train")]
+    real = D.open_shards
+
+    def other_order(path):
+        shards = real(path)
+        for shard in shards:
+            shard.episodes = shard.episodes[::-1]
+        return shards[::-1]
+
+    monkeypatch.setattr(D, "open_shards", other_order)
+    again = D.RolloutDataset(ds.path)
+    assert [e["id"] for e in again.split_episodes("train")] == ids
+    assert [e["id"] for e in again.episodes] == [e["id"] for e in ds.episodes]
+    np.testing.assert_array_equal(
+        first.acts["expert.layer.1"], load_split(again, "train").acts["expert.layer.1"]
+    )
+    np.testing.assert_array_equal(first.y, load_split(again, "train").y)
 
 
 def test_too_small_for_phase1_names_the_short_split(tmp_path):
@@ -422,14 +437,14 @@ def test_too_small_for_phase1_names_the_short_split(tmp_path):
 
 
 def test_phase1_stages_share_one_read_of_each_split_until_it_changes(tmp_path):
-    from vlashield.risk.phase1 import _splits
+    from vlashield.risk.data import cached_splits
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
     ds = write_synthetic_rollouts(tmp_path / "data")
-    (first,) = _splits(ds, "train")
-    assert _splits(ds, "val", "train")[1] is first
+    (first,) = cached_splits(ds, "train")
+    assert cached_splits(ds, "val", "train")[1] is first
     ds.split((0.6, 0.2, 0.2), seed=1)  # a new split is read afresh
-    (again,) = _splits(ds, "train")
+    (again,) = cached_splits(ds, "train")
     assert again is not first and len(again.episodes) != len(first.episodes)
 
 
@@ -437,11 +452,11 @@ def test_phase1_stages_share_one_read_of_each_split_until_it_changes(tmp_path):
 def test_training_keeps_the_averaged_weights_of_the_lowest_validation_bce(tmp_path):
     import csv
 
-    from vlashield.risk.phase1 import _splits
+    from vlashield.risk.data import cached_splits
     from vlashield.risk.training import RiskTrainConfig, _evaluate, train_risk_head
     from vlashield.rollout.synthetic import write_synthetic_rollouts
 
-    train, val = _splits(write_synthetic_rollouts(tmp_path / "data"), "train", "val")
+    train, val = cached_splits(write_synthetic_rollouts(tmp_path / "data"), "train", "val")
     head_cfg = RiskHeadConfig(window=4, channels=16, z_dim=16, heads=2)
     logs = {}
     for decay in (0.0, 0.9):

@@ -242,7 +242,7 @@ def _chosen(m: dict) -> dict:
 @pytest.mark.slow
 def test_no_choice_depends_on_the_test_split(tmp_path):
     """Replace the test split's activations with noise: every chosen setting stays the same."""
-    from vlashield.risk import phase1
+    from vlashield.risk import data, phase1
     from vlashield.risk.data import StepData
     from vlashield.risk.model import RiskHeadConfig
     from vlashield.risk.training import RiskTrainConfig
@@ -253,14 +253,14 @@ def test_no_choice_depends_on_the_test_split(tmp_path):
         head=RiskHeadConfig(window=4, channels=16, z_dim=16, heads=2), max_epochs=3, batch_size=128
     )
     clean = phase1.run_phase1(ds, tmp_path / "clean", cfg, n_resamples=10)
-    (test,) = phase1._splits(ds, "test")
+    (test,) = data.cached_splits(ds, "test")
     rng = np.random.default_rng(5)
     noisy = StepData(
         acts={s: rng.normal(size=a.shape).astype(np.float32) for s, a in test.acts.items()},
         **{f: getattr(test, f) for f in ("y", "ttf", "failure_type", "episode", "step", "episodes")},
     )
     key = ("test", tuple(ds.splits()["test"]))
-    phase1._LOADED[ds][key] = noisy
+    data._LOADED[ds][key] = noisy
     dirty = phase1.run_phase1(ds, tmp_path / "dirty", cfg, n_resamples=10)
     assert _chosen(dirty) == _chosen(clean)
     assert dirty["auc_time_matched"] != clean["auc_time_matched"]  # the test figures did change

@@ -9,6 +9,7 @@ episode start sees a constant history rather than zeros or another episode.
 from __future__ import annotations
 
 import itertools
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -18,7 +19,12 @@ import numpy as np
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.rollout.labels import FAILURE_TYPES
 
-__all__ = ["StepData", "load_split", "window_indices"]
+__all__ = [
+    "StepData",
+    "cached_splits",
+    "load_split",
+    "window_indices",
+]
 
 
 @dataclass
@@ -88,9 +94,8 @@ class StepData:
 
 def load_split(dataset: RolloutDataset, split: str, sites: Sequence[str] | None = None) -> StepData:
     """Load split ``train``/``val``/``test`` (or ``all``) of ``dataset`` for ``sites`` (default: all)."""
+    # the dataset's fixed order, whichever worker's shard holds an episode: same data, same batches
     episodes = dataset.episodes if split == "all" else dataset.split_episodes(split)
-    # A fixed order (by episode id), whichever worker's shard holds an episode: same data, same batches.
-    episodes = sorted(episodes, key=lambda e: (e["task"], e["variant"], int(e["seed"])))
     if not episodes:
         raise ValueError(f"{dataset.path}: split {split!r} has no episodes")
     sites = list(sites or dataset.sites)
@@ -113,3 +118,22 @@ def window_indices(index: np.ndarray, starts: np.ndarray, window: int) -> np.nda
     """Row indices of the W-step windows ending at steps ``index``: (B,) -> (B, W), edge-padded."""
     offsets = np.arange(1 - window, 1)  # -W+1 .. 0
     return np.maximum(index[:, None] + offsets[None], starts[index][:, None])
+
+
+# Splits read so far, per dataset object and split membership: the stages of one run (and the four
+# ablation runs) read each split from disk once. Keyed by the episode ids, so a re-split is re-read.
+_LOADED: weakref.WeakKeyDictionary[RolloutDataset, dict[tuple, StepData]] = weakref.WeakKeyDictionary()
+
+
+def cached_splits(dataset: RolloutDataset, *names: str) -> list[StepData]:
+    """:func:`load_split` of each of ``names``, each read from disk once per dataset object and split
+    membership (the stages of one run and the ablation runs share them)."""
+    splits = dataset.splits() or {}
+    cache = _LOADED.setdefault(dataset, {})
+    out = []
+    for name in names:
+        key = (name, tuple(splits.get(name, ())))
+        if key not in cache:
+            cache[key] = load_split(dataset, name)
+        out.append(cache[key])
+    return out

@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -39,7 +38,7 @@ from vlashield.risk.baselines import (
 )
 from vlashield.risk.calibration import TemperatureScaler, choose_calibrator
 from vlashield.risk.conformal import FunctionalConformalBand
-from vlashield.risk.data import StepData, load_split
+from vlashield.risk.data import StepData, cached_splits
 from vlashield.risk.gate import best_at_fpr, bound_reachable, sweep_gate
 from vlashield.risk.intervals import episode_bootstrap
 from vlashield.risk.metrics import (
@@ -99,27 +98,10 @@ HEAD_VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
-# Splits read so far, per dataset object and split membership: the stages of one run (and the four
-# ablation runs) read each split from disk once. Keyed by the episode ids, so a re-split is re-read.
-_LOADED: weakref.WeakKeyDictionary[RolloutDataset, dict[tuple, StepData]] = weakref.WeakKeyDictionary()
-
-
-def _splits(dataset: RolloutDataset, *names: str) -> list[StepData]:
-    splits = dataset.splits() or {}
-    cache = _LOADED.setdefault(dataset, {})
-    out = []
-    for name in names:
-        key = (name, tuple(splits.get(name, ())))
-        if key not in cache:
-            cache[key] = load_split(dataset, name)
-        out.append(cache[key])
-    return out
-
-
 def run_probe(dataset: RolloutDataset, run: str | Path) -> dict[str, Any]:
     """Per-layer, per-failure-type probe AUC (Fig. 2), the injection site, LDA of that site (Fig. 3)."""
     run = Path(run)
-    train, val, test = _splits(dataset, "train", "val", "test")
+    train, val, test = cached_splits(dataset, "train", "val", "test")
     probes = probe_layers(train, {"val": val, "test": test})
     choice = choose_injection_site(probes)
     plots.plot_probe_auc(probes, run / "figure2_probe_auc.png")
@@ -170,7 +152,7 @@ def run_train(
     cfg = cfg or RiskTrainConfig()
     horizon = dataset.manifest["config"]["labels"]["horizon"]
     cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, horizon=horizon))
-    train, val, test = _splits(dataset, "train", "val", "test")
+    train, val, test = cached_splits(dataset, "train", "val", "test")
     head = train_risk_head(
         cfg, train, val, run, policy_fingerprint=dataset.manifest["policy_fingerprint"], progress=progress
     )
@@ -208,7 +190,7 @@ def run_calibrate(dataset: RolloutDataset, run: str | Path) -> dict[str, Any]:
     run = Path(run)
     head = _load(run, dataset)
     head.calibration = None
-    val, test = _splits(dataset, "val", "test")
+    val, test = cached_splits(dataset, "val", "test")
     trained_on = val.loss_weights(_run_config(run).post_failure_weight) > 0
     val_logits = predict(head, val)["logit"][trained_on]
     head.calibration, cv_ece = choose_calibrator(
@@ -260,7 +242,7 @@ def run_sweep(dataset: RolloutDataset, run: str | Path, max_fpr: float = 0.1) ->
     (``gate_best_on_test_sweep``): it is selected on the episodes it reports."""
     run = Path(run)
     head = _load(run, dataset)
-    val, test = _splits(dataset, "val", "test")
+    val, test = cached_splits(dataset, "val", "test")
     rows, val_rows = _sweep(head, test), _sweep(head, val)
     write_json(run / "gate_sweep.json", json_ready(rows))
     write_json(run / "gate_sweep_val.json", json_ready(val_rows))
@@ -324,7 +306,7 @@ def run_baselines(dataset: RolloutDataset, run: str | Path, alpha: float = 0.1) 
     and seed (baselines module doc); the risk head beside them through the same conformal bands. Test
     scores go to ``predictions.parquet``."""
     run = Path(run)
-    train, val, test = _splits(dataset, "train", "val", "test")
+    train, val, test = cached_splits(dataset, "train", "val", "test")
     cfg = _run_config(run)
     site = list(dataset.sites)[-1]
     metrics = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").exists() else {}
@@ -371,7 +353,7 @@ def run_intervals(
     head's ECE and Brier on all and on pre-failure steps; stores the head's test predictions first.
     Writes ``intervals`` into metrics.json: {statistic: {value, ci95, std}}."""
     run = Path(run)
-    (test,) = _splits(dataset, "test")
+    (test,) = cached_splits(dataset, "test")
     out = predict(_load(run, dataset), test)
     write_predictions(run, "risk_head", test, out["logit"], out["p"])
     preds = read_predictions(run)

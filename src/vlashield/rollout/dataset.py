@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from vlashield.config import config_to_dict
-from vlashield.io import atomic_write_text, write_json
+from vlashield.io import write_json
 from vlashield.rollout.collect import DATASET_SCHEMA, PRESETS, open_shards
 from vlashield.rollout.store import StoreError
 
@@ -41,11 +41,16 @@ class RolloutDataset:
         if verify:
             for shard in self.shards:
                 shard.verify()
-        self.episodes = [
-            {**row, "shard": i, "id": episode_id(row)}
-            for i, shard in enumerate(self.shards)
-            for row in shard.episodes
-        ]
+        # a fixed order (task, variant, seed), whichever worker's shard holds an episode: every reader of
+        # the episodes (splits, restore points, branches) sees the same order for the same collection
+        self.episodes = sorted(
+            (
+                {**row, "shard": i, "id": episode_id(row)}
+                for i, shard in enumerate(self.shards)
+                for row in shard.episodes
+            ),
+            key=lambda e: (e["task"], e["variant"], int(e["seed"])),
+        )
         ids = [e["id"] for e in self.episodes]
         if len(ids) != len(set(ids)):
             dupes = [k for k, n in Counter(ids).items() if n > 1][:3]
@@ -145,10 +150,7 @@ class RolloutDataset:
                 out[name] += groups[i]
                 if name != "train":
                     wanted[name] -= len(groups[i])
-        atomic_write_text(
-            self.path / "splits.json",
-            json.dumps({"fractions": list(fractions), "seed": seed, **out}, indent=2) + "\n",
-        )
+        write_json(self.path / "splits.json", {"fractions": list(fractions), "seed": seed, **out})
         return out
 
     def splits(self) -> dict[str, list[str]] | None:
