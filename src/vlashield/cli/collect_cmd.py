@@ -7,7 +7,7 @@ import json
 
 from rich.table import Table
 
-from vlashield.cli.common import add_pool_options, add_task_options, out, with_progress
+from vlashield.cli.common import add_pool_options, add_task_options, command_group, out, with_progress
 
 PRESET_NAMES = (
     "smoke",
@@ -35,8 +35,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     col.add_argument("--append", action="store_true", help="add to a dataset made with another config/policy")
     col.set_defaults(run=run_collect)
 
-    ds = commands.add_parser("dataset", help="inspect and split a collected dataset", description=__doc__)
-    sub = ds.add_subparsers(dest="dataset_command", required=True, metavar="COMMAND")
+    sub = command_group(commands, "dataset", "inspect and split a collected dataset", __doc__)
     info = sub.add_parser(
         "info",
         help="episodes, steps, size, failure rates, label balance",

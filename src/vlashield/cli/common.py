@@ -106,3 +106,11 @@ def with_progress(description: str, work: Callable[[Callable[[int, int], None]],
     with progress_bar() as bar:
         job = bar.add_task(description, total=None)
         return work(lambda done, total: bar.update(job, completed=done, total=total))
+
+
+def command_group(
+    commands: argparse._SubParsersAction, name: str, help: str, description: str | None
+) -> argparse._SubParsersAction:
+    """A command with subcommands of its own (``vla-shield NAME COMMAND``): its subparsers."""
+    group = commands.add_parser(name, help=help, description=description)
+    return group.add_subparsers(dest=f"{name}_command", required=True, metavar="COMMAND")

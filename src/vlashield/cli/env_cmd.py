@@ -8,13 +8,12 @@ import json
 from rich.table import Table
 
 from vlashield import seeds
-from vlashield.cli.common import out, task_list, with_progress
+from vlashield.cli.common import command_group, out, task_list, with_progress
 from vlashield.io import write_json
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
-    env = commands.add_parser("env", help="the embedded Meta-World benchmark", description=__doc__)
-    sub = env.add_subparsers(dest="env_command", required=True, metavar="COMMAND")
+    sub = command_group(commands, "env", "the embedded Meta-World benchmark", __doc__)
 
     check = sub.add_parser(
         "check",

@@ -8,13 +8,12 @@ from pathlib import Path
 from rich.table import Table
 
 from vlashield import seeds
-from vlashield.cli.common import console, out, progress_bar, task_list, with_progress
+from vlashield.cli.common import command_group, console, out, progress_bar, task_list, with_progress
 from vlashield.io import write_json
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
-    policy = commands.add_parser("policy", help="train and evaluate TinyVLA", description=__doc__)
-    sub = policy.add_subparsers(dest="policy_command", required=True, metavar="COMMAND")
+    sub = command_group(commands, "policy", "train and evaluate TinyVLA", __doc__)
 
     train = sub.add_parser(
         "train",

@@ -7,12 +7,11 @@ import json
 
 from rich.table import Table
 
-from vlashield.cli.common import add_task_options, out, progress_bar
+from vlashield.cli.common import add_task_options, command_group, out, progress_bar
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
-    demos = commands.add_parser("demos", help="scripted-expert demonstrations", description=__doc__)
-    sub = demos.add_subparsers(dest="demos_command", required=True, metavar="COMMAND")
+    sub = command_group(commands, "demos", "scripted-expert demonstrations", __doc__)
 
     record = sub.add_parser(
         "record",
