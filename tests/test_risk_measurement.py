@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from vlashield.risk.conformal import FunctionalConformalBand
-from vlashield.risk.intervals import episode_bootstrap
 from vlashield.risk.metrics import (
     episode_detection,
     fast_auc,
@@ -17,6 +16,7 @@ from vlashield.risk.metrics import (
     time_matched,
     weighted_auc,
 )
+from vlashield.stats import episode_bootstrap
 
 
 def test_prefailure_mask_keeps_successes_and_steps_up_to_t_f():

@@ -40,7 +40,6 @@ from vlashield.risk.calibration import TemperatureScaler, choose_calibrator
 from vlashield.risk.conformal import FunctionalConformalBand
 from vlashield.risk.data import StepData, cached_splits
 from vlashield.risk.gate import best_at_fpr, bound_reachable, sweep_gate
-from vlashield.risk.intervals import episode_bootstrap
 from vlashield.risk.metrics import (
     brier,
     ece,
@@ -60,6 +59,7 @@ from vlashield.risk.probes import choose_injection_site, lda_projection, probe_l
 from vlashield.risk.summary import summary_markdown, table3_markdown
 from vlashield.risk.training import RiskTrainConfig, load_risk_head, predict, save_risk_head, train_risk_head
 from vlashield.rollout.dataset import RolloutDataset
+from vlashield.stats import episode_bootstrap
 
 __all__ = [
     "ABLATION_RUNS",

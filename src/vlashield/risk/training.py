@@ -51,7 +51,7 @@ class RiskTrainConfig:
     ema_decay: float = 0.995  # per-batch moving average of the weights, the ones judged and kept; 0: off
     # loss weight of steps after the failure point t_f (BCE and TTF): 1 trains on the aftermath as on
     # the steps before it, 0 masks it out, so the head learns what precedes failure, not what follows
-    post_failure_weight: float = 0.0  # chosen on val (README, select-risk): +0.03 val auc_time_matched
+    post_failure_weight: float = 0.0  # chosen on val (`vla-shield select-risk`; docs/risk.md)
     seed: int = 0
     threads: int = 1
     curves: str = "csv"  # "csv", or also "tensorboard" / "wandb" (offline), if installed
