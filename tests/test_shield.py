@@ -569,11 +569,30 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
                base.correction)  # fmt: skip
 
 
+def test_the_pairing_check_compares_raw_observations_up_to_the_first_different_action():
+    from vlashield.evaluation.closed_loop import pairing_error
+
+    base = {"observations": ["o0", "o1", "o2", "o3"], "actions": ["a0", "a1", "a2", "a3"]}
+    assert pairing_error(base, ["o0", "o1", "o2", "o3"], ["a0", "a1", "a2", "a3"], 4) == (-1, None)
+    # the actions part at 2, where the shield acted: observations 0-2 must agree, 3 may differ
+    assert pairing_error(base, ["o0", "o1", "o2", "x"], ["a0", "a1", "b2", "b3"], 2) == (2, None)
+    assert (
+        "before the shield acted (3)"
+        in pairing_error(base, ["o0", "o1", "o2", "x"], ["a0", "a1", "b2"], 3)[1]
+    )
+    # another realisation (another seed, another blur): other observations before any action differed
+    assert (
+        "other observations at step 0" in pairing_error(base, ["x", "o1", "o2", "o3"], base["actions"], 0)[1]
+    )
+    assert "at step 1" in pairing_error(base, ["o0", "x", "o2", "o3"], ["a0", "b1", "b2", "b3"], 0)[1]
+    assert pairing_error(base, ["o0", "o1", "o2"], ["a0", "a1", "a2"], 3) == (3, None)  # a halt ended it
+
+
 @pytest.mark.slow
 def test_pairing_fails_on_a_planted_mismatch_rectified_pairs_included(parts, tmp_path, tiny_policy_dir):
     """A blurred pair that the view shield rectifies from step 0 is paired; its base arm made under
     another blur (another realisation of the perturbation) is caught at step 0, though the shield changed
-    the policy's input from that step on; so is a base arm of another seed on a pair never rectified."""
+    the policy's input from that step on."""
     from vlashield.cli.main import main
     from vlashield.config import config_to_dict
     from vlashield.evaluation.closed_loop import PairWorker
@@ -596,7 +615,3 @@ def test_pairing_fails_on_a_planted_mismatch_rectified_pairs_included(parts, tmp
     worker.envs = envs
     with pytest.raises(RuntimeError, match="other observations at step 0"):
         worker.run("push", blur, 3, planted)
-    nominal = worker.run("push", "nominal", 3)
-    assert not nominal["rectified"] and nominal["diverged_at"] == -1
-    with pytest.raises(RuntimeError, match="other observations at step 0"):
-        worker.run("push", "nominal", 3, worker.base("push", "nominal", 4))

@@ -115,18 +115,25 @@ def _first_difference(a: Sequence[str], b: Sequence[str]) -> int:
 
 def pairing_error(
     base: dict[str, Any], observations: list[str], actions: list[str], changed: int
-) -> str | None:
-    """Why a shielded run (its observation and action digests, the first step it ``changed`` the
-    policy's input or output) is not paired with its ``base`` arm, or None: the raw observations must
-    agree up to and with the first step at which the actions differ, the actions up to ``changed``."""
+) -> tuple[int, str | None]:
+    """The first step at which a shielded run's actions left its ``base`` arm's (-1: never), and why the
+    two are not paired, or None: the raw observations (digests) must agree up to and with that step, and
+    the actions up to ``changed``, the first step at which the shield changed the policy's input or
+    output."""
     diverged = _first_difference(actions, base["actions"])
     seen = observations[: diverged + 1] if diverged != -1 else observations
     raw = _first_difference(seen, base["observations"][: len(seen)])
     if raw != -1:
-        return f"the environment gave the two arms other observations at step {raw} (another realisation?)"
+        return (
+            diverged,
+            f"the environment gave the arms other observations at step {raw} (another realisation?)",
+        )
     if diverged != -1 and diverged < changed:
-        return f"the shielded run left the base run at step {diverged}, before the shield acted ({changed})"
-    return None
+        return (
+            diverged,
+            f"the shielded run left the base run at step {diverged}, before the shield acted ({changed})",
+        )
+    return diverged, None
 
 
 class PairWorker:
@@ -195,11 +202,10 @@ class PairWorker:
         digests = _digest(traj.actions)
         first_acted = int(np.argmax(acted)) if acted.any() else len(trace)
         assert traj.observations is not None  # kept: keep_digests
-        error = pairing_error(base, traj.observations, digests, first_acted)
+        diverged, error = pairing_error(base, traj.observations, digests, first_acted)
         if error is not None:
             raise RuntimeError(f"{task} {family} seed {seed}: the pair is not matched: {error}")
         common = min(len(digests), base["length"])
-        diverged = _first_difference(digests, base["actions"])
         y = np.array([int(c) for c in base["y"][:common]], dtype=bool)
         gated_seen, acted_seen = gated[:common], acted[:common]
         return {

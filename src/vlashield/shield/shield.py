@@ -73,8 +73,8 @@ Record = dict[str, np.ndarray]  # site -> (D,) pooled activations of the latest 
 
 
 class Mode(str, Enum):
-    """What the shield is doing, one value at a time (``Shield.mode``); transitions in ``_on_enter``,
-    ``_on_exit`` and ``_fault``."""
+    """What the shield is doing, one value at a time (``Shield.mode``); set by ``reset``, ``_on_enter``,
+    ``_on_exit`` and the fail-safe of ``select_action``."""
 
     BARE = "bare"  # the policy acts on its own, its sites read
     RECOVERY = "recovery"  # a remedy (residual, replan, resample) changes how the policy is asked
@@ -209,7 +209,7 @@ class Shield:
         self._handover: Any | None = None  # the fallback controller driving (Mode.HANDOVER)
         self._retry: RetryMotion | None = None  # the back-off motion (Mode.RETRY)
         self._retries = 0
-        self._record: dict[str, np.ndarray] | None = None
+        self._record: Record | None = None
         self._states: list[np.ndarray] = []
         self.risks: list[float] = []  # calibrated p_t of every step so far
         self._last_action: np.ndarray | None = None
