@@ -242,6 +242,7 @@ def test_branch_table_pairs_each_state_with_its_bare_branch():
         branch_table(rows, ["resample"])
 
 
+@pytest.mark.slow
 def test_a_value_gated_shield_decides_from_its_features_without_moving_the_policy_and_round_trips(
     branched, tiny_policy_dir
 ):

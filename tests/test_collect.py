@@ -53,6 +53,7 @@ def test_collects_labelled_episodes_with_activations(small):
     assert "image.corner" not in ds.shards[0].steps
 
 
+@pytest.mark.slow
 def test_vision_sites_are_captured_and_stored_like_expert_sites(tiny_policy_dir, tmp_path):
     sites = ("expert.layer.5", "vision.layer.0", "vision.out")
     cfg = C.CollectConfig(

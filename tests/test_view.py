@@ -60,6 +60,7 @@ def test_estimate_recovers_a_known_turn(scene, degrees):
     assert loss < 0.01
 
 
+@pytest.mark.slow
 def test_a_larger_image_is_turned_back_by_the_angles_estimated_at_the_working_size(scene):
     """A 192 px view is estimated on its 96 px downsampling: the same turn, to within half a degree."""
     big = np.repeat(np.repeat(scene, 2, axis=0), 2, axis=1)
