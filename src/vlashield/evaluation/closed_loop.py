@@ -12,10 +12,9 @@ and code's fingerprints. A family is its continuous variant at the default stren
 (``image_blur/intermittent50``) can stand in for a family, with rows of its own; pair i of a cell uses
 seed ``seed + i``.
 
-Seeds: tuning (``tune-shield``) uses ``TUNE_SEED`` + i, evaluation ``EVAL_SEED`` + i, disjoint from each
-other and from every seed used to train the policy (0-400,300), check the benchmark (10,000+), evaluate
-the policy (500,000+), tune perturbation strengths (800,000+) or collect data (1,000,000+, 1,500,000+,
-3,000,000+).
+Seeds: tuning (``tune-shield``) draws from the ``tune`` block of :mod:`vlashield.seeds`, evaluation from
+the ``evaluate`` block, disjoint from each other and from every other block (training the policy,
+checking the benchmark, tuning strengths, collecting data).
 
 Per pair: both outcomes, whether the shield halted (a safe stop: not a success), its faults, the shield's
 p_t and whether it acted at every step (``risk``, ``acted``: the report's gate traces), and per step
