@@ -275,14 +275,15 @@ def test_retry_motion_backs_off_to_the_last_low_risk_state():
     states = [np.array([0.0, 0.6 + 0.01 * t, 0.2, 0.5]) for t in range(10)]
     risks = [0.1] * 4 + [0.9] * 6
     cfg = ActuatorConfig(actuators=("retry",), retry_steps=20)
-    motion = RetryMotion.plan(states, risks, 0.3, last_gripper=1.0, grasp_failure=True, cfg=cfg)
+    motion = RetryMotion.plan(states, risks, 0.3, 1.0, True, cfg, METAWORLD_ACTIONS)
     np.testing.assert_allclose(motion.target, states[3][:3])  # the most recent step below delta_low
     action = motion.action({"state": states[-1]})
     np.testing.assert_allclose(action, [0.0, -1.0, 0.0, -1.0])  # back along y, gripper opened
-    hold = RetryMotion.plan(states, risks, 0.3, last_gripper=0.7, grasp_failure=False, cfg=cfg)
+    hold = RetryMotion.plan(states, risks, 0.3, 0.7, False, cfg, METAWORLD_ACTIONS)
     near = {"state": states[3] + np.array([0, 0.5 * METAWORLD_ACTIONS.metres_per_unit, 0, 0])}
     assert hold.action(near) is None  # within tolerance: the motion is over
-    assert RetryMotion.plan(states, [0.9] * 10, 0.3, 0.7, False, cfg).target[1] == pytest.approx(0.6)
+    oldest = RetryMotion.plan(states, [0.9] * 10, 0.3, 0.7, False, cfg, METAWORLD_ACTIONS)
+    assert oldest.target[1] == pytest.approx(0.6)  # no low-risk step: the oldest of the lookback
 
 
 def test_faults_fall_back_to_the_unshielded_action_and_are_logged(parts, monkeypatch):

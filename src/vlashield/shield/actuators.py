@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.envs.actions import METAWORLD_ACTIONS, ActionSpec
+from vlashield.envs.actions import ActionSpec
 
 __all__ = ["ACTUATORS", "GRASP_FAILURES", "ActuatorConfig", "RetryMotion"]
 
@@ -84,7 +84,7 @@ class RetryMotion:
         last_gripper: float,
         grasp_failure: bool,
         cfg: ActuatorConfig,
-        actions: ActionSpec = METAWORLD_ACTIONS,
+        actions: ActionSpec,
     ) -> RetryMotion:
         """Target the hand position of the most recent step within the lookback whose risk was below
         ``delta_low`` (the oldest step of the lookback if none was); open the gripper (-1) for a predicted
