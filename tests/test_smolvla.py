@@ -178,7 +178,8 @@ def trained_spec(tmp_path_factory):
     """A tiny SmolVLA behaviour-cloned on 12 scripted button-press demonstrations (it succeeds on some
     episodes and fails others, so every stage has both); its ``smolvla:PATH`` spec."""
     from vlashield.cli.main import main
-    from vlashield.policies.smolvla import SmolVLAAdapter, build_tiny_smolvla, finetune_smolvla
+    from vlashield.policies.smolvla import SmolVLAAdapter, build_tiny_smolvla
+    from vlashield.training.smolvla import finetune_smolvla
 
     root = tmp_path_factory.mktemp("smolvla_trained")
     demos = root / "demos"
