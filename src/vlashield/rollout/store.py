@@ -25,6 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
+from vlashield import io
 from vlashield.io import atomic_write_text
 
 __all__ = ["EpisodeStore", "StoreError", "read_json"]
@@ -58,9 +59,9 @@ class StoreError(RuntimeError):
 def read_json(path: Path) -> Any:
     """A store's or dataset's JSON manifest; a corrupt one is a :class:`StoreError` naming it."""
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise StoreError(f"{path} is corrupt ({err})") from err
+        return io.read_json(path)
+    except ValueError as err:  # io names the file and the JSON error
+        raise StoreError(str(err)) from err
 
 
 class EpisodeStore:
