@@ -2,6 +2,7 @@
 
     python benchmarks/perturbation_strengths.py [--episodes 6] [--variants joint_noise/continuous,...]
         [--defaults-only]
+    python benchmarks/perturbation_strengths.py --suite corruptions --episodes 4
 
 The band: the learned policy's success between 0.3 and 0.8 per variant, averaged over tasks, so that there
 are failures to predict and successes to protect; and the scripted expert, which reads the true state,
@@ -9,6 +10,13 @@ still at >= 0.8 on every task, so that the failures are ones a controller could 
 perturbation that defeats every controller tells nothing about a shield). The chosen defaults live in
 ``vlashield.envs.perturbations.VARIANTS``; this script records the evidence behind them. Variants not
 asked for keep their earlier rows (same file, seeds and policy).
+
+``--suite corruptions`` measures the corruption suite (``CORRUPTION_GRID``, three severities each, light to
+strong) into ``benchmarks/results/corruption_strengths.json``; its ``chosen`` names, per variant, the
+severity the rule picks: of those whose mean success lies in the band, the one nearest the band's middle;
+where none does (the policy shrugs the corruption off, or every severity defeats it), the one nearest the
+band, flagged ``in_band: false``. The image corruptions leave the state-based expert untouched, so its
+floor holds by construction there (still measured). A combination is measured at its parts' defaults.
 """
 
 from __future__ import annotations
@@ -18,7 +26,7 @@ import json
 from pathlib import Path
 
 from vlashield import seeds
-from vlashield.envs.perturbations import VARIANTS
+from vlashield.envs.perturbations import CORRUPTION_VARIANTS, VARIANTS
 from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
 from vlashield.io import write_json
 from vlashield.policies.factory import load_policy
@@ -31,6 +39,39 @@ GRID = {
     "image_blur/continuous": (2.0, 4.0, 8.0, 12.0, 16.0),
     "camera_shift/continuous": (5.0, 10.0, 15.0, 20.0),
 }
+CORRUPTION_GRID = {
+    "defocus_blur/continuous": (8.0, 16.0, 24.0),  # disk radius px (a disk of radius r has std r / 2)
+    "motion_blur/continuous": (16.0, 32.0, 48.0),  # streak length px (std L / sqrt(12))
+    "gaussian_noise/continuous": (20.0, 40.0, 80.0),
+    "shot_noise/continuous": (40.0, 80.0, 160.0),
+    "brightness/continuous": (0.3, 0.5, 0.7),
+    "contrast/continuous": (0.3, 0.5, 0.7),
+    "gamma/continuous": (0.5, 1.0, 2.0),
+    "dim_light/continuous": (0.3, 0.5, 0.7),
+    "occluder/continuous": (0.1, 0.2, 0.3),
+    "smear/continuous": (0.15, 0.25, 0.35),
+    "jpeg/continuous": (80.0, 90.0, 97.0),
+    "camera_knock/step40": (5.0, 10.0, 20.0),
+    **{name: () for name, spec in CORRUPTION_VARIANTS.items() if spec.parts},
+}
+SUITES = {"table1": (GRID, "benchmarks/results/perturbation_strengths.json"),
+          "corruptions": (CORRUPTION_GRID, "benchmarks/results/corruption_strengths.json")}  # fmt: skip
+BAND = (0.3, 0.8)
+
+
+def chosen(rows: dict[str, dict]) -> dict:
+    """The severity the rule picks among ``rows`` (strength key -> row with ``mean``), see the doc."""
+    graded = {float(k): r["mean"] for k, r in rows.items() if k != "default"}
+    if not graded:
+        return {}
+    inside = {k: m for k, m in graded.items() if BAND[0] <= m <= BAND[1]}
+
+    def distance(strength: float) -> float:  # to the band's middle, or (outside it) to the band
+        mean = graded[strength]
+        return abs(mean - sum(BAND) / 2) if inside else min(abs(mean - BAND[0]), abs(mean - BAND[1]))
+
+    strength = min(inside or graded, key=distance)
+    return {"strength": strength, "mean": graded[strength], "in_band": bool(inside)}
 
 
 def main() -> None:
@@ -43,10 +84,15 @@ def main() -> None:
         "--expert-episodes", type=int, default=10, help="expert episodes per task and strength"
     )
     parser.add_argument("--seed", type=int, default=seeds.STRENGTHS.first)
-    parser.add_argument("--variants", default=",".join(GRID))
+    parser.add_argument("--suite", choices=tuple(SUITES), default="table1")
+    parser.add_argument("--variants", help="a comma-separated subset of the suite's grid (default: all)")
     parser.add_argument("--defaults-only", action="store_true", help="measure only the shipped defaults")
-    parser.add_argument("--out", default="benchmarks/results/perturbation_strengths.json")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", help="default: the suite's results file")
     args = parser.parse_args()
+    grid_of, default_out = SUITES[args.suite]
+    args.out = args.out or default_out
+    args.variants = args.variants or ",".join(grid_of)
     previous = Path(args.out)
     fingerprint = load_policy(args.policy).fingerprint()
     earlier = json.loads(previous.read_text()) if previous.exists() else {}
@@ -54,14 +100,18 @@ def main() -> None:
     table: dict[str, dict[str, dict]] = earlier["variants"] if same else {}
     for variant in args.variants.split(","):
         table[variant] = {} if not args.defaults_only else table.get(variant, {})
-        grid = () if args.defaults_only else GRID[variant]
-        for strength in (*grid, None):  # None: the shipped defaults, per task where they differ
+        grid = () if args.defaults_only else grid_of[variant]
+        spec = VARIANTS[variant]
+        # None: the shipped defaults, per task where they differ (a grid point already when it holds them)
+        same_default = not spec.task_strengths and spec.strength in grid
+        for strength in (*grid, *(() if same_default else (None,))):
             cfg = PolicyEvalConfig(
                 policy=args.policy,
                 families=(variant,),
                 episodes=args.episodes,
                 seed=args.seed,
                 strengths={} if strength is None else {variant: strength},
+                workers=args.workers,
             )
             report = evaluate_policy(cfg)[variant]
             mean = report.pop("mean")
@@ -75,12 +125,18 @@ def main() -> None:
                 "expert_min": expert_min,
             }
             print(
-                f"{variant:26s} strength {key:<7s} policy {mean:.2f}  expert min over tasks {expert_min:.2f}"
+                f"{variant:26s} strength {key:<7s} policy {mean:.2f}  expert min over tasks {expert_min:.2f}",
+                flush=True,
             )
+            write_json(args.out, {"partial": True, "variants": table, "policy_fingerprint": fingerprint})
+    for name, rows in table.items():  # a default on the grid is that grid point: no row of its own
+        spec = VARIANTS[name]
+        if not spec.task_strengths and str(spec.strength) in rows:
+            rows.pop("default", None)
     defaults = {
-        name: {"strength": spec.strength, "per_task": dict(spec.task_strengths)}
+        name: {"strength": spec.strength, "per_task": dict(spec.task_strengths), "parts": list(spec.parts)}
         for name, spec in VARIANTS.items()
-        if name != "nominal"
+        if name in grid_of
     }
     result = {
         "policy_fingerprint": fingerprint,
@@ -89,8 +145,9 @@ def main() -> None:
         "seed": args.seed,
         "variants": table,
         "defaults": defaults,
-        "band": [0.3, 0.8],
+        "band": list(BAND),
         "expert_floor": 0.8,
+        "chosen": {name: chosen(rows) for name, rows in table.items()},
     }
     write_json(args.out, result)
 

@@ -13,8 +13,11 @@ episode; its once-per-episode calibration falls in the warm-up, is left out of i
 reported apart as ``view_calibration_ms``, the median over five more episodes' first steps), ``view_blur``
 (the same shield on image_blur's first image: both cameras deblurred for every chunk), ``view_onset``
 (the ``view`` shield looking for a blur's onset at every chunk step, ``ViewConfig.onset_ratio`` 0.05, on
-camera_shift's image: sharp, so only the check's cost).
-Targets (issue 13): inactive <= 1.05 x bare, residual <= 1.20 x bare; resample and view reported.
+camera_shift's image: sharp, so only the check's cost), ``view_watching`` (the rectifier on a nominal
+image: it finds nothing and passes the images through), ``view_light`` and ``view_noise`` (brightness's
+and gaussian_noise's first images: the light undone, the noise taken out, for every chunk).
+Targets (issue 13): inactive <= 1.05 x bare, residual <= 1.20 x bare; (issue 32) view_watching <= 1.05 x
+inactive; resample and the acting view modes reported.
 """
 
 from __future__ import annotations
@@ -47,7 +50,8 @@ def main() -> None:
     torch.set_num_threads(1)
 
     policy = load_policy(args.policy)
-    obs, blurred = (first_observation(policy, family) for family in ("camera_shift", "image_blur"))
+    families = ("camera_shift", "image_blur", "nominal", "brightness", "gaussian_noise")
+    obs, blurred, nominal, dim, noisy = (first_observation(policy, family) for family in families)
 
     def shield(gate: ShieldGateConfig, actuators: tuple[str, ...], n: int = 4):
         return build_shield(
@@ -71,21 +75,38 @@ def main() -> None:
         dataclasses.replace(view.config, onset_ratio=0.05), view.references, view.masks, view.fovy
     )
     actors["view_onset"] = Shield(policy, inactive.head, config, inactive.correction, view=onset)
+    for mode in ("view_watching", "view_light", "view_noise"):
+        actors[mode] = Shield(policy, inactive.head, config, inactive.correction, view=view)
     rounds = max(1, args.steps // policy.n_action_steps)
-    result = time_modes(actors, obs, rounds, {"inactive": 1.05, "residual": 1.20}, {"view_blur": blurred})
-    viewer, calibrations = actors["view"], []
-    for mode, undone in (("view", "degrees"), ("view_blur", "sigma"), ("view_onset", "degrees")):
+    own = {"view_blur": blurred, "view_watching": nominal, "view_light": dim, "view_noise": noisy}
+    result = time_modes(actors, obs, rounds, {"inactive": 1.05, "residual": 1.20}, own)
+    result["view_watching_to_inactive"] = result["step_ms"]["view_watching"] / result["step_ms"]["inactive"]
+    result["targets"]["view_watching_to_inactive_met"] = result["view_watching_to_inactive"] <= 1.05
+    if actors["view_watching"].trace[0]["view"]:
+        raise RuntimeError("the rectifier found something on a nominal image: it would not be watching")
+    viewer = actors["view"]
+    undid = (("view", "degrees"), ("view_blur", "blur"), ("view_onset", "degrees"), ("view_light", "light"),
+             ("view_noise", "noise"))  # fmt: skip
+    for mode, undone in undid:
         if not any(undone in fix for fix in actors[mode].trace[0]["view"].values()):
             raise RuntimeError(
                 f"the {mode} shield found no {undone}: it would have timed the inactive shield"
             )
-    for seed in range(1, 6):  # the first calibration of a process is slower (warm-up): five more episodes
-        viewer.reset(seed)
-        viewer.select_action(obs)
-        calibrations.append(viewer.trace[0]["view_ms"])
-    result["view_calibration_ms"] = float(np.median(calibrations))
+    result["view_calibration_ms"] = first_step_ms(viewer, obs)
+    result["view_watching_calibration_ms"] = first_step_ms(actors["view_watching"], nominal)
     print(json.dumps(result, indent=2))
     write_json(args.out, result)
+
+
+def first_step_ms(viewer: Shield, obs: dict[str, Any]) -> float:
+    """The median over five episodes of the rectifier's calibration at the first step (ms; the first
+    calibration of a process is slower, a warm-up, so these come after it)."""
+    times = []
+    for seed in range(1, 6):
+        viewer.reset(seed)
+        viewer.select_action(obs)
+        times.append(viewer.trace[0]["view_ms"])
+    return float(np.median(times))
 
 
 def first_observation(policy: Any, family: str) -> dict[str, Any]:

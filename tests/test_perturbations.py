@@ -23,7 +23,8 @@ def test_variants_cover_table1():
     families = {}
     for name in E.TABLE1_VARIANTS:
         families.setdefault(E.VARIANTS[name].family, []).append(name)
-    assert set(E.VARIANTS) - set(E.TABLE1_VARIANTS) == {"image_blur/onset20"}  # past Table 1, not collected
+    # past Table 1, not collected: the mid-episode blur and the corruption suite
+    assert set(E.VARIANTS) - set(E.TABLE1_VARIANTS) == {"image_blur/onset20", *E.CORRUPTION_VARIANTS}
     assert E.make_variant("image_blur/onset20").schedule.start == 20
     assert {k: len(v) for k, v in families.items()} == {
         "nominal": 1,

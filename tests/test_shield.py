@@ -540,8 +540,17 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
     rollout(env_for(policy, "image_blur/continuous"), viewed, steps=4)  # every camera blurred, sigma 12 px
     found = viewed.trace[0]["view"]
     assert set(found) == set(policy.observation.cameras)
-    assert all(abs(f["sigma"] - 12) <= 1 for f in found.values())
+    assert all(
+        f["blur"].startswith("gaussian") and abs(float(f["blur"].split()[1]) - 12) <= 1
+        for f in found.values()
+    )
     assert all(e.get("rectified") for e in viewed.trace) and "degrees" not in found["gripperPOV"]
+    rollout(env_for(policy, "brightness/continuous"), viewed, steps=4)  # a dimmer light on every camera
+    assert {c: set(f) for c, f in viewed.trace[0]["view"].items()} == {
+        c: {"light", "gains"} for c in policy.observation.cameras
+    }
+    rollout(env_for(policy, "occluder/continuous"), viewed, steps=4)  # outside every model: untouched
+    assert viewed.trace[0]["view"] == {} and not any(e.get("rectified") for e in viewed.trace)
     # a blur from step 20 on: looked for at chunk steps (--onset-ratio), found at step 20 (a chunk step);
     # the run is the plain shield's until then
     assert main([*argv, "--onset-ratio", "0.05", "--out", str(tmp_path / "onset")]) == 0
@@ -550,7 +559,7 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
     actions = rollout(late, onset, steps=28)
     found = [e["t"] for e in onset.trace if e.get("view")]
     assert found == [20] and set(onset.trace[20]["view"]) == set(policy.observation.cameras)
-    assert all(abs(f["sigma"] - 12) <= 1.5 for f in onset.trace[20]["view"].values())
+    assert all(abs(float(f["blur"].split()[1]) - 12) <= 1.5 for f in onset.trace[20]["view"].values())
     assert not any(e.get("rectified") for e in onset.trace[:20]) and onset.trace[20]["rectified"]
     np.testing.assert_array_equal(actions[:20], rollout(late, base, steps=20))
     obs, _ = late.reset(3)
@@ -590,6 +599,32 @@ def test_the_pairing_check_compares_raw_observations_up_to_the_first_different_a
 
 
 @pytest.mark.slow
+def test_a_fault_after_a_gate_entry_counts_as_the_shield_acting_in_the_pairing(
+    parts, tmp_path, tiny_policy_dir
+):
+    """The flow knows push only: on pick-place the residual faults at the first remedy step, after the
+    entry flushed the policy's queue; the fail-open steps that follow are the bare policy's, but not its
+    base run's (another chunk), so the pairing counts them as the shield acting instead of refusing the
+    pair."""
+    from vlashield.config import config_to_dict
+    from vlashield.evaluation.closed_loop import PairWorker
+    from vlashield.rollout.labels import LabelConfig
+    from vlashield.shield import save_shield
+
+    _, run, _ = parts
+    always = ShieldGateConfig(delta_high=0.0, delta_low=0.0, exit_steps=10**6)
+    save_shield(make_shield(parts, always), tmp_path / "always", run)
+    worker = PairWorker(
+        tiny_policy_dir, str(tmp_path / "always"), config_to_dict(LabelConfig(timeout_rule="stall"))
+    )
+    pair = worker.run("pick-place", "action_noise/continuous", 3)
+    assert (
+        pair["faults"] == ["ValueError"]
+        and worker.shield.trace[pair["first_entry"] + 1]["mode"] == "unshielded"
+    )
+    assert pair["diverged_at"] >= pair["first_entry"]
+
+
 def test_pairing_fails_on_a_planted_mismatch_rectified_pairs_included(parts, tmp_path, tiny_policy_dir):
     """A blurred pair that the view shield rectifies from step 0 is paired; its base arm made under
     another blur (another realisation of the perturbation) is caught at step 0, though the shield changed

@@ -8,7 +8,7 @@ import pytest
 import torch
 from scipy.ndimage import gaussian_filter
 
-from vlashield.rectification.deblur import detail, estimate_sigma, mask_interior, wiener_deblur
+from vlashield.rectification.deblur import Blur, detail, estimate_blur, mask_interior, wiener_deconvolve
 from vlashield.rectification.view import ViewConfig, ViewRectifier, rotation_matrix, warp_rotation
 
 FOVY = 90.0
@@ -126,30 +126,31 @@ def detailed():
 
 
 @pytest.mark.parametrize("sigma", [3.0, 8.0, 12.0])
-def test_estimate_sigma_finds_a_known_blur_and_wiener_undoes_much_of_it(detailed, sigma):
+def test_estimate_blur_finds_a_known_gaussian_blur_and_wiener_undoes_much_of_it(detailed, sigma):
     mask = np.ones((96, 96), bool)
     image = blurred(detailed, sigma)
-    assert abs(estimate_sigma(image, detailed, mask, 16.0) - sigma) <= 0.5
-    assert estimate_sigma(detailed, detailed, mask, 16.0) == 0.0
+    found, explained = estimate_blur(image, detailed, mask, 16.0)
+    assert found.kind == "gaussian" and abs(found.size - sigma) <= 0.5 and explained > 0.9
+    assert estimate_blur(detailed, detailed, mask, 16.0) == (None, 0.0)  # nothing beats no blur
     coarse = lambda x: gaussian_filter(x.astype(float), (4, 4, 0))  # noqa: E731 - the layout, not the detail
     before = np.abs(coarse(image) - coarse(detailed)).mean()
-    after = np.abs(coarse(wiener_deblur(image, sigma, 1e-3)) - coarse(detailed)).mean()
+    after = np.abs(coarse(wiener_deconvolve(image, Blur("gaussian", sigma), 1e-3)) - coarse(detailed)).mean()
     assert after < 0.6 * before  # the coarse layout comes back (the finest detail cannot)
     assert detail(image) < detail(detailed) / 20
     with pytest.raises(ValueError, match="does not match the reference"):
-        estimate_sigma(image[:48], detailed, mask, 16.0)
+        estimate_blur(image[:48], detailed, mask, 16.0)
     with pytest.raises(ValueError, match="keeps no pixel"):
-        estimate_sigma(image, detailed, ~mask, 16.0)
+        estimate_blur(image, detailed, ~mask, 16.0)
 
 
 @pytest.mark.parametrize("outside", [0, 255])
-def test_estimate_sigma_is_not_pulled_by_what_the_mask_leaves_out(detailed, outside):
+def test_estimate_blur_is_not_pulled_by_what_the_mask_leaves_out(detailed, outside):
     """Two thirds of the view changed with the layout (masked out, filled black or white): the blur
     carries that into the masked pixels near the edge, which the estimate leaves out."""
     scene, mask = detailed.copy(), np.ones((96, 96), bool)
     scene[:, :62], mask[:, :62] = outside, False
     for sigma in (3.0, 6.0, 12.0):
-        assert estimate_sigma(blurred(scene, sigma), detailed, mask, 16.0) == sigma
+        assert estimate_blur(blurred(scene, sigma), detailed, mask, 16.0)[0] == Blur("gaussian", sigma)
     whole = ((gaussian_filter(detailed.astype(np.float32), (12, 12, 0)) - blurred(scene, 12)) ** 2).sum(-1)
     assert whole[mask].mean() > 10 * whole[mask_interior(mask, 16.0)].mean()  # the edge is what misleads
     np.testing.assert_array_equal(mask_interior(np.ones((96, 96), bool), 16.0), np.ones((96, 96), bool))
@@ -177,7 +178,7 @@ def test_fit_view_deblurs_on_a_simulator_without_fields_of_view(detailed, monkey
     policy = SimpleNamespace(observation=SimpleNamespace(cameras=("cam",)))
     view = fit_view(policy, ["t"], ViewConfig(fit_episodes=2))  # a simulator that cannot say: no turns
     assert view.config.blur_cameras == ("cam",) and view.config.cameras == () and view.fovy == {}
-    assert abs(view.calibrate("t", {"cam": blurred(detailed, 8.0)})["cam"].sigma - 8.0) <= 0.5
+    assert abs(view.calibrate("t", {"cam": blurred(detailed, 8.0)})["cam"].blur.size - 8.0) <= 0.5
     with pytest.raises(ValueError, match="turning cameras back needs"):
         fit_view(policy, ["t"], ViewConfig(cameras=("cam",), fit_episodes=2))
 
@@ -219,15 +220,17 @@ def test_calibrate_finds_a_blur_deblurs_blurred_images_only_and_not_a_sharp_turn
     view = rectifier(detailed)
     image = blurred(detailed, 12.0)
     fixes = view.calibrate("push", {"cam": image})
-    assert set(fixes) == {"cam"} and fixes["cam"].angles is None and abs(fixes["cam"].sigma - 12.0) <= 0.5
-    assert fixes["cam"].describe() == {"sigma": fixes["cam"].sigma}
+    fix = fixes["cam"]
+    assert set(fixes) == {"cam"} and fix.angles is None and fix.light is None and fix.noise is None
+    assert fix.blur.kind == "gaussian" and abs(fix.blur.size - 12.0) <= 0.5
+    assert fix.describe() == {"blur": fix.blur.describe(), "gains": {"blur": round(fix.gains[0][1], 3)}}
     fixed = view.rectify("push", {"cam": image}, fixes)["cam"]
-    np.testing.assert_array_equal(fixed, wiener_deblur(image, fixes["cam"].sigma, view.config.wiener_nsr))
+    np.testing.assert_array_equal(fixed, wiener_deconvolve(image, fix.blur, fix.nsr))
     # a blur that comes and goes: the sharp images of the episode pass through untouched
     np.testing.assert_array_equal(view.rectify("push", {"cam": detailed}, fixes)["cam"], detailed)
     # a sharp image that does not line up is a turn, not a blur
     found = view.calibrate("push", {"cam": turned(detailed, (0.0, 0.0, 12.0))})
-    assert set(found) == {"cam"} and found["cam"].sigma is None and found["cam"].angles is not None
+    assert set(found) == {"cam"} and found["cam"].blur is None and found["cam"].angles is not None
     assert view.calibrate("push", {"cam": blurred(detailed, 1.0)}) == {}  # below min_sigma
     assert rectifier(detailed, blur_cameras=()).calibrate("push", {"cam": image}) == {}
     with pytest.raises(ValueError, match="blur_cameras must name"):
@@ -246,13 +249,14 @@ def test_a_blur_that_begins_mid_episode_is_found_against_the_last_sharp_image_th
     for sigma in (6.0, 12.0):
         assert abs(spectral_sigma(blurred(moved, sigma), detailed, 16.0) - sigma) <= 1.0
     assert spectral_sigma(moved, detailed, 16.0) <= 1.0  # moved but sharp: no blur
-    assert estimate_sigma(blurred(moved, 6.0), detailed, np.ones((96, 96), bool), 16.0) > 7.0  # misled
+    misled, _ = estimate_blur(blurred(moved, 6.0), detailed, np.ones((96, 96), bool), 16.0, ("gaussian",))
+    assert misled.size > 7.0
     view = rectifier(detailed, onset_ratio=0.05)
     sharp: dict = {}
     assert view.onset({"cam": detailed}, {}, sharp) == {} and sharp["cam"][0] is detailed
     assert view.onset({"cam": moved}, {}, sharp) == {} and sharp["cam"][0] is moved  # sharp: kept as last
     found = view.onset({"cam": blurred(moved, 12.0)}, {}, sharp)
-    assert set(found) == {"cam"} and abs(found["cam"].sigma - 12.0) <= 1.0 and found["cam"].angles is None
+    assert set(found) == {"cam"} and abs(found["cam"].blur.size - 12.0) <= 1.0 and found["cam"].angles is None
     assert detail(blurred(moved, 12.0)) < found["cam"].sharp_detail < detail(moved)
     assert sharp["cam"][0] is moved  # a blurred image never becomes the last sharp one
     assert view.onset({"cam": blurred(moved, 12.0)}, found, sharp) == {}  # already known

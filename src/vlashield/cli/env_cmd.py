@@ -71,7 +71,7 @@ def run_check(args: argparse.Namespace) -> int:
 
 
 def run_list(args: argparse.Namespace) -> int:
-    from vlashield.envs import FAMILIES, TASKS, VARIANTS
+    from vlashield.envs import KINDS, TASKS, VARIANTS
 
     tasks = Table(title="Tasks")
     for col in ("task", "Meta-World env", "horizon", "instruction"):
@@ -82,7 +82,10 @@ def run_list(args: argparse.Namespace) -> int:
     for col in ("variant", "stage", "strength", "schedule"):
         variants.add_column(col)
     for name, variant in VARIANTS.items():
-        stage = FAMILIES[variant.family].stage or "-"
+        if variant.parts:  # a combination: its parts at their own strengths
+            variants.add_row(name, "-", " + ".join(variant.parts), "-")
+            continue
+        stage = KINDS[variant.family].stage or "-"
         per_task = "".join(f", {task} {value:g}" for task, value in variant.task_strengths)
         variants.add_row(name, stage, f"{variant.strength:g}{per_task}", str(variant.schedule))
     out.print(tasks, variants)

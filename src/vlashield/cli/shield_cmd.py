@@ -171,12 +171,13 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
 
     vw = commands.add_parser(
         "view-shield",
-        help="a shield that deblurs / turns back a camera found blurred / turned at the episode's first step",
+        help="a shield that restores a camera's light, noise, blur or turn found at the episode's first step",
         description="Fit view rectification (per task and camera the median of nominal first images, "
         "masked to what layouts do not change) and save a copy of the shield folder --shield that compares "
-        "each episode's first images with it: a camera of --blur-cameras blurred by more than --min-sigma "
-        "px is deconvolved, one of --cameras turned by more than --min-degrees is warped back, in every "
-        "image of the episode (docs/correction.md).",
+        "each episode's first images with it: a camera of --blur-cameras whose light, noise or blur (more "
+        "than --min-sigma px) a model explains is restored, one of --cameras turned by more than "
+        "--min-degrees is warped back, in every image of the episode, each correction only where it brings "
+        "the image closer to the nominal view by --min-gain (docs/correction.md).",
     )
     vw.add_argument("--shield", required=True, help="shield folder to add view rectification to")
     vw.add_argument(
@@ -185,7 +186,9 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         help="cameras to turn back (default: the policy's cameras that ride a moving body, e.g. a wrist's)",
     )
     vw.add_argument(
-        "--blur-cameras", type=_family_list, help="cameras to deblur (default: every camera the policy sees)"
+        "--blur-cameras",
+        type=_family_list,
+        help="cameras whose light, noise and blur are restored (default: every camera the policy sees)",
     )
     add_task_options(vw, "default: the five-task suite")
     vw.add_argument("--episodes", type=int, default=ViewConfig.fit_episodes, help="nominal first images")
@@ -198,6 +201,19 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         default=ViewConfig.onset_ratio,
         help="also look for a blur that begins later, where a chunk's image keeps less than this share of "
         "the last sharp one's detail (0.05 measured; default 0: off)",
+    )
+    vw.add_argument(
+        "--knock-ratio",
+        type=float,
+        default=ViewConfig.knock_ratio,
+        help="also re-align a fixed camera whose chunk image lies this many times further from its reference "
+        "than its first one (default 0: off)",
+    )
+    vw.add_argument(
+        "--min-gain",
+        type=float,
+        default=ViewConfig.min_gain,
+        help="a correction is kept where it removes this share of the mismatch to the nominal view",
     )
     vw.add_argument("--policy", default="pretrained", help="policy spec (default: the shipped TinyVLA)")
     vw.add_argument("--out", required=True, help="shield folder to write")
@@ -371,6 +387,8 @@ def run_view_shield(args: argparse.Namespace) -> int:
         min_degrees=args.min_degrees,
         min_sigma=args.min_sigma,
         onset_ratio=args.onset_ratio,
+        knock_ratio=args.knock_ratio,
+        min_gain=args.min_gain,
     )
     view = fit_view(policy, args.tasks or DEFAULT_TASKS, cfg)
     with_view(args.shield, view, args.out, policy)

@@ -1,4 +1,5 @@
-"""Embedded benchmark: Meta-World tasks rendered on the CPU, with the paper's perturbation suite.
+"""Embedded benchmark: Meta-World tasks rendered on the CPU, with the paper's perturbation suite and
+the corruption suite (closed-loop evaluation only).
 
 Importing this package selects a headless GL backend (egl, else osmesa) before MuJoCo loads.
 """
@@ -9,7 +10,9 @@ GL_BACKEND = ensure_gl_backend()
 
 from vlashield.envs.metaworld_env import EnvConfig, EnvSnapshot, MetaWorldTaskEnv, PhysicsSignals  # noqa: E402
 from vlashield.envs.perturbations import (  # noqa: E402
+    CORRUPTION_VARIANTS,
     FAMILIES,
+    KINDS,
     TABLE1_VARIANTS,
     VARIANTS,
     Perturbation,
@@ -20,9 +23,11 @@ from vlashield.envs.perturbations import (  # noqa: E402
 from vlashield.envs.tasks import DEFAULT_TASKS, TASKS, TaskSpec, get_task  # noqa: E402
 
 __all__ = [
+    "CORRUPTION_VARIANTS",
     "DEFAULT_TASKS",
     "FAMILIES",
     "GL_BACKEND",
+    "KINDS",
     "TABLE1_VARIANTS",
     "TASKS",
     "VARIANTS",

@@ -22,7 +22,6 @@ follows step t use index t + 1 (the reset observation is index 0).
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -30,15 +29,31 @@ import mujoco
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from vlashield.envs.corruptions import CORRUPTIONS
+from vlashield.envs.perturbation_base import (
+    ACTION_EXPERT,
+    CONTINUOUS,
+    EPISODE_DRAW,
+    VISION_UPSTREAM,
+    Perturbation,
+    Schedule,
+)
+
 if TYPE_CHECKING:
     from vlashield.envs.metaworld_env import EnvSnapshot, MetaWorldTaskEnv
 
 __all__ = [
+    "ACTION_EXPERT",
+    "CORRUPTION_VARIANTS",
+    "EPISODE_DRAW",
     "FAMILIES",
+    "KINDS",
     "TABLE1_VARIANTS",
     "VARIANTS",
+    "VISION_UPSTREAM",
     "ActionNoise",
     "CameraShift",
+    "Combined",
     "ImageBlur",
     "JointNoise",
     "Nominal",
@@ -50,100 +65,12 @@ __all__ = [
     "make_variant",
 ]
 
-ACTION_EXPERT = "action_expert"
-VISION_UPSTREAM = "vision_upstream"
 WINDOW_CUTOFFS = (50, 100, 150)  # the paper's cutoff steps for windowed variants
-EPISODE_DRAW = 2**32 - 1  # rng index of once-per-episode draws (never a step index)
-
-
-@dataclass(frozen=True)
-class Schedule:
-    """Active at steps ``start <= t < stop`` with ``(t - start) % period < on``.
-
-    ``period=1, on=1`` is continuous; ``stop`` is the cutoff after which the perturbation is off for good
-    (so that recovery examples exist); ``None`` means until the end of the episode.
-    """
-
-    start: int = 0
-    stop: int | None = None
-    period: int = 1
-    on: int = 1
-
-    def __post_init__(self) -> None:
-        if self.start < 0:
-            raise ValueError(f"schedule start must be >= 0, got {self.start}")
-        if self.stop is not None and self.stop <= self.start:
-            raise ValueError(f"schedule stop ({self.stop}) must be after start ({self.start})")
-        if self.period < 1 or not 1 <= self.on <= self.period:
-            raise ValueError(
-                f"schedule needs period >= 1 and 1 <= on <= period, got {self.period}, {self.on}"
-            )
-
-    def __str__(self) -> str:
-        pattern = "every step" if self.period == 1 else f"{self.on} of every {self.period} steps"
-        span = f"from step {self.start}" + (f" until {self.stop}" if self.stop is not None else "")
-        return f"{pattern}, {span}"
-
-    def active(self, t: int) -> bool:
-        if t < self.start or (self.stop is not None and t >= self.stop):
-            return False
-        return (t - self.start) % self.period < self.on
-
-    def check_horizon(self, max_steps: int) -> None:
-        if self.start >= max_steps or (self.stop is not None and self.stop > max_steps):
-            raise ValueError(
-                f"schedule {self} reaches beyond the episode horizon of {max_steps} steps; "
-                f"choose a cutoff <= {max_steps}"
-            )
-
-
-CONTINUOUS = Schedule()
 
 
 def _intermittent(cutoff: int) -> Schedule:
     """Bursts of 10 active steps every 20, ending at ``cutoff``: the paper's windowed variants."""
     return Schedule(start=0, stop=cutoff, period=20, on=10)
-
-
-@dataclass
-class Perturbation:
-    """Base class: identity on everything. Subclasses override the one hook they perturb."""
-
-    strength: float = 0.0
-    schedule: Schedule = CONTINUOUS
-    name: str = ""
-    family: ClassVar[str] = "nominal"
-    stage: ClassVar[str | None] = None
-
-    def __post_init__(self) -> None:
-        if not np.isfinite(self.strength) or self.strength < 0:
-            raise ValueError(
-                f"{type(self).__name__} strength must be a finite number >= 0, got {self.strength}"
-            )
-        self.name = self.name or f"{self.family}/custom"
-
-    def rng(self, seed: int, index: int) -> np.random.Generator:
-        return np.random.default_rng([seed, zlib.crc32(self.name.encode()), index])
-
-    def active(self, t: int) -> bool:
-        return self.strength > 0 and self.schedule.active(t)
-
-    # Hooks, each called by PerturbedEnv only while active (index as in the module docstring).
-    def on_reset(self, env: MetaWorldTaskEnv, seed: int) -> None:
-        """Per-episode draws (e.g. the camera's orbit direction), from the seed alone:
-        ``PerturbedEnv.restore`` redraws them, so they must not depend on anything else."""
-
-    def action(self, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return action
-
-    def physics(self, env: MetaWorldTaskEnv, rng: np.random.Generator) -> None:
-        """Edit the simulator state after a control step."""
-
-    def camera(self, env: MetaWorldTaskEnv, rng: np.random.Generator) -> None:
-        """Edit camera poses before an observation is rendered (they are restored otherwise)."""
-
-    def image(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return image
 
 
 @dataclass
@@ -238,9 +165,24 @@ def _rot_x(a: float) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
+@dataclass
+class Combined(Perturbation):
+    """Several perturbations at once (``parts``, each with its own strength, schedule and draws):
+    :class:`PerturbedEnv` applies the parts, in order, as if it had been given them one by one."""
+
+    parts: tuple[Perturbation, ...] = ()
+    family: ClassVar[str] = "combined"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if len(self.parts) < 2 or any(isinstance(p, Combined) for p in self.parts):
+            raise ValueError("a Combined perturbation needs at least two parts, none of them Combined")
+
+
 FAMILIES: dict[str, type[Perturbation]] = {
     cls.family: cls for cls in (Nominal, ActionNoise, JointNoise, ImageBlur, CameraShift)
 }
+KINDS: dict[str, type[Perturbation]] = {**FAMILIES, **CORRUPTIONS}  # every family a variant can name
 
 
 @dataclass(frozen=True)
@@ -252,6 +194,7 @@ class VariantSpec:
     schedule: Schedule
     strength: float
     task_strengths: tuple[tuple[str, float], ...] = ()  # (task, strength) overrides
+    parts: tuple[str, ...] = ()  # family "combined": the variants applied together, at their strengths
 
     def strength_for(self, task: str | None) -> float:
         return self.strength if task is None else dict(self.task_strengths).get(task, self.strength)
@@ -296,20 +239,50 @@ TABLE1_VARIANTS = tuple(VARIANTS)  # what collection mixes draw from
 # Past Table 1 (closed-loop evaluation only): a blur that begins mid-episode, as a lens that fogs or smears;
 # its onset step was chosen on probe seeds (docs/benchmark.md)
 VARIANTS["image_blur/onset20"] = VariantSpec("image_blur", Schedule(start=20), 12.0)
+# The corruption suite (vlashield.envs.corruptions; closed-loop evaluation only): strengths chosen by the
+# benchmark's rule on tuning seeds, benchmarks/corruption_strengths.py (docs/benchmark.md has the table)
+CORRUPTION_VARIANTS: dict[str, VariantSpec] = {
+    "defocus_blur/continuous": VariantSpec("defocus_blur", CONTINUOUS, 24.0),
+    "motion_blur/continuous": VariantSpec("motion_blur", CONTINUOUS, 48.0),
+    "gaussian_noise/continuous": VariantSpec("gaussian_noise", CONTINUOUS, 80.0),
+    "shot_noise/continuous": VariantSpec("shot_noise", CONTINUOUS, 160.0),
+    "brightness/continuous": VariantSpec("brightness", CONTINUOUS, 0.3),
+    "contrast/continuous": VariantSpec("contrast", CONTINUOUS, 0.7),
+    "gamma/continuous": VariantSpec("gamma", CONTINUOUS, 0.5),
+    "dim_light/continuous": VariantSpec("dim_light", CONTINUOUS, 0.3),
+    "occluder/continuous": VariantSpec("occluder", CONTINUOUS, 0.1),
+    "smear/continuous": VariantSpec("smear", CONTINUOUS, 0.15),
+    "jpeg/continuous": VariantSpec("jpeg", CONTINUOUS, 97.0),
+    "camera_knock/step40": VariantSpec("camera_knock", Schedule(start=40), 20.0),
+}
+CORRUPTION_VARIANTS |= {
+    "combined/defocus_blur+action_noise": VariantSpec(
+        "combined", CONTINUOUS, 0.0, parts=("defocus_blur/continuous", "action_noise/continuous")
+    ),
+    "combined/dim_light+gaussian_noise": VariantSpec(
+        "combined", CONTINUOUS, 0.0, parts=("dim_light/continuous", "gaussian_noise/continuous")
+    ),
+}
+VARIANTS |= CORRUPTION_VARIANTS
 
 
 def make_variant(name: str, strength: float | None = None, task: str | None = None) -> Perturbation:
     """Build a named variant (``"action_noise/continuous"``) at its default strength for ``task`` (the
     variant's own default when ``task`` is None or has no override); ``strength`` overrides both.
 
-    A bare family name (``"image_blur"``) means its continuous variant.
+    A bare family name (``"image_blur"``) means its continuous variant. A combination (family
+    ``combined``) is its parts at their own strengths for ``task``; it takes no ``strength``.
     """
-    if name in FAMILIES and name != "nominal":
+    if name in KINDS and name != "nominal":
         name = f"{name}/continuous"
     if name not in VARIANTS:
         raise ValueError(f"unknown perturbation variant {name!r}; valid variants: {', '.join(VARIANTS)}")
     spec = VARIANTS[name]
-    return FAMILIES[spec.family](
+    if spec.parts:
+        if strength is not None:
+            raise ValueError(f"{name} combines {list(spec.parts)} at their own strengths; it takes none")
+        return Combined(strength=0.0, name=name, parts=tuple(make_variant(p, None, task) for p in spec.parts))
+    return KINDS[spec.family](
         strength=spec.strength_for(task) if strength is None else strength, schedule=spec.schedule, name=name
     )
 
@@ -329,7 +302,8 @@ class PerturbedEnv:
 
     def __init__(self, env: MetaWorldTaskEnv, perturbations: Perturbation | list[Perturbation]):
         self.env = env
-        self.perturbations = [perturbations] if isinstance(perturbations, Perturbation) else perturbations
+        given = [perturbations] if isinstance(perturbations, Perturbation) else perturbations
+        self.perturbations = [q for p in given for q in (p.parts if isinstance(p, Combined) else (p,))]
         for p in self.perturbations:
             p.schedule.check_horizon(env.max_steps)
         self.seed = 0

@@ -7,10 +7,11 @@ does. Each pair's run checks this (:func:`pairing_error`; an error otherwise): w
 (raw images and state, before the shield touched them) must be the same in both arms up to the first
 step at which the actions handed to it differ, and those actions the same up to the first step at which
 the shield changed the policy's input (a rectified image) or output (any step not taken by the bare
-policy). Base arms are shared through a cache keyed on the labels, the variant's spec and the policy's
-and code's fingerprints. A family is its continuous variant at the default strength; a variant name
-(``image_blur/intermittent50``) can stand in for a family, with rows of its own; pair i of a cell uses
-seed ``seed + i``.
+policy, and every step from a fault on: the policy then runs with what the shield left it, e.g. a chunk
+flushed at a gate entry). Base arms are shared through a cache keyed on the labels, the variant's spec
+and the policy's and code's fingerprints. A family is its continuous variant at the default strength; a
+variant name (``image_blur/intermittent50``) can stand in for a family, with rows of its own; pair i of a
+cell uses seed ``seed + i``.
 
 Seeds: tuning (``tune-shield``) draws from the ``tune`` block of :mod:`vlashield.seeds`, evaluation from
 the ``evaluate`` block, disjoint from each other and from every other block (training the policy,
@@ -29,9 +30,10 @@ Rows of ``OUT/closed_loop.json``, one per task x family and one per family over 
 ``trigger_rate, fpr, tpr, precision, halts, faults, policy_calls_per_step`` (chunk computations per
 control step of the shield arm; N candidates count N), ``base_policy_calls_per_step``, ``ms_per_step``
 (the shield arm's wall time per control step, policy included), ``routed`` (a routed shield's
-entries per failure domain), ``rectified`` (pairs in which a view-rectifying shield turned a camera back)
-and ``fpr_any`` (the per-step FPR counting view-rectified steps as acting too; the pairing check counts
-them as the shield acting).
+entries per failure domain), ``rectified`` (pairs in which a view-rectifying shield restored a camera;
+each pair keeps what it found, ``view``, and what it left out and why, ``view_abstained``) and
+``fpr_any`` (the per-step FPR counting view-rectified steps as acting too; the pairing check counts them
+as the shield acting).
 
 Pairs are appended to ``OUT/pairs.jsonl`` as they finish (fsync'd; a torn last line is dropped), so a
 killed run resumes where it stopped with identical results. Runs on the shared worker pool.
@@ -139,6 +141,7 @@ class PairWorker:
     """Runs both arms of pairs for one policy and shield (loaded once per worker, one torch thread)."""
 
     def __init__(self, policy: str, shield_dir: str, labels: dict[str, Any]):
+        import cv2
         import torch
 
         from vlashield.config import config_from_dict
@@ -147,6 +150,7 @@ class PairWorker:
         from vlashield.shield.artifact import load_shield
 
         torch.set_num_threads(1)
+        cv2.setNumThreads(1)  # the corruptions' and the rectifier's filters, one thread like torch
         self.policy = load_policy(policy)
         self.shield = load_shield(shield_dir, self.policy)
         self.labels = config_from_dict(LabelConfig, labels)
@@ -196,7 +200,9 @@ class PairWorker:
         trace = shield.trace
         gated = np.array([e["mode"] not in ("bare", "unshielded") for e in trace])
         rectified = np.array([bool(e.get("rectified")) for e in trace])  # a view-rectifying shield's steps
-        acted = gated | rectified  # any change of the policy's input or output
+        # from a fault on, the policy runs with whatever the shield left it (a chunk flushed at an entry)
+        faulted = np.arange(len(trace)) >= (shield.faults[0]["t"] if shield.faults else len(trace))
+        acted = gated | rectified | faulted  # any change of the policy's input or output
         entries = [e["t"] for e in trace if any(ev.split(":")[0] == "enter" for ev in e.get("events", []))]
         digests = _digest(traj.actions)
         first_acted = int(np.argmax(acted)) if acted.any() else len(trace)
@@ -231,6 +237,9 @@ class PairWorker:
             "domains": [e["domain"] for e in trace if "domain" in e],  # a routed shield's entries
             "risk": [round(float(e["p"]), 4) if "p" in e else None for e in trace],  # p_t per step
             "acted": "".join(str(int(v)) for v in gated),
+            # what a view rectifier kept (per camera, at the step it was found) and what it left out, and why
+            "view": [{"t": e["t"], **e["view"]} for e in trace if e.get("view")],
+            "view_abstained": next((e["view_abstained"] for e in trace if "view_abstained" in e), {}),
         }
 
 

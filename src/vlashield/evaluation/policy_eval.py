@@ -38,12 +38,14 @@ class PolicyEvalWorker:
     """Runs episodes of one policy (loaded once per worker, one torch thread)."""
 
     def __init__(self, policy: str):
+        import cv2
         import torch
 
         from vlashield.policies.factory import load_policy
         from vlashield.rollout.episode import EpisodeEnvs
 
         torch.set_num_threads(1)
+        cv2.setNumThreads(1)  # the corruptions' and the rectifier's filters, one thread like torch
         self.policy = load_policy(policy)
         self.envs = EpisodeEnvs(self.policy)
 

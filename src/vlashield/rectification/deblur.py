@@ -1,37 +1,107 @@
-"""Undoing a Gaussian blur of a camera image: estimate its sigma against a reference, deconvolve it.
+"""Undoing a blur of a camera image: its point-spread function estimated against a reference, then a Wiener
+deconvolution.
 
-A blur this strong (sigma 12 px on a 96 px image) keeps only the lowest spatial frequencies: the Gaussian's
-response exp(-2 pi^2 sigma^2 f^2) is 0.73, 0.29 and 0.06 at 1, 2 and 3 cycles per image, under the
-uint8 rounding noise above. A Wiener filter g / (g^2 + nsr) lifts those back to nearly their size and lets
-the rest go, which gives back the coarse layout (where the arm, the object and the fixture are) and none
-of the detail; that is what the embedded benchmark's policy needs (docs/correction.md has the probe).
+A blur is one of three parametric point-spread functions (:class:`Blur`): a Gaussian (``size`` = sigma px;
+scattering, a soft focus), a disk (``size`` = radius px; an out-of-focus lens) or a straight line at an
+angle (``size`` = length px; a camera moving while its shutter is open). :func:`estimate_blur` blurs the
+sharp reference with every candidate of every family and keeps the one closest to the observed image over
+the interior of the reference's mask (least mean squared error); the caller judges whether that model
+explains the image at all (``explained``: the share of the mismatch it removes). The kernels are built
+here by supersampled rasterisation, not by the calls any perturbation uses.
 
-All images are (S, S, 3) uint8; sigma is in pixels.
+A strong blur keeps only the lowest spatial frequencies (a Gaussian of sigma 12 px on a 96 px image passes
+0.73, 0.29 and 0.06 of 1, 2 and 3 cycles per image, under the uint8 rounding noise above). A Wiener filter
+H* / (|H|^2 + nsr) lifts those back to nearly their size and lets the rest go: it gives back the coarse
+layout (where the arm, the object and the fixture are) and none of the detail. The noise-to-signal ratio
+grows with the image's estimated noise (noise-aware). Hand-written rather than
+``skimage.restoration.wiener``: the same filter, but skimage recomputes the transfer function per call and
+channel (17 ms per 96 px image against 0.4 ms here with the filter cached per PSF and size; the shield
+deblurs every chunk's images, benchmarks/rectifier_probes.py measures both).
+
+All images are (S, S, 3) uint8; sizes in pixels, angles in degrees counter-clockwise from the image's x
+axis.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 
+import cv2
 import numpy as np
 import scipy.fft
 from scipy.ndimage import gaussian_filter, laplace
 
 __all__ = [
+    "BLUR_KINDS",
+    "Blur",
+    "candidates",
+    "convolve",
     "detail",
-    "estimate_sigma",
-    "gaussian_blur",
+    "estimate_blur",
     "halfway_detail",
     "mask_interior",
+    "neighbours",
     "spectral_sigma",
-    "wiener_deblur",
+    "wiener_deconvolve",
 ]
 
+BLUR_KINDS = ("gaussian", "disk", "line")
+_SUPERSAMPLE = 8  # kernel pixels are averaged over 8 x 8 sub-pixel samples
 
-def gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
-    """(S, S, 3) image blurred over its spatial axes, as float32 grey levels."""
-    return gaussian_filter(image.astype(np.float32), (sigma, sigma, 0))
+
+@dataclass(frozen=True)
+class Blur:
+    """A point-spread function: ``kind`` in :data:`BLUR_KINDS`, ``size`` (sigma, radius or length px),
+    ``degrees`` (a line's direction)."""
+
+    kind: str
+    size: float
+    degrees: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in BLUR_KINDS or not self.size > 0:
+            raise ValueError(f"a blur is one of {BLUR_KINDS} with size > 0, got {self.kind!r} {self.size}")
+
+    @property
+    def spread(self) -> float:
+        """The PSF's standard deviation along its widest axis (px): sigma, r / 2, L / sqrt(12)."""
+        return {"gaussian": 1.0, "disk": 0.5, "line": 1 / math.sqrt(12)}[self.kind] * self.size
+
+    def kernel(self) -> np.ndarray:
+        """(K, K) float32 kernel summing to 1, K odd."""
+        return _kernel(self.kind, round(self.size, 3), round(self.degrees % 180.0, 3))
+
+    def describe(self) -> str:
+        angle = f" at {self.degrees:g} deg" if self.kind == "line" else ""
+        return f"{self.kind} {self.size:g} px{angle}"
+
+
+@lru_cache(maxsize=512)
+def _kernel(kind: str, size: float, degrees: float) -> np.ndarray:
+    if kind == "gaussian":
+        reach = max(1, math.ceil(4 * size))
+        g = cv2.getGaussianKernel(2 * reach + 1, size, cv2.CV_32F)
+        return (g @ g.T).astype(np.float32)
+    reach = max(1, math.ceil(size if kind == "disk" else size / 2))
+    n = 2 * reach + 1
+    sub = (np.arange(n * _SUPERSAMPLE) + 0.5) / _SUPERSAMPLE - n / 2  # sub-pixel centres, kernel centre 0
+    yy, xx = np.meshgrid(sub, sub, indexing="ij")
+    if kind == "disk":
+        inside = (np.hypot(yy, xx) <= size).astype(np.float32)
+    else:  # a segment of the given length, one pixel wide
+        c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
+        along, across = xx * c - yy * s, xx * s + yy * c  # image rows grow downwards
+        inside = ((np.abs(along) <= size / 2) & (np.abs(across) <= 0.5)).astype(np.float32)
+    kernel = inside.reshape(n, _SUPERSAMPLE, n, _SUPERSAMPLE).mean((1, 3))
+    return (kernel / kernel.sum()).astype(np.float32)
+
+
+def convolve(image: np.ndarray, blur: Blur) -> np.ndarray:
+    """(S, S, C) image convolved with ``blur``'s kernel over its spatial axes (reflected borders), float32.
+    Every kernel here is point-symmetric, so OpenCV's correlation is the convolution."""
+    return cv2.filter2D(image.astype(np.float32), -1, blur.kernel(), borderType=cv2.BORDER_REFLECT)
 
 
 def detail(image: np.ndarray) -> float:
@@ -39,32 +109,62 @@ def detail(image: np.ndarray) -> float:
     return float(np.mean(laplace(image.astype(np.float32).mean(-1)) ** 2))
 
 
-def halfway_detail(sharp: np.ndarray, sigma: float) -> float:
-    """The detail halfway (geometrically) between ``sharp`` and ``sharp`` blurred by ``sigma`` px and
-    rounded to grey levels: an image of the same camera with more is taken as sharp."""
-    return math.sqrt(detail(sharp) * detail(np.rint(gaussian_blur(sharp, sigma))))
+def halfway_detail(sharp: np.ndarray, blur: Blur) -> float:
+    """The detail halfway (geometrically) between ``sharp`` and ``sharp`` blurred by ``blur`` and rounded
+    to grey levels: an image of the same camera with more is taken as sharp."""
+    return math.sqrt(detail(sharp) * detail(np.rint(convolve(sharp, blur))))
 
 
-def _best_sigma(error, max_sigma: float, step: float) -> float:
-    """The sigma in 0, step, ..., max_sigma with the least ``error(sigma)``."""
-    sigmas = np.arange(0.0, max_sigma + step / 2, step)
-    return float(sigmas[int(np.argmin([error(s) for s in sigmas]))])
+def candidates(max_spread: float) -> list[Blur]:
+    """The coarse grid of blurs looked for, up to a spread of ``max_spread`` px: Gaussians in 1 px steps,
+    disks in 2 px steps, lines in 4 px steps at every 15 degrees (:func:`estimate_blur` refines the best)."""
+    out = [Blur("gaussian", float(s)) for s in np.arange(1.0, max_spread + 0.5, 1.0)]
+    out += [Blur("disk", float(r)) for r in range(2, int(2 * max_spread) + 1, 2)]
+    lengths = range(4, int(math.sqrt(12) * max_spread) + 1, 4)
+    out += [Blur("line", float(n), float(a)) for n in lengths for a in range(0, 180, 15)]
+    return out
 
 
-def estimate_sigma(
-    image: np.ndarray, reference: np.ndarray, mask: np.ndarray, max_sigma: float, step: float = 0.5
-) -> float:
-    """The sigma in 0, step, ..., max_sigma whose blur of the (sharp) ``reference`` best matches ``image``
-    over the interior of ``mask`` ((S, S) bool, :func:`mask_interior`): least mean squared error, in grey
-    levels."""
+def neighbours(blur: Blur) -> list[Blur]:
+    """The fine grid about a coarse candidate: sigma +-0.5 px, radius +-1 px, or length +-1..3 px with the
+    direction +-7.5 degrees in 2.5 degree steps."""
+    if blur.kind == "gaussian":
+        sizes, angles = [blur.size - 0.5, blur.size + 0.5], [0.0]
+    elif blur.kind == "disk":
+        sizes, angles = [blur.size - 1, blur.size + 1], [0.0]
+    else:
+        sizes = [blur.size + d for d in (-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0)]
+        angles = [float(blur.degrees + d) for d in np.arange(-7.5, 7.6, 2.5)]
+    near = [Blur(blur.kind, s, a) for s in sizes for a in angles if s > 0]
+    return [b for b in near if b != blur]
+
+
+def estimate_blur(
+    image: np.ndarray, reference: np.ndarray, mask: np.ndarray, max_spread: float, kinds=BLUR_KINDS
+) -> tuple[Blur | None, float]:
+    """The blur of ``kinds`` (spread up to ``max_spread`` px) whose blur of the (sharp) ``reference`` best
+    matches ``image`` over the interior of ``mask`` ((S, S) bool, :func:`mask_interior`), and the share of
+    the unblurred mismatch it explains (1 - its mean squared error / the reference's own; <= 0: none).
+    None where no blur beats the reference as it is."""
     if image.shape != reference.shape:
         raise ValueError(f"image {image.shape} does not match the reference's {reference.shape}")
     if not mask.any():
         raise ValueError("the reference's mask keeps no pixel")
-    obs, keep = image.astype(np.float32), mask_interior(mask, max_sigma)
-    return _best_sigma(
-        lambda s: float(((gaussian_blur(reference, s) - obs) ** 2).sum(-1)[keep].mean()), max_sigma, step
+    obs, keep = image.astype(np.float32), mask_interior(mask, max_spread)
+
+    def error(blur: Blur | None) -> float:
+        model = reference.astype(np.float32) if blur is None else convolve(reference, blur)
+        return float(((model - obs) ** 2).sum(-1)[keep].mean())
+
+    scored = [(error(b), b) for b in candidates(max_spread) if b.kind in kinds]
+    best_error, best = min(scored, key=lambda eb: eb[0])
+    best_error, best = min(
+        [(error(b), b) for b in neighbours(best)] + [(best_error, best)], key=lambda eb: eb[0]
     )
+    plain = error(None)
+    if best_error >= plain:
+        return None, 0.0
+    return best, 1.0 - best_error / plain if plain > 0 else 0.0
 
 
 @lru_cache(maxsize=8)
@@ -92,10 +192,10 @@ def _radial_power(image: np.ndarray, max_frequency: float) -> np.ndarray:
 def spectral_sigma(
     image: np.ndarray, sharp: np.ndarray, max_sigma: float, step: float = 0.5, max_frequency: float = 0.25
 ) -> float:
-    """The sigma in 0, step, ..., max_sigma whose blur of ``sharp`` (an earlier image of the same camera,
-    the scene since moved a little) has the ring power spectrum closest to ``image``'s: least squared log
-    error over frequencies below ``max_frequency`` cycles per pixel. Unlike :func:`estimate_sigma` it
-    needs no pixel-aligned reference (a wrist camera moves between chunks)."""
+    """The Gaussian sigma in 0, step, ..., max_sigma whose blur of ``sharp`` (an earlier image of the same
+    camera, the scene since moved a little) has the ring power spectrum closest to ``image``'s: least
+    squared log error over frequencies below ``max_frequency`` cycles per pixel. Unlike
+    :func:`estimate_blur` it needs no pixel-aligned reference (a wrist camera moves between chunks)."""
     if image.shape != sharp.shape:
         raise ValueError(f"image {image.shape} does not match the sharp image's {sharp.shape}")
 
@@ -103,11 +203,14 @@ def spectral_sigma(
         return np.log(_radial_power(x, max_frequency) + 1e-3)
 
     observed = log_power(image)
-    return _best_sigma(
-        lambda s: float(((observed - log_power(np.rint(gaussian_blur(sharp, s)))) ** 2).sum()),
-        max_sigma,
-        step,
-    )
+    sigmas = np.arange(0.0, max_sigma + step / 2, step)
+    errors = [
+        float(
+            ((observed - log_power(np.rint(gaussian_filter(sharp.astype(np.float32), (s, s, 0))))) ** 2).sum()
+        )
+        for s in sigmas
+    ]
+    return float(sigmas[int(np.argmin(errors))])
 
 
 def mask_interior(mask: np.ndarray, reach: float, min_share: float = 0.02) -> np.ndarray:
@@ -126,21 +229,26 @@ def mask_interior(mask: np.ndarray, reach: float, min_share: float = 0.02) -> np
 
 
 @lru_cache(maxsize=64)
-def _wiener_filter(sigma: float, height: int, width: int, nsr: float) -> np.ndarray:
-    """(height, width // 2 + 1) float32 response g / (g^2 + nsr) of the Wiener filter of a Gaussian blur,
-    on the frequencies of a real FFT."""
-    fy, fx = np.fft.fftfreq(height)[:, None], np.fft.rfftfreq(width)[None, :]
-    g = np.exp(-2 * np.pi**2 * sigma**2 * (fx**2 + fy**2))
-    return (g / (g**2 + nsr)).astype(np.float32)
+def _wiener_filter(blur: Blur, height: int, width: int, nsr: float) -> np.ndarray:
+    """(height, width // 2 + 1) complex64 Wiener filter H* / (|H|^2 + nsr) of ``blur`` on the frequencies
+    of a real FFT (the kernel centred on pixel 0, so the filter adds no shift)."""
+    kernel = blur.kernel()
+    k = kernel.shape[0]
+    padded = np.zeros((height, width), np.float32)
+    padded[:k, :k] = kernel
+    padded = np.roll(padded, (-(k // 2), -(k // 2)), axis=(0, 1))
+    h = scipy.fft.rfft2(padded)
+    return (np.conj(h) / (np.abs(h) ** 2 + nsr)).astype(np.complex64)
 
 
-def wiener_deblur(image: np.ndarray, sigma: float, nsr: float) -> np.ndarray:
-    """``image`` deconvolved of a Gaussian blur of ``sigma`` px with noise-to-signal ratio ``nsr``; the
-    image is reflect-padded by 3 sigma (at most the image size - 1) so its borders do not wrap around."""
+def wiener_deconvolve(image: np.ndarray, blur: Blur, nsr: float) -> np.ndarray:
+    """``image`` deconvolved of ``blur`` with noise-to-signal ratio ``nsr``; reflect-padded by the kernel's
+    reach (at most the image size - 1) so its borders do not wrap around. (S, S, 3) uint8 -> the same."""
     height, width = image.shape[:2]
-    pad = min(int(np.ceil(3 * sigma)), height - 1, width - 1)
+    reach = blur.kernel().shape[0] // 2
+    pad = min(reach, height - 1, width - 1)
     padded = np.pad(image.astype(np.float32), ((pad, pad), (pad, pad), (0, 0)), mode="reflect")
     shape = padded.shape[:2]
-    response = _wiener_filter(float(sigma), *shape, float(nsr))
+    response = _wiener_filter(blur, *shape, float(nsr))
     out = scipy.fft.irfft2(scipy.fft.rfft2(padded, axes=(0, 1)) * response[..., None], s=shape, axes=(0, 1))
     return np.clip(np.rint(out[pad : pad + height, pad : pad + width]), 0, 255).astype(np.uint8)

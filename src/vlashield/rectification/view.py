@@ -1,32 +1,46 @@
-"""View rectification: undo a blur and a rotation of a camera, estimated from the episode's first image.
+"""View rectification: undo what happened to a camera's images (light, noise, blur, a turn), estimated from
+the episode's first image against the camera's nominal view, and only where a model explains it.
 
-A camera whose pose change is a pure rotation R (a knocked wrist mount; a fixed camera panned or tilted
-in place) sees the scene through the homography K R K^-1, which a warp undoes exactly up to the pixels the
-turned view no longer covers. The episode's first image (taken at the task's standard initial pose) is
-aligned with a **reference**: the per-pixel median of nominal first images over fitting seeds, masked to
-the pixels whose spread across those layouts stays under ``mask_std`` grey levels (what moves with the
-layout, e.g. the object, is left out). The rotation (angles about the camera's x, y and z axes, radians)
-minimises the masked squared photometric error: a coarse grid over the three angles at Gaussian blur
-sigma 4 px, then Adam from the ``refine`` best grid points at sigma 4, 2 and 1 px, on images
-area-downsampled to at most ``work_size`` px (96: the benchmark's own size; LIBERO's 256 px renders
-cost 1.7-2.8 s per estimate at full size). When the largest
-angle exceeds ``min_degrees`` the camera is taken as turned, and every image of the episode from that
-camera is warped back through R; pixels the turned view did not see are filled from the reference.
+The episode's first image (taken at the task's standard initial pose) is compared with a **reference**: the
+per-pixel median of nominal first images over fitting seeds, masked to the pixels whose spread across those
+layouts stays under ``mask_std`` grey levels (what moves with the layout, e.g. the object, is left out).
+:meth:`ViewRectifier.calibrate` then tries, in order, on the cameras ``blur_cameras`` (every camera the
+policy sees, by default):
 
-A **blur** (cameras ``blur_cameras``) is found the same way: the Gaussian sigma whose blur of the
-reference best matches the first image over the mask's interior (:mod:`vlashield.rectification.deblur`). Above
-``min_sigma`` the camera is taken as blurred, and every later image of it that holds less detail than
-halfway (geometrically) between the reference and its blurred version is Wiener-deconvolved before any
-turn is undone; so a blur that comes and goes (the intermittent variants) leaves the sharp images alone.
+1. **light** (:mod:`vlashield.rectification.photometric`): the gain, offset and gamma that map the
+   reference onto the image; considered where they depart from the nominal by more than ``light_departs``;
+2. **noise**: an estimated noise level above the reference's by more than ``min_noise`` grey levels is
+   taken out by non-local means;
+3. **blur** (:mod:`vlashield.rectification.deblur`): looked for only where the image holds less detail than
+   the reference blurred by ``min_sigma``; the Gaussian, disk or line point-spread function whose blur of
+   the reference best matches the image over the mask's interior, kept when it explains at least
+   ``min_explained`` of the mismatch and spreads more than ``min_sigma`` px; every later image of the camera
+   that holds less detail than halfway between the reference and its blurred version is Wiener-deconvolved
+   (a noise-aware ratio), so a blur that comes and goes leaves the sharp images alone;
+
+and, on the cameras ``cameras`` (those mounted on a moving body, by default),
+
+4. **a turn**: a camera whose pose change is a pure rotation R (a knocked wrist mount) sees the scene through
+   the homography K R K^-1. The rotation (angles about the camera's x, y and z axes, radians) minimises the
+   masked squared photometric error: a coarse grid over the three angles at Gaussian blur sigma 4 px, then
+   Adam from the ``refine`` best grid points at sigma 4, 2 and 1 px, on images area-downsampled to at most
+   ``work_size`` px. Above ``min_degrees`` every image of the episode from that camera is warped back
+   through R; pixels the turned view did not see are filled from the reference.
+
+**Every correction must earn its place**: it is kept only when the corrected image is closer to the
+reference than the image it was given, by at least ``min_gain`` of the masked mean squared error (the
+fit-quality test; chosen on probe seeds, benchmarks/rectifier_probes.py). What fails a test, or what no
+model describes (an occluder, a smear, JPEG blocks), passes untouched, and ``calibrate``'s ``notes`` say why.
+
 A blur that begins later (``onset_ratio`` > 0; off by default) is looked for at every chunk: a camera's
 image that keeps less than ``onset_ratio`` of the detail of its last sharp image is taken as blurred, its
-sigma matched on ring power spectra against that image (the scene moved since, a wrist camera most), and
-it is deblurred from then on like a blur found at the first step (:meth:`ViewRectifier.onset`).
+Gaussian sigma matched on ring power spectra against that image (the scene moved since, a wrist camera
+most), and it is deblurred from then on (:meth:`ViewRectifier.onset`).
 
 What it cannot do: a camera that also moved (the benchmark's corner camera orbits the workspace under
 ``camera_shift``) shows parallax that no homography undoes (docs/correction.md has the measurement), and
-images that do not look like the reference at reset (another initial pose) give no reliable estimate;
-the thresholds keep such cameras as they are. A blur gives back the coarse layout, not the detail.
+images that do not look like the reference at reset (another initial pose) give no reliable estimate; the
+tests keep such cameras as they are. A strong blur gives back the coarse layout, not the detail.
 
 Saved as ``DIR/view.json`` (config, per turned camera the field of view) and ``DIR/view.safetensors``
 (``<task>/<camera>/reference`` (H, W, 3) uint8 and ``.../mask`` (H, W) uint8, for every watched camera).
@@ -41,21 +55,25 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy.ndimage import gaussian_filter
 
 from vlashield import seeds
 from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
 from vlashield.policies.base import SitePolicy
 from vlashield.rectification.deblur import (
+    BLUR_KINDS,
+    Blur,
     detail,
-    estimate_sigma,
-    gaussian_blur,
+    estimate_blur,
     halfway_detail,
     spectral_sigma,
-    wiener_deblur,
+    wiener_deconvolve,
 )
+from vlashield.rectification.photometric import Light, denoise, fit_light, noise_level
 
 __all__ = [
     "CameraFix",
@@ -84,17 +102,33 @@ class ViewConfig:
     refine: int = 2  # grid points refined by Adam
     iterations: int = 50  # Adam steps per blur level
     work_size: int = 96  # px: a turn is estimated on images area-downsampled to at most this size
-    blur_cameras: tuple[str, ...] | None = None  # the cameras whose blur is undone; None: all the policy's
-    min_sigma: float = 2.0  # px: a camera blurred by less is left as it is
-    max_sigma: float = 16.0  # px: the largest blur looked for (in steps of 0.5)
-    wiener_nsr: float = 1e-3  # the Wiener filter's noise-to-signal ratio (chosen on probe seeds: docs)
+    # the cameras whose light, noise and blur are undone; None: all the policy's
+    blur_cameras: tuple[str, ...] | None = None
+    blur_kinds: tuple[str, ...] = BLUR_KINDS  # the point-spread functions looked for
+    min_sigma: float = 2.0  # px: a camera blurred by a PSF of less spread is left as it is
+    max_sigma: float = 16.0  # px: the largest spread looked for
+    min_explained: float = 0.5  # a blur model must explain this share of the mismatch with the reference
+    # the Wiener filter's noise-to-signal ratios tried (the one that restores the first image best is kept;
+    # 1e-3 chosen for the Gaussian blur on probe seeds, docs/correction.md; larger ones damp the ringing of
+    # disks and lines, whose transfer functions cross zero)
+    wiener_nsrs: tuple[float, ...] = (1e-3, 1e-2, 3e-2)
+    light: bool = True  # undo a change of light (gain, offset, gamma)
+    light_departs: tuple[float, float, float] = (0.1, 10.0, 0.15)  # gain (rel.), offset (grey), gamma (rel.)
+    min_noise: float = 4.0  # grey levels above the reference's noise level before noise is taken out
+    denoise_strength: float = 1.0  # non-local means' h, in units of the estimated noise level
+    # the fit-quality test: a correction is kept when it cuts the masked mean squared error to the
+    # reference by at least this share (chosen on probe seeds: benchmarks/rectifier_probes.py)
+    min_gain: float = 0.2
     # a blur that begins after the first step: looked for where a chunk's image keeps less than this share
     # of its camera's last sharp detail (0: off; what nominal and blurred images keep: docs/correction.md)
     onset_ratio: float = 0.0
+    # a knock mid-episode: a restored camera that is not turned back (a fixed one) whose chunk image lies
+    # further from its reference than this many times its first image did is re-aligned (0: off)
+    knock_ratio: float = 0.0
 
     @property
     def watched(self) -> tuple[str, ...]:
-        """Every camera with a reference: the turned and the blurred ones."""
+        """Every camera with a reference: the turned and the restored ones."""
         return tuple(dict.fromkeys((*(self.cameras or ()), *(self.blur_cameras or ()))))
 
     def validate(self) -> None:
@@ -104,27 +138,49 @@ class ViewConfig:
             raise ValueError("fit_episodes must be >= 2, refine and iterations >= 1, work_size >= 16 px")
         if self.min_degrees < 0 or self.mask_std <= 0 or self.grid_degrees <= 0:
             raise ValueError("min_degrees must be >= 0, mask_std and grid_degrees > 0")
-        if not 0 <= self.min_sigma < self.max_sigma or self.wiener_nsr <= 0:
-            raise ValueError("need 0 <= min_sigma < max_sigma and wiener_nsr > 0")
+        if not 0 <= self.min_sigma < self.max_sigma or not self.wiener_nsrs or min(self.wiener_nsrs) <= 0:
+            raise ValueError("need 0 <= min_sigma < max_sigma and wiener_nsrs all > 0")
+        unknown = sorted(set(self.blur_kinds) - set(BLUR_KINDS))
+        if unknown or not self.blur_kinds:
+            raise ValueError(f"blur_kinds must name some of {BLUR_KINDS}, got {list(self.blur_kinds)}")
+        if not 0 <= self.min_gain < 1 or not 0 <= self.min_explained < 1:
+            raise ValueError("min_gain and min_explained must be in [0, 1)")
+        if self.min_noise < 0 or self.denoise_strength <= 0 or min(self.light_departs) < 0:
+            raise ValueError("min_noise and light_departs must be >= 0, denoise_strength > 0")
         if not 0 <= self.onset_ratio < 1:
             raise ValueError(f"onset_ratio must be in [0, 1), got {self.onset_ratio}")
+        if self.knock_ratio and self.knock_ratio <= 1:
+            raise ValueError(f"knock_ratio must be 0 (off) or > 1, got {self.knock_ratio}")
 
 
 @dataclass(frozen=True)
 class CameraFix:
-    """What to undo in one camera's images this episode."""
+    """What to undo in one camera's images this episode, in this order: light, noise, blur, turn."""
 
     angles: np.ndarray | None = None  # (3,) rad: the turn back (None: not turned)
-    sigma: float | None = None  # px: the blur (None: not blurred)
+    blur: Blur | None = None  # the point-spread function (None: not blurred)
     sharp_detail: float = 0.0  # an image with more detail (:func:`detail`) than this is taken as sharp
+    nsr: float = 1e-3  # the Wiener filter's noise-to-signal ratio for this camera
+    light: Light | None = None  # the change of light (None: nominal)
+    noise: float | None = None  # grey levels: the noise taken out (None: nominal)
+    gains: tuple[tuple[str, float], ...] = ()  # (correction, share of the mismatch it removed), in order
+    homography: np.ndarray | None = None  # (3, 3): a knocked fixed camera's view mapped back (knock_ratio)
 
     def describe(self) -> dict[str, Any]:
-        """For the trace: the turn in degrees and the blur's sigma, where found."""
+        """For the trace: what was found, in words and numbers."""
         out: dict[str, Any] = {}
+        if self.light is not None:
+            out["light"] = self.light.describe()
+        if self.noise is not None:
+            out["noise"] = round(self.noise, 1)
+        if self.blur is not None:
+            out["blur"] = self.blur.describe()
         if self.angles is not None:
             out["degrees"] = np.degrees(self.angles).round(2).tolist()
-        if self.sigma is not None:
-            out["sigma"] = self.sigma
+        if self.homography is not None:
+            out["knock"] = np.round(self.homography, 4).tolist()
+        if self.gains:
+            out["gains"] = {kind: round(gain, 3) for kind, gain in self.gains}
         return out
 
 
@@ -155,8 +211,8 @@ def warp_rotation(
 
 
 def _blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
-    """(C, S, S) blurred by :func:`gaussian_blur` (the blur estimator's own)."""
-    return torch.from_numpy(gaussian_blur(image.permute(1, 2, 0).numpy(), sigma)).permute(2, 0, 1)
+    """(C, S, S) blurred by a Gaussian of ``sigma`` px (the coarse-to-fine levels of the turn estimate)."""
+    return torch.from_numpy(gaussian_filter(image.numpy(), (0, sigma, sigma)))
 
 
 def _chw(image: np.ndarray) -> torch.Tensor:
@@ -189,6 +245,7 @@ class ViewRectifier:
             for t, refs in references.items()
         }
         self.masks = {t: {c: np.asarray(masks[t][c], dtype=bool) for c in config.watched} for t in references}
+        self._noise: dict[tuple[str, str], float] = {}  # (task, camera) -> the reference's noise level
 
     @property
     def tasks(self) -> list[str]:
@@ -238,62 +295,252 @@ class ViewRectifier:
         assert best is not None  # at least one grid point was refined
         return best[1].numpy().astype(np.float64), best[0]
 
-    def estimate_blur(self, task: str, camera: str, image: np.ndarray) -> float:
-        """The Gaussian sigma (px) that blurs this camera's reference into ``image`` ((S, S, 3) uint8)."""
+    def estimate_blur(self, task: str, camera: str, image: np.ndarray) -> tuple[Blur | None, float]:
+        """The point-spread function that blurs this camera's reference into ``image`` ((S, S, 3) uint8)
+        and the share of the mismatch it explains (:func:`estimate_blur`)."""
         ref_img, ref_mask = self._reference(task, camera)
-        return estimate_sigma(np.asarray(image), ref_img, ref_mask, self.config.max_sigma)
+        cfg = self.config
+        return estimate_blur(np.asarray(image), ref_img, ref_mask, cfg.max_sigma, cfg.blur_kinds)
 
-    def sharp_detail(self, task: str, camera: str, sigma: float) -> float:
+    def sharp_detail(self, task: str, camera: str, blur: Blur) -> float:
         """:func:`halfway_detail` of this camera's reference: images with more are taken as sharp."""
         ref_img, _ = self._reference(task, camera)
-        return halfway_detail(ref_img, sigma)
+        return halfway_detail(ref_img, blur)
 
-    def calibrate(self, task: str, images: Mapping[str, np.ndarray]) -> dict[str, CameraFix]:
-        """``{camera: CameraFix}`` for the watched cameras blurred by more than ``min_sigma`` or turned by
-        more than ``min_degrees`` (the turn estimated on the deblurred image)."""
-        cfg, fixes = self.config, {}
-        for camera in cfg.watched:
-            image, sigma, sharp_detail = np.asarray(images[camera]), None, 0.0
-            # a sharp image that does not line up (a turned camera) matches a blurred reference best, so
-            # only an image with less detail than the reference blurred by min_sigma is looked at for a blur
-            if camera in (cfg.blur_cameras or ()) and detail(image) < self.sharp_detail(
-                task, camera, cfg.min_sigma
-            ):
-                found = self.estimate_blur(task, camera, image)
-                if found > cfg.min_sigma:
-                    sigma, sharp_detail = found, self.sharp_detail(task, camera, found)
-                    image = wiener_deblur(image, sigma, cfg.wiener_nsr)
-            angles = None
-            if camera in (cfg.cameras or ()):
-                estimate, _ = self.estimate(task, camera, image)
-                angles = estimate if np.degrees(np.abs(estimate).max()) > cfg.min_degrees else None
-            if sigma is not None or angles is not None:
-                fixes[camera] = CameraFix(angles, sigma, sharp_detail)
+    def mismatch(self, task: str, camera: str, image: np.ndarray) -> float:
+        """The masked mean squared error of ``image`` to this camera's reference (grey levels^2, summed
+        over channels): what the fit-quality test compares."""
+        ref_img, mask = self._reference(task, camera)
+        return float(((image.astype(np.float32) - ref_img) ** 2).sum(-1)[mask].mean())
+
+    def _reference_noise(self, task: str, camera: str) -> float:
+        key = (task, camera)
+        if key not in self._noise:
+            self._noise[key] = noise_level(self._reference(task, camera)[0])
+        return self._noise[key]
+
+    def calibrate(
+        self, task: str, images: Mapping[str, np.ndarray], notes: dict[str, list[str]] | None = None
+    ) -> dict[str, CameraFix]:
+        """``{camera: CameraFix}`` for the watched cameras whose light, noise, blur or turn a model explains
+        and whose correction passes the fit-quality test (the module doc). ``notes`` (camera -> reasons),
+        where given, receives why a correction that was considered was left out."""
+        fixes = {}
+        for camera in self.config.watched:
+            said: list[str] = []
+            fix = self._calibrate_camera(task, camera, np.asarray(images[camera]), said)
+            if fix is not None:
+                fixes[camera] = fix
+            if said and notes is not None:
+                notes[camera] = said
         return fixes
+
+    def gain(self, task: str, camera: str, corrected: np.ndarray, before: np.ndarray) -> float:
+        """The share of ``before``'s mismatch (:meth:`mismatch`) that ``corrected`` removes (< 0: it adds);
+        the fit-quality test keeps a correction whose gain is at least ``min_gain``."""
+        old = self.mismatch(task, camera, before)
+        return 1.0 - self.mismatch(task, camera, corrected) / old if old > 0 else 0.0
+
+    def _best_combination(
+        self, task: str, camera: str, image: np.ndarray, steps: Mapping[str, Any]
+    ) -> tuple[tuple[str, ...], np.ndarray]:
+        """Of every subset of ``steps`` (name -> image function, applied in their order), the one whose
+        result is closest to the reference, and that result (the empty subset: ``image`` itself)."""
+        names = list(steps)
+        best: tuple[tuple[str, ...], np.ndarray, float] = ((), image, self.mismatch(task, camera, image))
+        for subset in range(1, 2 ** len(names)):
+            chosen = tuple(n for i, n in enumerate(names) if subset >> i & 1)
+            out = image
+            for name in chosen:
+                out = steps[name](out)
+            error = self.mismatch(task, camera, out)
+            if error < best[2]:
+                best = (chosen, out, error)
+        return best[0], best[1]
+
+    def _calibrate_camera(
+        self, task: str, camera: str, image: np.ndarray, said: list[str]
+    ) -> CameraFix | None:
+        """One camera's :class:`CameraFix` (None: nothing kept); ``said`` receives what was left out."""
+        cfg, gains = self.config, []
+        fix: dict[str, Any] = {}
+        stages = [self._light_and_noise, self._blur] if camera in (cfg.blur_cameras or ()) else []
+        stages += [self._turn_back] if camera in (cfg.cameras or ()) else []
+        for stage in stages:
+            found, image, earned = stage(task, camera, image, said)
+            fix |= found
+            gains += earned
+        return CameraFix(**fix, gains=tuple(gains)) if fix else None
+
+    def _passes(
+        self, task: str, camera: str, corrected: np.ndarray, before: np.ndarray, what: str, said
+    ) -> bool:
+        """The fit-quality test (``min_gain``), noting ``what`` in ``said`` where it fails."""
+        gain = self.gain(task, camera, corrected, before)
+        if gain < self.config.min_gain:
+            said.append(f"{what} removes {gain:.2f} of the mismatch (< {self.config.min_gain})")
+        return gain >= self.config.min_gain
+
+    def _light_and_noise(self, task: str, camera: str, image: np.ndarray, said: list[str]):
+        """Noise and light: of the corrections considered, the combination (noise first) that brings the
+        image closest to the reference, kept if it passes the test. -> (fix fields, image, gains)."""
+        cfg = self.config
+        ref_img, mask = self._reference(task, camera)
+        level, light = noise_level(image), fit_light(image, ref_img, mask) if cfg.light else Light()
+        steps: dict[str, Any] = {}
+        if level > self._reference_noise(task, camera) + cfg.min_noise:
+            steps["noise"] = lambda x: denoise(x, level, cfg.denoise_strength)
+        if light.departs(*cfg.light_departs):
+            steps["light"] = light.undo
+        if not steps:
+            return {}, image, []
+        best, restored = self._best_combination(task, camera, image, steps)
+        what = {"noise": f"noise: denoising {level:.1f} grey levels", "light": f"light: {light.describe()}"}
+        said += [f"{what[kind]} is not part of the closest restoration" for kind in steps if kind not in best]
+        if not best or not self._passes(
+            task, camera, restored, image, " + ".join(what[k] for k in best), said
+        ):
+            return {}, image, []
+        gains, before = [], image
+        for kind in best:  # each correction's gain against the image before it
+            after = steps[kind](before)
+            gains.append((kind, self.gain(task, camera, after, before)))
+            before = after
+        found = {"noise": level if "noise" in best else None, "light": light if "light" in best else None}
+        return found, restored, gains
+
+    def _blur(self, task: str, camera: str, image: np.ndarray, said: list[str]):
+        """A blur (looked for where the image holds little detail), Wiener-deconvolved with the
+        noise-to-signal ratio of ``wiener_nsrs`` (none below the image's own) that restores it best, kept
+        if it passes the test. -> (fix fields, image, gains)."""
+        cfg = self.config
+        if detail(image) >= self.sharp_detail(task, camera, Blur("gaussian", max(cfg.min_sigma, 0.5))):
+            return {}, image, []
+        blur, explained = self.estimate_blur(task, camera, image)
+        if blur is None or blur.spread <= cfg.min_sigma:
+            return {}, image, []
+        if explained < cfg.min_explained:
+            said.append(f"blur: {blur.describe()} explains {explained:.2f} of the mismatch")
+            return {}, image, []
+        floor = noise_level(image) ** 2 / max(float(image.var()), 1.0)
+        tried = {
+            n: wiener_deconvolve(image, blur, n) for n in sorted({max(n, floor) for n in cfg.wiener_nsrs})
+        }
+        nsr = max(tried, key=lambda n: self.gain(task, camera, tried[n], image))
+        if not self._passes(task, camera, tried[nsr], image, f"blur: {blur.describe()} (nsr {nsr:g})", said):
+            return {}, image, []
+        found = {"blur": blur, "nsr": nsr, "sharp_detail": self.sharp_detail(task, camera, blur)}
+        return found, tried[nsr], [("blur", self.gain(task, camera, tried[nsr], image))]
+
+    def _turn_back(self, task: str, camera: str, image: np.ndarray, said: list[str]):
+        """A turn of more than ``min_degrees``, kept if turning back passes the test. -> (fields, image,
+        gains)."""
+        angles, _ = self.estimate(task, camera, image)
+        degrees = np.degrees(angles)
+        if np.abs(degrees).max() <= self.config.min_degrees:
+            return {}, image, []
+        back = self._turn(task, camera, image, angles)
+        if not self._passes(task, camera, back, image, f"turn: {degrees.round(1).tolist()} deg", said):
+            return {}, image, []
+        return {"angles": angles}, back, [("turn", self.gain(task, camera, back, image))]
 
     def onset(
         self, images: Mapping[str, np.ndarray], fixes: Mapping[str, CameraFix], sharp: dict[str, tuple]
     ) -> dict[str, CameraFix]:
         """The blur cameras without a blur in ``fixes`` whose image holds less than ``onset_ratio`` of the
         detail of their last sharp image (``sharp``: camera -> (image, detail), updated in place with every
-        image that is not such a drop), with their blur estimated against that image
+        image that is not such a drop), with their Gaussian blur estimated against that image
         (:func:`spectral_sigma`): a blur that began after the first step. Call it on the steps a chunk is
         computed; ``sharp`` starts empty each episode."""
         cfg, found = self.config, {}
         for camera in cfg.blur_cameras or ():
             old = fixes.get(camera)
-            if old is not None and old.sigma is not None:
+            if old is not None and old.blur is not None:
                 continue
             image = np.asarray(images[camera])
             now, last = detail(image), sharp.get(camera)
             if last is not None and now < cfg.onset_ratio * last[1]:
                 sigma = spectral_sigma(image, last[0], cfg.max_sigma)
                 if sigma > cfg.min_sigma:
-                    angles = None if old is None else old.angles
-                    found[camera] = CameraFix(angles, sigma, halfway_detail(last[0], sigma))
+                    blur = Blur("gaussian", sigma)
+                    base = old or CameraFix()
+                    found[camera] = dataclasses.replace(
+                        base, blur=blur, nsr=min(cfg.wiener_nsrs), sharp_detail=halfway_detail(last[0], blur)
+                    )
                     continue
             sharp[camera] = (image, now)
         return found
+
+    def knock(
+        self,
+        task: str,
+        images: Mapping[str, np.ndarray],
+        fixes: Mapping[str, CameraFix],
+        seen: dict[str, float],
+    ) -> dict[str, CameraFix]:
+        """The fixed cameras (restored, not turned back) whose image, as ``fixes`` restore it, lies further
+        from the reference than ``knock_ratio`` times it did at their first chunk (``seen``: camera ->
+        that alignment error, :meth:`alignment_error`, filled in place; starts empty each episode),
+        re-aligned by a homography (OpenCV's ECC over the reference's mask) where that passes the
+        fit-quality test. Call it on the steps a chunk is computed; returns the new fixes."""
+        cfg, found = self.config, {}
+        for camera in [c for c in cfg.blur_cameras or () if c not in (cfg.cameras or ())]:
+            fix = fixes.get(camera, CameraFix())
+            image = self.restore(task, camera, np.asarray(images[camera]), fix)
+            error = self.alignment_error(task, camera, image)
+            if camera not in seen:
+                seen[camera] = error
+                continue
+            if error <= cfg.knock_ratio * max(seen[camera], 1.0):
+                continue
+            homography = self.align(task, camera, image)
+            if homography is None:
+                continue
+            back = self._unknock(task, camera, image, homography)
+            if self.gain(task, camera, back, image) >= cfg.min_gain:
+                if fix.homography is not None:  # knocked again: the new map follows the old one
+                    homography = fix.homography @ homography
+                found[camera] = dataclasses.replace(fix, homography=homography)
+                seen[camera] = self.alignment_error(task, camera, back)
+        return found
+
+    def alignment_error(self, task: str, camera: str, image: np.ndarray) -> float:
+        """The median absolute grey-level difference to the reference over its mask: robust to the arm,
+        which covers a minority of a fixed camera's view, not to a moved camera."""
+        ref_img, mask = self._reference(task, camera)
+        diff = np.abs(image.astype(np.float32).mean(-1) - ref_img.astype(np.float32).mean(-1))
+        return float(np.median(diff[mask]))
+
+    def align(self, task: str, camera: str, image: np.ndarray) -> np.ndarray | None:
+        """The (3, 3) homography that maps the reference's pixels to where ``image`` shows them (OpenCV's
+        ECC, grey images, over the reference's mask); None where it does not converge."""
+        ref_img, mask = self._reference(task, camera)
+        grey = [
+            cv2.cvtColor(np.ascontiguousarray(x), cv2.COLOR_RGB2GRAY).astype(np.float32)
+            for x in (ref_img, image)
+        ]
+        criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 200, 1e-6)
+        try:
+            _, warp = cv2.findTransformECC(
+                grey[0], grey[1], np.eye(3, dtype=np.float32), cv2.MOTION_HOMOGRAPHY, criteria,
+                mask.astype(np.uint8), 5,
+            )  # fmt: skip
+        except cv2.error:
+            return None
+        return warp.astype(np.float64)
+
+    def _unknock(self, task: str, camera: str, image: np.ndarray, homography: np.ndarray) -> np.ndarray:
+        """``image`` mapped back into the reference's frame through ``homography``, pixels it does not
+        cover from the reference."""
+        ref_img, _ = self._reference(task, camera)
+        size = (image.shape[1], image.shape[0])
+        flags = cv2.INTER_LINEAR + cv2.WARP_INVERSE_MAP
+        back = cv2.warpPerspective(
+            np.ascontiguousarray(image), homography.astype(np.float32), size, flags=flags
+        )
+        inside = cv2.warpPerspective(np.ones(image.shape[:2], np.uint8), homography.astype(np.float32), size,
+                                     flags=flags + cv2.INTER_NEAREST - cv2.INTER_LINEAR)  # fmt: skip
+        return np.where(inside[..., None] > 0, back, ref_img)
 
     def rectify(
         self, task: str, images: Mapping[str, np.ndarray], fixes: Mapping[str, CameraFix]
@@ -305,17 +552,24 @@ class ViewRectifier:
         return RectifiedImages(self, task, images, fixes)
 
     def restore(self, task: str, camera: str, image: np.ndarray, fix: CameraFix) -> np.ndarray:
-        """One camera's (S, S, 3) uint8 image deblurred (unless it holds the detail of a sharp one), then
-        warped back (uncovered pixels from the reference)."""
-        if fix.sigma is not None and detail(image) < fix.sharp_detail:
-            image = wiener_deblur(image, fix.sigma, self.config.wiener_nsr)
-        if fix.angles is None:
-            return image
+        """One camera's (S, S, 3) uint8 image with ``fix`` undone: its light, its noise, its blur (unless it
+        holds the detail of a sharp image), then its turn (uncovered pixels from the reference)."""
+        if fix.light is not None:
+            image = fix.light.undo(image)
+        if fix.noise is not None:
+            image = denoise(image, fix.noise, self.config.denoise_strength)
+        if fix.blur is not None and detail(image) < fix.sharp_detail:
+            image = wiener_deconvolve(image, fix.blur, fix.nsr)
+        if fix.angles is not None:
+            image = self._turn(task, camera, image, fix.angles)
+        return image if fix.homography is None else self._unknock(task, camera, image, fix.homography)
+
+    def _turn(self, task: str, camera: str, image: np.ndarray, angles: np.ndarray) -> np.ndarray:
+        """``image`` warped back through the rotation ``angles`` (3,) rad, uncovered pixels from the
+        reference."""
         ref_img, _ = self._reference(task, camera)
         warped, inside = warp_rotation(
-            _chw(image),
-            torch.as_tensor(fix.angles, dtype=torch.float32),
-            self.fovy[camera],
+            _chw(image), torch.as_tensor(angles, dtype=torch.float32), self.fovy[camera]
         )
         fixed = warped.round().clamp(0, 255).byte().permute(1, 2, 0).numpy()
         return np.where(inside.numpy()[..., None], fixed, ref_img)
@@ -341,7 +595,10 @@ class ViewRectifier:
         if meta.get("schema") != SCHEMA:
             raise ValueError(f"{Path(folder) / 'view.json'}: schema {meta.get('schema')!r} is not {SCHEMA!r}")
         # a rectifier saved before blurs were undone names no blur cameras: it deblurs none
-        config = config_from_dict(ViewConfig, {"blur_cameras": [], **meta["config"]})
+        saved = dict(meta["config"])
+        if "wiener_nsr" in saved:  # saved with one ratio: it is the only one tried
+            saved["wiener_nsrs"] = [saved.pop("wiener_nsr")]
+        config = config_from_dict(ViewConfig, {"blur_cameras": [], **saved})
         try:
             refs = {
                 t: {c: tensors[f"{t}/{c}/reference"].numpy() for c in config.watched} for t in meta["tasks"]

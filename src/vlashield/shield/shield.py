@@ -32,10 +32,11 @@ own site (an expert layer or the vision encoder's output), is the one written un
 
 **View rectification** (``config.view``, with a :class:`~vlashield.rectification.view.ViewRectifier`): at
 the first step of an episode the watched cameras' images are compared with their references; a camera
-found blurred or turned (traced as ``view``: the blur's sigma in px, the turn in degrees) is deblurred
-and warped back in every image the policy and the monitor see for the rest of the episode, and those
-steps are traced ``rectified``. A shield whose rectifier finds no camera blurred or turned passes the
-observation through untouched.
+whose light, noise, blur or turn a model explains (traced as ``view``: the light's gain / offset / gamma,
+the noise level, the blur's point-spread function, the turn in degrees) is restored in every image the
+policy and the monitor see for the rest of the episode, and those steps are traced ``rectified``; what was
+considered and left out is traced as ``view_abstained`` with the reason. A shield whose rectifier keeps
+no correction passes the observation through untouched.
 
 Every step is traced in ``shield.trace``: p_t, TTF, the mode the action was taken in, the gate event and
 why, the actuators used, ||Delta||, the candidates' risks and the chosen one, chunk computations spent
@@ -217,6 +218,7 @@ class Shield:
         self._domain = ACTION_EXPERT  # whose correction the residual writes (routing changes it)
         self._fixes: dict[str, CameraFix] | None = None  # cameras found blurred / turned (None: not looked)
         self._sharp: dict[str, tuple] = {}  # camera -> its last sharp image and detail (view.onset)
+        self._aligned: dict[str, float] = {}  # camera -> its first chunk's alignment error (view.knock)
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         started = time.perf_counter()
@@ -305,13 +307,23 @@ class Shield:
             return obs
         if self._fixes is None:  # once per episode, outside the per-step budget (like the policy's calls)
             started = time.perf_counter()
-            self._fixes = self.view.calibrate(obs["task"], obs["images"])
+            notes: dict[str, list[str]] = {}
+            self._fixes = self.view.calibrate(obs["task"], obs["images"], notes)
             entry["view_ms"] = 1000 * (time.perf_counter() - started)
             entry["view"] = {c: fix.describe() for c, fix in self._fixes.items()}
+            if notes:  # what was considered and left out (a model that did not fit, a test failed)
+                entry["view_abstained"] = notes
         if self.view.config.onset_ratio and not self.policy.queued:  # a blur that began since (chunk steps)
             started = time.perf_counter()
             found = self.view.onset(obs["images"], self._fixes, self._sharp)
             if found:  # its estimate is charged like the calibration's
+                self._fixes = {**self._fixes, **found}
+                entry["view_ms"] = entry.get("view_ms", 0.0) + 1000 * (time.perf_counter() - started)
+                entry["view"] = {c: fix.describe() for c, fix in found.items()}
+        if self.view.config.knock_ratio and not self.policy.queued:  # a fixed camera knocked since
+            started = time.perf_counter()
+            found = self.view.knock(obs["task"], obs["images"], self._fixes, self._aligned)
+            if found:
                 self._fixes = {**self._fixes, **found}
                 entry["view_ms"] = entry.get("view_ms", 0.0) + 1000 * (time.perf_counter() - started)
                 entry["view"] = {c: fix.describe() for c, fix in found.items()}
