@@ -130,7 +130,7 @@ def summarise(runs: list[Path], families: list[str]) -> dict:
         headroom = None if ceiling is None else ceiling - row["base_sr"]
         out[family] = {
             **row,
-            "pairs_from": str(run),
+            "pairs_from": run.name,
             "per_task": {t: r for t, r in rows.items() if t != "all"},
             "kept": kept(ps),
             "abstained": dict(Counter(n.split(":")[0] for p in ps
@@ -199,9 +199,14 @@ def main() -> None:
     view = ViewRectifier.from_pretrained(Path(args.out) / "view" / "shield")
     result = {
         "what": "SHIELD + the view rectifier, paired against the policy alone on held-out seeds; command: "
-        + " ".join(["python benchmarks/corruption_suite.py", *sys.argv[1:]]),
+        + " ".join(
+            [
+                "python benchmarks/corruption_suite.py",
+                *(Path(a).name if "/" in a else a for a in sys.argv[1:]),
+            ]
+        ),
         "seeds": {"first": args.eval_seed, "tasks": list(tasks)},
-        "shield": args.shield,
+        "shield": Path(args.shield).name if args.shield else None,  # folder names only: no machine paths
         "view_fit": {"config": config_to_dict(view.config), "mask_kept": fit_summary(view)},
         "variants": {f: config_to_dict(v) for f, v in CORRUPTION_VARIANTS.items() if f in families},
         "families": result_families,

@@ -57,3 +57,16 @@ def build_wheel(dest):
     subprocess.run(cmd, check=True, cwd=Path(__file__).parents[1])
     (wheel,) = Path(dest).glob("vla_shield-*.whl")
     return wheel
+
+
+def textured_scene(seed: int, coarse_sigma: float, fine_weight: float):
+    """(96, 96, 3) uint8 with detail at several scales (a smoothed random field of ``coarse_sigma`` px plus
+    fine noise of ``fine_weight`` grey levels), levels kept within about 40-215: a camera's nominal view."""
+    import numpy as np
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(seed)
+    coarse = gaussian_filter(rng.uniform(0, 1, (96, 96, 3)), (coarse_sigma, coarse_sigma, 0))
+    fine = gaussian_filter(rng.uniform(-1, 1, (96, 96, 3)), (0.8, 0.8, 0))
+    image = (coarse - coarse.min()) / np.ptp(coarse) * 135 + 40 + fine_weight * fine
+    return np.clip(image, 0, 255).round().astype(np.uint8)

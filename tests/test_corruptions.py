@@ -3,7 +3,6 @@ combinations apply their parts, and none of it reaches the collection mixes."""
 
 import numpy as np
 import pytest
-from scipy.ndimage import gaussian_filter
 
 from vlashield.envs import corruptions as C
 from vlashield.envs.perturbations import (
@@ -14,15 +13,13 @@ from vlashield.envs.perturbations import (
     make_variant,
 )
 
+from .helpers import textured_scene
+
 
 @pytest.fixture(scope="module")
 def scene():
     """(96, 96, 3) uint8 with detail at several scales, levels within 40-215 (no clipping under noise)."""
-    rng = np.random.default_rng(3)
-    coarse = gaussian_filter(rng.uniform(0, 1, (96, 96, 3)), (5, 5, 0))
-    fine = gaussian_filter(rng.uniform(-1, 1, (96, 96, 3)), (0.8, 0.8, 0))
-    image = (coarse - coarse.min()) / np.ptp(coarse) * 135 + 40 + 40 * fine
-    return np.clip(image, 0, 255).round().astype(np.uint8)
+    return textured_scene(3, 5, 40)
 
 
 def drawn(perturbation, seed: int = 5):

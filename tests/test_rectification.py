@@ -4,22 +4,19 @@ leaves an image further from the nominal view than it found it."""
 
 import numpy as np
 import pytest
-from scipy.ndimage import gaussian_filter
 
 from vlashield.envs import corruptions as C
 from vlashield.rectification.deblur import estimate_blur
 from vlashield.rectification.photometric import Light, denoise, fit_light, noise_level
 from vlashield.rectification.view import ViewConfig, ViewRectifier
 
+from .helpers import textured_scene
+
 
 @pytest.fixture(scope="module")
 def scene():
     """(96, 96, 3) uint8, detail at several scales, levels 40-215: one camera's nominal view."""
-    rng = np.random.default_rng(7)
-    coarse = gaussian_filter(rng.uniform(0, 1, (96, 96, 3)), (4, 4, 0))
-    fine = gaussian_filter(rng.uniform(-1, 1, (96, 96, 3)), (0.8, 0.8, 0))
-    image = (coarse - coarse.min()) / np.ptp(coarse) * 135 + 40 + 50 * fine
-    return np.clip(image, 0, 255).round().astype(np.uint8)
+    return textured_scene(7, 4, 50)
 
 
 def rectifier(scene, **config) -> ViewRectifier:
