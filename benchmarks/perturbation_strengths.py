@@ -3,6 +3,7 @@
     python benchmarks/perturbation_strengths.py [--episodes 6] [--variants joint_noise/continuous,...]
         [--defaults-only]
     python benchmarks/perturbation_strengths.py --suite corruptions --episodes 4
+    python benchmarks/perturbation_strengths.py --suite action_domain --episodes 4 --expert-episodes 4
 
 The band: the learned policy's success between 0.3 and 0.8 per variant, averaged over tasks, so that there
 are failures to predict and successes to protect; and the scripted expert, which reads the true state,
@@ -15,8 +16,12 @@ asked for keep their earlier rows (same file, seeds and policy).
 strong) into ``benchmarks/results/corruption_strengths.json``; its ``chosen`` names, per variant, the
 severity the rule picks: of those whose mean success lies in the band, the one nearest the band's middle;
 where none does (the policy shrugs the corruption off, or every severity defeats it), the one nearest the
-band, flagged ``in_band: false``. The image corruptions leave the state-based expert untouched, so its
-floor holds by construction there (still measured). A combination is measured at its parts' defaults.
+band, flagged ``in_band: false``; severities the expert no longer solves (below 0.8 on a task) are never
+picked. The image corruptions leave the state-based expert untouched, so its floor holds by construction
+there (still measured). A combination is measured at its parts' defaults. ``--suite action_domain``
+measures the action-expert-domain variants past Table 1 (``ACTION_DOMAIN_GRID``,
+``vlashield.envs.action_domain``) into ``benchmarks/results/action_domain_strengths.json`` by the same
+rule.
 """
 
 from __future__ import annotations
@@ -54,14 +59,27 @@ CORRUPTION_GRID = {
     "camera_knock/step40": (5.0, 10.0, 20.0),
     **{name: () for name, spec in CORRUPTION_VARIANTS.items() if spec.parts},
 }
-SUITES = {"table1": (GRID, "benchmarks/results/perturbation_strengths.json"),
-          "corruptions": (CORRUPTION_GRID, "benchmarks/results/corruption_strengths.json")}  # fmt: skip
+ACTION_DOMAIN_GRID = {
+    "state_bias/continuous": (0.02, 0.05, 0.1),  # offset norm (m)
+    "state_noise/continuous": (0.01, 0.02, 0.05),  # std (m)
+    "grasp_slip/continuous": (5.0, 10.0, 20.0),  # steps forced open
+    "action_noise/burst20": (0.6, 1.0, 1.5),  # std over steps 20-49
+}
+SUITES = {
+    "table1": (GRID, "benchmarks/results/perturbation_strengths.json"),
+    "corruptions": (CORRUPTION_GRID, "benchmarks/results/corruption_strengths.json"),
+    "action_domain": (ACTION_DOMAIN_GRID, "benchmarks/results/action_domain_strengths.json"),
+}
 BAND = (0.3, 0.8)
+EXPERT_FLOOR = 0.8
 
 
 def chosen(rows: dict[str, dict]) -> dict:
-    """The severity the rule picks among ``rows`` (strength key -> row with ``mean``), see the doc."""
-    graded = {float(k): r["mean"] for k, r in rows.items() if k != "default"}
+    """The severity the rule picks among ``rows`` (strength key -> row with ``mean`` and ``expert_min``),
+    see the doc; only severities the expert still solves (>= EXPERT_FLOOR on every task) are candidates."""
+    graded = {
+        float(k): r["mean"] for k, r in rows.items() if k != "default" and r["expert_min"] >= EXPERT_FLOOR
+    }
     if not graded:
         return {}
     inside = {k: m for k, m in graded.items() if BAND[0] <= m <= BAND[1]}
@@ -146,7 +164,7 @@ def main() -> None:
         "variants": table,
         "defaults": defaults,
         "band": list(BAND),
-        "expert_floor": 0.8,
+        "expert_floor": EXPERT_FLOOR,
         "chosen": {name: chosen(rows) for name, rows in table.items()},
     }
     write_json(args.out, result)

@@ -23,8 +23,10 @@ def test_variants_cover_table1():
     families = {}
     for name in E.TABLE1_VARIANTS:
         families.setdefault(E.VARIANTS[name].family, []).append(name)
-    # past Table 1, not collected: the mid-episode blur and the corruption suite
-    assert set(E.VARIANTS) - set(E.TABLE1_VARIANTS) == {"image_blur/onset20", *E.CORRUPTION_VARIANTS}
+    # past Table 1, not in collection mixes: the mid-episode blur, the corruption suite and the
+    # action-expert-domain variants
+    past = {"image_blur/onset20", *E.CORRUPTION_VARIANTS, *E.ACTION_DOMAIN_VARIANTS}
+    assert set(E.VARIANTS) - set(E.TABLE1_VARIANTS) == past
     assert E.make_variant("image_blur/onset20").schedule.start == 20
     assert {k: len(v) for k, v in families.items()} == {
         "nominal": 1,
@@ -155,3 +157,42 @@ def test_bad_perturbation_configs(make_env):
         )
     with pytest.raises(ValueError, match="stop"):
         Schedule(start=10, stop=5)
+
+
+def test_state_perturbations_change_only_the_state_the_policy_reads(make_env):
+    actions = np.tile([0.2, 0.1, -0.1, 0.3], (6, 1))
+    for variant, strength in (("state_bias/continuous", 0.05), ("state_noise/continuous", 0.02)):
+        _, steps_n, _, _, steps_p, _ = run_pair(make_env, variant, actions=actions, strength=strength)
+        offsets = []
+        for (obs_n, info_n), (obs_p, info_p) in zip(steps_n, steps_p):
+            np.testing.assert_array_equal(obs_n["privileged"], obs_p["privileged"])  # the world is true
+            np.testing.assert_array_equal(info_n["executed_action"], info_p["executed_action"])
+            np.testing.assert_array_equal(obs_n["images"]["corner"], obs_p["images"]["corner"])
+            assert obs_p["state"][3] == obs_n["state"][3]  # the gripper reading untouched
+            offsets.append(obs_p["state"][:3] - obs_n["state"][:3])
+        offsets = np.asarray(offsets)
+        if variant.startswith("state_bias"):  # one offset of the strength's norm, the whole episode
+            np.testing.assert_allclose(np.linalg.norm(offsets, axis=1), strength, rtol=1e-4)
+            np.testing.assert_allclose(offsets, offsets[:1].repeat(len(offsets), 0), atol=1e-6)
+        else:  # fresh noise every step, of about the strength's spread
+            assert not np.allclose(offsets[0], offsets[1])
+            assert 0.2 * strength < offsets.std() < 3 * strength
+    assert E.make_variant("state_bias/continuous").stage == "action_expert"
+
+
+def test_grasp_slip_opens_the_gripper_for_its_steps_from_an_onset_drawn_per_episode(make_env):
+    actions = np.tile([0.0, 0.0, 0.0, 1.0], (100, 1))  # gripper closed throughout
+    env = make_env("pick-place", "grasp_slip/continuous", strength=7)
+    onsets = set()
+    for seed in (1, 2, 3):
+        _, steps = rollout_actions(env, seed, actions)
+        opened = [t for t, (_, info) in enumerate(steps) if info["executed_action"][3] == -1.0]
+        assert len(opened) == 7 and opened == list(range(opened[0], opened[0] + 7)) and 30 <= opened[0] < 80
+        assert all(info["executed_action"][3] == 1.0 for t, (_, info) in enumerate(steps) if t not in opened)
+        onsets.add(opened[0])
+    assert len(onsets) > 1
+
+
+def test_an_action_noise_burst_ends():
+    burst = E.make_variant("action_noise/burst20")
+    assert [t for t in range(100) if burst.active(t)] == list(range(20, 50))

@@ -17,6 +17,7 @@ __all__ = [
     "CHECK",
     "COLLECT",
     "COLLECT_EVAL",
+    "COLLECT_RECOVERY",
     "COLLECT_SMOKE",
     "COLLECT_SPEED",
     "COLLECT_VISION",
@@ -68,6 +69,9 @@ TUNE = SeedBlock("tune", 5_000_000, 1_000_000, "closed-loop tuning of candidate 
 EVALUATE = SeedBlock("evaluate", 6_000_000, 1_000_000, "closed-loop evaluation on held-out seeds")
 COLLECT_SPEED = SeedBlock("collect_speed", 7_000_000, 100_000, "collection speed (benchmarks/collect_speed)")
 COLLECT_VISION = SeedBlock("collect_vision", 7_100_000, 400_000, "the vision preset's collection")
+COLLECT_RECOVERY = SeedBlock(
+    "collect_recovery", 7_500_000, 500_000, "the recovery collection (benchmarks/recovery_correction)"
+)
 VIEW_PROBE = SeedBlock(
     "view_probe", 8_000_000, 1_000_000, "probes of the view rectifier's settings and the onset"
 )
@@ -87,6 +91,7 @@ BLOCKS: dict[str, SeedBlock] = {
         EVALUATE,
         COLLECT_SPEED,
         COLLECT_VISION,
+        COLLECT_RECOVERY,
         VIEW_PROBE,
         VIEW_FIT,
     )

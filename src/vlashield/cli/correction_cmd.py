@@ -1,6 +1,8 @@
 """Phase 2 commands: ``fit-subspace``, ``potent``, ``train-flow`` and ``rescue-test``. Each reads a
 split rollout dataset and a Phase 1 run folder, and writes into that folder: the corrector
-(``RUN/corrector/``), PNG figures and ``RUN/metrics.json`` (docs/correction.md)."""
+(``RUN/corrector/``), PNG figures and ``RUN/metrics.json`` (docs/correction.md). And ``recovery-data``:
+what the scripted expert does from the states the policy fails from, for corrections learned from
+recoveries (its own store)."""
 
 from __future__ import annotations
 
@@ -79,6 +81,51 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     p.add_argument("--max-failed", type=int, help="at most this many failed episodes")
     p.add_argument("--max-successful", type=int, help="at most this many successful episodes")
     p.add_argument("--out", help="also write the rescue summary to this JSON file")
+    add_recovery_parser(commands)
+
+
+def add_recovery_parser(commands: argparse._SubParsersAction) -> None:
+    p = commands.add_parser(
+        "recovery-data",
+        help="the expert's next chunk from the states the policy fails from (resumable)",
+        description="Replay the failed action- and joint-noise episodes (and random points of successful "
+        "ones) of the chosen splits from their seeds and record, at each restore point, the policy's own "
+        "chunk and site records, the scripted expert's next chunk and whether the expert succeeds from "
+        "there; one store row per point in OUT (docs/correction.md).",
+    )
+    p.add_argument("data", help="split rollout dataset (vla-shield collect, then dataset split)")
+    p.add_argument("--out", required=True, help="the recovery store to write (resumes)")
+    p.add_argument("--policy", default="pretrained", help="policy folder (default: the shipped TinyVLA)")
+    p.add_argument("--splits", default="train,val", help="splits to take points from (default train,val)")
+    p.add_argument("--every", type=int, default=4, help="steps between failing points (default 4)")
+    p.add_argument("--safe-points", type=int, default=2, help="random points per successful episode")
+    p.add_argument("--families", default="action_noise,joint_noise", help="families of the failed episodes")
+    p.set_defaults(run=run_recovery_data)
+
+
+def run_recovery_data(args: argparse.Namespace) -> int:
+    from vlashield.correction.recovery import RecoveryConfig, collect_recovery
+    from vlashield.policies.factory import load_policy
+    from vlashield.rollout.dataset import RolloutDataset
+
+    cfg = RecoveryConfig(
+        every=args.every,
+        safe_points=args.safe_points,
+        families=tuple(f for f in args.families.split(",") if f),
+        splits=tuple(args.splits.split(",")),
+    )
+    dataset, policy = RolloutDataset(args.data), load_policy(args.policy)
+    summary = with_progress(
+        "restore points", lambda progress: collect_recovery(dataset, policy, args.out, cfg, progress)
+    )
+    for split, counts in summary.items():
+        rates = ", ".join(f"{f} {r:.2f}" for f, r in counts["expert_success_from_failing"].items())
+        out.print(
+            f"{split}: {counts['failing']} failing points ({counts['episodes_failed']} episodes), "
+            f"{counts['safe']} safe; the expert succeeds from the failing ones: {rates or '-'}"
+        )
+    out.print(f"wrote {args.out}")
+    return 0
 
 
 def run_fit_subspace(args: argparse.Namespace) -> int:
@@ -151,19 +198,8 @@ def run_train_flow(args: argparse.Namespace) -> int:
     return 0
 
 
-def rescue_table(summary: dict) -> str:
-    """Rescue and harm rates per role as text."""
-    from vlashield.correction.phase2 import format_rate
-
-    lines = [f"{'role':13s} {'rescue (failed points)':>30s} {'harm (successful points)':>30s}"]
-    for role, entry in summary.items():
-        if isinstance(entry, dict) and "rescue" in entry:
-            harm = format_rate(entry["harm"]) if "harm" in entry else "-"
-            lines.append(f"{role:13s} {format_rate(entry['rescue']):>30s} {harm:>30s}")
-    return "\n".join(lines)
-
-
 def run_rescue(args: argparse.Namespace) -> int:
+    from vlashield.correction.phase2 import rescue_table
     from vlashield.correction.rescue import RescueConfig
     from vlashield.correction.rescue import run_rescue as rescue
     from vlashield.policies.factory import load_policy

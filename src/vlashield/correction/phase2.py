@@ -51,6 +51,7 @@ __all__ = [
     "held_out_episodes",
     "layer_quotas",
     "phase2_markdown",
+    "rescue_table",
     "run_fit_subspace",
     "run_potent",
     "run_train_flow",
@@ -264,6 +265,16 @@ def format_rate(r: dict[str, Any]) -> str:
     if not r["n"]:
         return "n/a (0/0)"
     return f"{r['rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] ({r['hits']}/{r['n']})"
+
+
+def rescue_table(summary: dict[str, Any]) -> str:
+    """Rescue and harm rates per role or arm of a rescue summary, as text."""
+    lines = [f"{'role':13s} {'rescue (failed points)':>30s} {'harm (successful points)':>30s}"]
+    for role, entry in summary.items():
+        if isinstance(entry, dict) and "rescue" in entry:
+            harm = format_rate(entry["harm"]) if "harm" in entry else "-"
+            lines.append(f"{role:13s} {format_rate(entry['rescue']):>30s} {harm:>30s}")
+    return "\n".join(lines)
 
 
 def phase2_markdown(m: dict[str, Any]) -> str:

@@ -49,7 +49,7 @@ from vlashield.risk.monitor import RiskMonitor
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.stats import wilson_interval
 
-__all__ = ["RescueConfig", "rescue_points", "rescue_summary", "run_rescue"]
+__all__ = ["RescueConfig", "rate_entry", "rescue_points", "rescue_summary", "run_rescue"]
 
 ROWS = "rescue_rows.json"
 
@@ -179,7 +179,7 @@ class _Brancher:
         return continue_from(env, obs, corrected)[0]
 
 
-def _rate(hits: int, n: int) -> dict[str, Any]:
+def rate_entry(hits: int, n: int) -> dict[str, Any]:
     return {
         "rate": hits / n if n else float("nan"),
         "ci95": list(wilson_interval(hits, n)),
@@ -194,13 +194,13 @@ def rescue_summary(rows: list[dict[str, Any]], roles: tuple[str, ...]) -> dict[s
     kept = [r for r in rows if r["bare_success"]]
     out: dict[str, Any] = {"failed_points": len(failed), "successful_points": len(kept)}
     for role in (*roles, "expert"):
-        entry = {"rescue": _rate(sum(r[role] for r in failed), len(failed))}
+        entry = {"rescue": rate_entry(sum(r[role] for r in failed), len(failed))}
         if role != "expert":
-            entry["harm"] = _rate(sum(not r[role] for r in kept), len(kept))
+            entry["harm"] = rate_entry(sum(not r[role] for r in kept), len(kept))
         for key in ("failure_type", "family", "point"):
             groups = sorted({r[key] for r in failed})
             entry[f"rescue_by_{key}"] = {
-                g: _rate(sum(r[role] for r in failed if r[key] == g), sum(r[key] == g for r in failed))
+                g: rate_entry(sum(r[role] for r in failed if r[key] == g), sum(r[key] == g for r in failed))
                 for g in groups
             }
         out[role] = entry
@@ -220,9 +220,11 @@ def run_rescue(
     from vlashield.risk.data import load_split
     from vlashield.risk.training import load_risk_head, predict
     from vlashield.rollout.collect import CHUNK_NOISE
+    from vlashield.rollout.replay import use_replay_threads
 
     cfg = cfg or RescueConfig()
     cfg.validate()
+    use_replay_threads()
     run = Path(run)
     if dataset.manifest.get("chunk_noise") != CHUNK_NOISE:
         raise ValueError(

@@ -108,3 +108,8 @@ class Perturbation:
 
     def image(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return image
+
+    def proprio(self, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Edit the proprioceptive state the policy reads (``obs["state"]``); the simulator and the
+        privileged observation stay true."""
+        return state

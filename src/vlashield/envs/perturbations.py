@@ -29,6 +29,7 @@ import mujoco
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from vlashield.envs.action_domain import ACTION_DOMAIN
 from vlashield.envs.corruptions import CORRUPTIONS
 from vlashield.envs.perturbation_base import (
     ACTION_EXPERT,
@@ -43,6 +44,7 @@ if TYPE_CHECKING:
     from vlashield.envs.metaworld_env import EnvSnapshot, MetaWorldTaskEnv
 
 __all__ = [
+    "ACTION_DOMAIN_VARIANTS",
     "ACTION_EXPERT",
     "CORRUPTION_VARIANTS",
     "EPISODE_DRAW",
@@ -182,7 +184,8 @@ class Combined(Perturbation):
 FAMILIES: dict[str, type[Perturbation]] = {
     cls.family: cls for cls in (Nominal, ActionNoise, JointNoise, ImageBlur, CameraShift)
 }
-KINDS: dict[str, type[Perturbation]] = {**FAMILIES, **CORRUPTIONS}  # every family a variant can name
+# every family a variant can name
+KINDS: dict[str, type[Perturbation]] = {**FAMILIES, **ACTION_DOMAIN, **CORRUPTIONS}
 
 
 @dataclass(frozen=True)
@@ -264,6 +267,18 @@ CORRUPTION_VARIANTS |= {
     ),
 }
 VARIANTS |= CORRUPTION_VARIANTS
+# Action-expert-domain variants past Table 1 (vlashield.envs.action_domain), where failures are frequent
+# and recoverable: state bias and noise at the strengths the benchmark's rule chose on tuning seeds
+# (benchmarks/perturbation_strengths.py --suite action_domain; docs/benchmark.md). No severity of the slip
+# or the burst keeps the scripted expert at >= 0.8 on pick-place: they default to their grid's middle,
+# not chosen by the rule, and no measurement here uses them.
+ACTION_DOMAIN_VARIANTS: dict[str, VariantSpec] = {
+    "state_bias/continuous": VariantSpec("state_bias", CONTINUOUS, 0.05),
+    "state_noise/continuous": VariantSpec("state_noise", CONTINUOUS, 0.05),
+    "grasp_slip/continuous": VariantSpec("grasp_slip", CONTINUOUS, 10.0),
+    "action_noise/burst20": VariantSpec("action_noise", Schedule(start=20, stop=50), 1.0),
+}
+VARIANTS |= ACTION_DOMAIN_VARIANTS
 
 
 def make_variant(name: str, strength: float | None = None, task: str | None = None) -> Perturbation:
@@ -325,7 +340,10 @@ class PerturbedEnv:
                 images = {cam: p.image(img, rng) for cam, img in images.items()}
             return images
 
-        return self.env.observe(move_cameras, edit_images)
+        obs = self.env.observe(move_cameras, edit_images)
+        for p in live:
+            obs["state"] = p.proprio(obs["state"], p.rng(self.seed, index))
+        return obs
 
     def reset(self, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
         _, info = self.env.reset(seed)

@@ -7,17 +7,18 @@ sees this protocol, never a concrete policy class.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+import torch
 
 from vlashield.envs.actions import ActionSpec
 from vlashield.policies.sites import Capture, Delta, SiteSpec
 
-__all__ = ["ObservationSpec", "Policy", "SitePolicy"]
+__all__ = ["ChunkDecoder", "ObservationSpec", "Policy", "SitePolicy"]
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,18 @@ class ObservationSpec:
 
     cameras: tuple[str, ...]
     image_size: int
+
+
+@dataclass(frozen=True)
+class ChunkDecoder:
+    """A policy's chunk computation in two parts, for training through the frozen policy over batches of
+    observations: ``encode(batch)`` maps one preprocessed observation to its per-observation tensors
+    ``{name: (1, ...)}`` (the vision-language prefix, the state), computed once; ``decode(encoded, noise)``
+    maps those tensors concatenated over B observations and noise (B, *noise_shape) to chunks
+    (B, *chunk_shape) through the action expert, where the sites' hooks fire as in acting."""
+
+    encode: Callable[[dict[str, Any]], dict[str, torch.Tensor]]
+    decode: Callable[[dict[str, torch.Tensor], torch.Tensor], torch.Tensor]
 
 
 @runtime_checkable
@@ -82,6 +95,24 @@ class SitePolicy(Policy, Protocol):
 
     def flush(self) -> None:
         """Drop the queued actions: the next ``select_action`` computes a new chunk."""
+
+    @property
+    def capture_sites(self) -> list[str]:
+        """The sites the shield reads by default."""
+        ...
+
+    def noise(self, num_samples: int = 1) -> torch.Tensor:
+        """The flow-matching noise of the chunk(s) asked for at this step: (N, *noise_shape)."""
+        ...
+
+    def encode(self, obs: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """One observation's per-observation tensors of :class:`ChunkDecoder` (no gradient)."""
+        ...
+
+    @property
+    def decoder(self) -> ChunkDecoder:
+        """Chunks for batches of observations with gradients; NotImplementedError where a policy has none."""
+        ...
 
     def chunk_jacobian(self, obs: dict[str, Any], site: str) -> np.ndarray:
         """d chunk / d delta at ``site``: (chunk_size * action_dim, D) (the potent / null split)."""

@@ -40,6 +40,7 @@ import torch
 from torch import nn
 
 from vlashield.envs.actions import ActionSpec, action_space_for
+from vlashield.policies.base import ChunkDecoder
 from vlashield.policies.sites import Capture, Delta, SiteHooks, SiteSpec
 
 __all__ = ["HookedPolicy", "chunk_noise"]
@@ -70,6 +71,7 @@ class HookedPolicy:
         name: str = "custom",
         noise_shape: tuple[int, int] | None = None,
         action_space: ActionSpec | None = None,
+        decoder: ChunkDecoder | None = None,
     ):
         if n_action_steps < 1:
             raise ValueError(f"n_action_steps must be >= 1, got {n_action_steps}")
@@ -84,6 +86,7 @@ class HookedPolicy:
         self.n_action_steps = n_action_steps
         self._predict_chunk = predict_chunk
         self._preprocess = preprocess or (lambda obs: obs)
+        self._decoder = decoder
         self.hooks = SiteHooks(model, sites)
         self._queue: deque[np.ndarray] = deque()
         self.seed = 0  # the episode's seed: keys the chunk noise with the step
@@ -138,6 +141,22 @@ class HookedPolicy:
         if not np.all(np.isfinite(actions)):
             raise FloatingPointError("policy produced non-finite actions")
         return actions
+
+    def encode(self, obs: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """The per-observation tensors of :class:`ChunkDecoder` for one environment observation."""
+        with torch.no_grad():
+            return self.decoder.encode(self._preprocess(obs))
+
+    @property
+    def decoder(self) -> ChunkDecoder:
+        """How to compute chunks for batches of observations with gradients (training a correction
+        through the frozen policy); a policy made without one says so."""
+        if self._decoder is None:
+            raise NotImplementedError(
+                f"the {self.name} policy was made without a ChunkDecoder: corrections trained through the "
+                "policy need one (TinyVLA has it)"
+            )
+        return self._decoder
 
     def get_state(self) -> dict[str, Any]:
         """Everything a branch needs to act on as this policy would: the action queue (copies), the

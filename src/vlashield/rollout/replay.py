@@ -21,9 +21,18 @@ __all__ = [
     "label_trajectory",
     "replay_stored",
     "replayer_for",
+    "use_replay_threads",
 ]
 
 REPLAY_ATOL = 1e-5  # replayed vs stored float32 actions
+
+
+def use_replay_threads() -> None:
+    """One torch thread in this process, as the collection's workers had: a replay's floats depend on
+    the thread count (with two threads most replays of a collection leave their episode within 50 steps)."""
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def replay_stored(
@@ -32,13 +41,19 @@ def replay_stored(
     episode: dict[str, Any],
     stored: np.ndarray,
     steps: int,
+    visit: Callable[[int, dict[str, Any]], dict[str, Any] | None] | None = None,
 ) -> dict[str, Any]:
     """Reset ``env`` to ``episode``'s seed and take its first ``steps`` steps with ``act`` (the frozen
     policy, reset by the caller), checking each action against the ``stored`` (T, A) ones; returns the
-    observation at ``steps``. A replay that leaves the stored episode is an error: its seed does not
-    reproduce it (another policy, or a collection whose chunk noise was not keyed on the step)."""
+    observation at ``steps``. ``visit(t, obs)`` runs before the action of every step t; one that
+    branches there restores the simulator and the policy and returns the observation the restore gave
+    (the replay goes on from it: images are rendered lazily, from the simulator as it is). A replay
+    that leaves the stored episode is an error: its seed does not reproduce it (another policy, or a
+    collection whose chunk noise was not keyed on the step)."""
     obs, _ = env.reset(int(episode["seed"]))
     for t in range(steps):
+        if visit is not None:
+            obs = visit(t, obs) or obs
         action = act(obs)
         if not np.allclose(np.asarray(action, dtype=np.float32), stored[t], atol=REPLAY_ATOL):
             raise RuntimeError(f"the replay of {episode['id']} left the stored episode at step {t}")

@@ -169,18 +169,21 @@ class TinyVLA(nn.Module):
         velocity = self.expert(context, state, x_t, t)
         return F.mse_loss(velocity, noise - actions)
 
-    def sample_actions(self, batch: dict[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
-        """Euler integration from t = 1 (``noise``, (N, chunk_size, action_dim)) to 0 for one observation
-        (batch of 1): N chunks sharing one vision-language prefix, (N, chunk_size, action_dim).
-        Differentiable (callers that only act wrap it in ``torch.no_grad``; the potent/null split takes
-        gradients through it)."""
-        cfg = self.config
-        context = self.embed_prefix(batch["images"], batch["tokens"])
-        n = noise.shape[0]
-        context, state = context.expand(n, -1, -1), batch["state"].expand(n, -1)
+    def decode(self, context: torch.Tensor, state: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Euler integration from t = 1 (``noise``, (B, chunk_size, action_dim)) to 0 for B observations'
+        projected prefixes ``context`` (B, N, w) and states (B, state_dim): (B, chunk_size, action_dim).
+        Differentiable: every expert layer (and its sites) runs once per denoising step."""
         x = noise
-        dt = -1.0 / cfg.num_steps
-        for i in range(cfg.num_steps):
-            t = torch.full((n,), 1.0 + i * dt)
+        dt = -1.0 / self.config.num_steps
+        for i in range(self.config.num_steps):
+            t = torch.full((x.shape[0],), 1.0 + i * dt)
             x = x + dt * self.expert(context, state, x, t)
         return x.clamp(-1.0, 1.0)
+
+    def sample_actions(self, batch: dict[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
+        """N chunks for one observation (batch of 1) sharing its vision-language prefix, from ``noise``
+        (N, chunk_size, action_dim): :meth:`decode` of the prefix. Differentiable (callers that only act
+        wrap it in ``torch.no_grad``; the potent/null split takes gradients through it)."""
+        n = noise.shape[0]
+        context = self.embed_prefix(batch["images"], batch["tokens"])
+        return self.decode(context.expand(n, -1, -1), batch["state"].expand(n, -1), noise)

@@ -9,7 +9,7 @@ from safetensors.torch import load_file
 
 from vlashield.config import config_from_dict, config_to_dict, save_tensors
 from vlashield.io import write_json
-from vlashield.policies.base import ObservationSpec
+from vlashield.policies.base import ChunkDecoder, ObservationSpec
 from vlashield.policies.hooked import HookedPolicy
 from vlashield.policies.sites import HookPoint, SiteSpec
 from vlashield.policies.tinyvla.configuration_tinyvla import TinyVLAConfig
@@ -74,6 +74,13 @@ class TinyVLAPolicy(HookedPolicy):
             n_action_steps=cfg.n_action_steps,
             preprocess=self.processor,
             name="tinyvla",
+            decoder=ChunkDecoder(
+                encode=lambda batch: {
+                    "context": model.embed_prefix(batch["images"], batch["tokens"]),
+                    "state": batch["state"],
+                },
+                decode=lambda enc, noise: model.decode(enc["context"], enc["state"], noise),
+            ),
         )
 
     @property

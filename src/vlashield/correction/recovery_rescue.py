@@ -1,0 +1,134 @@
+"""The oracle-trigger rescue test of corrections learned from recoveries, on held-out points.
+
+The points are a recovery store of the **test** split (``collect_recovery`` with ``splits=("test",)``):
+failing points of failed action- and joint-noise episodes and random points of successful ones, each
+with the expert's success from it (the ceiling). At each point the episode is replayed from its seed
+and, from the identical saved state, continued to success or the horizon once per arm:
+
+- each correction (:class:`~vlashield.correction.behaviour.RecoveryCorrection`, named by its kind): for
+  ``budget`` steps from the point, every new chunk is the correction's chunk;
+- ``random``: the residual's chunk with its delta turned to a direction uniform on U_k's sphere (the
+  same norm), drawn per chunk from (seed, episode seed, step);
+- bare: the stored episode (a failing point's episode failed, a safe point's succeeded); expert: the
+  store's ``expert_success``.
+
+rescue = successes among failing points, harm = failures among safe points (Wilson 95%), and per
+control the exact McNemar p of the correction against it on the failing points. Rows are saved after
+every point (``rows``), and a rerun with the same arms and budget resumes.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from vlashield.correction.behaviour import RecoveryCorrection
+from vlashield.correction.recovery import RecoveryData, replay_points
+from vlashield.correction.rescue import rate_entry
+from vlashield.io import write_json
+from vlashield.policies.base import SitePolicy
+from vlashield.rollout.dataset import RolloutDataset
+from vlashield.stats import mcnemar_exact
+
+__all__ = ["recovery_rescue", "rescue_summary"]
+
+
+def _branch(env, snapshot, state, policy: SitePolicy, point: dict, budget: int,
+            correction: RecoveryCorrection, random_seed: int | None) -> bool:  # fmt: skip
+    """Continue from the saved state with ``correction`` for ``budget`` steps (random control when
+    ``random_seed`` is set)."""
+    from vlashield.rollout.replay import continue_from
+
+    obs = env.restore(snapshot)
+    policy.set_state(state)
+    step = int(point["step"])
+
+    def act(o):
+        t = env.env.t
+        if t < step + budget and policy.queued == 0:
+            key = None if random_seed is None else (random_seed, int(point["seed"]), t)
+            policy.enqueue(correction.chunk(policy, o, point["task"], key)[0])
+        return policy.select_action(o)
+
+    return bool(continue_from(env, obs, act)[0])
+
+
+def recovery_rescue(
+    points: RecoveryData,
+    dataset: RolloutDataset,
+    policy: SitePolicy,
+    corrections: dict[str, RecoveryCorrection],
+    rows_path: str | Path,
+    budget: int = 20,
+    seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Run every arm at every point of ``points`` (module doc); returns the summary."""
+    from vlashield.rollout.episode import EpisodeEnvs
+    from vlashield.rollout.replay import use_replay_threads
+
+    use_replay_threads()
+    arms = [*corrections, *(["random"] if "residual" in corrections else [])]
+    made_with = {"arms": arms, "budget": budget, "seed": seed, "points": points.path.name,
+                 "corrections": {k: c.meta.get("figures") for k, c in corrections.items()}}  # fmt: skip
+    rows_path = Path(rows_path)
+    saved = json.loads(rows_path.read_text()) if rows_path.exists() else {}
+    rows = saved.get("rows", []) if saved.get("config") == made_with else []
+    done = {(r["episode"], r["step"]) for r in rows}
+    todo: dict[str, dict[int, dict]] = {}
+    for r in points.rows:
+        if (r["episode"], r["step"]) not in done:
+            todo.setdefault(r["episode"], {})[int(r["step"])] = r
+
+    def at(env, obs, t: int, snapshot, state, by_step: dict[int, dict]) -> None:
+        p = by_step[t]
+        row = {k: p[k] for k in ("episode", "task", "family", "failure_type", "step", "kind")}
+        row |= {"bare": p["kind"] == "safe", "expert": p["expert_success"]}
+        for arm in arms:
+            correction = corrections["residual" if arm == "random" else arm]
+            random_seed = seed if arm == "random" else None
+            row[arm] = _branch(env, snapshot, state, policy, p, budget, correction, random_seed)
+        rows.append(row)
+        write_json(rows_path, {"config": made_with, "rows": rows}, indent=1)
+        if progress is not None:
+            progress(len(rows), len(points.rows))
+
+    by_id, envs = {e["id"]: e for e in dataset.episodes}, EpisodeEnvs(policy)
+    for episode_id, by_step in todo.items():
+        replay_points(
+            dataset, envs, policy, by_id[episode_id], set(by_step), functools.partial(at, by_step=by_step)
+        )
+    return rescue_summary(rows, arms)
+
+
+def rescue_summary(rows: list[dict[str, Any]], arms: list[str]) -> dict[str, Any]:
+    """Rescue (failing points) and harm (safe points) per arm, rescue per family and failure type, the
+    expert's rescue, and McNemar p of each correction against the other arms on the failing points."""
+    failing = [r for r in rows if r["kind"] == "failing"]
+    safe = [r for r in rows if r["kind"] == "safe"]
+    out: dict[str, Any] = {"failing_points": len(failing), "safe_points": len(safe),
+                           "failing_episodes": len({r["episode"] for r in failing})}  # fmt: skip
+    for arm in (*arms, "expert"):
+        entry: dict[str, Any] = {"rescue": rate_entry(sum(bool(r[arm]) for r in failing), len(failing))}
+        if arm != "expert":
+            entry["harm"] = rate_entry(sum(not r[arm] for r in safe), len(safe))
+        for key in ("family", "failure_type"):
+            entry[f"rescue_by_{key}"] = {
+                g: rate_entry(
+                    sum(bool(r[arm]) for r in failing if r[key] == g), sum(r[key] == g for r in failing)
+                )
+                for g in sorted({r[key] for r in failing})
+            }
+        out[arm] = entry
+    out["mcnemar"] = {
+        f"{a} vs {b}": {
+            "a_only": (n_a := sum(bool(r[a]) and not r[b] for r in failing)),
+            "b_only": (n_b := sum(bool(r[b]) and not r[a] for r in failing)),
+            "p": mcnemar_exact(n_a, n_b),
+        }
+        for a in arms if a != "random" for b in arms if b != a
+    }  # fmt: skip
+    return out
