@@ -65,7 +65,10 @@ def recovery_points(
 ) -> list[dict[str, Any]]:
     """Restore points (module doc): ``{"episode", "step", "kind"}``, sorted by episode then step."""
     rng = np.random.default_rng(cfg.seed)
-    chunked = lambda t: int(t) // n_action_steps * n_action_steps  # noqa: E731 - the chunk boundary at/below
+
+    def chunked(t: int) -> int:  # the chunk boundary at or below step t
+        return int(t) // n_action_steps * n_action_steps
+
     points = []
     for e in episodes:
         if not e["success"] and e["family"] in cfg.families:
@@ -149,7 +152,9 @@ class _Recorder:
         with self.policy.read(self.sites) as capture:
             own = self.policy.predict_action_chunk(obs)[0]
         records = {f"site.{s}": r[:1].numpy().astype(np.float32) for s, r in capture.latest().items()}
-        expert = self.experts.setdefault(e["task"], scripted_expert(e["task"]))
+        if e["task"] not in self.experts:
+            self.experts[e["task"]] = scripted_expert(e["task"])
+        expert = self.experts[e["task"]]
         expert.reset(int(e["seed"]))
         chunk, current = [], obs
         for _ in range(own.shape[0]):
