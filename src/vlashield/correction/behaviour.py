@@ -295,8 +295,8 @@ def train_correction(
     assert best_state is not None
     head.load_state_dict(best_state)
     head.eval()
+    parts = {k: history[best_epoch - 1][f"val_{k}"] for k in ("failing", "safe")}  # the kept epoch's
     with torch.no_grad():
-        _, parts = loss_of(val, encoded["val"])
         zero = ((own[val][:, :n_exec] - target[val]) ** 2).sum(dim=(1, 2))
         norms = model.delta(a_all[val], task_all[val]).norm(dim=1) if cfg.kind == "residual" else None
     fail_val = failing[val]

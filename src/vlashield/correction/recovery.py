@@ -189,6 +189,7 @@ def collect_recovery(
     """Record every restore point of ``cfg.splits`` into the store at ``out`` (module doc; resumes);
     returns counts per split and kind and the expert's success from the failing points."""
     from vlashield.rollout.collect import CHUNK_NOISE
+    from vlashield.rollout.episode import EpisodeEnvs
     from vlashield.rollout.replay import use_replay_threads
 
     cfg = cfg or RecoveryConfig()
@@ -211,8 +212,6 @@ def collect_recovery(
     for split in cfg.splits:
         for p in recovery_points(dataset.split_episodes(split), horizon, policy.n_action_steps, cfg):
             points.append(p | {"split": split})
-    from vlashield.rollout.episode import EpisodeEnvs
-
     recorder, envs = _Recorder(policy, sites), EpisodeEnvs(policy)
     by_episode: dict[str, list[dict[str, Any]]] = {}
     for p in points:
