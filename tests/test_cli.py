@@ -124,3 +124,26 @@ def test_progress_prints_plain_lines_where_the_console_is_not_a_terminal(monkeyp
         assert len(printed) == len(lines)  # the finished task prints no line of its own (its bar shows it)
         if not terminal:
             assert "s left" in printed[0] and "3/3" in log.getvalue()  # the final bar
+
+
+def test_a_bar_shared_by_several_candidates_logs_each_of_them(monkeypatch):
+    import io
+    import time
+
+    from rich.console import Console
+
+    from vlashield.cli import common
+
+    def work(progress):  # two candidates of two pairs each, on one bar
+        for name in ("residual", "replan"):
+            for done in (1, 2):
+                time.sleep(0.02)
+                progress(done, 2, name)
+
+    log = io.StringIO()
+    monkeypatch.setattr(common, "console", Console(file=log, force_terminal=False, width=100))
+    monkeypatch.setattr(common, "LOG_EVERY_S", 0.01)
+    common.with_progress("tuning pairs", work)
+    printed = [line for line in log.getvalue().splitlines() if line.startswith("tuning pairs: ")]
+    assert any(line.startswith("tuning pairs: replan: 1/2") for line in printed), printed
+    assert any(line.startswith("tuning pairs: residual: 1/2") for line in printed), printed

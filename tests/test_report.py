@@ -10,6 +10,8 @@ import zipfile
 import numpy as np
 import pytest
 
+from . import browser
+
 
 # ------------------------------------------------------------------------------ the smoke demo
 @pytest.fixture(scope="module")
@@ -144,6 +146,45 @@ def test_videos_rerun_only_the_report_stage_and_play_back(smoke):
         frames = [frame for frame in reader]
     assert len(frames) >= 10 and frames[0].shape[1] > frames[0].shape[0]  # side by side, strip below
     assert videos[0]["file"] in (smoke / "report.html").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(browser.browser() is None, reason=browser.MISSING)
+def test_a_headless_browser_shows_the_report_offline_with_every_figure_table_and_video(smoke, tmp_path):
+    from vlashield.cli.main import main
+
+    summary = json.loads((smoke / "summary.json").read_text())
+    if not summary["videos"]:  # run alone: film one pair first
+        assert main(["demo", "--preset", "smoke", "--out", str(smoke), "--videos", "1"]) == 0
+        summary = json.loads((smoke / "summary.json").read_text())
+    # the checks can fail: a page that loads from the network, an image that does not decode, a file
+    # that is no video
+    bad = tmp_path / "bad.html"
+    bad.write_text('<html><body><img alt="x" src="http://example.com/x.png">'
+                   '<img alt="broken" src="data:image/png;base64,AAAA"></body></html>')  # fmt: skip
+    assert "http://example.com/x.png" in browser.render(bad, tmp_path / "b.png", tmp_path / "b.json")[1]
+    assert [i["width"] for i in browser.probe(bad, tmp_path / "bad_probe.html")["images"]] == [0, 0]
+    (tmp_path / "no.mp4").write_bytes(b"not a video")
+    assert browser.video_frame(tmp_path / "no.mp4")["width"] == 0
+
+    result, requested = browser.render(smoke / "report.html", tmp_path / "r.png", tmp_path / "net.json")
+    assert not requested, requested  # offline: nothing but the page itself and its data: URIs
+    assert not browser.console_lines(result), browser.console_lines(result)  # no script or CSP errors
+    page = browser.probe(smoke / "report.html", smoke / "report.probe.html")
+    (smoke / "report.probe.html").unlink()
+    figures = re.findall(r'<figure id="fig-([^"]+)"', (smoke / "report.html").read_text())
+    assert len(page["images"]) == len(figures) >= 5
+    assert all(i["complete"] and i["width"] > 0 and i["height"] > 0 for i in page["images"]), page["images"]
+    held_out = [t for t in page["tables"] if t["section"].startswith("Held-out seeds")]
+    assert held_out and {"Delta SR [95%]", "rescues", "harms"} <= set(held_out[0]["header"])
+    assert any(h.startswith("5. Closed loop") for h in page["headings"])
+    for video in summary["videos"]:
+        frame = browser.video_frame(smoke / video["file"])
+        assert frame["ready"] >= 2 and frame["width"] > frame["height"] > 0, (video["file"], frame)
+    print(
+        f"headless Chromium: {len(figures)} figures, {len(page['tables'])} tables, "
+        f"{len(summary['videos'])} videos checked"
+    )
 
 
 def test_side_by_side_pads_the_shorter_run_and_moves_the_cursor():

@@ -129,7 +129,7 @@ PRESETS: dict[str, DemoConfig] = {
 }
 
 
-Progress = Callable[[int, int], None]  # progress(done, total)
+Progress = Callable[..., None]  # progress(done, total[, part]): part names the candidate or arm
 
 
 class StageUI(Protocol):
@@ -148,7 +148,7 @@ class SilentUI:
         pass
 
     def progress(self, description: str, work: Callable[[Progress], Any]) -> Any:
-        return work(lambda done, total: None)
+        return work(lambda done, total, part=None: None)
 
 
 @dataclass
@@ -312,7 +312,7 @@ def _tune(run: Run) -> Any:
             names=run.cfg.candidates,
             extra=_extra_candidates(run),
             workers=run.workers,
-            progress=lambda name, done, n: p(done, n),
+            progress=lambda name, done, n: p(done, n, name),
         ),
     )
 

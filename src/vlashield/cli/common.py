@@ -73,7 +73,7 @@ class LoggedProgress(Progress):
 
     def __init__(self, *columns: Any, **kwargs: Any):
         super().__init__(*columns, **kwargs)
-        self._logged: dict[TaskID, float] = {}  # task -> when its last line was printed (its elapsed s)
+        self._logged: dict[TaskID, tuple[float, str]] = {}  # task -> (elapsed s, description) last printed
 
     def update(self, task_id: TaskID, **kwargs: Any) -> None:
         super().update(task_id, **kwargs)
@@ -81,9 +81,14 @@ class LoggedProgress(Progress):
             return
         task = next(t for t in self.tasks if t.id == task_id)
         elapsed = task.elapsed or 0.0
-        if task.finished or elapsed - self._logged.get(task_id, 0.0) < LOG_EVERY_S:
+        last, described = self._logged.get(task_id, (0.0, task.description))
+        # a bar reused for several parts (one per candidate) says each new part at once; rich's own
+        # `finished` stays set once a part completes, so the count is compared instead
+        if task.total is not None and task.completed >= task.total and described == task.description:
             return
-        self._logged[task_id] = elapsed
+        if elapsed - last < LOG_EVERY_S and described == task.description:
+            return
+        self._logged[task_id] = (elapsed, task.description)
         done, total = int(task.completed), task.total
         left = f", ~{elapsed * (total - done) / done:.0f} s left" if total and done else ""
         of = f"/{total:.0f}" if total else ""
@@ -101,11 +106,17 @@ def progress_bar() -> Progress:
     )
 
 
-def with_progress(description: str, work: Callable[[Callable[[int, int], None]], T]) -> T:
-    """Run ``work(progress)`` under a progress bar that ``progress(done, total)`` advances."""
+def with_progress(description: str, work: Callable[[Callable[..., None]], T]) -> T:
+    """Run ``work(progress)`` under a progress bar that ``progress(done, total[, part])`` advances;
+    ``part`` names what the count is of (a candidate, an arm) when one bar serves several."""
     with progress_bar() as bar:
         job = bar.add_task(description, total=None)
-        return work(lambda done, total: bar.update(job, completed=done, total=total))
+
+        def advance(done: int, total: int | None, part: str | None = None) -> None:
+            named = description if part is None else f"{description}: {part}"
+            bar.update(job, completed=done, total=total, description=named)
+
+        return work(advance)
 
 
 def command_group(

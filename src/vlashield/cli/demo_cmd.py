@@ -40,9 +40,14 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
 
 
 class _Console:
-    """The pipeline's reporter on the terminal: stage headers and progress bars."""
+    """The pipeline's reporter on the terminal: stage headers and progress bars; ``reused`` keeps which
+    stages were reused, by title."""
+
+    def __init__(self) -> None:
+        self.reused: dict[str, bool] = {}
 
     def stage(self, index, total, title, path, reused):
+        self.reused[title] = reused
         note = " (reused: same config)" if reused else ""
         console.print(f"[bold]Stage {index}/{total}: {title}[/bold] -> {path}{note}")
 
@@ -57,11 +62,12 @@ def run_demo(args: argparse.Namespace) -> int:
     cfg = copy.deepcopy(PRESETS[args.preset])
     if args.videos is not None:
         cfg.videos = args.videos
-    started = time.time()
-    summary = run_pipeline(cfg, args.out, workers=args.workers, ui=_Console())
+    started, ui = time.time(), _Console()
+    summary = run_pipeline(cfg, args.out, workers=args.workers, ui=ui)
     for arm, a in summary["closed_loop"].items():
         rows = [r for r in a["rows"] if r["task"] == "all"]
         out.print(closed_loop_markdown(rows, f"Closed loop, {arm} shield ({a['candidate']}), held-out seeds"))
+    out.print(stage_times(summary["stages"], ui.reused))
     out.print(f"demo finished in {time.time() - started:.0f} s; report: {Path(args.out) / 'report.html'}")
     return 0
 
@@ -72,3 +78,17 @@ def run_report(args: argparse.Namespace) -> int:
     write_summary(args.dir)
     out.print(f"wrote {build_report(args.dir)}")
     return 0
+
+
+def stage_times(stages: dict[str, dict], reused: dict[str, bool]) -> str:
+    """A markdown table of the stages' wall times (summary.json's ``stages``; a reused stage shows the
+    seconds of the run that made it)."""
+    from vlashield.pipeline import PIPELINE
+
+    lines = ["Stage wall times", "", "| stage | seconds | this run |", "|---|---:|---|"]
+    for stage in PIPELINE:
+        if stage.name in stages:
+            made = "reused" if reused.get(stage.title) else "ran"
+            lines.append(f"| {stage.name} | {stages[stage.name]['seconds']:.0f} | {made} |")
+    total = sum(stages[s.name]["seconds"] for s in PIPELINE if s.name in stages)
+    return "\n".join([*lines, f"| all | {total:.0f} | |"])

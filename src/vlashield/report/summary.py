@@ -27,6 +27,8 @@ PHASE1_KEYS = (
     "silhouette",
     "ece_before",
     "ece_after",
+    "ece_before_prefailure",
+    "ece_after_prefailure",
     "brier_before",
     "brier_after",
     "temperature",

@@ -217,11 +217,21 @@ def run_calibrate(dataset: RolloutDataset, run: str | Path) -> dict[str, Any]:
         "brier_after_prefailure": brier(p_after[pre], test.y[pre]),
     }
     plots.plot_reliability(
-        reliability(p_before, test.y),
-        reliability(p_after, test.y),
+        {
+            "pre-failure test steps (where the gate acts)": (
+                reliability(p_before[pre], test.y[pre]),
+                reliability(p_after[pre], test.y[pre]),
+                figures["ece_before_prefailure"],
+                figures["ece_after_prefailure"],
+            ),
+            "all test steps": (
+                reliability(p_before, test.y),
+                reliability(p_after, test.y),
+                figures["ece_before"],
+                figures["ece_after"],
+            ),
+        },
         run / "figure5_reliability.png",
-        figures["ece_before"],
-        figures["ece_after"],
     )
     return update_metrics(run, figures)
 

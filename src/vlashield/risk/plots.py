@@ -30,19 +30,26 @@ def save_figure(fig, path: Path) -> Path:
 
 
 def plot_probe_auc(probes: dict[str, dict], path: Path, split: str = "test") -> Path:
+    """Linear-probe AUC per captured layer: time-matched over all failure types first (the figure the
+    shield's detection is judged by: steps compared at the same episode step), then the all-step AUCs
+    (pooled wAUC and per failure type), which the clock alone can push up."""
     sites = list(probes)
     types = sorted({t for r in probes.values() for t in r[split]["auc_by_type"]})
     fig, ax = plt.subplots(figsize=(7, 4))
     x = np.arange(len(sites))
+    matched = [probes[s][split].get("time_matched", np.nan) for s in sites]
+    ax.plot(x, matched, "ks-", lw=2, label="all types, time-matched")
+    pooled = [probes[s][split]["all"] for s in sites]
+    ax.plot(x, pooled, "k^:", alpha=0.6, label="all types, all steps (wAUC)")
     for t in types:
-        ax.plot(x, [probes[s][split]["auc_by_type"].get(t, np.nan) for s in sites], "o-", label=t)
-    ax.plot(x, [probes[s][split]["all"] for s in sites], "k^--", label="all (wAUC)")
+        auc = [probes[s][split]["auc_by_type"].get(t, np.nan) for s in sites]
+        ax.plot(x, auc, "o--", alpha=0.5, label=f"{t}, all steps")
     ax.set_xticks(x, [s.split(".")[-1] for s in sites])
     ax.set_xlabel("captured layer (" + sites[0].rsplit(".", 1)[0] + ".<k>)")
     ax.set_ylabel(f"linear probe ROC-AUC ({split})")
     ax.set_ylim(0.4, 1.0)
     ax.axhline(0.5, color="grey", lw=0.5)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     return save_figure(fig, path)
 
 
@@ -59,17 +66,23 @@ def plot_lda(coords: np.ndarray, labels: np.ndarray, site: str, path: Path) -> P
     return save_figure(fig, path)
 
 
-def plot_reliability(before: dict, after: dict, path: Path, ece_before: float, ece_after: float) -> Path:
-    fig, ax = plt.subplots(figsize=(4.5, 4.5))
-    centres = 0.5 * (before["edges"][:-1] + before["edges"][1:])
-    ax.plot([0, 1], [0, 1], color="grey", lw=0.8)
-    for rel, name, ece in ((before, "before", ece_before), (after, "after", ece_after)):
-        filled = rel["count"] > 0
-        ax.plot(rel["confidence"][filled], rel["frequency"][filled], "o-", label=f"{name} (ECE {ece:.3f})")
-    ax.bar(centres, before["count"] / before["count"].sum(), width=1 / len(centres), alpha=0.15, color="k")
-    ax.set_xlabel("predicted risk")
-    ax.set_ylabel("observed frequency of failure within H")
-    ax.legend()
+def plot_reliability(panels: dict[str, tuple[dict, dict, float, float]], path: Path) -> Path:
+    """Reliability diagrams, one panel per step set (title -> (before, after, ECE before, ECE after)),
+    the step set the calibration map serves first."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 4.5), squeeze=False)
+    for ax, (title, (before, after, ece_before, ece_after)) in zip(axes[0], panels.items()):
+        centres = 0.5 * (before["edges"][:-1] + before["edges"][1:])
+        ax.plot([0, 1], [0, 1], color="grey", lw=0.8)
+        for rel, name, ece in ((before, "before", ece_before), (after, "after", ece_after)):
+            filled = rel["count"] > 0
+            label = f"{name} (ECE {ece:.3f})"
+            ax.plot(rel["confidence"][filled], rel["frequency"][filled], "o-", label=label)
+        ax.bar(centres, before["count"] / max(before["count"].sum(), 1), width=1 / len(centres), alpha=0.15,
+               color="k")  # fmt: skip
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("predicted risk")
+        ax.set_ylabel("observed frequency of failure within H")
+        ax.legend(fontsize=8)
     return save_figure(fig, path)
 
 

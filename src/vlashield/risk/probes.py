@@ -21,7 +21,7 @@ from sklearn.pipeline import Pipeline, make_pipeline
 from sklearn.preprocessing import StandardScaler
 
 from vlashield.risk.data import StepData
-from vlashield.risk.metrics import weighted_auc
+from vlashield.risk.metrics import time_matched, weighted_auc
 from vlashield.rollout.labels import FAILURE_TYPES
 
 __all__ = ["choose_injection_site", "lda_projection", "probe_layers"]
@@ -39,7 +39,8 @@ def _auc(model, x: np.ndarray, pos: np.ndarray, neg: np.ndarray) -> float:
 
 
 def probe_layers(train: StepData, evals: dict[str, StepData]) -> dict[str, dict]:
-    """{site: {split: {"all": wAUC, "auc_by_type": {type: AUC}}}} for each split in ``evals``."""
+    """{site: {split: {"all": wAUC, "time_matched": AUC within episode-step bins, "auc_by_type": {type:
+    AUC}}}} for each split in ``evals`` (the injection site is still chosen by wAUC)."""
     results: dict[str, dict] = {}
     types = [int(c) for c in np.unique(train.failure_type[train.y == 1])]
     for site, x in train.acts.items():
@@ -60,6 +61,7 @@ def probe_layers(train: StepData, evals: dict[str, StepData]) -> dict[str, dict]
             }
             results[site][split] = {
                 "all": weighted_auc(score, data.y, data.failure_type),
+                "time_matched": time_matched(score, data.y, data.step, with_ap=False)["auc"],
                 "auc_by_type": by_type,
             }
     return results
