@@ -183,3 +183,109 @@ def test_the_recovery_data_command_and_its_error(tiny_run, tiny_policy_dir, tmp_
     assert "test: " in capsys.readouterr().out and (tmp_path / "r" / "episodes.parquet").exists()
     assert main([*args[:-2], "--out", str(tmp_path / "s"), "--splits", "holdout"]) == 2
     assert "unknown splits ['holdout']" in capsys.readouterr().err
+
+
+def test_a_potent_restricted_subspace_lies_in_its_span_and_reach_is_measured_to_first_order():
+    from vlashield.correction.potent import reachable_share
+    from vlashield.correction.subspace import PCASubspace
+
+    rng = np.random.default_rng(0)
+    h = rng.normal(size=(200, 10)) * np.arange(1, 11)
+    within = np.linalg.qr(rng.normal(size=(10, 4)))[0]
+    sub = PCASubspace(3).fit(h, within)
+    np.testing.assert_allclose(sub.basis_.T @ sub.basis_, np.eye(3), atol=1e-10)
+    np.testing.assert_allclose(within @ (within.T @ sub.basis_), sub.basis_, atol=1e-10)  # in the span
+    np.testing.assert_allclose(sub.mean_, h.mean(0))
+    with pytest.raises(ValueError, match="within must be"):
+        PCASubspace(3).fit(h, within[:5])
+    j = rng.normal(size=(6, 10))
+    inside, null = j @ rng.normal(size=10), np.linalg.svd(j.T @ j)[0][:, -1]  # a direction J kills
+    assert reachable_share([j], inside[None]) == pytest.approx(1.0)
+    assert reachable_share([j], inside[None], null[:, None]) == pytest.approx(0.0, abs=1e-8)
+    part = reachable_share([j, j], np.stack([inside, j @ null + rng.normal(size=6)]), within)
+    assert 0.0 < part < 1.0
+
+
+def test_the_training_gradient_through_the_frozen_expert_matches_finite_differences(
+    tiny_policy_dir, make_env
+):
+    from vlashield.policies.factory import load_policy
+
+    policy = load_policy(tiny_policy_dir)
+    env = make_env("push", image_size=policy.observation.image_size, cameras=policy.observation.cameras)
+    obs, _ = env.reset(5)
+    policy.reset(5)
+    site, width = "expert.layer.2", policy.sites["expert.layer.2"].width
+    enc, noise = policy.encode(obs), policy.noise()
+    weights = torch.randn(*policy.chunk_shape)
+
+    def loss(delta):
+        with policy.write(site, delta[None]):
+            return (policy.decoder.decode(enc, noise)[0] * weights).sum()
+
+    delta = (torch.randn(width) * 0.3).requires_grad_(True)
+    (grad,) = torch.autograd.grad(loss(delta), delta)
+    step = 1e-2
+    with torch.no_grad():
+        for i in torch.randperm(width)[:6].tolist():
+            e = torch.zeros(width)
+            e[i] = step
+            numeric = (loss(delta + e) - loss(delta - e)) / (2 * step)
+            assert float(numeric) == pytest.approx(float(grad[i]), rel=0.05, abs=2e-3)
+
+
+@pytest.mark.slow
+def test_a_dagger_round_records_the_corrected_branch_states_and_resumes(recovery, tmp_path):
+    import hashlib
+
+    from vlashield.correction.behaviour import BehaviourConfig, train_correction
+    from vlashield.correction.dagger import collect_dagger
+    from vlashield.correction.recovery import RecoveryData
+    from vlashield.rollout.episode import EpisodeEnvs
+    from vlashield.rollout.replay import replay_stored
+
+    ds, policy, out, _, _ = recovery
+    data = RecoveryData(out)
+    for row in data.rows:
+        row["expert_success"] = True
+
+    def weights_hash():
+        weights = b"".join(p.detach().numpy().tobytes() for p in policy.model.parameters())
+        return hashlib.sha256(weights).hexdigest()
+
+    before = weights_hash()
+    zero, _ = train_correction(data, policy, BehaviourConfig(site="expert.layer.5", n_components=4,
+                                                             hidden=16, max_epochs=1, lr=0.0))  # fmt: skip
+    i = int(data.select("train")[0])
+    cams = policy.observation.cameras
+    obs = {"images": dict(zip(cams, data.arrays["images"][i])), "state": data.arrays["state"][i],
+           "instruction": data.rows[i]["instruction"]}  # fmt: skip
+    policy.set_state({"queue": [], "seed": int(data.rows[i]["seed"]), "step": int(data.rows[i]["step"])})
+    chunk, norm = zero.chunk(policy, obs, data.rows[i]["task"])
+    assert norm == 0.0 and np.array_equal(chunk, policy.predict_action_chunk(obs)[0])  # bit-identical
+    model, _ = train_correction(data, policy, BehaviourConfig(site="expert.layer.5", n_components=4,
+                                                              hidden=16, max_epochs=3, lr=3e-3))  # fmt: skip
+    assert weights_hash() == before  # the frozen policy's weights are untouched by training
+    budget = 3 * policy.n_action_steps
+    summary = collect_dagger(data, ds, policy, model, tmp_path / "d1", 1, budget)
+    new = RecoveryData(tmp_path / "d1")
+    assert summary["round"] == 1 and sum(summary["new_points"].values()) == len(new.rows) > 0
+    assert all(r["origin"] < r["step"] < r["origin"] + budget and r["step"] % policy.n_action_steps == 0
+               and r["round"] == 1 and r["kind"] == "failing" for r in new.rows)  # fmt: skip
+    # the first new point of a branch is the state the corrected chunk leads to from its origin
+    row = next(r for r in new.rows if r["step"] == r["origin"] + policy.n_action_steps)
+    e = next(e for e in ds.episodes if e["id"] == row["episode"])
+    env = EpisodeEnvs(policy)(e["task"], e["variant"])
+    policy.reset(int(e["seed"]))
+    obs = replay_stored(env, policy.select_action, e, ds.episode_steps(e, "action"), row["origin"])
+    policy.enqueue(model.chunk(policy, obs, e["task"])[0])
+    for _ in range(policy.n_action_steps):
+        obs, *_ = env.step(policy.select_action(obs))
+    j = new.rows.index(row)
+    np.testing.assert_array_equal(obs["images"]["corner"], new.arrays["images"][j, 0])
+    joined = RecoveryData.union([data, new])
+    assert len(joined.rows) == len(data.rows) + len(new.rows)
+    assert joined.arrays["own_chunk"].shape[0] == len(joined.rows)
+    stamp = (tmp_path / "d1" / "episodes.parquet").stat().st_mtime_ns
+    collect_dagger(data, ds, policy, model, tmp_path / "d1", 1, budget)  # resumes: every branch is done
+    assert (tmp_path / "d1" / "episodes.parquet").stat().st_mtime_ns == stamp

@@ -3,7 +3,9 @@ policy fails from (:mod:`vlashield.correction.recovery`), back-propagating throu
 
 Condition c = [the site's record of the policy's own chunk at the state, in U_k coordinates and
 standardised on train; the task one-hot]. U_k: the top-k principal directions of the training points'
-records of the site (:class:`~vlashield.correction.subspace.PCASubspace`). Kinds:
+records of the site (:class:`~vlashield.correction.subspace.PCASubspace`); with ``potent``, of their part
+in the site's potent space (:mod:`vlashield.correction.potent`: the span of the chunk's Jacobians at
+``potent_points`` train points, k cut to its rank where smaller). Kinds:
 
 - ``residual`` (the paper's form): delta = bound(U_k f_theta(c), max_norm), added to the site at every
   token and denoising step, so the chunk A(delta) is decoded through the frozen action expert
@@ -23,7 +25,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,11 +34,12 @@ import torch
 from torch import nn
 
 from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
+from vlashield.correction.potent import potent_basis
 from vlashield.correction.recovery import RecoveryData
 from vlashield.correction.subspace import PCASubspace
 from vlashield.policies.base import SitePolicy
 
-__all__ = ["KINDS", "BehaviourConfig", "RecoveryCorrection", "train_correction"]
+__all__ = ["KINDS", "BehaviourConfig", "RecoveryCorrection", "site_jacobians", "train_correction"]
 
 KINDS = ("residual", "action_head")
 
@@ -55,6 +58,8 @@ class BehaviourConfig:
     max_epochs: int = 40
     patience: int = 5
     seed: int = 0
+    potent: bool = False  # U_k within the site's potent space (Jacobians at ``potent_points`` train points)
+    potent_points: int = 48
 
     def validate(self) -> None:
         if self.kind not in KINDS:
@@ -196,15 +201,31 @@ def _pad(shift: torch.Tensor, length: int) -> torch.Tensor:
     return torch.cat([shift, shift.new_zeros(shift.shape[0], length - shift.shape[1], shift.shape[2])], 1)
 
 
+def _observation(data: RecoveryData, policy: SitePolicy, i: int) -> dict[str, Any]:
+    """Point i's observation as the policy read it."""
+    return {"images": dict(zip(policy.observation.cameras, data.arrays["images"][i])),
+            "state": data.arrays["state"][i], "instruction": data.rows[i]["instruction"]}  # fmt: skip
+
+
 def _encoded(data: RecoveryData, policy: SitePolicy, rows: np.ndarray) -> dict[str, torch.Tensor]:
     """The ChunkDecoder's per-observation tensors of ``rows``, concatenated (computed once, no grad)."""
-    cams = policy.observation.cameras
-    parts = []
-    for i in rows:
-        obs = {"images": dict(zip(cams, data.arrays["images"][i])), "state": data.arrays["state"][i],
-               "instruction": data.rows[i]["instruction"]}  # fmt: skip
-        parts.append(policy.encode(obs))
+    parts = [policy.encode(_observation(data, policy, i)) for i in rows]
     return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+
+def site_jacobians(data: RecoveryData, policy: SitePolicy, site: str, rows: np.ndarray) -> list[np.ndarray]:
+    """d chunk / d delta at ``site`` for each point of ``rows``, at its own stored noise:
+    (chunk_size * action_dim, D) each (``SitePolicy.chunk_jacobian``; the policy's state is set to the
+    point's seed and step and put back)."""
+    saved, out = policy.get_state(), []
+    try:
+        for i in rows:
+            r = data.rows[i]
+            policy.set_state({"queue": [], "seed": int(r["seed"]), "step": int(r["step"])})
+            out.append(policy.chunk_jacobian(_observation(data, policy, i), site))
+    finally:
+        policy.set_state(saved)
+    return out
 
 
 def train_correction(
@@ -229,7 +250,13 @@ def train_correction(
     train, val = (np.intersect1d(data.select(s), np.flatnonzero(usable)) for s in ("train", "val"))
     if len(train) == 0 or len(val) == 0:
         raise ValueError(f"{data.path} needs recoverable or safe points in both train and val")
-    subspace = PCASubspace(cfg.n_components).fit(records[train])
+    within, potent_rank = None, None
+    if cfg.potent:
+        picked = np.random.default_rng(cfg.seed).permutation(train)[: cfg.potent_points]
+        within = potent_basis(site_jacobians(data, policy, cfg.site, picked))[0]
+        potent_rank = int(within.shape[1])
+        cfg = replace(cfg, n_components=min(cfg.n_components, potent_rank))
+    subspace = PCASubspace(cfg.n_components).fit(records[train], within)
     max_norm = cfg.max_norm or float(
         np.quantile(np.linalg.norm(records[train] - subspace.mean_, axis=1), 0.95)
     )
@@ -307,6 +334,7 @@ def train_correction(
         "delta_norm_failing": _mean(norms, fail_val),
         "delta_norm_safe": _mean(norms, ~fail_val),
         "max_norm": max_norm, "explained_variance": float(subspace.explained_variance_ratio_.sum()),
+        "potent_rank": potent_rank, "n_components": cfg.n_components,
         "history": history, "seconds": round(time.time() - started, 1),
     }  # fmt: skip
     model.meta["figures"] = {k: v for k, v in figures.items() if k != "history"}

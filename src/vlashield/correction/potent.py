@@ -21,7 +21,7 @@ import numpy as np
 
 from vlashield.policies.base import SitePolicy
 
-__all__ = ["JacobianRecorder", "potent_basis", "variance_fraction"]
+__all__ = ["JacobianRecorder", "potent_basis", "reachable_share", "variance_fraction"]
 
 
 def potent_basis(jacobians: Sequence[np.ndarray], energy: float = 0.99) -> tuple[np.ndarray, np.ndarray]:
@@ -47,6 +47,25 @@ def potent_basis(jacobians: Sequence[np.ndarray], energy: float = 0.99) -> tuple
 def variance_fraction(basis: np.ndarray, cov: np.ndarray) -> float:
     """trace(P cov) / trace(cov) for P = basis basis^T (basis (D, r) orthonormal, cov (D, D))."""
     return float(np.trace(basis.T @ cov @ basis) / np.trace(cov))
+
+
+def reachable_share(
+    jacobians: Sequence[np.ndarray], changes: np.ndarray, basis: np.ndarray | None = None
+) -> float:
+    """How much of wanted action changes a site delta can reach, to first order: the mean over points of
+    ||P_i c_i||^2 / ||c_i||^2, P_i the projector on the span of J_i B (J_i (A, D) the point's Jacobian
+    restricted to the actions that count, c_i (A,) the wanted change, B (D, k) the delta's basis; None:
+    the whole site)."""
+    shares = []
+    for j, c in zip(jacobians, np.asarray(changes, dtype=np.float64), strict=True):
+        u, singular, _ = np.linalg.svd(j if basis is None else j @ basis, full_matrices=False)
+        u = u[:, singular > 1e-6 * np.linalg.norm(j, 2)]  # directions J reaches, relative to J's scale
+        total = float(c @ c)
+        if total > 0:
+            shares.append(float(np.sum((u.T @ c) ** 2)) / total)
+    if not shares:
+        raise ValueError("reachable_share needs at least one non-zero change")
+    return float(np.mean(shares))
 
 
 class JacobianRecorder:

@@ -2,7 +2,8 @@
 
 For the failed episodes of ``families`` in the chosen splits, restore points are every ``every``-th step
 of the window [t_f - horizons * H, t_f] (``failing``); for successful episodes of any family,
-``safe_points`` steps drawn at random (seeded) (``safe``). Points lie on chunk boundaries (multiples of
+``safe_points`` steps drawn at random (seeded) (``safe``), from ``safe_episodes`` of them drawn at random
+where set. Points lie on chunk boundaries (multiples of
 the policy's ``n_action_steps``), where the policy computes a new chunk, so a correction acting there
 changes the chunk the policy acts on.
 
@@ -37,7 +38,16 @@ from vlashield.policies.base import SitePolicy
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.rollout.store import EpisodeStore
 
-__all__ = ["RecoveryConfig", "RecoveryData", "collect_recovery", "recovery_points", "replay_points"]
+__all__ = [
+    "SCHEMA",
+    "Recorder",
+    "RecoveryConfig",
+    "RecoveryData",
+    "collect_recovery",
+    "point_row",
+    "recovery_points",
+    "replay_points",
+]
 
 SCHEMA = "recovery"
 
@@ -48,6 +58,7 @@ class RecoveryConfig:
     every: int = 4  # steps between failing points (rounded to chunk boundaries)
     horizons: int = 2  # the failing window reaches horizons * H steps before t_f
     safe_points: int = 2  # random points per successful episode
+    safe_episodes: int | None = None  # successful episodes drawn from (seeded); None = all
     families: tuple[str, ...] = ("action_noise", "joint_noise")  # of the failed episodes
     splits: tuple[str, ...] = ("train", "val")
     seed: int = 0
@@ -69,13 +80,16 @@ def recovery_points(
     def chunked(t: int) -> int:  # the chunk boundary at or below step t
         return int(t) // n_action_steps * n_action_steps
 
+    successes = [e["id"] for e in episodes if e["success"]]
+    if cfg.safe_episodes is not None and cfg.safe_episodes < len(successes):
+        successes = list(rng.choice(successes, size=cfg.safe_episodes, replace=False))
     points = []
     for e in episodes:
         if not e["success"] and e["family"] in cfg.families:
             first = max(int(e["t_f"]) - cfg.horizons * horizon, 0)
             steps = sorted({chunked(t) for t in range(first, int(e["t_f"]) + 1, cfg.every)})
             points += [{"episode": e, "step": t, "kind": "failing"} for t in steps if t < e["length"]]
-        elif e["success"]:
+        elif e["id"] in successes:
             last = max(int(e["length"]) - 1, 1)
             steps = sorted({chunked(t) for t in rng.integers(0, last, size=cfg.safe_points)})
             points += [{"episode": e, "step": t, "kind": "safe"} for t in steps]
@@ -97,6 +111,17 @@ class RecoveryData:
         self.sites = tuple(self.config["sites"])
         keys = (*self.KEYS, *(f"site.{s}" for s in self.sites))
         self.arrays = {k: np.asarray(store.steps[k][:total]) for k in keys}
+
+    @classmethod
+    def union(cls, parts: list[RecoveryData]) -> RecoveryData:
+        """The points of several stores (a collection and its DAgger rounds) as one; sites must agree."""
+        if not parts or any(p.sites != parts[0].sites for p in parts):
+            raise ValueError("a union needs stores recorded at the same sites")
+        joined = object.__new__(cls)
+        joined.path, joined.config, joined.sites = parts[0].path, parts[0].config, parts[0].sites
+        joined.rows = [r for p in parts for r in p.rows]
+        joined.arrays = {k: np.concatenate([p.arrays[k] for p in parts]) for k in parts[0].arrays}
+        return joined
 
     def select(self, split: str, kind: str | None = None) -> np.ndarray:
         """Indices of the points of ``split`` (and ``kind``)."""
@@ -134,7 +159,17 @@ def replay_points(
     replay_stored(env, policy.select_action, e, dataset.episode_steps(e, "action"), max(steps) + 1, visit)
 
 
-class _Recorder:
+def point_row(e: dict[str, Any], split: str, t: int, kind: str, rescued: bool | None,
+              instruction: str) -> dict[str, Any]:  # fmt: skip
+    """The store's row of a point at step ``t`` of episode ``e``."""
+    return {
+        "episode": e["id"], "task": e["task"], "variant": e["variant"], "family": e["family"],
+        "seed": int(e["seed"]), "split": split, "step": int(t), "t_f": int(e["t_f"]), "kind": kind,
+        "failure_type": e.get("failure_type") or "", "expert_success": rescued, "instruction": instruction,
+    }  # fmt: skip
+
+
+class Recorder:
     """Records the points of one policy's episodes (module doc)."""
 
     def __init__(self, policy: SitePolicy, sites: tuple[str, ...]):
@@ -204,7 +239,9 @@ def collect_recovery(
     if unknown:
         raise ValueError(f"sites {unknown} are not the policy's: {', '.join(policy.sites)}")
     horizon = int(dataset.manifest["config"]["labels"]["horizon"])
-    made_with = {"recovery": config_to_dict(cfg), "sites": list(sites), "dataset": dataset.path.name,
+    # options left unset are not recorded, so stores made before an option existed still resume
+    made_with = {"recovery": {k: v for k, v in config_to_dict(cfg).items() if v is not None},
+                 "sites": list(sites), "dataset": dataset.path.name,
                  "policy_fingerprint": dataset.manifest["policy_fingerprint"]}  # fmt: skip
     store = EpisodeStore(out, SCHEMA, made_with)
     done = {(r["episode"], r["step"]) for r in store.episodes}
@@ -212,7 +249,7 @@ def collect_recovery(
     for split in cfg.splits:
         for p in recovery_points(dataset.split_episodes(split), horizon, policy.n_action_steps, cfg):
             points.append(p | {"split": split})
-    recorder, envs = _Recorder(policy, sites), EpisodeEnvs(policy)
+    recorder, envs = Recorder(policy, sites), EpisodeEnvs(policy)
     by_episode: dict[str, list[dict[str, Any]]] = {}
     for p in points:
         by_episode.setdefault(p["episode"]["id"], []).append(p)
@@ -225,12 +262,7 @@ def collect_recovery(
         if (e["id"], t) in done:
             return
         arrays, rescued = recorder.record(env, obs, e, point["kind"], snapshot)
-        store.append(arrays, {
-            "episode": e["id"], "task": e["task"], "variant": e["variant"], "family": e["family"],
-            "seed": int(e["seed"]), "split": point["split"], "step": t, "t_f": int(e["t_f"]),
-            "kind": point["kind"], "failure_type": e.get("failure_type") or "", "expert_success": rescued,
-            "instruction": obs["instruction"],
-        })  # fmt: skip
+        store.append(arrays, point_row(e, point["split"], t, point["kind"], rescued, obs["instruction"]))
         count += 1
         if progress is not None:
             progress(count, len(points))

@@ -33,13 +33,16 @@ from vlashield.policies.base import SitePolicy
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.stats import mcnemar_exact
 
-__all__ = ["recovery_rescue", "rescue_summary"]
+__all__ = ["corrected_branch", "recovery_rescue", "rescue_summary"]
 
 
-def _branch(env, snapshot, state, policy: SitePolicy, point: dict, budget: int,
-            correction: RecoveryCorrection, random_seed: int | None) -> bool:  # fmt: skip
-    """Continue from the saved state with ``correction`` for ``budget`` steps (random control when
-    ``random_seed`` is set)."""
+def corrected_branch(env, snapshot, state, policy: SitePolicy, point: dict, budget: int,
+                     correction: RecoveryCorrection, random_seed: int | None = None,
+                     before_chunk: Callable[[dict], None] | None = None) -> bool:  # fmt: skip
+    """Continue from the saved state to success or the horizon, every new chunk of the ``budget`` steps
+    from the point the correction's (the random control when ``random_seed`` is set); returns success.
+    ``before_chunk(obs)`` runs before each corrected chunk but the first (a DAgger round records there,
+    putting the simulator and the policy back)."""
     from vlashield.rollout.replay import continue_from
 
     obs = env.restore(snapshot)
@@ -49,6 +52,8 @@ def _branch(env, snapshot, state, policy: SitePolicy, point: dict, budget: int,
     def act(o):
         t = env.env.t
         if t < step + budget and policy.queued == 0:
+            if before_chunk is not None and t > step:
+                before_chunk(o)
             key = None if random_seed is None else (random_seed, int(point["seed"]), t)
             policy.enqueue(correction.chunk(policy, o, point["task"], key)[0])
         return policy.select_action(o)
@@ -90,7 +95,7 @@ def recovery_rescue(
         for arm in arms:
             correction = corrections["residual" if arm == "random" else arm]
             random_seed = seed if arm == "random" else None
-            row[arm] = _branch(env, snapshot, state, policy, p, budget, correction, random_seed)
+            row[arm] = corrected_branch(env, snapshot, state, policy, p, budget, correction, random_seed)
         rows.append(row)
         write_json(rows_path, {"config": made_with, "rows": rows}, indent=1)
         if progress is not None:

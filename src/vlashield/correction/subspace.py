@@ -38,13 +38,18 @@ class PCASubspace:
             raise ValueError(f"{name} hold NaN or inf")
         return h
 
-    def fit(self, h: np.ndarray) -> PCASubspace:
+    def fit(self, h: np.ndarray, within: np.ndarray | None = None) -> PCASubspace:
+        """Fit on activations h (N, D); ``within`` (D, r) orthonormal: the principal directions of h's
+        part in that span (the potent-restricted subspace; explained variance then of that part)."""
         h = self._check(h)
-        if self.n_components > min(h.shape):
-            raise ValueError(f"{self.n_components} components need as many steps and dims, got {h.shape}")
-        pca = PCA(self.n_components, svd_solver="full").fit(h)
-        self.mean_ = pca.mean_
-        self.basis_ = pca.components_.T
+        if within is not None and (within.ndim != 2 or within.shape[0] != h.shape[1]):
+            raise ValueError(f"within must be ({h.shape[1]}, r), got {np.shape(within)}")
+        x = h if within is None else h @ within
+        if self.n_components > min(x.shape):
+            raise ValueError(f"{self.n_components} components need as many steps and dims, got {x.shape}")
+        pca = PCA(self.n_components, svd_solver="full").fit(x)
+        self.mean_ = h.mean(axis=0)
+        self.basis_ = pca.components_.T if within is None else within @ pca.components_.T
         self.explained_variance_ratio_ = pca.explained_variance_ratio_
         return self
 
