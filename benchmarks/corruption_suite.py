@@ -46,7 +46,7 @@ from vlashield.config import config_to_dict
 from vlashield.envs.perturbations import CORRUPTION_VARIANTS
 from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.evaluation.closed_loop import PAIRS, ClosedLoopConfig, closed_loop_rows, evaluate_shield
-from vlashield.io import read_jsonl, write_json, write_jsonl
+from vlashield.io import read_jsonl, wall_times, write_json, write_jsonl
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.view import ViewRectifier, fit_summary, fit_view
 from vlashield.shield import load_shield, with_view
@@ -163,6 +163,7 @@ def main() -> None:
     parser.add_argument("--result", default="benchmarks/results/corruption_suite.json")
     args = parser.parse_args()
     started, tasks, families = time.time(), tuple(args.tasks.split(",")), args.families.split(",")
+    fresh = not args.summarise_only and not Path(args.out).exists()  # nothing to resume or summarise
     if not args.summarise_only:
         if not args.shield:
             raise SystemExit("--shield is needed to evaluate (or pass --summarise-only)")
@@ -213,7 +214,7 @@ def main() -> None:
         "below_0.8": below,
         "never_worse": never_worse,
         "targets": targets,
-        "wall_s": round(time.time() - started, 1),
+        **wall_times(args.result, time.time() - started, fresh),
     }
     write_json(Path(args.result), result)
     print(targets)

@@ -60,7 +60,7 @@ from vlashield.correction.phase2 import rescue_table
 from vlashield.correction.potent import reachable_share
 from vlashield.correction.recovery import RecoveryConfig, RecoveryData, collect_recovery
 from vlashield.correction.recovery_rescue import recovery_rescue
-from vlashield.io import read_json, write_json
+from vlashield.io import read_json, wall_times, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rollout.dataset import RolloutDataset
 
@@ -141,6 +141,7 @@ def main() -> None:
     parser.add_argument("--result", default="benchmarks/results/recovery_correction.json")
     args = parser.parse_args()
     started, out = time.time(), Path(args.out)
+    fresh = not out.exists()  # no points, rounds or rescue rows to resume from
     torch.set_num_threads(1)
     dataset, policy = RolloutDataset(args.data), load_policy(args.policy)
     if dataset.splits() is None:
@@ -176,7 +177,7 @@ def main() -> None:
     }  # fmt: skip
     print(f"reach of the expert's change at val failing points: {result['reach']}", flush=True)
     if args.train_only:
-        write_json(Path(args.result), result | {"wall_s": round(time.time() - started, 1)})
+        write_json(Path(args.result), result | wall_times(args.result, time.time() - started, fresh))
         return
     corrections = {"residual": chosen["residual"][1], "action_head": chosen["action_head"][1]}
     rounds, parts = [], [data]
@@ -200,7 +201,8 @@ def main() -> None:
     summary = recovery_rescue(RecoveryData(out / "test_points"), test_dataset, policy, corrections, rows_path,
                               budget=args.budget, progress=printer("test points", 5))  # fmt: skip
     print(rescue_table(summary))
-    write_json(Path(args.result), result | {"rescue": summary, "wall_s": round(time.time() - started, 1)})
+    timing = wall_times(args.result, time.time() - started, fresh)
+    write_json(Path(args.result), result | {"rescue": summary} | timing)
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ from vlashield import seeds
 from vlashield.envs.perturbations import FAMILIES, VISION_UPSTREAM
 from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
 from vlashield.evaluation.tuning import candidate_configs
-from vlashield.io import write_json
+from vlashield.io import wall_times, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.shield import RouterConfig, build_shield, route_shield, save_shield
@@ -80,6 +80,7 @@ def main() -> None:
     parser.add_argument("--result", default="benchmarks/results/site_shielding.json")
     args = parser.parse_args()
     started, out = time.time(), Path(args.out)
+    fresh = not out.exists()  # no arms or pairs to resume from
     router = build_arms(Path(args.data), Path(args.work), out, load_policy(args.policy))
     print(json.dumps({k: router[k] for k in ("chosen", "steps")} | router["val"][router["chosen"]], indent=1))
     cfg = ClosedLoopConfig(
@@ -122,7 +123,7 @@ def main() -> None:
                 for name, a in arms.items()
             },
         },
-        "wall_s": round(time.time() - started, 1),
+        **wall_times(args.result, time.time() - started, fresh),
     }
     write_json(Path(args.result), result)
 

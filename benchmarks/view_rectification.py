@@ -39,7 +39,7 @@ from vlashield.config import config_to_dict
 from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.evaluation.closed_loop import PAIRS, ClosedLoopConfig, evaluate_shield, pairs_row
 from vlashield.evaluation.tuning import choose, summarise
-from vlashield.io import read_jsonl, write_json
+from vlashield.io import read_jsonl, wall_times, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.view import ViewConfig, ViewRectifier, fit_summary, fit_view
 from vlashield.shield import load_shield, with_view
@@ -76,6 +76,7 @@ def main() -> None:
     parser.add_argument("--result", default="benchmarks/results/view_rectification.json")
     args = parser.parse_args()
     started, out, tuning_dir = time.time(), Path(args.out), Path(args.tuning)
+    fresh = not out.exists()  # no pairs to resume from
     policy = load_policy(args.policy)
     tasks = tuple(args.tasks.split(","))
     view_dir = out / "view" / "shield"
@@ -135,7 +136,7 @@ def main() -> None:
         "pooled_perturbed": pooled,
         "mean_fpr_perturbed": float(np.mean([r["fpr"] or 0.0 for r in perturbed])),
         "mean_fpr_any_perturbed": float(np.mean([r["fpr_any"] or 0.0 for r in perturbed])),
-        "wall_s": round(time.time() - started, 1),
+        **wall_times(args.result, time.time() - started, fresh),
     }
     result["targets"] = {
         "camera_shift_delta_ge_0.05": arms["view"]["camera_shift"]["delta_sr"] >= 0.05,

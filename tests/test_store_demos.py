@@ -162,3 +162,15 @@ def test_atomic_writes_get_the_usual_permissions_and_leave_no_temporary_file(tmp
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o666 & ~umask, name
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "w.safetensors"]
     assert torch.equal(load_file(str(tmp_path / "w.safetensors"))["x"], torch.arange(6.0).reshape(2, 3).t())
+
+
+def test_a_resumed_benchmark_keeps_the_wall_time_of_its_first_complete_run(tmp_path):
+    from vlashield.io import wall_times, write_json
+
+    result = tmp_path / "result.json"
+    assert wall_times(result, 5.0, fresh=False)["wall_s_first_complete"] is None  # resumed, no record yet
+    first = wall_times(result, 1440.04, fresh=True)
+    assert first == {"wall_s": 1440.0, "resumed": False, "wall_s_first_complete": 1440.0}
+    write_json(result, {"figure": 1} | first)
+    again = wall_times(result, 0.5, fresh=False)  # a resume or a summary: its own seconds, the first kept
+    assert again == {"wall_s": 0.5, "resumed": True, "wall_s_first_complete": 1440.0}

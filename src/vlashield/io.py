@@ -25,6 +25,7 @@ __all__ = [
     "read_jsonl",
     "read_metrics",
     "update_metrics",
+    "wall_times",
     "write_json",
     "write_jsonl",
 ]
@@ -131,3 +132,15 @@ def read_metrics(run: str | os.PathLike, key: str, made_by: str) -> Any:
     if key not in metrics:
         raise ValueError(f"{path} has no {key!r} yet: run `{made_by}` on this run folder first")
     return metrics[key]
+
+
+def wall_times(result: str | os.PathLike, seconds: float, fresh: bool) -> dict[str, Any]:
+    """The wall-time fields of a benchmark's result file ``result``: ``wall_s``, this call's seconds;
+    ``resumed``, whether the call found earlier work to go on from or only summarised it (``not fresh``);
+    ``wall_s_first_complete``, the seconds of the first call that did the whole job from nothing, kept
+    from the file already there (a resumed call does not overwrite it; None until such a call ran)."""
+    path = Path(result)
+    first = read_json(path).get("wall_s_first_complete") if path.exists() else None
+    if first is None and fresh:
+        first = round(seconds, 1)
+    return {"wall_s": round(seconds, 1), "resumed": not fresh, "wall_s_first_complete": first}
