@@ -11,7 +11,7 @@ episode per task). Targets (issue 12): fitting subspace + conceptors + flow with
 conceptor residual's norm at least 10x both controls' (reported as the ratio per seed, per-sample and
 noise-free). The oracle-trigger rescue test is not run here: the quick preset's test split holds one or
 two failed action- or joint-noise episodes, too few for a rate; run ``vla-shield rescue-test`` on a larger
-collection (README, docs/correction.md).
+collection (docs/results.md, docs/correction.md).
 """
 
 from __future__ import annotations

@@ -158,7 +158,7 @@ def libero_smolvla(tmp_path_factory):
 @libero
 @pytest.mark.lerobot
 def test_the_readme_commands_run_on_libero(libero_smolvla, tmp_path):
-    """README "Shielding SmolVLA on LIBERO", command by command, on one LIBERO task."""
+    """docs/lerobot.md's commands (README's quick start among them), one by one, on one LIBERO task."""
     import json
 
     from vlashield.cli.main import main
@@ -193,7 +193,7 @@ def test_the_readme_commands_run_on_libero(libero_smolvla, tmp_path):
     rows = {(r["task"], r["perturbation"]): r for r in report["rows"]}
     assert rows[("all", "nominal")]["n"] == 2 and rows[("all", "action_noise")]["n"] == 2
     assert all(0.0 <= r["shield_sr"] <= 1.0 and 0.0 <= r["base_sr"] <= 1.0 for r in rows.values())
-    # view rectification on LIBERO (the README's command): the shifted wrist camera is turned back
+    # view rectification on LIBERO (docs/lerobot.md's command): the shifted wrist camera is turned back
     view, viewed = str(tmp_path / "view"), str(tmp_path / "eval_view")
     fit = ["view-shield", "--shield", f"{tuning}/shield", "--policy", libero_smolvla]
     fit += ["--tasks", "libero_goal/1"]  # the wrist camera is turned back by default: it rides the hand

@@ -6,7 +6,7 @@ and run through a shared temporal CNN (kernel 3, dilations 1, 2, 4 over the wind
 window's last step is the site's token. The L site tokens, plus a layer embedding, go through
 cross-layer self-attention; a learned query attends over them to give the fused vector, projected to
 the embedding z_t (``z_dim``, 256 by default). With ``time_input`` (past the paper; off by default, as chosen
-on validation: README) the episode step t enters too: Fourier features of t / ``time_scale`` are
+on validation: docs/results.md) the episode step t enters too: Fourier features of t / ``time_scale`` are
 embedded and added to the fused vector before z_t, since whether failure is within H steps depends on
 how much of the episode is left (a stalled episode's point of no return comes late).
 Three outputs branch from z_t:

@@ -23,7 +23,7 @@ __all__ = ["LEROBOT_RANGE", "require_lerobot"]
 
 LEROBOT_RANGE = SpecifierSet(">=0.4.4,<0.7")
 INSTALL_HINT = (
-    "install it with `pip install 'vla-shield[lerobot]'` (README: 'Shielding SmolVLA on LIBERO' says how on "
+    "install it with `pip install 'vla-shield[lerobot]'` (docs/lerobot.md says how on "
     "Python 3.11 with a CPU torch)"
 )
 _torchvision_schemas: list[Any] = []  # keeps the torch.library fragment alive (it unregisters when freed)

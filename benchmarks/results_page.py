@@ -1,0 +1,156 @@
+"""README's headline tables, rendered from the stored results (never copied by hand).
+
+    python benchmarks/results_page.py            # rewrite the tables in README.md
+    python benchmarks/results_page.py --check    # exit 1 if README.md differs from what the JSON renders
+
+Each table sits in README.md between ``<!-- results:NAME -->`` and ``<!-- /results:NAME -->``.
+
+- ``closed_loop``: the quick demo's shield (``paper+view``: the paper-faithful shield with view
+  rectification) against the policy alone, per perturbation family, **pooled over every seed block it
+  was evaluated on** (the blocks are samples, not candidates; :data:`BLOCKS`), with the per-block Delta SR
+  beside the pooled one. Pooling adds the paired counts (both succeed, shield only = rescues, base only =
+  harms, neither); the interval is Newcombe's paired score interval and p the exact McNemar test
+  (``vlashield.stats``), as for a single block.
+- ``risk_head``: the risk head's time-matched AUC on pre-failure steps against the baselines given the
+  same inputs and tuning, on both test sets, over the three training seeds (``risk_quality*.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from vlashield.stats import mcnemar_exact, paired_difference_interval
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+README = ROOT / "README.md"
+
+# (results file, seed block, how its per-family "all tasks" rows are read): every block on which the
+# quick demo's paper+view shield (shield id 1e07d5718c58c62c where the file records it) was evaluated
+BLOCKS = (
+    ("view_rectification_blur.json", 6_400_000, lambda d: d["arms"]["view"]),
+    (
+        "view_rectification_onset_families.json",
+        6_800_000,
+        lambda d: {r["perturbation"]: r for r in d["rows_without_onset"] if r["task"] == "all"},
+    ),
+)
+FAMILIES = ("nominal", "action_noise", "joint_noise", "image_blur", "camera_shift")
+REMEDY = {
+    "image_blur": "view rectifier: deblurring",
+    "camera_shift": "view rectifier: the wrist camera turned back",
+}
+
+
+def counts(row: dict) -> dict[str, int]:
+    """A closed-loop row's paired counts."""
+    n, rescues, harms = int(row["n"]), int(row["rescues"]), int(row["harms"])
+    both = round(row["base_sr"] * n) - harms
+    return {"both": both, "rescues": rescues, "harms": harms, "neither": n - both - rescues - harms}
+
+
+def pooled(rows: list[dict]) -> dict:
+    """The pooled figures of several blocks' rows of one family."""
+    c = {k: sum(counts(r)[k] for r in rows) for k in ("both", "rescues", "harms", "neither")}
+    n = sum(c.values())
+    low, high = paired_difference_interval(c["both"], c["rescues"], c["harms"], c["neither"])
+    return {"n": n, "base_sr": (c["both"] + c["harms"]) / n, "shield_sr": (c["both"] + c["rescues"]) / n,
+            "delta": (c["rescues"] - c["harms"]) / n, "ci": (low, high), "rescues": c["rescues"],
+            "harms": c["harms"], "p": mcnemar_exact(c["rescues"], c["harms"]),
+            "rectified": sum(int(r.get("rectified") or 0) for r in rows)}  # fmt: skip
+
+
+def _signed(x: float) -> str:
+    return f"{x:+.2f}".replace("-", "−")
+
+
+def closed_loop_table() -> str:
+    blocks = [(name, seed, read(json.loads((RESULTS / name).read_text()))) for name, seed, read in BLOCKS]
+    lines = [
+        "| family | pairs | blocks pooled | base SR | shield SR | Delta SR [95%] | rescues / harms | p | "
+        "per block | remedy responsible |",
+        "|---|---:|---|---:|---:|---|---|---:|---|---|",
+    ]
+    for family in FAMILIES:
+        found = [(seed, rows[family]) for _, seed, rows in blocks if family in rows]
+        p = pooled([row for _, row in found])
+        per_block = ", ".join(f"{_signed(row['delta_sr'])} ({seed / 1e6:g}M)" for seed, row in found)
+        significant = p["ci"][0] > 0 or p["ci"][1] < 0
+        remedy = REMEDY.get(family, "-") if significant and p["rectified"] else "- (no change)"
+        lines.append(
+            f"| {family} | {p['n']} | {len(found)} | {p['base_sr']:.2f} | {p['shield_sr']:.2f} | "
+            f"{_signed(p['delta'])} [{_signed(p['ci'][0])}, {_signed(p['ci'][1])}] | {p['rescues']} / "
+            f"{p['harms']} | {p['p']:.1g} | {per_block} | {remedy} |"
+        )
+    sources = ", ".join(f"`benchmarks/results/{name}`" for name, _, _ in BLOCKS)
+    return "\n".join([*lines, "", f"Rendered by `python benchmarks/results_page.py` from {sources}."])
+
+
+def risk_head_table() -> str:
+    lines = [
+        "| test set | failures | risk head | SAFE-style MLP | SAFE-style LSTM | linear probe | "
+        "(task, variant, step) | clock |",
+        "|---|---:|---|---|---|---|---|---|",
+    ]
+    for name, label in (("risk_quality.json", "first"), ("risk_quality_fresh.json", "fresh")):
+        d = json.loads((RESULTS / name).read_text())
+        seeds = d["seeds"]
+
+        def spread(get, seeds: list = seeds) -> str:
+            values = [get(s) for s in seeds]
+            return f"{np.mean(values):.3f} ({min(values):.3f}-{max(values):.3f})"
+
+        cells = [spread(lambda s: s["auc_time_matched"]["value"])]
+        cells += [spread(lambda s, b=b: s["baselines"][b]["value"])
+                  for b in ("safe_mlp", "safe_lstm", "linear_probe", "context", "clock")]  # fmt: skip
+        lines.append(
+            f"| {label} ({d['split']['test']} episodes) | {d['test_failures']} | " + " | ".join(cells) + " |"
+        )
+    return "\n".join([
+        *lines, "",
+        "Time-matched AUC on the test split (AUC within episode-step bins, so the clock cannot score: "
+        "`vlashield.risk.metrics.time_matched`), mean over the three risk-head training seeds (range); "
+        "baselines tuned on the same validation split. Rendered by `python benchmarks/results_page.py` from "
+        "`benchmarks/results/risk_quality.json` and `risk_quality_fresh.json`.",
+    ])  # fmt: skip
+
+
+TABLES = {"closed_loop": closed_loop_table, "risk_head": risk_head_table}
+
+
+def render(text: str) -> str:
+    """``text`` with every results block replaced by what the JSON renders now."""
+    for name, table in TABLES.items():
+        pattern = re.compile(rf"(<!-- results:{name} -->\n).*?(\n<!-- /results:{name} -->)", re.S)
+        found = pattern.search(text)
+        if found is None:
+            raise ValueError(f"README.md has no <!-- results:{name} --> block")
+        text = text[: found.end(1)] + table() + text[found.start(2) :]
+    return text
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--check", action="store_true", help="exit 1 where README.md differs")
+    args = parser.parse_args()
+    text = README.read_text()
+    rendered = render(text)
+    if args.check:
+        if rendered != text:
+            print("README.md's results tables differ from benchmarks/results/: rerun this script")
+            return 1
+        return 0
+    README.write_text(rendered)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
