@@ -1,9 +1,11 @@
-"""README's headline tables, rendered from the stored results (never copied by hand).
+"""The tables of README.md and docs/, rendered from the stored results (never copied by hand).
 
-    python benchmarks/results_page.py            # rewrite the tables in README.md
-    python benchmarks/results_page.py --check    # exit 1 if README.md differs from what the JSON renders
+    python benchmarks/results_page.py            # rewrite every table in README.md and docs/*.md
+    python benchmarks/results_page.py --check    # exit 1 where a file differs from what the JSON renders
 
-Each table sits in README.md between ``<!-- results:NAME -->`` and ``<!-- /results:NAME -->``.
+Each table sits between ``<!-- results:NAME [FILE] -->`` and ``<!-- /results:NAME -->`` (FILE: the results
+JSON in ``benchmarks/results/`` it is rendered from, for the tables that take one); README.md must hold
+the ``closed_loop`` and ``risk_head`` tables.
 
 - ``closed_loop``: the quick demo's shield (``paper+view``: the paper-faithful shield with view
   rectification) against the policy alone, per perturbation family, **pooled over every seed block it
@@ -11,6 +13,9 @@ Each table sits in README.md between ``<!-- results:NAME -->`` and ``<!-- /resul
   beside the pooled one. Pooling adds the paired counts (both succeed, shield only = rescues, base only =
   harms, neither); the interval is Newcombe's paired score interval and p the exact McNemar test
   (``vlashield.stats``), as for a single block.
+- ``recovery_rescue FILE``: the oracle-trigger rescue test of corrections learned from recoveries
+  (``benchmarks/recovery_correction.py``): per arm, rescue of failing and harm at safe test points with
+  Wilson intervals, and each correction's exact McNemar p against the random control.
 - ``risk_head``: the risk head's time-matched AUC on pre-failure steps against the baselines given the
   same inputs and tuning, on both test sets, over the three training seeds (``risk_quality*.json``).
 """
@@ -121,34 +126,95 @@ def risk_head_table() -> str:
     ])  # fmt: skip
 
 
-TABLES = {"closed_loop": closed_loop_table, "risk_head": risk_head_table}
+def _rate(entry: dict) -> str:
+    low, high = entry["ci95"]
+    return f"{entry['rate']:.2f} [{low:.2f}, {high:.2f}] ({entry['hits']}/{entry['n']})"
 
 
-def render(text: str) -> str:
+def recovery_rescue_table(name: str) -> str:
+    d = json.loads((RESULTS / name).read_text())
+    rescue, chosen = d["rescue"], d["chosen"]
+
+    def label(arm: str) -> str:
+        base = "residual" if arm.startswith("residual") else arm
+        if arm == "random":
+            return "random direction, the residual's norm"
+        if arm == "expert":
+            return "scripted expert (ceiling)"
+        cfg = chosen[base]
+        rounds = d.get("rounds") or []
+        which = f", DAgger round {arm.rsplit('round', 1)[1]}" if "round" in arm else (
+            f", DAgger round {len(rounds)}" if base == "residual" and rounds else "")  # fmt: skip
+        subspace = ", potent U_k" if cfg.get("potent") else ""
+        bound = ""
+        if base == "residual":  # the bound the chosen candidate ran with (auto: from the site's spread)
+            ran = next(c for c in d["candidates"] if c["config"] == cfg)["max_norm"]
+            bound = ", unbounded" if ran >= 1000 else f", bound {ran:.3g}"
+        return f"{base.replace('_', ' ')} ({cfg['site']}{subspace}{bound}{which})"
+
+    arms = [a for a in rescue if a not in ("failing_points", "safe_points", "failing_episodes", "mcnemar")]
+    arms.sort(key=lambda a: (a == "expert", a == "random", a.startswith("action"), a != "residual", a))
+    lines = [
+        "| arm | rescue (failing points) | harm (safe points) | McNemar p vs random |",
+        "|---|---|---|---:|",
+    ]
+    for arm in arms:
+        harm = _rate(rescue[arm]["harm"]) if "harm" in rescue[arm] else "-"
+        p = rescue["mcnemar"].get(f"{arm} vs random", {}).get("p")
+        lines.append(f"| {label(arm)} | {_rate(rescue[arm]['rescue'])} | {harm} | "
+                     f"{'-' if p is None else f'{p:.2g}'} |")  # fmt: skip
+    points = (f"{rescue['failing_points']} failing test points ({rescue['failing_episodes']} episodes), "
+              f"{rescue['safe_points']} safe; correction on for {d['budget']} steps")  # fmt: skip
+    return "\n".join([*lines, "", f"{points}. Rendered by `python benchmarks/results_page.py` from "
+                       f"`benchmarks/results/{name}` (rows: `{Path(name).stem}_rows.json`)."])  # fmt: skip
+
+
+TABLES = {
+    "closed_loop": closed_loop_table,
+    "risk_head": risk_head_table,
+    "recovery_rescue": recovery_rescue_table,
+}
+REQUIRED = {"README.md": ("closed_loop", "risk_head")}
+MARKER = re.compile(r"(<!-- results:(\w+)(?: ([\w.]+))? -->\n).*?(\n<!-- /results:\2 -->)", re.S)
+
+
+def render(text: str, required: tuple[str, ...] = ()) -> str:
     """``text`` with every results block replaced by what the JSON renders now."""
-    for name, table in TABLES.items():
-        pattern = re.compile(rf"(<!-- results:{name} -->\n).*?(\n<!-- /results:{name} -->)", re.S)
-        found = pattern.search(text)
-        if found is None:
-            raise ValueError(f"README.md has no <!-- results:{name} --> block")
-        text = text[: found.end(1)] + table() + text[found.start(2) :]
-    return text
+    found = {m.group(2) for m in MARKER.finditer(text)}
+    missing = [name for name in required if name not in found]
+    if missing:
+        raise ValueError(f"no <!-- results:{missing[0]} --> block")
+
+    def table(m: re.Match) -> str:
+        name, arg = m.group(2), m.group(3)
+        if name not in TABLES:
+            raise ValueError(f"unknown results table {name!r}; known: {', '.join(TABLES)}")
+        return m.group(1) + (TABLES[name](arg) if arg else TABLES[name]()) + m.group(4)
+
+    return MARKER.sub(table, text)
+
+
+def pages() -> list[Path]:
+    return [README, *sorted((ROOT / "docs").glob("*.md"))]
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--check", action="store_true", help="exit 1 where README.md differs")
+    parser.add_argument("--check", action="store_true", help="exit 1 where a page differs")
     args = parser.parse_args()
-    text = README.read_text()
-    rendered = render(text)
-    if args.check:
+    stale = []
+    for page in pages():
+        text = page.read_text()
+        rendered = render(text, REQUIRED.get(page.name, ()))
         if rendered != text:
-            print("README.md's results tables differ from benchmarks/results/: rerun this script")
-            return 1
-        return 0
-    README.write_text(rendered)
+            stale.append(page.relative_to(ROOT))
+            if not args.check:
+                page.write_text(rendered)
+    if args.check and stale:
+        print(f"{', '.join(map(str, stale))}: tables differ from benchmarks/results/; rerun this script")
+        return 1
     return 0
 
 

@@ -15,14 +15,20 @@ def _page():
     return module
 
 
-def test_the_committed_readme_tables_are_what_the_results_render():
+def test_the_committed_tables_are_what_the_results_render():
     page = _page()
+    for path in page.pages():
+        text = path.read_text()
+        assert page.render(text) == text, (
+            f"{path.name}'s tables differ: run python benchmarks/results_page.py"
+        )
     text = (ROOT / "README.md").read_text()
-    assert page.render(text) == text, "README.md's tables differ: run python benchmarks/results_page.py"
     stale = text.replace("| image_blur | 200 |", "| image_blur | 201 |", 1)
     assert stale != text and page.render(stale) == text  # a hand-edited figure is rendered back
     with pytest.raises(ValueError, match="results:risk_head"):
-        page.render(text.replace("<!-- results:risk_head -->", ""))
+        page.render(text.replace("<!-- results:risk_head -->", ""), page.REQUIRED["README.md"])
+    with pytest.raises(ValueError, match="unknown results table"):
+        page.render("<!-- results:nothing -->\nx\n<!-- /results:nothing -->")
 
 
 def test_blocks_pool_by_their_paired_counts():
