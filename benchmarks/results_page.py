@@ -169,8 +169,38 @@ def recovery_rescue_table(name: str) -> str:
                        f"`benchmarks/results/{name}` (rows: `{Path(name).stem}_rows.json`)."])  # fmt: skip
 
 
+def corruption_suite_table(name: str) -> str:
+    d = json.loads((RESULTS / name).read_text())
+    lines = [
+        "| family | pairs | base SR | rectifier SR | Delta SR [95%] | rescues / harms | "
+        "pairs rectified (kept) | ceiling (clean) | share of headroom |",
+        "|---|---:|---:|---:|---|---|---|---:|---:|",
+    ]
+
+    def order(item: tuple[str, dict]) -> tuple[bool, bool]:  # abstentions, then combinations, last
+        family, r = item
+        return (family.startswith("combined"), not r["rectified"] and family != "nominal")
+
+    for family, r in sorted(d["families"].items(), key=order):
+        kept = ", ".join(f"{k} {v}" for k, v in sorted((r.get("kept") or {}).items())) or "-"
+        ceiling = "-" if r.get("ceiling_sr") is None else f"{r['ceiling_sr']:.2f}"
+        share = "-" if r.get("share_of_headroom") is None else f"{r['share_of_headroom']:.2f}"
+        low, high = r["delta_ci95"]
+        short = family.removesuffix("/continuous")
+        lines.append(
+            f"| {short} | {r['n']} | {r['base_sr']:.2f} | {r['shield_sr']:.2f} | "
+            f"{r['delta_sr']:+.2f} [{low:+.2f}, {high:+.2f}] | {r['rescues']} / {r['harms']} | "
+            f"{r['rectified']} ({kept}) | {ceiling} | {share} |"
+        )
+    first = d["seeds"]["first"]
+    source = f"`benchmarks/results/{name}` (pairs: `corruption_suite_pairs.jsonl`)"
+    note = f"Held-out seeds {first:,}+. Rendered by `python benchmarks/results_page.py` from {source}."
+    return "\n".join([*lines, "", note])
+
+
 TABLES = {
     "closed_loop": closed_loop_table,
+    "corruption_suite": corruption_suite_table,
     "risk_head": risk_head_table,
     "recovery_rescue": recovery_rescue_table,
 }
