@@ -16,6 +16,9 @@ the ``closed_loop`` and ``risk_head`` tables.
 - ``recovery_rescue FILE``: the oracle-trigger rescue test of corrections learned from recoveries
   (``benchmarks/recovery_correction.py``): per arm, rescue of failing and harm at safe test points with
   Wilson intervals, and each correction's exact McNemar p against the random control.
+- ``view_rectification FILE``: a shield with view rectification against the policy alone per family
+  (``benchmarks/view_rectification.py``), with the pooled perturbed families where the file has them and
+  the same shield without the rectifier beside.
 - ``risk_head``: the risk head's time-matched AUC on pre-failure steps against the baselines given the
   same inputs and tuning, on both test sets, over the three training seeds (``risk_quality*.json``).
 """
@@ -198,8 +201,43 @@ def corruption_suite_table(name: str) -> str:
     return "\n".join([*lines, "", note])
 
 
+def _closed_loop_row(label: str, r: dict, bold: bool = False) -> str:
+    low, high = r["delta_ci95"]
+    delta = f"{_signed(r['delta_sr'])} [{_signed(low)}, {_signed(high)}]"
+    if bold:
+        delta = f"**{delta}**"
+    rectified = f"{r['rectified']} / {r['n']}" if r.get("rectified") is not None else "-"
+    calls = "-" if r.get("policy_calls_per_step") is None else f"{r['policy_calls_per_step']:.2f}"
+    return (f"| {label} | {r['n']} | {r['base_sr']:.2f} | {r['shield_sr']:.2f} | {delta} | {r['rescues']} / "
+            f"{r['harms']} | {r['p_value']:.2g} | {rectified} | {r['fpr']:.3f} | {calls} |")  # fmt: skip
+
+
+def view_rectification_table(name: str) -> str:
+    d = json.loads((RESULTS / name).read_text())
+    lines = [
+        "| family | pairs | base SR | shield SR | Delta SR [95%] | rescues / harms | McNemar p | "
+        "pairs rectified | gate FPR | calls / step |",
+        "|---|---:|---:|---:|---|---|---:|---|---:|---:|",
+    ]
+    for family, r in d["arms"]["view"].items():
+        lines.append(_closed_loop_row(family, r, bold=r["delta_ci95"][0] > 0))
+    every = d.get("pooled_perturbed")
+    if every:
+        low, high = every["delta_ci95"]
+        lines.append(f"| all perturbed families | {every['n']} | | | {_signed(every['delta_sr'])} "
+                     f"[{_signed(low)}, {_signed(high)}] | {every['rescues']} / {every['harms']} | "
+                     f"{every['p_value']:.2g} | | | |")  # fmt: skip
+    for family, r in d["arms"].get("shield", {}).items():
+        lines.append(_closed_loop_row(f"{family}, the same shield without the rectifier", r))
+    first = d["seeds"]["first"]
+    source = f"`benchmarks/results/{name}`"
+    note = f"Held-out seeds {first:,}+. Rendered by `python benchmarks/results_page.py` from {source}."
+    return "\n".join([*lines, "", note])
+
+
 TABLES = {
     "closed_loop": closed_loop_table,
+    "view_rectification": view_rectification_table,
     "corruption_suite": corruption_suite_table,
     "risk_head": risk_head_table,
     "recovery_rescue": recovery_rescue_table,
