@@ -235,8 +235,66 @@ def view_rectification_table(name: str) -> str:
     return "\n".join([*lines, "", note])
 
 
+def recovery_candidates_table(name: str) -> str:
+    d = json.loads((RESULTS / name).read_text())
+    lines = [
+        "| kind | site | U_k | k | safe weight | bound | val error at failing points (uncorrected) | "
+        "val change at safe points | best epoch | chosen |",
+        "|---|---|---|---:|---:|---|---|---:|---:|---|",
+    ]
+    chosen = d["chosen"]
+    for c in d["candidates"]:
+        cfg = c["config"]
+        kind = cfg["kind"]
+        residual = kind == "residual"
+        subspace = (
+            ("potent" + f" (rank {c['potent_rank']})" if cfg.get("potent") else "full") if residual else "-"
+        )
+        bound = ("unbounded" if c["max_norm"] >= 1000 else f"{c['max_norm']:.3g}") if residual else "-"
+        picked = {k: v for k, v in chosen[kind].items() if k != "n_components"}
+        mine = {k: v for k, v in cfg.items() if k != "n_components"}
+        k = c.get("n_components", cfg["n_components"])
+        error = f"{c['val_failing_error']:.3f} ({c['val_failing_error_uncorrected']:.3f})"
+        lines.append(
+            f"| {kind.replace('_', ' ')} | {cfg['site']} | {subspace} | {k} | {cfg['safe_weight']:g} | "
+            f"{bound} | {error} | {c['val_safe_change']:.3f} | {c['best_epoch']} | "
+            f"{'yes' if picked == mine else ''} |"
+        )
+    reach = d["reach"]
+    note = (f"First-order reach of the expert's change of the executed actions at the {reach['points']} "
+            f"val recoverable failing points through the chosen residual's site: {reach['site']:.2f}, "
+            f"through its U_k: {reach['U_k']:.2f}. Rendered by `python benchmarks/results_page.py` from "
+            f"`benchmarks/results/{name}`.")  # fmt: skip
+    return "\n".join([*lines, "", note])
+
+
+def recovery_rounds_table(name: str) -> str:
+    d = json.loads((RESULTS / name).read_text())
+    lines = [
+        "| round | points added (train / val) | expert succeeds from them | corrected branches' success "
+        "from the training points (train / val) | retrained: val error (uncorrected) | val change at safe "
+        "points |",
+        "|---:|---|---:|---|---|---:|",
+    ]
+    for r in d["rounds"]:
+        new, branch, val = r["new_points"], r["branch_success"], r["val"]
+        lines.append(
+            f"| {r['round']} | {new['train']} / {new['val']} | {r['expert_success_from_new']:.2f} | "
+            f"{branch.get('train', float('nan')):.2f} / {branch.get('val', float('nan')):.2f} | "
+            f"{val['val_failing_error']:.3f} ({val['val_failing_error_uncorrected']:.3f}) | "
+            f"{val['val_safe_change']:.3f} |"
+        )
+    note = ("Round r's branches run the residual of round r - 1 (round 0: the val choice); its val figures "
+            "are on the val points of the collection and of every round so far, so they grow harder with the "
+            "rounds. Rendered by `python benchmarks/results_page.py` from "
+            f"`benchmarks/results/{name}`.")  # fmt: skip
+    return "\n".join([*lines, "", note])
+
+
 TABLES = {
     "closed_loop": closed_loop_table,
+    "recovery_candidates": recovery_candidates_table,
+    "recovery_rounds": recovery_rounds_table,
     "view_rectification": view_rectification_table,
     "corruption_suite": corruption_suite_table,
     "risk_head": risk_head_table,
