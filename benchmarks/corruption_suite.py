@@ -46,7 +46,7 @@ from vlashield.config import config_to_dict
 from vlashield.envs.perturbations import CORRUPTION_VARIANTS
 from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.evaluation.closed_loop import PAIRS, ClosedLoopConfig, closed_loop_rows, evaluate_shield
-from vlashield.io import read_jsonl, wall_times, write_json, write_jsonl
+from vlashield.io import code_version, read_jsonl, wall_times, write_json, write_jsonl
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.view import ViewRectifier, fit_summary, fit_view
 from vlashield.shield import load_shield, with_view
@@ -215,6 +215,7 @@ def main() -> None:
         "never_worse": never_worse,
         "targets": targets,
         **wall_times(args.result, time.time() - started, fresh),
+        "code": code_version(),
     }
     write_json(Path(args.result), result)
     print(targets)

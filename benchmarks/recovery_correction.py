@@ -60,7 +60,7 @@ from vlashield.correction.phase2 import rescue_table
 from vlashield.correction.potent import reachable_share
 from vlashield.correction.recovery import RecoveryConfig, RecoveryData, collect_recovery
 from vlashield.correction.recovery_rescue import recovery_rescue
-from vlashield.io import read_json, wall_times, write_json
+from vlashield.io import code_version, read_json, wall_times, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rollout.dataset import RolloutDataset
 
@@ -177,7 +177,8 @@ def main() -> None:
     }  # fmt: skip
     print(f"reach of the expert's change at val failing points: {result['reach']}", flush=True)
     if args.train_only:
-        write_json(Path(args.result), result | wall_times(args.result, time.time() - started, fresh))
+        timing = wall_times(args.result, time.time() - started, fresh) | {"code": code_version()}
+        write_json(Path(args.result), result | timing)
         return
     corrections = {"residual": chosen["residual"][1], "action_head": chosen["action_head"][1]}
     rounds, parts = [], [data]
@@ -201,7 +202,7 @@ def main() -> None:
     summary = recovery_rescue(RecoveryData(out / "test_points"), test_dataset, policy, corrections, rows_path,
                               budget=args.budget, progress=printer("test points", 5))  # fmt: skip
     print(rescue_table(summary))
-    timing = wall_times(args.result, time.time() - started, fresh)
+    timing = wall_times(args.result, time.time() - started, fresh) | {"code": code_version()}
     write_json(Path(args.result), result | {"rescue": summary} | timing)
 
 

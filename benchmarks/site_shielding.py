@@ -40,7 +40,7 @@ from vlashield import seeds
 from vlashield.envs.perturbations import FAMILIES, VISION_UPSTREAM
 from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
 from vlashield.evaluation.tuning import candidate_configs
-from vlashield.io import wall_times, write_json
+from vlashield.io import code_version, wall_times, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.shield import RouterConfig, build_shield, route_shield, save_shield
@@ -124,6 +124,7 @@ def main() -> None:
             },
         },
         **wall_times(args.result, time.time() - started, fresh),
+        "code": code_version(),
     }
     write_json(Path(args.result), result)
 

@@ -39,7 +39,7 @@ from vlashield.config import config_to_dict
 from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.evaluation.closed_loop import PAIRS, ClosedLoopConfig, evaluate_shield, pairs_row
 from vlashield.evaluation.tuning import choose, summarise
-from vlashield.io import read_jsonl, wall_times, write_json
+from vlashield.io import code_version, read_jsonl, wall_times, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.view import ViewConfig, ViewRectifier, fit_summary, fit_view
 from vlashield.shield import load_shield, with_view
@@ -137,6 +137,7 @@ def main() -> None:
         "mean_fpr_perturbed": float(np.mean([r["fpr"] or 0.0 for r in perturbed])),
         "mean_fpr_any_perturbed": float(np.mean([r["fpr_any"] or 0.0 for r in perturbed])),
         **wall_times(args.result, time.time() - started, fresh),
+        "code": code_version(),
     }
     result["targets"] = {
         "camera_shift_delta_ge_0.05": arms["view"]["camera_shift"]["delta_sr"] >= 0.05,

@@ -174,3 +174,11 @@ def test_a_resumed_benchmark_keeps_the_wall_time_of_its_first_complete_run(tmp_p
     write_json(result, {"figure": 1} | first)
     again = wall_times(result, 0.5, fresh=False)  # a resume or a summary: its own seconds, the first kept
     assert again == {"wall_s": 0.5, "resumed": True, "wall_s_first_complete": 1440.0}
+
+
+def test_a_result_names_the_code_it_was_measured_with():
+    from vlashield.io import code_version
+
+    code = code_version()
+    assert code["version"] and (code["commit"] is None or len(code["commit"]) == 40)
+    assert (code["dirty"] is None) == (code["commit"] is None)

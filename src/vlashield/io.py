@@ -20,6 +20,7 @@ __all__ = [
     "append_jsonl",
     "atomic_write_bytes",
     "atomic_write_text",
+    "code_version",
     "json_ready",
     "read_json",
     "read_jsonl",
@@ -144,3 +145,25 @@ def wall_times(result: str | os.PathLike, seconds: float, fresh: bool) -> dict[s
     if first is None and fresh:
         first = round(seconds, 1)
     return {"wall_s": round(seconds, 1), "resumed": not fresh, "wall_s_first_complete": first}
+
+
+def code_version() -> dict[str, Any]:
+    """The code a result was measured with: ``commit`` (git HEAD of the checkout the package runs from,
+    None outside one) and ``dirty`` (uncommitted changes under ``src/`` or ``benchmarks/``), and the
+    package version."""
+    import subprocess
+
+    from vlashield import __version__
+
+    root = Path(__file__).resolve().parents[2]
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    dirty = None if commit is None else bool(git("status", "--porcelain", "--", "src", "benchmarks"))
+    return {"version": __version__, "commit": commit, "dirty": dirty}
