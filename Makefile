@@ -44,7 +44,7 @@ demo: $(STAMP)
 	$(BIN)/vla-shield demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -rs $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 # the suite without the tests marked slow (end-to-end runs, kill-and-resume): under 3 minutes
 test-fast: $(STAMP)
