@@ -79,6 +79,16 @@ def recovery(tmp_path_factory, tiny_run, tiny_policy_dir):
 
 
 @pytest.mark.slow
+def _recoverable(out):
+    """The tiny run's recovery points with every point called recoverable (its expert rescues nothing)."""
+    from vlashield.correction.recovery import RecoveryData
+
+    data = RecoveryData(out)
+    for row in data.rows:
+        row["expert_success"] = True
+    return data
+
+
 def test_recovery_data_records_the_policy_and_the_expert_at_the_replayed_state(recovery):
     from vlashield.correction.recovery import RecoveryData, collect_recovery
     from vlashield.policies.scripted import ScriptedExpert
@@ -113,12 +123,9 @@ def test_recovery_data_records_the_policy_and_the_expert_at_the_replayed_state(r
 @pytest.mark.slow
 def test_a_residual_trained_through_the_policy_moves_its_chunk_towards_the_expert(recovery, tmp_path):
     from vlashield.correction.behaviour import BehaviourConfig, RecoveryCorrection, train_correction
-    from vlashield.correction.recovery import RecoveryData
 
     _, policy, out, _, _ = recovery
-    data = RecoveryData(out)
-    for row in data.rows:  # the tiny policy's expert rescues nothing; call every point recoverable
-        row["expert_success"] = True
+    data = _recoverable(out)
     cams = policy.observation.cameras
     for kind in ("residual", "action_head"):
         bcfg = BehaviourConfig(kind=kind, site="expert.layer.5", n_components=4, hidden=32, max_epochs=30,
@@ -153,9 +160,7 @@ def test_the_rescue_test_branches_every_arm_and_resumes(recovery, tmp_path):
     from vlashield.correction.recovery_rescue import recovery_rescue
 
     ds, policy, out, _, _ = recovery
-    data = RecoveryData(out)
-    for row in data.rows:
-        row["expert_success"] = True
+    data = _recoverable(out)
     bcfg = BehaviourConfig(site="expert.layer.5", n_components=4, hidden=16, max_epochs=2)
     model, _ = train_correction(data, policy, bcfg)
     model.save_pretrained(tmp_path / "c")
@@ -245,9 +250,7 @@ def test_a_dagger_round_records_the_corrected_branch_states_and_resumes(recovery
     from vlashield.rollout.replay import replay_stored
 
     ds, policy, out, _, _ = recovery
-    data = RecoveryData(out)
-    for row in data.rows:
-        row["expert_success"] = True
+    data = _recoverable(out)
 
     def weights_hash():
         weights = b"".join(p.detach().numpy().tobytes() for p in policy.model.parameters())
