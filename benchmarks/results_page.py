@@ -19,6 +19,8 @@ the ``closed_loop`` and ``risk_head`` tables.
 - ``view_rectification FILE``: a shield with view rectification against the policy alone per family
   (``benchmarks/view_rectification.py``), with the pooled perturbed families where the file has them and
   the same shield without the rectifier beside.
+- ``policy_eval``: the shipped policy's success per task and family with Wilson intervals
+  (``vla-shield policy eval``: ``policy_eval_nominal50.json`` and ``policy_eval_families10.json``).
 - ``risk_head``: the risk head's time-matched AUC on pre-failure steps against the baselines given the
   same inputs and tuning, on both test sets, over the three training seeds (``risk_quality*.json``).
 """
@@ -291,8 +293,31 @@ def recovery_rounds_table(name: str) -> str:
     return "\n".join([*lines, "", note])
 
 
+def policy_eval_table() -> str:
+    nominal = json.loads((RESULTS / "policy_eval_nominal50.json").read_text())
+    families = json.loads((RESULTS / "policy_eval_families10.json").read_text())
+    columns = [("nominal", nominal)] + [(f, families) for f in families["config"]["families"]]
+    header = " | ".join(f"{f} ({d['config']['episodes']})" for f, d in columns)
+    lines = [f"| task | {header} |", "|---|" + "---|" * len(columns)]
+    tasks = nominal["config"]["tasks"]
+    for task in tasks:
+        cells = []
+        for family, d in columns:
+            r = d[family][task]
+            cells.append(f"{r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    means = [f"{np.mean([d[f][t]['success_rate'] for t in tasks]):.2f}" for f, d in columns]
+    lines.append("| mean | " + " | ".join(means) + " |")
+    note = (
+        "Seeds from 500,000 (`vla-shield policy eval`). Rendered by `python benchmarks/results_page.py` "
+        "from `benchmarks/results/policy_eval_nominal50.json` and `policy_eval_families10.json`."
+    )
+    return "\n".join([*lines, "", note])
+
+
 TABLES = {
     "closed_loop": closed_loop_table,
+    "policy_eval": policy_eval_table,
     "recovery_candidates": recovery_candidates_table,
     "recovery_rounds": recovery_rounds_table,
     "view_rectification": view_rectification_table,
