@@ -201,15 +201,9 @@ def _pad(shift: torch.Tensor, length: int) -> torch.Tensor:
     return torch.cat([shift, shift.new_zeros(shift.shape[0], length - shift.shape[1], shift.shape[2])], 1)
 
 
-def _observation(data: RecoveryData, policy: SitePolicy, i: int) -> dict[str, Any]:
-    """Point i's observation as the policy read it."""
-    return {"images": dict(zip(policy.observation.cameras, data.arrays["images"][i])),
-            "state": data.arrays["state"][i], "instruction": data.rows[i]["instruction"]}  # fmt: skip
-
-
 def _encoded(data: RecoveryData, policy: SitePolicy, rows: np.ndarray) -> dict[str, torch.Tensor]:
     """The ChunkDecoder's per-observation tensors of ``rows``, concatenated (computed once, no grad)."""
-    parts = [policy.encode(_observation(data, policy, i)) for i in rows]
+    parts = [policy.encode(data.observation(i, policy.observation.cameras)) for i in rows]
     return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 
@@ -220,9 +214,8 @@ def site_jacobians(data: RecoveryData, policy: SitePolicy, site: str, rows: np.n
     saved, out = policy.get_state(), []
     try:
         for i in rows:
-            r = data.rows[i]
-            policy.set_state({"queue": [], "seed": int(r["seed"]), "step": int(r["step"])})
-            out.append(policy.chunk_jacobian(_observation(data, policy, i), site))
+            policy.set_state(data.policy_state(i))
+            out.append(policy.chunk_jacobian(data.observation(i, policy.observation.cameras), site))
     finally:
         policy.set_state(saved)
     return out

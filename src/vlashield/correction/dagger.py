@@ -16,7 +16,6 @@ resumes.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -46,7 +45,6 @@ def collect_dagger(
 ) -> dict[str, Any]:
     """Record round ``round_index`` into the store at ``out`` (module doc; resumes); returns the new
     points per split and the corrected branches' success from the source's failing points."""
-    from vlashield.rollout.episode import EpisodeEnvs
     from vlashield.rollout.replay import use_replay_threads
 
     use_replay_threads()
@@ -63,11 +61,10 @@ def collect_dagger(
         if f"{r['episode']}@{r['step']}" not in outcomes:
             by_episode.setdefault(r["episode"], {})[int(r["step"])] = r
     stored = {(r["episode"], r["origin"], r["step"]) for r in store.episodes}
-    recorder = Recorder(policy, source.sites)
-    by_id, envs = {e["id"]: e for e in dataset.episodes}, EpisodeEnvs(policy)
+    recorder, by_id = Recorder(policy, source.sites), {e["id"]: e for e in dataset.episodes}
 
-    def at(env, obs, t: int, snapshot, state, by_step: dict[int, dict]) -> None:
-        p, e = by_step[t], by_id[by_step[t]["episode"]]
+    def at(env, obs, p: dict, snapshot, state) -> None:
+        e, t = by_id[p["episode"]], int(p["step"])
         found: list[tuple[dict, dict]] = []
 
         def record(o: dict[str, Any]) -> None:
@@ -87,10 +84,7 @@ def collect_dagger(
         if progress is not None:
             progress(len(outcomes), len(sources))
 
-    for episode_id, by_step in by_episode.items():
-        replay_points(
-            dataset, envs, policy, by_id[episode_id], set(by_step), functools.partial(at, by_step=by_step)
-        )
+    replay_points(dataset, policy, by_episode, at)
     rows = store.episodes
     return {
         "round": round_index,

@@ -25,7 +25,6 @@ arrays of length 1), appended point by point: a killed run resumes where it stop
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -123,6 +122,16 @@ class RecoveryData:
         joined.arrays = {k: np.concatenate([p.arrays[k] for p in parts]) for k in parts[0].arrays}
         return joined
 
+    def observation(self, i: int, cameras: tuple[str, ...]) -> dict[str, Any]:
+        """Point i's observation as the policy read it (``cameras``: its cameras, in the stored order)."""
+        images = dict(zip(cameras, self.arrays["images"][i], strict=True))
+        state, instruction = self.arrays["state"][i], self.rows[i]["instruction"]
+        return {"images": images, "state": state, "instruction": instruction}
+
+    def policy_state(self, i: int) -> dict[str, Any]:
+        """The policy state (``SitePolicy.set_state``) that draws point i's chunk at its stored noise."""
+        return {"queue": [], "seed": int(self.rows[i]["seed"]), "step": int(self.rows[i]["step"])}
+
     def select(self, split: str, kind: str | None = None) -> np.ndarray:
         """Indices of the points of ``split`` (and ``kind``)."""
         return np.asarray(
@@ -132,31 +141,34 @@ class RecoveryData:
 
 def replay_points(
     dataset: RolloutDataset,
-    envs: Any,
     policy: SitePolicy,
-    e: dict[str, Any],
-    steps: set[int],
-    at: Callable[[Any, dict[str, Any], int, Any, dict[str, Any]], None],
+    points: dict[str, dict[int, dict[str, Any]]],
+    at: Callable[[Any, dict[str, Any], dict[str, Any], Any, dict[str, Any]], None],
 ) -> None:
-    """Replay episode ``e`` from its seed (``envs``: an :class:`~vlashield.rollout.episode.EpisodeEnvs`)
-    and call ``at(env, obs, t, snapshot, policy_state)`` before the action of each step t in ``steps``;
-    ``at`` may step the simulator and the policy from there (restoring them from the snapshot and the
-    state between branches): both are put back before the replay goes on."""
+    """Replay each episode of ``points`` (episode id -> {step: point}) from its seed and call
+    ``at(env, obs, point, snapshot, policy_state)`` before the action of each point's step; ``at`` may step
+    the simulator and the policy from there (restoring them from the snapshot and the state between
+    branches): both are put back before the replay goes on."""
+    from vlashield.rollout.episode import EpisodeEnvs
     from vlashield.rollout.replay import replay_stored
 
-    env = envs(e["task"], e["variant"])
-    policy.reset(int(e["seed"]))
+    by_id, envs = {e["id"]: e for e in dataset.episodes}, EpisodeEnvs(policy)
+    for episode_id, by_step in points.items():
+        e = by_id[episode_id]
+        env = envs(e["task"], e["variant"])
+        policy.reset(int(e["seed"]))
 
-    def visit(t: int, obs: dict[str, Any]) -> dict[str, Any] | None:
-        if t not in steps:
-            return None
-        snapshot, state = env.snapshot(), policy.get_state()
-        at(env, obs, t, snapshot, state)
-        restored = env.restore(snapshot)
-        policy.set_state(state)
-        return restored
+        def visit(t: int, obs: dict[str, Any], env=env, by_step=by_step) -> dict[str, Any] | None:
+            if t not in by_step:
+                return None
+            snapshot, state = env.snapshot(), policy.get_state()
+            at(env, obs, by_step[t], snapshot, state)
+            restored = env.restore(snapshot)
+            policy.set_state(state)
+            return restored
 
-    replay_stored(env, policy.select_action, e, dataset.episode_steps(e, "action"), max(steps) + 1, visit)
+        stored = dataset.episode_steps(e, "action")
+        replay_stored(env, policy.select_action, e, stored, max(by_step) + 1, visit)
 
 
 def point_row(e: dict[str, Any], split: str, t: int, kind: str, rescued: bool | None,
@@ -224,7 +236,6 @@ def collect_recovery(
     """Record every restore point of ``cfg.splits`` into the store at ``out`` (module doc; resumes);
     returns counts per split and kind and the expert's success from the failing points."""
     from vlashield.rollout.collect import CHUNK_NOISE
-    from vlashield.rollout.episode import EpisodeEnvs
     from vlashield.rollout.replay import use_replay_threads
 
     cfg = cfg or RecoveryConfig()
@@ -249,30 +260,22 @@ def collect_recovery(
     for split in cfg.splits:
         for p in recovery_points(dataset.split_episodes(split), horizon, policy.n_action_steps, cfg):
             points.append(p | {"split": split})
-    recorder, envs = Recorder(policy, sites), EpisodeEnvs(policy)
-    by_episode: dict[str, list[dict[str, Any]]] = {}
+    todo: dict[str, dict[int, dict[str, Any]]] = {}
     for p in points:
-        by_episode.setdefault(p["episode"]["id"], []).append(p)
-    count = sum((p["episode"]["id"], p["step"]) in done for p in points)
+        if (p["episode"]["id"], p["step"]) not in done:
+            todo.setdefault(p["episode"]["id"], {})[p["step"]] = p
+    recorder, count = Recorder(policy, sites), len(points) - sum(len(steps) for steps in todo.values())
 
-    def at(env, obs: dict[str, Any], t: int, snapshot, _state, by_step: dict[int, dict]) -> None:
+    def at(env, obs: dict[str, Any], point: dict[str, Any], snapshot, _state) -> None:
         nonlocal count
-        point = by_step[t]
-        e = point["episode"]
-        if (e["id"], t) in done:
-            return
+        e, t = point["episode"], point["step"]
         arrays, rescued = recorder.record(env, obs, e, point["kind"], snapshot)
         store.append(arrays, point_row(e, point["split"], t, point["kind"], rescued, obs["instruction"]))
         count += 1
         if progress is not None:
             progress(count, len(points))
 
-    for pts in by_episode.values():
-        by_step = {p["step"]: p for p in pts}
-        if any((pts[0]["episode"]["id"], t) not in done for t in by_step):
-            replay_points(
-                dataset, envs, policy, pts[0]["episode"], set(by_step), functools.partial(at, by_step=by_step)
-            )
+    replay_points(dataset, policy, todo, at)
     return recovery_summary(store.episodes)
 
 

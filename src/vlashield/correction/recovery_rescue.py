@@ -19,16 +19,14 @@ every point (``rows``), and a rerun with the same arms and budget resumes.
 
 from __future__ import annotations
 
-import functools
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from vlashield.correction.behaviour import RecoveryCorrection
 from vlashield.correction.recovery import RecoveryData, replay_points
-from vlashield.correction.rescue import rate_entry
-from vlashield.io import write_json
+from vlashield.correction.rescue import arm_rates
+from vlashield.io import read_json, write_json
 from vlashield.policies.base import SitePolicy
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.stats import mcnemar_exact
@@ -72,7 +70,6 @@ def recovery_rescue(
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Run every arm at every point of ``points`` (module doc); returns the summary."""
-    from vlashield.rollout.episode import EpisodeEnvs
     from vlashield.rollout.replay import use_replay_threads
 
     use_replay_threads()
@@ -80,7 +77,7 @@ def recovery_rescue(
     made_with = {"arms": arms, "budget": budget, "seed": seed, "points": points.path.name,
                  "corrections": {k: c.meta.get("figures") for k, c in corrections.items()}}  # fmt: skip
     rows_path = Path(rows_path)
-    saved = json.loads(rows_path.read_text()) if rows_path.exists() else {}
+    saved = read_json(rows_path) if rows_path.exists() else {}
     rows = saved.get("rows", []) if saved.get("config") == made_with else []
     done = {(r["episode"], r["step"]) for r in rows}
     todo: dict[str, dict[int, dict]] = {}
@@ -88,8 +85,7 @@ def recovery_rescue(
         if (r["episode"], r["step"]) not in done:
             todo.setdefault(r["episode"], {})[int(r["step"])] = r
 
-    def at(env, obs, t: int, snapshot, state, by_step: dict[int, dict]) -> None:
-        p = by_step[t]
+    def at(env, obs, p: dict, snapshot, state) -> None:
         row = {k: p[k] for k in ("episode", "task", "family", "failure_type", "step", "kind")}
         row |= {"bare": p["kind"] == "safe", "expert": p["expert_success"]}
         for arm in arms:
@@ -101,11 +97,7 @@ def recovery_rescue(
         if progress is not None:
             progress(len(rows), len(points.rows))
 
-    by_id, envs = {e["id"]: e for e in dataset.episodes}, EpisodeEnvs(policy)
-    for episode_id, by_step in todo.items():
-        replay_points(
-            dataset, envs, policy, by_id[episode_id], set(by_step), functools.partial(at, by_step=by_step)
-        )
+    replay_points(dataset, policy, todo, at)
     return rescue_summary(rows, arms)
 
 
@@ -117,17 +109,7 @@ def rescue_summary(rows: list[dict[str, Any]], arms: list[str]) -> dict[str, Any
     out: dict[str, Any] = {"failing_points": len(failing), "safe_points": len(safe),
                            "failing_episodes": len({r["episode"] for r in failing})}  # fmt: skip
     for arm in (*arms, "expert"):
-        entry: dict[str, Any] = {"rescue": rate_entry(sum(bool(r[arm]) for r in failing), len(failing))}
-        if arm != "expert":
-            entry["harm"] = rate_entry(sum(not r[arm] for r in safe), len(safe))
-        for key in ("family", "failure_type"):
-            entry[f"rescue_by_{key}"] = {
-                g: rate_entry(
-                    sum(bool(r[arm]) for r in failing if r[key] == g), sum(r[key] == g for r in failing)
-                )
-                for g in sorted({r[key] for r in failing})
-            }
-        out[arm] = entry
+        out[arm] = arm_rates(failing, safe, arm, ("family", "failure_type"))
     out["mcnemar"] = {
         f"{a} vs {b}": {
             "a_only": (n_a := sum(bool(r[a]) and not r[b] for r in failing)),

@@ -49,7 +49,7 @@ from vlashield.risk.monitor import RiskMonitor
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.stats import wilson_interval
 
-__all__ = ["RescueConfig", "rate_entry", "rescue_points", "rescue_summary", "run_rescue"]
+__all__ = ["RescueConfig", "arm_rates", "rate_entry", "rescue_points", "rescue_summary", "run_rescue"]
 
 ROWS = "rescue_rows.json"
 
@@ -194,17 +194,22 @@ def rescue_summary(rows: list[dict[str, Any]], roles: tuple[str, ...]) -> dict[s
     kept = [r for r in rows if r["bare_success"]]
     out: dict[str, Any] = {"failed_points": len(failed), "successful_points": len(kept)}
     for role in (*roles, "expert"):
-        entry = {"rescue": rate_entry(sum(r[role] for r in failed), len(failed))}
-        if role != "expert":
-            entry["harm"] = rate_entry(sum(not r[role] for r in kept), len(kept))
-        for key in ("failure_type", "family", "point"):
-            groups = sorted({r[key] for r in failed})
-            entry[f"rescue_by_{key}"] = {
-                g: rate_entry(sum(r[role] for r in failed if r[key] == g), sum(r[key] == g for r in failed))
-                for g in groups
-            }
-        out[role] = entry
+        out[role] = arm_rates(failed, kept, role, ("failure_type", "family", "point"))
     return out
+
+
+def arm_rates(failed: list[dict], kept: list[dict], arm: str, keys: tuple[str, ...]) -> dict[str, Any]:
+    """One arm's rescue among the ``failed`` rows, its harm among the ``kept`` ones (none for the expert,
+    which only takes over failing states) and its rescue by each of ``keys`` (row fields)."""
+    entry = {"rescue": rate_entry(sum(bool(r[arm]) for r in failed), len(failed))}
+    if arm != "expert":
+        entry["harm"] = rate_entry(sum(not r[arm] for r in kept), len(kept))
+    for key in keys:
+        entry[f"rescue_by_{key}"] = {
+            g: rate_entry(sum(bool(r[arm]) for r in failed if r[key] == g), sum(r[key] == g for r in failed))
+            for g in sorted({r[key] for r in failed})
+        }
+    return entry
 
 
 def run_rescue(
