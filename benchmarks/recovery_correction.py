@@ -187,7 +187,8 @@ def main() -> None:
         summary = collect_dagger(data, dataset, policy, previous, out / f"dagger{r}", r, args.budget,
                                  printer(f"round {r} branches", 5))  # fmt: skip
         parts.append(RecoveryData(out / f"dagger{r}"))
-        model, figures = train_correction(RecoveryData.union(parts), policy, previous.config)
+        joined = RecoveryData.union(parts)
+        model, figures = train_correction(joined, policy, previous.config)
         report(model.config, figures, f"round {r}: ")
         model.save_pretrained(out / f"corrections_round{r}")
         corrections[f"residual_round{r - 1}"] = previous
@@ -195,7 +196,7 @@ def main() -> None:
         rounds.append(summary | {"val": {k: v for k, v in figures.items() if k != "history"}})
     if rounds:
         head_cfg = chosen["action_head"][1].config
-        corrections["action_head"], figures = train_correction(RecoveryData.union(parts), policy, head_cfg)
+        corrections["action_head"], figures = train_correction(joined, policy, head_cfg)
         report(head_cfg, figures, "action head on the rounds' union: ")
     result["rounds"] = rounds
     rows_path = Path(args.result).with_name(Path(args.result).stem + "_rows.json")

@@ -34,15 +34,21 @@ def test_recovery_points_lie_on_chunk_boundaries_in_the_failing_window():
     assert recovery_points(episodes, 30, 4, cfg) == points  # seeded
 
 
-def test_the_chunk_decoder_computes_the_chunk_the_policy_acts_on_with_and_without_a_delta(
-    tiny_policy_dir, make_env
-):
+def _tiny_policy_at_push(tiny_policy_dir, make_env, seed):
+    """The tiny policy reset to ``seed`` and the first observation of push at that seed."""
     from vlashield.policies.factory import load_policy
 
     policy = load_policy(tiny_policy_dir)
     env = make_env("push", image_size=policy.observation.image_size, cameras=policy.observation.cameras)
-    obs, _ = env.reset(3)
-    policy.reset(3)
+    obs, _ = env.reset(seed)
+    policy.reset(seed)
+    return policy, obs
+
+
+def test_the_chunk_decoder_computes_the_chunk_the_policy_acts_on_with_and_without_a_delta(
+    tiny_policy_dir, make_env
+):
+    policy, obs = _tiny_policy_at_push(tiny_policy_dir, make_env, 3)
     site = "expert.layer.2"
     delta = torch.randn(policy.sites[site].width) * 0.5
     for d in (None, delta):
@@ -137,10 +143,9 @@ def test_a_residual_trained_through_the_policy_moves_its_chunk_towards_the_exper
         # at a training point, acting with the loaded correction (the run-time path) is closer to the
         # expert's executed actions than the policy's own chunk
         i = int(data.select("train")[0])
-        obs = {"images": dict(zip(cams, data.arrays["images"][i])), "state": data.arrays["state"][i],
-               "instruction": data.rows[i]["instruction"]}  # fmt: skip
+        obs = data.observation(i, cams)
         policy.reset(int(data.rows[i]["seed"]))
-        policy.set_state({"queue": [], "seed": int(data.rows[i]["seed"]), "step": int(data.rows[i]["step"])})
+        policy.set_state(data.policy_state(i))
         chunk, norm = loaded.chunk(policy, obs, data.rows[i]["task"])
         expert, k = data.arrays["expert_chunk"][i], policy.n_action_steps
         corrected, own = (
@@ -214,12 +219,7 @@ def test_a_potent_restricted_subspace_lies_in_its_span_and_reach_is_measured_to_
 def test_the_training_gradient_through_the_frozen_expert_matches_finite_differences(
     tiny_policy_dir, make_env
 ):
-    from vlashield.policies.factory import load_policy
-
-    policy = load_policy(tiny_policy_dir)
-    env = make_env("push", image_size=policy.observation.image_size, cameras=policy.observation.cameras)
-    obs, _ = env.reset(5)
-    policy.reset(5)
+    policy, obs = _tiny_policy_at_push(tiny_policy_dir, make_env, 5)
     site, width = "expert.layer.2", policy.sites["expert.layer.2"].width
     enc, noise = policy.encode(obs), policy.noise()
     weights = torch.randn(*policy.chunk_shape)
@@ -260,10 +260,8 @@ def test_a_dagger_round_records_the_corrected_branch_states_and_resumes(recovery
     zero, _ = train_correction(data, policy, BehaviourConfig(site="expert.layer.5", n_components=4,
                                                              hidden=16, max_epochs=1, lr=0.0))  # fmt: skip
     i = int(data.select("train")[0])
-    cams = policy.observation.cameras
-    obs = {"images": dict(zip(cams, data.arrays["images"][i])), "state": data.arrays["state"][i],
-           "instruction": data.rows[i]["instruction"]}  # fmt: skip
-    policy.set_state({"queue": [], "seed": int(data.rows[i]["seed"]), "step": int(data.rows[i]["step"])})
+    obs = data.observation(i, policy.observation.cameras)
+    policy.set_state(data.policy_state(i))
     chunk, norm = zero.chunk(policy, obs, data.rows[i]["task"])
     assert norm == 0.0 and np.array_equal(chunk, policy.predict_action_chunk(obs)[0])  # bit-identical
     model, _ = train_correction(data, policy, BehaviourConfig(site="expert.layer.5", n_components=4,
