@@ -80,6 +80,11 @@ def _signed(x: float) -> str:
     return f"{x:+.2f}".replace("-", "−")
 
 
+def _delta(delta: float, interval) -> str:
+    """A Delta SR with its 95% interval: ``+0.22 [+0.15, +0.29]``."""
+    return f"{_signed(delta)} [{_signed(interval[0])}, {_signed(interval[1])}]"
+
+
 def closed_loop_table() -> str:
     blocks = [(name, seed, read(json.loads((RESULTS / name).read_text()))) for name, seed, read in BLOCKS]
     lines = [
@@ -95,7 +100,7 @@ def closed_loop_table() -> str:
         remedy = REMEDY.get(family, "-") if significant and p["rectified"] else "- (no change)"
         lines.append(
             f"| {family} | {p['n']} | {len(found)} | {p['base_sr']:.2f} | {p['shield_sr']:.2f} | "
-            f"{_signed(p['delta'])} [{_signed(p['ci'][0])}, {_signed(p['ci'][1])}] | {p['rescues']} / "
+            f"{_delta(p['delta'], p['ci'])} | {p['rescues']} / "
             f"{p['harms']} | {p['p']:.1g} | {per_block} | {remedy} |"
         )
     sources = ", ".join(f"`benchmarks/results/{name}`" for name, _, _ in BLOCKS)
@@ -190,11 +195,10 @@ def corruption_suite_table(name: str) -> str:
         kept = ", ".join(f"{k} {v}" for k, v in sorted((r.get("kept") or {}).items())) or "-"
         ceiling = "-" if r.get("ceiling_sr") is None else f"{r['ceiling_sr']:.2f}"
         share = "-" if r.get("share_of_headroom") is None else f"{r['share_of_headroom']:.2f}"
-        low, high = r["delta_ci95"]
         short = family.removesuffix("/continuous")
         lines.append(
             f"| {short} | {r['n']} | {r['base_sr']:.2f} | {r['shield_sr']:.2f} | "
-            f"{r['delta_sr']:+.2f} [{low:+.2f}, {high:+.2f}] | {r['rescues']} / {r['harms']} | "
+            f"{_delta(r['delta_sr'], r['delta_ci95'])} | {r['rescues']} / {r['harms']} | "
             f"{r['rectified']} ({kept}) | {ceiling} | {share} |"
         )
     first = d["seeds"]["first"]
@@ -204,8 +208,7 @@ def corruption_suite_table(name: str) -> str:
 
 
 def _closed_loop_row(label: str, r: dict, bold: bool = False) -> str:
-    low, high = r["delta_ci95"]
-    delta = f"{_signed(r['delta_sr'])} [{_signed(low)}, {_signed(high)}]"
+    delta = _delta(r["delta_sr"], r["delta_ci95"])
     if bold:
         delta = f"**{delta}**"
     rectified = f"{r['rectified']} / {r['n']}" if r.get("rectified") is not None else "-"
@@ -225,10 +228,9 @@ def view_rectification_table(name: str) -> str:
         lines.append(_closed_loop_row(family, r, bold=r["delta_ci95"][0] > 0))
     every = d.get("pooled_perturbed")
     if every:
-        low, high = every["delta_ci95"]
-        lines.append(f"| all perturbed families | {every['n']} | | | {_signed(every['delta_sr'])} "
-                     f"[{_signed(low)}, {_signed(high)}] | {every['rescues']} / {every['harms']} | "
-                     f"{every['p_value']:.2g} | | | |")  # fmt: skip
+        delta = _delta(every["delta_sr"], every["delta_ci95"])
+        lines.append(f"| all perturbed families | {every['n']} | | | {delta} | {every['rescues']} / "
+                     f"{every['harms']} | {every['p_value']:.2g} | | | |")  # fmt: skip
     for family, r in d["arms"].get("shield", {}).items():
         lines.append(_closed_loop_row(f"{family}, the same shield without the rectifier", r))
     first = d["seeds"]["first"]
