@@ -148,14 +148,17 @@ def wall_times(result: str | os.PathLike, seconds: float, fresh: bool) -> dict[s
 
 
 def code_version() -> dict[str, Any]:
-    """The code a result was measured with: ``commit`` (git HEAD of the checkout the package runs from,
-    None outside one) and ``dirty`` (uncommitted changes under ``src/`` or ``benchmarks/``), and the
-    package version."""
+    """The code a result was measured with: ``commit`` (git HEAD of the source checkout the package runs
+    from; None for an installed wheel or outside git) and ``dirty`` (uncommitted changes under ``src/`` or
+    ``benchmarks/``), and the package version."""
     import subprocess
 
     from vlashield import __version__
 
-    root = Path(__file__).resolve().parents[2]
+    here = Path(__file__).resolve()
+    root = here.parents[2]
+    if here != root / "src" / "vlashield" / "io.py":  # an installed copy: not the checkout's code
+        return {"version": __version__, "commit": None, "dirty": None}
 
     def git(*args: str) -> str | None:
         try:
