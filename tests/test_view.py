@@ -262,3 +262,63 @@ def test_a_blur_that_begins_mid_episode_is_found_against_the_last_sharp_image_th
     assert view.onset({"cam": blurred(moved, 12.0)}, found, sharp) == {}  # already known
     with pytest.raises(ValueError, match="onset_ratio"):
         ViewConfig(cameras=("cam",), onset_ratio=1.0).validate()
+
+
+def test_fill_gives_the_uncovered_pixels_of_a_turned_back_view_the_reference_s_or_black(scene):
+    image = turned(scene, (0.0, 0.0, 12.0))
+    fixes = rectifier(scene).calibrate("push", {"cam": image})
+    from_reference = rectifier(scene).rectify("push", {"cam": image}, fixes)["cam"]
+    black = rectifier(scene, fill="black").rectify("push", {"cam": image}, fixes)["cam"]
+    _, inside = warp_rotation(
+        torch.from_numpy(image).permute(2, 0, 1).float(), torch.tensor(fixes["cam"].angles, dtype=torch.float32), FOVY
+    )
+    uncovered = ~inside.numpy()
+    assert 0.02 < uncovered.mean() < 0.5  # a 12-degree roll leaves the corners unseen
+    np.testing.assert_array_equal(from_reference[uncovered], scene[uncovered])
+    assert not black[uncovered].any()
+    np.testing.assert_array_equal(black[~uncovered], from_reference[~uncovered])
+    with pytest.raises(ValueError, match="fill must be"):
+        ViewConfig(cameras=("cam",), fill="mirror").validate()
+
+
+class Recorder:
+    """A policy that records the wrist image it is given; computes a chunk every 4 steps."""
+
+    def reset(self, seed=None):
+        self.seen, self.queued = [], 0
+
+    def select_action(self, obs):
+        self.seen.append(obs["images"]["cam"])
+        self.queued = (self.queued - 1) % 4
+        return np.zeros(4)
+
+
+def test_a_rectified_policy_sees_what_calibrate_and_rectify_give_and_finds_a_later_blur(scene, detailed):
+    from vlashield.rectification.policy import RectifiedPolicy
+
+    view = rectifier(scene)
+    image = turned(scene, (0.0, 0.0, 12.0))
+    wrapped = RectifiedPolicy(Recorder(), view)
+    for _ in range(3):
+        wrapped.select_action({"task": "push", "images": {"cam": image}})
+    expected = view.rectify("push", {"cam": image}, view.calibrate("push", {"cam": image}))["cam"]
+    assert all(np.array_equal(seen, expected) for seen in wrapped.policy.seen)
+    assert set(wrapped.trace[0]["view"]) == {"cam"} and wrapped.trace[0]["view_ms"] > 0
+    assert all(e["rectified"] for e in wrapped.trace) and wrapped.rectified
+    wrapped.reset(1)  # a new episode forgets the turn
+    wrapped.select_action({"task": "push", "images": {"cam": scene}})
+    assert wrapped.policy.seen[0] is scene and not wrapped.rectified
+    assert set(wrapped.trace[0]) == {"t", "view", "view_ms"} and wrapped.trace[0]["view"] == {}
+    # a blur from step 4 on, looked for at chunk steps only (every 4th)
+    late = RectifiedPolicy(Recorder(), rectifier(detailed, onset_ratio=0.05))
+    late.reset(0)
+    for t in range(10):
+        late.select_action({"task": "push", "images": {"cam": blurred(detailed, 12.0) if t >= 5 else detailed}})
+    assert [e["t"] for e in late.trace if e.get("view")] == [8]  # the chunk step after the blur began
+    assert not any(e.get("rectified") for e in late.trace[:8]) and late.trace[8]["rectified"]
+    fix = late.episode.fixes["cam"]
+    assert fix.blur is not None and abs(fix.blur.size - 12.0) <= 1.5
+    np.testing.assert_array_equal(late.policy.seen[7], blurred(detailed, 12.0))  # as given until found
+    restored = late.rectifier.restore("push", "cam", blurred(detailed, 12.0), fix)
+    np.testing.assert_array_equal(late.policy.seen[9], restored)
+    assert not np.array_equal(restored, blurred(detailed, 12.0))

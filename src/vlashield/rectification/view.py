@@ -25,7 +25,7 @@ and, on the cameras ``cameras`` (those mounted on a moving body, by default),
    masked squared photometric error: a coarse grid over the three angles at Gaussian blur sigma 4 px, then
    Adam from the ``refine`` best grid points at sigma 4, 2 and 1 px, on images area-downsampled to at most
    ``work_size`` px. Above ``min_degrees`` every image of the episode from that camera is warped back
-   through R; pixels the turned view did not see are filled from the reference.
+   through R; pixels the turned view did not see are filled from the reference (``fill``).
 
 **Every correction must earn its place**: it is kept only when the corrected image is closer to the
 reference than the image it was given, by at least ``min_gain`` of the masked mean squared error (the
@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,6 +80,7 @@ __all__ = [
     "CameraFix",
     "RectifiedImages",
     "ViewConfig",
+    "ViewEpisode",
     "ViewRectifier",
     "fit_summary",
     "fit_view",
@@ -97,7 +99,10 @@ class ViewConfig:
     fit_seed: int = seeds.VIEW_FIT.first
     fit_episodes: int = 12
     mask_std: float = 8.0  # grey levels: reference pixels that vary more across layouts are ignored
-    min_degrees: float = 3.0  # a camera turned by less is left as it is
+    min_degrees: float = 3.0  # a camera turned by less is left as it is (checked: benchmarks/view_probes.py)
+    # the pixels a turned-back (or re-aligned) view did not see: "reference" (the reference's pixels) or
+    # "black" (chosen on probe seeds: benchmarks/view_probes.py)
+    fill: str = "reference"
     grid_degrees: float = 20.0  # the coarse grid spans +- this about each axis (5 points per axis)
     refine: int = 2  # grid points refined by Adam
     iterations: int = 50  # Adam steps per blur level
@@ -138,6 +143,8 @@ class ViewConfig:
             raise ValueError("fit_episodes must be >= 2, refine and iterations >= 1, work_size >= 16 px")
         if self.min_degrees < 0 or self.mask_std <= 0 or self.grid_degrees <= 0:
             raise ValueError("min_degrees must be >= 0, mask_std and grid_degrees > 0")
+        if self.fill not in ("reference", "black"):
+            raise ValueError(f"fill must be 'reference' or 'black', got {self.fill!r}")
         if not 0 <= self.min_sigma < self.max_sigma or not self.wiener_nsrs or min(self.wiener_nsrs) <= 0:
             raise ValueError("need 0 <= min_sigma < max_sigma and wiener_nsrs all > 0")
         unknown = sorted(set(self.blur_kinds) - set(BLUR_KINDS))
@@ -182,6 +189,15 @@ class CameraFix:
         if self.gains:
             out["gains"] = {kind: round(gain, 3) for kind, gain in self.gains}
         return out
+
+
+@dataclass
+class ViewEpisode:
+    """One episode's rectification state (:meth:`ViewRectifier.observe`); a fresh one per episode."""
+
+    fixes: dict[str, CameraFix] | None = None  # cameras found blurred / turned (None: not looked yet)
+    sharp: dict[str, tuple] = dataclasses.field(default_factory=dict)  # camera -> last sharp image, detail
+    aligned: dict[str, float] = dataclasses.field(default_factory=dict)  # camera -> first alignment error
 
 
 def rotation_matrix(angles: torch.Tensor) -> torch.Tensor:
@@ -531,8 +547,7 @@ class ViewRectifier:
 
     def _unknock(self, task: str, camera: str, image: np.ndarray, homography: np.ndarray) -> np.ndarray:
         """``image`` mapped back into the reference's frame through ``homography``, pixels it does not
-        cover from the reference."""
-        ref_img, _ = self._reference(task, camera)
+        cover: ``fill``."""
         size = (image.shape[1], image.shape[0])
         flags = cv2.INTER_LINEAR + cv2.WARP_INVERSE_MAP
         back = cv2.warpPerspective(
@@ -540,7 +555,7 @@ class ViewRectifier:
         )
         inside = cv2.warpPerspective(np.ones(image.shape[:2], np.uint8), homography.astype(np.float32), size,
                                      flags=flags + cv2.INTER_NEAREST - cv2.INTER_LINEAR)  # fmt: skip
-        return np.where(inside[..., None] > 0, back, ref_img)
+        return np.where(inside[..., None] > 0, back, self._fill(task, camera))
 
     def rectify(
         self, task: str, images: Mapping[str, np.ndarray], fixes: Mapping[str, CameraFix]
@@ -551,9 +566,42 @@ class ViewRectifier:
             self._reference(task, camera)
         return RectifiedImages(self, task, images, fixes)
 
+    def observe(
+        self, obs: dict[str, Any], episode: ViewEpisode, chunk_step: bool, entry: dict[str, Any]
+    ) -> dict[str, Any]:
+        """``obs`` as the policy should see it: at the episode's first observation the cameras are
+        calibrated, at a chunk step (``chunk_step``: the policy computes a new chunk now) a blur that began
+        since (``onset_ratio``) and a fixed camera knocked since (``knock_ratio``) are looked for, and the
+        images of every camera with a fix are restored. ``episode`` carries what was found (updated in
+        place); ``entry`` (a trace row) receives ``view_ms`` (the time spent finding fixes), ``view`` (what
+        was found, :meth:`CameraFix.describe`), ``view_abstained`` (what was considered and left out) and
+        ``rectified``."""
+        cfg, task = self.config, obs["task"]
+        started = time.perf_counter()
+        if episode.fixes is None:
+            notes: dict[str, list[str]] = {}
+            episode.fixes = self.calibrate(task, obs["images"], notes)
+            entry["view"] = {c: fix.describe() for c, fix in episode.fixes.items()}
+            if notes:
+                entry["view_abstained"] = notes
+        found: dict[str, CameraFix] = {}
+        if chunk_step and cfg.onset_ratio:  # a blur that began since
+            found.update(self.onset(obs["images"], {**episode.fixes, **found}, episode.sharp))
+        if chunk_step and cfg.knock_ratio:  # a fixed camera knocked since
+            found.update(self.knock(task, obs["images"], {**episode.fixes, **found}, episode.aligned))
+        if found:
+            episode.fixes = {**episode.fixes, **found}
+            entry["view"] = {c: fix.describe() for c, fix in found.items()}
+        if "view" in entry:  # looked at the first step or found something now: charged like a policy call
+            entry["view_ms"] = 1000 * (time.perf_counter() - started)
+        if not episode.fixes:
+            return obs
+        entry["rectified"] = True
+        return {**obs, "images": self.rectify(task, obs["images"], episode.fixes)}
+
     def restore(self, task: str, camera: str, image: np.ndarray, fix: CameraFix) -> np.ndarray:
         """One camera's (S, S, 3) uint8 image with ``fix`` undone: its light, its noise, its blur (unless it
-        holds the detail of a sharp image), then its turn (uncovered pixels from the reference)."""
+        holds the detail of a sharp image), then its turn (uncovered pixels: ``fill``)."""
         if fix.light is not None:
             image = fix.light.undo(image)
         if fix.noise is not None:
@@ -565,14 +613,17 @@ class ViewRectifier:
         return image if fix.homography is None else self._unknock(task, camera, image, fix.homography)
 
     def _turn(self, task: str, camera: str, image: np.ndarray, angles: np.ndarray) -> np.ndarray:
-        """``image`` warped back through the rotation ``angles`` (3,) rad, uncovered pixels from the
-        reference."""
-        ref_img, _ = self._reference(task, camera)
+        """``image`` warped back through the rotation ``angles`` (3,) rad, uncovered pixels: ``fill``."""
         warped, inside = warp_rotation(
             _chw(image), torch.as_tensor(angles, dtype=torch.float32), self.fovy[camera]
         )
         fixed = warped.round().clamp(0, 255).byte().permute(1, 2, 0).numpy()
-        return np.where(inside.numpy()[..., None], fixed, ref_img)
+        return np.where(inside.numpy()[..., None], fixed, self._fill(task, camera))
+
+    def _fill(self, task: str, camera: str) -> np.ndarray:
+        """The (S, S, 3) uint8 image whose pixels stand in for those a warped view did not see."""
+        ref_img, _ = self._reference(task, camera)
+        return ref_img if self.config.fill == "reference" else np.zeros_like(ref_img)
 
     # ---------------------------------------------------------------------------------- persistence
     def save_pretrained(self, folder: str | Path) -> None:

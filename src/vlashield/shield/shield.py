@@ -59,7 +59,7 @@ import torch
 from vlashield.correction.online import ResidualCorrection
 from vlashield.envs.perturbations import ACTION_EXPERT
 from vlashield.policies.base import SitePolicy
-from vlashield.rectification.view import CameraFix, ViewRectifier
+from vlashield.rectification.view import ViewEpisode, ViewRectifier
 from vlashield.risk.model import RiskHead
 from vlashield.risk.monitor import RiskMonitor
 from vlashield.shield.actuators import GRASP_FAILURES, ActuatorConfig, RetryMotion
@@ -216,9 +216,7 @@ class Shield:
         self._last_action: np.ndarray | None = None
         self._engaged = self.config.actuators  # the actuators of the current (or next) engagement
         self._domain = ACTION_EXPERT  # whose correction the residual writes (routing changes it)
-        self._fixes: dict[str, CameraFix] | None = None  # cameras found blurred / turned (None: not looked)
-        self._sharp: dict[str, tuple] = {}  # camera -> its last sharp image and detail (view.onset)
-        self._aligned: dict[str, float] = {}  # camera -> its first chunk's alignment error (view.knock)
+        self._view_episode = ViewEpisode()  # what the view rectifier found this episode
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         started = time.perf_counter()
@@ -305,32 +303,8 @@ class Shield:
         episode never calls the policy again: its images are left as they are."""
         if self.view is None or self.mode in (Mode.HALTED, Mode.HANDOVER):
             return obs
-        if self._fixes is None:  # once per episode, outside the per-step budget (like the policy's calls)
-            started = time.perf_counter()
-            notes: dict[str, list[str]] = {}
-            self._fixes = self.view.calibrate(obs["task"], obs["images"], notes)
-            entry["view_ms"] = 1000 * (time.perf_counter() - started)
-            entry["view"] = {c: fix.describe() for c, fix in self._fixes.items()}
-            if notes:  # what was considered and left out (a model that did not fit, a test failed)
-                entry["view_abstained"] = notes
-        if self.view.config.onset_ratio and not self.policy.queued:  # a blur that began since (chunk steps)
-            started = time.perf_counter()
-            found = self.view.onset(obs["images"], self._fixes, self._sharp)
-            if found:  # its estimate is charged like the calibration's
-                self._fixes = {**self._fixes, **found}
-                entry["view_ms"] = entry.get("view_ms", 0.0) + 1000 * (time.perf_counter() - started)
-                entry["view"] = {c: fix.describe() for c, fix in found.items()}
-        if self.view.config.knock_ratio and not self.policy.queued:  # a fixed camera knocked since
-            started = time.perf_counter()
-            found = self.view.knock(obs["task"], obs["images"], self._fixes, self._aligned)
-            if found:
-                self._fixes = {**self._fixes, **found}
-                entry["view_ms"] = entry.get("view_ms", 0.0) + 1000 * (time.perf_counter() - started)
-                entry["view"] = {c: fix.describe() for c, fix in found.items()}
-        if not self._fixes:
-            return obs
-        entry["rectified"] = True
-        return {**obs, "images": self.view.rectify(obs["task"], obs["images"], self._fixes)}
+        # calibrated once per episode, outside the per-step budget (like the policy's calls)
+        return self.view.observe(obs, self._view_episode, not self.policy.queued, entry)
 
     def _shielded(self, obs: dict[str, Any], entry: dict[str, Any]) -> np.ndarray:
         if self.mode is Mode.HALTED:
