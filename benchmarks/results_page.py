@@ -21,6 +21,13 @@ the ``closed_loop`` and ``risk_head`` tables.
   the same shield without the rectifier beside.
 - ``policy_eval``: the shipped policy's success per task and family with Wilson intervals
   (``vla-shield policy eval``: ``policy_eval_nominal50.json`` and ``policy_eval_families10.json``).
+- ``closed_loop_arms FILE``: the eval-run shield chosen by tune-shield beside the paper-faithful, handover
+  and always-on arms per family (``benchmarks/closed_loop.py``).
+- ``view_probes``: every setting of the view rectifier chosen or checked on probe seeds, its candidates,
+  what each did, the choice and the shipped value (``benchmarks/view_probes.py``); ``view_probe FILE``: one
+  closed-loop probe's arms per task, paired against the policy alone.
+- ``risk_seeds FILE``: Phase 1's figures per risk-head training seed with their targets
+  (``benchmarks/risk_quality.py``); ``risk_runs FILE``: the paper's Table 3 runs A-D.
 - ``risk_head``: the risk head's time-matched AUC on pre-failure steps against the baselines given the
   same inputs and tuning, on both test sets, over the three training seeds (``risk_quality*.json``).
 """
@@ -317,6 +324,211 @@ def policy_eval_table() -> str:
     return "\n".join([*lines, "", note])
 
 
+def _ci(entry: dict, digits: int = 3, signed: bool = False) -> str:
+    """A figure with its 95% interval where it has one: ``0.877 [0.829, 0.914]`` (``signed``: a margin,
+    ``+0.009 [−0.019, +0.040]``)."""
+    value, ci = entry["value"], entry.get("ci95")
+    form = (lambda x: f"{x:+.{digits}f}".replace("-", "−")) if signed else (lambda x: f"{x:.{digits}f}")
+    return form(value) + (f" [{form(ci[0])}, {form(ci[1])}]" if ci else "")
+
+
+def _verdict(target: dict | None) -> str:
+    """A target of risk_quality*.json and whether it was met (with its interval, at every seed)."""
+    if target is None:
+        return ""
+    if target["met"]:
+        return f"{target['target']}: met"
+    if target["point_met_at_every_seed"]:
+        return f"{target['target']}: point met at every seed, **not** with its interval"
+    return f"{target['target']}: **not met**"
+
+
+LEARNED = ("safe_mlp", "safe_lstm", "linear_probe")  # the learned baselines of risk_quality*.json
+
+
+def risk_seeds_table(name: str) -> str:
+    d = json.loads((RESULTS / name).read_text())
+    seeds, targets = d["seeds"], d["targets"]
+
+    def conformal(s: dict) -> str:
+        c = s["conformal"]
+        return "; ".join(f"{c[k]['tpr']:.2f} / {c[k]['fpr']:.2f}"
+                         for k in ("risk_head_conformal", "safe_mlp", "safe_lstm"))  # fmt: skip
+
+    rows = [
+        ("risk head AUC time-matched", lambda s: _ci(s["auc_time_matched"]), "auc_time_matched"),
+        ("risk head AUC pre-failure", lambda s: _ci(s["auc_prefailure"]), None),
+        ("baseline: the episode step alone", lambda s: _ci(s["baselines"]["clock"]), None),
+        ("baseline: (task, variant, step), gradient boosting", lambda s: _ci(s["baselines"]["context"]),
+         None),
+        ("margin over (task, variant, step)", lambda s: _ci(s["margin_over_context"], signed=True),
+         "margin_over_context"),
+        ("SAFE-style MLP / LSTM / linear probe, tuned like the head",
+         lambda s: " / ".join(f"{s['baselines'][b]['value']:.3f}" for b in LEARNED), None),
+        ("margin over the best of them",
+         lambda s: f"{_ci(s['margin_over_best_learned'], signed=True)} ({s['best_learned_baseline']})",
+         "margin_over_best_learned"),
+        ("margin over the linear probe", lambda s: _ci(s["margins"]["linear_probe"], signed=True), None),
+        ("calibration map chosen on val (cross-fitted ECE)", lambda s: s["calibration"]["method"], None),
+        ("ECE after calibration, pre-failure steps", lambda s: _ci(s["ece_after_prefailure"]),
+         "ece_after_prefailure"),
+        ("ECE after calibration, all test steps", lambda s: _ci(s["ece_after_all"]), "ece_after_all"),
+        ("gate chosen on val (delta_high): episode TPR",
+         lambda s: f"{_ci(s['gate_episode_tpr'], 2)} ({s['gate_setting']['delta_high']:g})", None),
+        ("its episode FPR on test (Wilson)", lambda s: _ci(s["gate_episode_fpr"]), "gate_episode_fpr"),
+        ("its median lead before t_f (steps)", lambda s: f"{s['gate_median_lead_steps']['value']:.0f}",
+         "gate_median_lead_steps"),
+        ("mean AUC over failure types (unweighted)", lambda s: f"{s['wauc_types_mean']:.3f}", None),
+        ("TTF Pearson r, pre-failure steps", lambda s: f"{s['ttf_pearson_prefailure']:.2f}", None),
+        ("split conformal band (alpha 0.1), episode TPR / FPR: head; SAFE MLP; SAFE LSTM", conformal, None),
+    ]  # fmt: skip
+    lines = ["| figure | " + " | ".join(f"seed {i}" for i in range(len(seeds))) + " | target |",
+             "|---|" + "---|" * len(seeds) + "---|"]  # fmt: skip
+    for label, cell, target in rows:
+        cells = " | ".join(cell(s) for s in seeds)
+        lines.append(f"| {label} | {cells} | {_verdict(targets.get(target) if target else None)} |")
+    types = ", ".join(f"{t} {v['episodes']}" for t, v in seeds[0]["by_type"].items())
+    note = (f"Test split {d['split']['test']} episodes ({d['test_failures']} failures; by type: {types}), "
+            "pre-failure steps, 95% bootstrap intervals over test episodes (Wilson for episode rates); three "
+            "risk-head training seeds, every choice on validation. Rendered by `python "
+            f"benchmarks/results_page.py` from `benchmarks/results/{name}`.")  # fmt: skip
+    return "\n".join([*lines, "", note])
+
+
+LOSS_NAMES = {"bce": "BCE", "ttf": "TTF", "ntxent": "NT-Xent"}
+
+
+def risk_runs_table(name: str) -> str:
+    d = json.loads((RESULTS / name).read_text())
+    lines = ["| Run | Losses | Inputs | AUC time-matched | AUC pre-failure | AUC all steps | TTF r "
+             "pre-failure | Silhouette |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for run, r in d["table3"].items():
+        inputs = "activations + step" if r["time_input"] else "activations"
+        losses = " + ".join(LOSS_NAMES[x] for x in r["losses"])
+        ttf = f"{r['ttf_pearson_prefailure']:.2f}".replace("-", "−")
+        aucs = f"{r['auc_time_matched']:.3f} | {r['auc_prefailure']:.3f} | {r['auc']:.3f}"
+        lines.append(f"| {run} | {losses} | {inputs} | {aucs} | {ttf} | {_signed(r['silhouette'])} |")
+    note = ("The paper's Table 3 runs, training seed 0, the chosen inputs and loss weights, on the eval "
+            "collection's test split. Rendered by `python benchmarks/results_page.py` from "
+            f"`benchmarks/results/{name}`.")  # fmt: skip
+    return "\n".join([*lines, "", note])
+
+
+def closed_loop_arms_table(name: str) -> str:
+    d = json.loads((RESULTS / name).read_text())
+    arms = {a: {r["perturbation"]: r for r in rows if r["task"] == "all"} for a, rows in d["arms"].items()}
+    chosen = d["tuning"]["chosen"]
+    lines = [
+        f"| family | base SR (pairs) | {chosen} (chosen): Delta SR | rescues / harms | per-step FPR / TPR | "
+        "calls / step (base) | paper-faithful: Delta SR (pairs) | handover ceiling: SR vs base, Delta SR | "
+        f"always-on {chosen.split('@')[0]}: SR vs base, Delta SR (rescues / harms, calls / step) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for family, c in arms["chosen"].items():
+        paper, hand, on = (arms[a][family] for a in ("paper", "handover", "always_on"))
+        lines.append(
+            f"| {family} | {c['base_sr']:.2f} ({c['n']}) | {_delta(c['delta_sr'], c['delta_ci95'])} | "
+            f"{c['rescues']} / {c['harms']} | {c['fpr']:.3f} / {c['tpr']:.2f} | "
+            f"{c['policy_calls_per_step']:.2f} ({c['base_policy_calls_per_step']:.2f}) | "
+            f"{_delta(paper['delta_sr'], paper['delta_ci95'])} ({paper['n']}) | "
+            f"{hand['shield_sr']:.2f} vs {hand['base_sr']:.2f}: "
+            f"{_delta(hand['delta_sr'], hand['delta_ci95'])} | "
+            f"{on['shield_sr']:.2f} vs {on['base_sr']:.2f}: {_signed(on['delta_sr'])} ({on['rescues']} / "
+            f"{on['harms']}, {on['policy_calls_per_step']:.2f}) |"
+        )
+    seeds, pairs = d["evaluation_seeds"], d["evaluation_seeds"]["pairs_per_task_and_family"]
+    note = (f"Held-out seeds {seeds['first']:,}+: the chosen shield on {pairs['chosen']} pairs per task and "
+            f"family, the other arms on the first {pairs['others']}, base arms shared; chosen by "
+            f"tune-shield's rule on tuning seeds {d['tuning']['seeds']['first']:,}+. Rendered by `python "
+            f"benchmarks/results_page.py` from `benchmarks/results/{name}` (`python "
+            "benchmarks/closed_loop.py`).")  # fmt: skip
+    return "\n".join([*lines, "", note])
+
+
+PROBE_FILES = ("fill", "nsr", "onset_step", "min_degrees", "blur_range", "onset_ratio")
+
+
+def _probe(name: str) -> dict:
+    return json.loads((RESULTS / f"view_probe_{name}.json").read_text())
+
+
+def _arm_srs(d: dict) -> str:
+    return "; ".join(f"{arm} {a['sr']:.2f}" for arm, a in d["arms"].items())
+
+
+def view_probes_table() -> str:
+    fill, nsr, onset, turn, blur, ratio = (_probe(n) for n in PROBE_FILES)
+    wrist = min(v["nominal"]["min"] for v in ratio["ratios"].values())
+    blurred = max(v["2"]["max"] for v in ratio["ratios"].values())
+    found = {k: v["finds_grid"] for k, v in blur["max_sigma"].items()}
+    grid = "-".join(f"{g:g}" for g in (min(blur["grid"]), max(blur["grid"])))
+    safe_low = [k for k, v in blur["min_sigma"].items() if v["safe"]]
+    unturned = max(turn["largest_turn"]["nominal"], turn["largest_turn"]["image_blur"])
+
+    def interval(d: dict) -> str:
+        low, high = d["safe_interval"]
+        return f"safe between {low:.3g} and {high:.3g}"
+
+    rows = [
+        ("fill (uncovered pixels of the turned-back wrist view)", fill, _arm_srs(fill), fill["chosen"],
+         fill["shipped"]),
+        ("nsr (the Wiener filter's least noise-to-signal ratio)", nsr, _arm_srs(nsr), f"{nsr['chosen']:g}",
+         f"{nsr['shipped']:g}"),
+        ("onset step of `image_blur/onset*`", onset, _arm_srs(onset), onset["chosen"], onset["shipped"]),
+        ("min_degrees (a turn below it is left alone)", turn,
+         f"largest estimate with no turn {unturned:.2f}°, "
+         f"smallest under camera_shift {turn['smallest_turn']['camera_shift']:.1f}°: {interval(turn)}",
+         f"{turn['chosen']:g}", f"{turn['shipped']:g}"),
+        ("max_sigma / min_sigma (the blur search range, px)", blur,
+         "finds every grid sigma (" + grid + " px) within 1 px: " +
+         ", ".join(f"max {k} {'yes' if v else 'no'}" for k, v in found.items()) +
+         "; min_sigma leaving every nominal image alone and looking at every grid sigma above it: " +
+         ", ".join(safe_low), f"{blur['chosen']['max_sigma']:g} / {blur['chosen']['min_sigma']:g}",
+         f"{blur['shipped']['max_sigma']:g} / {blur['shipped']['min_sigma']:g}"),
+        ("onset_ratio (detail kept, chunk to chunk)", ratio,
+         f"nominal ratios >= {wrist:.3f}, a 2 px blur leaves <= {blurred:.4f}: {interval(ratio)}",
+         f"{ratio['chosen']:g}", f"{ratio['shipped']:g}"),
+    ]  # fmt: skip
+    lines = [
+        "| setting | probe seeds | candidates: what each did | chosen | shipped |",
+        "|---|---|---|---|---|",
+    ]
+    for label, d, outcome, chosen, shipped in rows:
+        lines.append(f"| {label} | {d['seed']:,}+ | {outcome} | {chosen} | {shipped} |")
+    note = (
+        "Closed-loop probes: success rate over the tasks' probe episodes, the policy alone against it behind "
+        "the rectifier alone; open-loop ones: what the rectifier estimates on first images or nominal "
+        "rollouts. "
+        "Rendered by `python benchmarks/results_page.py` from `benchmarks/results/view_probe_*.json` "
+        "(`python benchmarks/view_probes.py`)."
+    )
+    return "\n".join([*lines, "", note])
+
+
+def view_probe_table(name: str) -> str:
+    d = json.loads((RESULTS / name).read_text())
+    tasks = d["tasks"]
+    lines = [
+        "| arm | SR [95%] | "
+        + " | ".join(tasks)
+        + " | Delta SR vs the policy alone [95%] | rescues / harms | "
+        "episodes rectified |",
+        "|---|---|" + "---:|" * len(tasks) + "---|---|---:|",
+    ]
+    for arm, a in d["arms"].items():
+        cells = " | ".join(f"{a['per_task'][t]['sr']:.2f}" for t in tasks)
+        paired = (f"{_delta(a['delta_sr'], a['delta_ci95'])} | {a['rescues']} / {a['harms']}"
+                  if "delta_sr" in a else "- | -")  # fmt: skip
+        sr = f"{a['sr']:.2f} [{a['ci95'][0]:.2f}, {a['ci95'][1]:.2f}]"
+        lines.append(f"| {arm} | {sr} | {cells} | {paired} | {a['rectified']} / {a['n']} |")
+    per_task = d["arms"][next(iter(d["arms"]))]["per_task"][tasks[0]]["n"]
+    what = d["what"][0].upper() + d["what"][1:]
+    note = (f"{what}; probe seeds {d['seed']:,}+, {per_task} episodes per task and arm, the same seeds "
+            f"in every arm. Chosen: {d['chosen']}. Rendered by `python benchmarks/results_page.py` from "
+            f"`benchmarks/results/{name}` (`{d['command']}`).")  # fmt: skip
+    return "\n".join([*lines, "", note])
+
+
 TABLES = {
     "closed_loop": closed_loop_table,
     "policy_eval": policy_eval_table,
@@ -326,6 +538,11 @@ TABLES = {
     "corruption_suite": corruption_suite_table,
     "risk_head": risk_head_table,
     "recovery_rescue": recovery_rescue_table,
+    "view_probes": view_probes_table,
+    "view_probe": view_probe_table,
+    "risk_seeds": risk_seeds_table,
+    "risk_runs": risk_runs_table,
+    "closed_loop_arms": closed_loop_arms_table,
 }
 REQUIRED = {"README.md": ("closed_loop", "risk_head")}
 MARKER = re.compile(r"(<!-- results:(\w+)(?: ([\w.]+))? -->\n).*?(\n<!-- /results:\2 -->)", re.S)

@@ -9,8 +9,8 @@ without view rectification (TUNE/shield, or the candidate the rectifier is added
 (references from nominal first images at seeds 9,000,000+) turns back the wrist camera ``gripperPOV`` and
 deblurs every camera; the corner camera is not turned back, since its change under ``camera_shift`` is an
 orbit whose parallax no homography undoes. These settings were chosen on probe seeds (the turn's camera,
-fill and 3 degree threshold on 8,000,000+, the Wiener filter's noise-to-signal ratio on 8,100,000+), none
-of the seeds below.
+fill and 3 degree threshold on 8,000,000+, the Wiener filter's noise-to-signal ratio on 8,100,000+;
+re-measured by benchmarks/view_probes.py), none of the seeds below.
 
 1. Tuning: the chosen shield + rectifier is evaluated on TUNE's tuning seeds (base arms from its cache)
    and put beside TUNE's candidates under tune-shield's rule (``choose``); the chosen name is recorded.

@@ -269,9 +269,8 @@ def test_fill_gives_the_uncovered_pixels_of_a_turned_back_view_the_reference_s_o
     fixes = rectifier(scene).calibrate("push", {"cam": image})
     from_reference = rectifier(scene).rectify("push", {"cam": image}, fixes)["cam"]
     black = rectifier(scene, fill="black").rectify("push", {"cam": image}, fixes)["cam"]
-    _, inside = warp_rotation(
-        torch.from_numpy(image).permute(2, 0, 1).float(), torch.tensor(fixes["cam"].angles, dtype=torch.float32), FOVY
-    )
+    angles = torch.tensor(fixes["cam"].angles, dtype=torch.float32)
+    _, inside = warp_rotation(torch.from_numpy(image).permute(2, 0, 1).float(), angles, FOVY)
     uncovered = ~inside.numpy()
     assert 0.02 < uncovered.mean() < 0.5  # a 12-degree roll leaves the corners unseen
     np.testing.assert_array_equal(from_reference[uncovered], scene[uncovered])
@@ -313,7 +312,8 @@ def test_a_rectified_policy_sees_what_calibrate_and_rectify_give_and_finds_a_lat
     late = RectifiedPolicy(Recorder(), rectifier(detailed, onset_ratio=0.05))
     late.reset(0)
     for t in range(10):
-        late.select_action({"task": "push", "images": {"cam": blurred(detailed, 12.0) if t >= 5 else detailed}})
+        image = blurred(detailed, 12.0) if t >= 5 else detailed
+        late.select_action({"task": "push", "images": {"cam": image}})
     assert [e["t"] for e in late.trace if e.get("view")] == [8]  # the chunk step after the blur began
     assert not any(e.get("rectified") for e in late.trace[:8]) and late.trace[8]["rectified"]
     fix = late.episode.fixes["cam"]

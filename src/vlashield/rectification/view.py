@@ -111,11 +111,12 @@ class ViewConfig:
     blur_cameras: tuple[str, ...] | None = None
     blur_kinds: tuple[str, ...] = BLUR_KINDS  # the point-spread functions looked for
     min_sigma: float = 2.0  # px: a camera blurred by a PSF of less spread is left as it is
-    max_sigma: float = 16.0  # px: the largest spread looked for
+    max_sigma: float = 16.0  # px: the largest spread looked for (both: benchmarks/view_probes.py)
     min_explained: float = 0.5  # a blur model must explain this share of the mismatch with the reference
     # the Wiener filter's noise-to-signal ratios tried (the one that restores the first image best is kept;
-    # 1e-3 chosen for the Gaussian blur on probe seeds, docs/correction.md; larger ones damp the ringing of
-    # disks and lines, whose transfer functions cross zero)
+    # 1e-3 chosen for the Gaussian blur on probe seeds with sigma given; re-run with sigma estimated the
+    # probe prefers 3e-4 within its noise: benchmarks/view_probes.py, docs/correction.md; larger ones damp
+    # the ringing of disks and lines, whose transfer functions cross zero)
     wiener_nsrs: tuple[float, ...] = (1e-3, 1e-2, 3e-2)
     light: bool = True  # undo a change of light (gain, offset, gamma)
     light_departs: tuple[float, float, float] = (0.1, 10.0, 0.15)  # gain (rel.), offset (grey), gamma (rel.)
