@@ -45,7 +45,13 @@ from vlashield import seeds
 from vlashield.config import config_to_dict
 from vlashield.envs.perturbations import CORRUPTION_VARIANTS
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.evaluation.closed_loop import PAIRS, ClosedLoopConfig, closed_loop_rows, evaluate_shield
+from vlashield.evaluation.closed_loop import (
+    PAIRS,
+    ClosedLoopConfig,
+    closed_loop_rows,
+    evaluate_shield,
+    pair_outcomes,
+)
 from vlashield.io import code_version, read_jsonl, wall_times, write_json, write_jsonl
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.view import ViewRectifier, fit_summary, fit_view
@@ -189,14 +195,8 @@ def main() -> None:
         "camera_shift_ge_0.20": result_families.get("camera_shift", {}).get("delta_sr", 0) >= 0.20,
         "at_least_20_pairs_per_task": all(r["n"] >= 20 * len(tasks) for r in result_families.values()),
     }
-    write_jsonl(
-        Path(args.result).with_name("corruption_suite_pairs.jsonl"),
-        [
-            {"task": p["task"], "family": f, "seed": p["seed"], "base": p["base"]["success"],
-             "shield": p["shield_success"], "rectified": p.get("rectified", False), "view": p.get("view", [])}
-            for f, ps in summary["pairs"].items() for p in ps
-        ],
-    )  # fmt: skip
+    pairs = pair_outcomes([p for ps in summary["pairs"].values() for p in ps])
+    write_jsonl(Path(args.result).with_name("corruption_suite_pairs.jsonl"), pairs)
     view = ViewRectifier.from_pretrained(Path(args.out) / "view" / "shield")
     result = {
         "what": "SHIELD + the view rectifier, paired against the policy alone on held-out seeds; command: "

@@ -21,6 +21,7 @@ the ``closed_loop`` and ``risk_head`` tables.
   the same shield without the rectifier beside.
 - ``policy_eval``: the shipped policy's success per task and family with Wilson intervals
   (``vla-shield policy eval``: ``policy_eval_nominal50.json`` and ``policy_eval_families10.json``).
+- ``env_check FILE``: the scripted expert's success per task and family (``vla-shield env check``).
 - ``closed_loop_arms FILE``: the eval-run shield chosen by tune-shield beside the paper-faithful, handover
   and always-on arms per family (``benchmarks/closed_loop.py``).
 - ``view_probes``: every setting of the view rectifier chosen or checked on probe seeds, its candidates,
@@ -445,6 +446,25 @@ def closed_loop_arms_table(name: str) -> str:
     return "\n".join([*lines, "", note])
 
 
+def env_check_table(name: str) -> str:
+    d = json.loads((RESULTS / name).read_text())
+    success = d["expert_success"]
+    families = [v.split("/")[0] for v in success]
+    columns = [
+        v.removesuffix("/continuous") if families.count(f) == 1 else v for v, f in zip(success, families)
+    ]
+    lines = ["| task | " + " | ".join(columns) + " |", "|---|" + "---:|" * len(columns)]
+    for task in next(iter(success.values())):
+        lines.append(
+            f"| {task} | " + " | ".join(f"{success[v][task]['success_rate']:.2f}" for v in success) + " |"
+        )
+    note = (f"The scripted expert, {d['episodes']} episodes per cell from seed {d['seed']:,} (`vla-shield "
+            f"env check --episodes {d['episodes']} --seed {d['seed']}`). Rendered by `python "
+            f"benchmarks/results_page.py` from `benchmarks/results/{name}` (its `steps_per_s` were measured "
+            "beside other work: speed figures come from `benchmarks/env_speed.py`).")  # fmt: skip
+    return "\n".join([*lines, "", note])
+
+
 PROBE_FILES = ("fill", "nsr", "onset_step", "min_degrees", "blur_range", "onset_ratio")
 
 
@@ -543,6 +563,7 @@ TABLES = {
     "risk_seeds": risk_seeds_table,
     "risk_runs": risk_runs_table,
     "closed_loop_arms": closed_loop_arms_table,
+    "env_check": env_check_table,
 }
 REQUIRED = {"README.md": ("closed_loop", "risk_head")}
 MARKER = re.compile(r"(<!-- results:(\w+)(?: ([\w.]+))? -->\n).*?(\n<!-- /results:\2 -->)", re.S)

@@ -18,7 +18,9 @@ re-measured by benchmarks/view_probes.py), none of the seeds below.
    (the shield + rectifier) on every family; ``shield`` (the shield alone) on image_blur and camera_shift,
    to attribute the difference. Per family: Delta SR with Newcombe's interval, exact McNemar p, rescues /
    harms, the gate's per-step FPR and ``fpr_any`` (view-rectified steps counted as acting), pairs
-   rectified, calls and ms per step. ``benchmarks/results/view_rectification.json``.
+   rectified, calls and ms per step, over tasks and per task. ``benchmarks/results/view_rectification.json``,
+   the pairs behind it (task, family, seed, both arms' outcomes and lengths, what the rectifier kept) in
+   ``view_rectification_pairs.jsonl`` beside it.
 
 Targets (issue 16): vision-upstream Delta SR >= +0.05; over all perturbed families mean Delta SR >= +0.10
 at per-step FPR <= 0.05.
@@ -37,9 +39,15 @@ import numpy as np
 from vlashield import seeds
 from vlashield.config import config_to_dict
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.evaluation.closed_loop import PAIRS, ClosedLoopConfig, evaluate_shield, pairs_row
+from vlashield.evaluation.closed_loop import (
+    PAIRS,
+    ClosedLoopConfig,
+    evaluate_shield,
+    pair_outcomes,
+    pairs_row,
+)
 from vlashield.evaluation.tuning import choose, summarise
-from vlashield.io import code_version, read_jsonl, wall_times, write_json
+from vlashield.io import code_version, read_jsonl, wall_times, write_json, write_jsonl
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.view import ViewConfig, ViewRectifier, fit_summary, fit_view
 from vlashield.shield import load_shield, with_view
@@ -104,6 +112,8 @@ def main() -> None:
     cfg = ClosedLoopConfig(policy=args.policy, tasks=tasks, episodes=args.episodes, seed=args.eval_seed)
     cache = out / "base_pairs.jsonl"
     arms: dict[str, dict[str, dict]] = {}
+    per_task: dict[str, list[dict]] = {}
+    pairs: list[dict] = []
     for arm, shield_dir, families in (
         ("view", view_dir, cfg.families),
         ("shield", Path(args.shield), ("image_blur", "camera_shift")),
@@ -112,6 +122,9 @@ def main() -> None:
             shield_dir, dataclasses.replace(cfg, families=families), out / arm, cache, args.workers, arm
         )
         arms[arm] = {r["perturbation"]: {k: r[k] for k in KEYS} for r in report["rows"] if r["task"] == "all"}
+        per_task[arm] = [{"task": r["task"], "perturbation": r["perturbation"], **{k: r[k] for k in KEYS}}
+                         for r in report["rows"] if r["task"] != "all"]  # fmt: skip
+        pairs += [{"arm": arm, **row} for row in pair_outcomes(read_jsonl(out / arm / PAIRS))]
         print(
             arm,
             json.dumps({f: (r["delta_sr"], r["delta_ci95"], r["rectified"]) for f, r in arms[arm].items()}),
@@ -123,6 +136,8 @@ def main() -> None:
         "all", "perturbed", [p for p in read_jsonl(out / "view" / PAIRS) if p["family"] != "nominal"]
     )
     pooled = {k: pooled_row[k] for k in ("n", "rescues", "harms", "delta_sr", "delta_ci95", "p_value")}
+    pairs_file = Path(args.result).with_name(Path(args.result).stem + "_pairs.jsonl")
+    write_jsonl(pairs_file, pairs)  # every pair behind the rows: task, family, seed, both outcomes
     result = {
         "tuning": {"seeds": tuning["seeds"], "candidate": name, "summary": summaries[name], "chosen": chosen},
         "seeds": {"first": args.eval_seed, "pairs_per_cell": args.episodes, "tasks": list(tasks)},
@@ -132,6 +147,8 @@ def main() -> None:
             "mask_kept": fit_summary(view),
         },
         "arms": arms,
+        "per_task": per_task,
+        "pairs_file": pairs_file.name,
         "mean_delta_perturbed": float(np.mean([r["delta_sr"] for r in perturbed])),
         "pooled_perturbed": pooled,
         "mean_fpr_perturbed": float(np.mean([r["fpr"] or 0.0 for r in perturbed])),

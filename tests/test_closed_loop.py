@@ -9,7 +9,12 @@ import time
 
 import pytest
 
-from vlashield.evaluation.closed_loop import ClosedLoopConfig, closed_loop_markdown, closed_loop_rows
+from vlashield.evaluation.closed_loop import (
+    ClosedLoopConfig,
+    closed_loop_markdown,
+    closed_loop_rows,
+    pair_outcomes,
+)
 from vlashield.io import read_jsonl
 from vlashield.shield.artifact import shield_id
 
@@ -56,6 +61,13 @@ def test_rows_count_rescues_harms_and_per_step_rates():
     assert family["n"] == 5 and family["halts"] == 1
     assert [r["perturbation"] for r in rows if r["task"] == "all"] == ["nominal", "action_noise"]
     assert "| all | action_noise | 5 |" in closed_loop_markdown(rows)
+    # the compact rows a results file keeps: every pair once, its outcomes; a row's counts rebuilt from them
+    kept = pair_outcomes(pairs)
+    assert len(kept) == len(pairs) and kept[0]["task"] == "push" and kept[-1]["task"] == "reach"
+    cell_pairs = [k for k in kept if k["task"] == "push" and k["family"] == "action_noise"]
+    assert sum(k["shield"] and not k["base"] for k in cell_pairs) == cell["rescues"]
+    assert sum(k["base"] and not k["shield"] for k in cell_pairs) == cell["harms"]
+    assert not any(k["rectified"] for k in kept) and kept[0]["shield_length"] == 20
 
 
 def test_a_variant_can_stand_in_for_a_family_with_rows_of_its_own():

@@ -306,6 +306,18 @@ def closed_loop_rows(pairs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+def pair_outcomes(pairs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One compact row per pair, for a results file to keep the pairs behind its figures: task, family,
+    seed, each arm's success and length, whether the view rectifier acted and what it kept."""
+    return [
+        {"task": p["task"], "family": p["family"], "seed": p["seed"], "base": p["base"]["success"],
+         "shield": p["shield_success"], "base_length": p["base"]["length"],
+         "shield_length": p["shield_length"], "rectified": p.get("rectified", False),
+         "view": p.get("view", [])}
+        for p in sorted(pairs, key=lambda p: (p["task"], p["family"], p["seed"]))
+    ]  # fmt: skip
+
+
 def _pct(r: dict[str, Any], key: str) -> str:
     lo, hi = r[key.replace("_sr", "_ci95")]
     return (
