@@ -543,9 +543,13 @@ def view_probe_table(name: str) -> str:
         lines.append(f"| {arm} | {sr} | {cells} | {paired} | {a['rectified']} / {a['n']} |")
     per_task = d["arms"][next(iter(d["arms"]))]["per_task"][tasks[0]]["n"]
     what = d["what"][0].upper() + d["what"][1:]
-    note = (f"{what}; probe seeds {d['seed']:,}+, {per_task} episodes per task and arm, the same seeds "
-            f"in every arm. Chosen: {d['chosen']}. Rendered by `python benchmarks/results_page.py` from "
-            f"`benchmarks/results/{name}` (`{d['command']}`).")  # fmt: skip
+    seeds = "held-out evaluation seeds" if d.get("heldout") else "probe seeds"
+    versus = "".join(f" {d['choice']} against {other}: {_delta(v['delta_sr'], v['delta_ci95'])}, "
+                     f"{v['rescues']} / {v['harms']} episodes, exact McNemar p = {v['p_value']:.2g}."
+                     for other, v in d.get("choice_versus", {}).items())  # fmt: skip
+    note = (f"{what}; {seeds} {d['seed']:,}+, {per_task} episodes per task and arm, the same seeds in "
+            f"every arm. Chosen: {d['chosen']}.{versus} Rendered by `python benchmarks/results_page.py` "
+            f"from `benchmarks/results/{name}` (`{d['command']}`).")  # fmt: skip
     return "\n".join([*lines, "", note])
 
 

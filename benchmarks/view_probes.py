@@ -109,26 +109,46 @@ def arm_summary(rows: list[dict], arm: str, tasks) -> dict[str, Any]:
     out = {**rate([r["success"] for r in mine.values()]),
            "per_task": {t: rate([r["success"] for k, r in mine.items() if k[0] == t]) for t in tasks},
            "rectified": sum(r["rectified"] for r in mine.values())}  # fmt: skip
-    base = {(r["task"], r["seed"]): r["success"] for r in rows if r["arm"] == BARE}
-    if arm != BARE and base:
-        pairs = [(base[k], r["success"]) for k, r in mine.items()]
-        both = sum(b and a for b, a in pairs)
-        rescues, harms = sum(a and not b for b, a in pairs), sum(b and not a for b, a in pairs)
-        out |= {"delta_sr": (rescues - harms) / len(pairs), "rescues": rescues, "harms": harms,
-                "delta_ci95": list(paired_difference_interval(both, rescues, harms,
-                                                              len(pairs) - both - rescues - harms)),
-                "p_value": mcnemar_exact(rescues, harms)}  # fmt: skip
+    if arm != BARE and any(r["arm"] == BARE for r in rows):
+        out |= paired(rows, arm, BARE)
     return out
+
+
+def paired(rows: list[dict], arm: str, against: str) -> dict[str, Any]:
+    """``arm`` against ``against`` over their common (task, seed) episodes: the difference in success
+    rate (Newcombe's paired interval), rescues (only ``arm`` succeeds) / harms, exact McNemar p."""
+    other = {(r["task"], r["seed"]): r["success"] for r in rows if r["arm"] == against}
+    pairs = [
+        (other[k], r["success"]) for r in rows if r["arm"] == arm and (k := (r["task"], r["seed"])) in other
+    ]
+    both = sum(b and a for b, a in pairs)
+    rescues, harms = sum(a and not b for b, a in pairs), sum(b and not a for b, a in pairs)
+    interval = paired_difference_interval(both, rescues, harms, len(pairs) - both - rescues - harms)
+    return {"delta_sr": (rescues - harms) / len(pairs), "rescues": rescues, "harms": harms,
+            "delta_ci95": list(interval), "p_value": mcnemar_exact(rescues, harms)}  # fmt: skip
 
 
 def closed_loop(args, policy, probe, arms, seed, order: Callable[[str, dict], tuple]) -> dict[str, Any]:
     """Run ``arms`` and summarise each; the choice: of the candidate arms (every arm but the policy alone)
-    the one ``order(arm, its summary)`` ranks first (smallest key)."""
+    the one ``order(arm, its summary)`` ranks first (smallest key). With ``--heldout SEED`` only the arms
+    ``--arms`` names (and the policy alone) run, from SEED: a choice re-measured once on held-out seeds."""
+    if args.heldout is not None:
+        unknown = [a for a in args.arms if a not in arms]
+        if unknown or not args.arms:
+            raise SystemExit(
+                f"--heldout needs --arms among {[a for a in arms if a != BARE]}, got {args.arms}"
+            )
+        arms = {a: arms[a] for a in (BARE, *args.arms) if a in arms}
+        probe, seed = f"{probe}_heldout", args.heldout
     rows = episodes(args, policy, probe, arms, seed)
     summary = {arm: arm_summary(rows, arm, args.tasks) for arm in arms}
     candidates = [a for a in arms if a != BARE]
-    return {"arms": summary, "choice": min(candidates, key=lambda a: order(a, summary[a])),
-            "episodes": sorted(rows, key=lambda r: (r["arm"], r["task"], r["seed"]))}  # fmt: skip
+    choice = min(candidates, key=lambda a: order(a, summary[a]))
+    out = {"arms": summary, "choice": choice, "seed": seed, "heldout": args.heldout is not None,
+           "episodes": sorted(rows, key=lambda r: (r["arm"], r["task"], r["seed"]))}  # fmt: skip
+    if args.heldout is not None:  # the choice against each other arm, pair by pair
+        out["choice_versus"] = {other: paired(rows, choice, other) for other in candidates if other != choice}
+    return out
 
 
 def with_config(view: ViewRectifier, config: ViewConfig) -> ViewRectifier:
@@ -144,19 +164,19 @@ def probe_fill(args, policy, view: ViewRectifier) -> dict[str, Any]:
         arms[f"fill {fill}"] = (shift, with_config(view, dataclasses.replace(turn_only, fill=fill)))
     out = closed_loop(args, policy, "fill", arms, PROBE, lambda a, s: (-s["sr"], a != "fill reference"))
     return out | {"candidates": ["reference", "black"], "shipped": ViewConfig.fill,
-                  "chosen": out["choice"].split()[1], "seed": PROBE}  # fmt: skip
+                  "chosen": out["choice"].split()[1]}  # fmt: skip
 
 
 def probe_nsr(args, policy, view: ViewRectifier) -> dict[str, Any]:
     blur = lambda t: make_variant("image_blur", None, t)  # noqa: E731
-    candidates = (3e-4, 1e-3, 1e-2)
+    candidates = (3e-5, 1e-4, 3e-4, 1e-3, 1e-2)  # 3e-5: about the blurred images' own noise floor
     arms: dict[str, tuple] = {BARE: (blur, None)}
     for nsr in candidates:
         arms[f"nsr {nsr:g}"] = (blur, with_config(view, dataclasses.replace(view.config, wiener_nsrs=(nsr,))))
     order = lambda a, s: (-s["sr"], float(a.split()[1]))  # noqa: E731
     out = closed_loop(args, policy, "nsr", arms, PROBE + 100_000, order)
     return out | {"candidates": list(candidates), "shipped": min(ViewConfig.wiener_nsrs),
-                  "chosen": float(out["choice"].split()[1]), "seed": PROBE + 100_000}  # fmt: skip
+                  "chosen": float(out["choice"].split()[1])}  # fmt: skip
 
 
 def probe_onset_step(args, policy, view: ViewRectifier) -> dict[str, Any]:
@@ -169,8 +189,8 @@ def probe_onset_step(args, policy, view: ViewRectifier) -> dict[str, Any]:
     arms = {f"blur from step {s}": (late(s), None) for s in candidates}
     order = lambda a, s: (s["sr"], int(a.split()[-1]))  # noqa: E731
     out = closed_loop(args, policy, "onset_step", arms, PROBE + 500_400, order)
-    return out | {"candidates": list(candidates), "shipped": 20, "chosen": int(out["choice"].split()[-1]),
-                  "seed": PROBE + 500_400}  # fmt: skip
+    return out | {"candidates": list(candidates), "shipped": 20,
+                  "chosen": int(out["choice"].split()[-1])}  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------ open loop
@@ -301,18 +321,24 @@ def main() -> None:
     parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     parser.add_argument("--run", default="runs/view_probes", help="where closed-loop episodes are kept")
     parser.add_argument("--result", default=RESULT, help="results file pattern ({} = the probe)")
+    parser.add_argument("--heldout", type=int, help="re-measure a closed-loop probe's --arms from this seed")
+    parser.add_argument("--arms", default="", help="with --heldout: comma-separated arm names")
     args = parser.parse_args()
     args.tasks = tuple(args.tasks.split(","))
+    args.arms = [a for a in args.arms.split(",") if a]
     torch.set_num_threads(1)  # one thread, like every worker
     cv2.setNumThreads(1)
     policy = load_policy(args.policy)
     view = fit_view(policy, args.tasks)  # the shipped settings; each probe varies one
     failed = []
     for name in args.probes.split(","):
-        started, path = time.time(), Path(args.result.format(name))
-        fresh = not (Path(args.run) / f"{name}.jsonl").exists()
+        stored = name if args.heldout is None else f"{name}_heldout"
+        started, path = time.time(), Path(args.result.format(stored))
+        fresh = not (Path(args.run) / f"{stored}.jsonl").exists()
         result = PROBES[name](args, policy, view)
         command = f"python benchmarks/view_probes.py --probes {name} --episodes {args.episodes}"
+        if args.heldout is not None:
+            command += f" --heldout {args.heldout} --arms '{','.join(args.arms)}'"
         result = {"probe": name, "what": WHAT[name], "command": command, "policy": args.policy,
                   "tasks": list(args.tasks), **result, "code": code_version(),
                   **wall_times(path, time.time() - started, fresh)}  # fmt: skip

@@ -113,11 +113,11 @@ class ViewConfig:
     min_sigma: float = 2.0  # px: a camera blurred by a PSF of less spread is left as it is
     max_sigma: float = 16.0  # px: the largest spread looked for (both: benchmarks/view_probes.py)
     min_explained: float = 0.5  # a blur model must explain this share of the mismatch with the reference
-    # the Wiener filter's noise-to-signal ratios tried (the one that restores the first image best is kept;
-    # 1e-3 chosen for the Gaussian blur on probe seeds with sigma given; re-run with sigma estimated the
-    # probe prefers 3e-4 within its noise: benchmarks/view_probes.py, docs/correction.md; larger ones damp
-    # the ringing of disks and lines, whose transfer functions cross zero)
-    wiener_nsrs: tuple[float, ...] = (1e-3, 1e-2, 3e-2)
+    # the Wiener filter's noise-to-signal ratios tried, none below the image's own (the one that restores
+    # the first image best is kept: the least, for a Gaussian blur); the least chosen on probe seeds
+    # (benchmarks/view_probes.py, docs/correction.md; 1e-3 until the probe was re-run with 40 episodes per
+    # task); larger ones damp the ringing of disks and lines, whose transfer functions cross zero
+    wiener_nsrs: tuple[float, ...] = (3e-5, 1e-2, 3e-2)
     light: bool = True  # undo a change of light (gain, offset, gamma)
     light_departs: tuple[float, float, float] = (0.1, 10.0, 0.15)  # gain (rel.), offset (grey), gamma (rel.)
     min_noise: float = 4.0  # grey levels above the reference's noise level before noise is taken out
