@@ -84,8 +84,8 @@ def pooled(rows: list[dict]) -> dict:
             "rectified": sum(int(r.get("rectified") or 0) for r in rows)}  # fmt: skip
 
 
-def _signed(x: float) -> str:
-    return f"{x:+.2f}".replace("-", "−")
+def _signed(x: float, digits: int = 2) -> str:
+    return f"{x:+.{digits}f}".replace("-", "−")
 
 
 def _delta(delta: float, interval) -> str:
@@ -329,7 +329,7 @@ def _ci(entry: dict, digits: int = 3, signed: bool = False) -> str:
     """A figure with its 95% interval where it has one: ``0.877 [0.829, 0.914]`` (``signed``: a margin,
     ``+0.009 [−0.019, +0.040]``)."""
     value, ci = entry["value"], entry.get("ci95")
-    form = (lambda x: f"{x:+.{digits}f}".replace("-", "−")) if signed else (lambda x: f"{x:.{digits}f}")
+    form = (lambda x: _signed(x, digits)) if signed else (lambda x: f"{x:.{digits}f}")
     return form(value) + (f" [{form(ci[0])}, {form(ci[1])}]" if ci else "")
 
 
@@ -473,7 +473,7 @@ def _probe(name: str) -> dict:
 
 
 def _arm_srs(d: dict) -> str:
-    return "; ".join(f"{arm} {a['sr']:.2f}" for arm, a in d["arms"].items())
+    return "; ".join(f"{arm} {a['success_rate']:.2f}" for arm, a in d["arms"].items())
 
 
 def view_probes_table() -> str:
@@ -536,10 +536,10 @@ def view_probe_table(name: str) -> str:
         "|---|---|" + "---:|" * len(tasks) + "---|---|---:|",
     ]
     for arm, a in d["arms"].items():
-        cells = " | ".join(f"{a['per_task'][t]['sr']:.2f}" for t in tasks)
+        cells = " | ".join(f"{a['per_task'][t]['success_rate']:.2f}" for t in tasks)
         paired = (f"{_delta(a['delta_sr'], a['delta_ci95'])} | {a['rescues']} / {a['harms']}"
                   if "delta_sr" in a else "- | -")  # fmt: skip
-        sr = f"{a['sr']:.2f} [{a['ci95'][0]:.2f}, {a['ci95'][1]:.2f}]"
+        sr = f"{a['success_rate']:.2f} [{a['ci95'][0]:.2f}, {a['ci95'][1]:.2f}]"
         lines.append(f"| {arm} | {sr} | {cells} | {paired} | {a['rectified']} / {a['n']} |")
     per_task = d["arms"][next(iter(d["arms"]))]["per_task"][tasks[0]]["n"]
     what = d["what"][0].upper() + d["what"][1:]

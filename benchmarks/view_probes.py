@@ -61,7 +61,7 @@ from vlashield.rectification.deblur import Blur, detail
 from vlashield.rectification.policy import RectifiedPolicy
 from vlashield.rectification.view import ViewConfig, ViewRectifier, fit_view
 from vlashield.rollout.episode import EpisodeEnvs, observed_env, run_episode
-from vlashield.stats import mcnemar_exact, paired_difference_interval, wilson_interval
+from vlashield.stats import SuccessRate, mcnemar_exact, paired_difference_interval
 
 sys.path.insert(0, str(Path(__file__).parent))
 from perturbation_strengths import GRID  # the benchmark's blur strengths
@@ -98,8 +98,8 @@ def episodes(args, policy, probe: str, arms: dict[str, tuple[Callable, ViewRecti
 
 
 def rate(outcomes: list[bool]) -> dict[str, Any]:
-    n = len(outcomes)
-    return {"sr": sum(outcomes) / n, "ci95": list(wilson_interval(sum(outcomes), n)), "n": n}
+    """The results files' success-rate form (``success_rate``, Wilson ``ci95``, ``n``)."""
+    return SuccessRate(sum(outcomes), len(outcomes)).to_dict()
 
 
 def arm_summary(rows: list[dict], arm: str, tasks) -> dict[str, Any]:
@@ -162,7 +162,9 @@ def probe_fill(args, policy, view: ViewRectifier) -> dict[str, Any]:
     arms: dict[str, tuple] = {BARE: (shift, None)}
     for fill in ("reference", "black"):
         arms[f"fill {fill}"] = (shift, with_config(view, dataclasses.replace(turn_only, fill=fill)))
-    out = closed_loop(args, policy, "fill", arms, PROBE, lambda a, s: (-s["sr"], a != "fill reference"))
+    out = closed_loop(
+        args, policy, "fill", arms, PROBE, lambda a, s: (-s["success_rate"], a != "fill reference")
+    )
     return out | {"candidates": ["reference", "black"], "shipped": ViewConfig.fill,
                   "chosen": out["choice"].split()[1]}  # fmt: skip
 
@@ -173,7 +175,7 @@ def probe_nsr(args, policy, view: ViewRectifier) -> dict[str, Any]:
     arms: dict[str, tuple] = {BARE: (blur, None)}
     for nsr in candidates:
         arms[f"nsr {nsr:g}"] = (blur, with_config(view, dataclasses.replace(view.config, wiener_nsrs=(nsr,))))
-    order = lambda a, s: (-s["sr"], float(a.split()[1]))  # noqa: E731
+    order = lambda a, s: (-s["success_rate"], float(a.split()[1]))  # noqa: E731
     out = closed_loop(args, policy, "nsr", arms, PROBE + 100_000, order)
     return out | {"candidates": list(candidates), "shipped": min(ViewConfig.wiener_nsrs),
                   "chosen": float(out["choice"].split()[1])}  # fmt: skip
@@ -187,7 +189,7 @@ def probe_onset_step(args, policy, view: ViewRectifier) -> dict[str, Any]:
 
     candidates = (20, 30, 50)
     arms = {f"blur from step {s}": (late(s), None) for s in candidates}
-    order = lambda a, s: (s["sr"], int(a.split()[-1]))  # noqa: E731
+    order = lambda a, s: (s["success_rate"], int(a.split()[-1]))  # noqa: E731
     out = closed_loop(args, policy, "onset_step", arms, PROBE + 500_400, order)
     return out | {"candidates": list(candidates), "shipped": 20,
                   "chosen": int(out["choice"].split()[-1])}  # fmt: skip

@@ -113,7 +113,8 @@ def main() -> None:
     cache = out / "base_pairs.jsonl"
     arms: dict[str, dict[str, dict]] = {}
     per_task: dict[str, list[dict]] = {}
-    pairs: list[dict] = []
+    pairs: list[dict] = []  # every arm's pairs in the compact form the results file keeps
+    raw: dict[str, list[dict]] = {}  # each arm's pairs as evaluate_shield stored them
     for arm, shield_dir, families in (
         ("view", view_dir, cfg.families),
         ("shield", Path(args.shield), ("image_blur", "camera_shift")),
@@ -124,7 +125,8 @@ def main() -> None:
         arms[arm] = {r["perturbation"]: {k: r[k] for k in KEYS} for r in report["rows"] if r["task"] == "all"}
         per_task[arm] = [{"task": r["task"], "perturbation": r["perturbation"], **{k: r[k] for k in KEYS}}
                          for r in report["rows"] if r["task"] != "all"]  # fmt: skip
-        pairs += [{"arm": arm, **row} for row in pair_outcomes(read_jsonl(out / arm / PAIRS))]
+        raw[arm] = read_jsonl(out / arm / PAIRS)
+        pairs += [{"arm": arm, **row} for row in pair_outcomes(raw[arm])]
         print(
             arm,
             json.dumps({f: (r["delta_sr"], r["delta_ci95"], r["rectified"]) for f, r in arms[arm].items()}),
@@ -132,9 +134,7 @@ def main() -> None:
     perturbed = [r for f, r in arms["view"].items() if f != "nominal"]
     # the perturbed families' pairs as one paired comparison: with equal pairs per family its Delta SR is
     # the mean of the families'
-    pooled_row = pairs_row(
-        "all", "perturbed", [p for p in read_jsonl(out / "view" / PAIRS) if p["family"] != "nominal"]
-    )
+    pooled_row = pairs_row("all", "perturbed", [p for p in raw["view"] if p["family"] != "nominal"])
     pooled = {k: pooled_row[k] for k in ("n", "rescues", "harms", "delta_sr", "delta_ci95", "p_value")}
     pairs_file = Path(args.result).with_name(Path(args.result).stem + "_pairs.jsonl")
     write_jsonl(pairs_file, pairs)  # every pair behind the rows: task, family, seed, both outcomes

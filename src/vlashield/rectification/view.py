@@ -587,7 +587,7 @@ class ViewRectifier:
                 entry["view_abstained"] = notes
         found: dict[str, CameraFix] = {}
         if chunk_step and cfg.onset_ratio:  # a blur that began since
-            found.update(self.onset(obs["images"], {**episode.fixes, **found}, episode.sharp))
+            found.update(self.onset(obs["images"], episode.fixes, episode.sharp))
         if chunk_step and cfg.knock_ratio:  # a fixed camera knocked since
             found.update(self.knock(task, obs["images"], {**episode.fixes, **found}, episode.aligned))
         if found:
