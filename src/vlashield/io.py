@@ -150,7 +150,7 @@ def wall_times(result: str | os.PathLike, seconds: float, fresh: bool) -> dict[s
 def code_version() -> dict[str, Any]:
     """The code a result was measured with: ``commit`` (git HEAD of the source checkout the package runs
     from; None for an installed wheel or outside git) and ``dirty`` (uncommitted changes under ``src/`` or
-    ``benchmarks/``), and the package version."""
+    ``benchmarks/``, the stored results in ``benchmarks/results/`` aside), and the package version."""
     import subprocess
 
     from vlashield import __version__
@@ -168,5 +168,7 @@ def code_version() -> dict[str, Any]:
         return done.stdout.strip() if done.returncode == 0 else None
 
     commit = git("rev-parse", "HEAD")
-    dirty = None if commit is None else bool(git("status", "--porcelain", "--", "src", "benchmarks"))
+    # stored results are not code: a benchmark writing its JSON must not mark the next one dirty
+    changed = git("status", "--porcelain", "--", "src", "benchmarks", ":(exclude)benchmarks/results")
+    dirty = None if commit is None else bool(changed)
     return {"version": __version__, "commit": commit, "dirty": dirty}
