@@ -56,7 +56,7 @@ test-integration: $(STAMP) test-lerobot
 	$(BIN)/python -m pytest -q -m integration
 
 test-lerobot: $(LEROBOT_STAMP)
-	$(LEROBOT_BIN)/python -m pytest -q -m "lerobot or libero"
+	$(LEROBOT_BIN)/python -m pytest -q -m "lerobot or libero" $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

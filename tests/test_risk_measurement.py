@@ -159,6 +159,25 @@ def test_split_keeps_every_layout_in_one_split(tmp_path):
     assert sorted(len(v) for v in splits.values()) == [10, 10, 20]
 
 
+def test_split_gives_val_and_test_their_share_of_a_tasks_few_successes(tmp_path):
+    """12 layouts, 3 successes, thirds: every split holds one success whatever the shuffle, where a plain
+    shuffle dealt in order would leave val or test without any for some seeds."""
+    from vlashield.rollout.synthetic import write_synthetic_rollouts
+
+    ds = write_synthetic_rollouts(tmp_path / "d", n_episodes=12)
+    for i, e in enumerate(ds.episodes):
+        e["success"] = i in (2, 5, 9)
+    success = {e["id"]: e["success"] for e in ds.episodes}
+    plain_missed = 0
+    for seed in range(20):
+        splits = ds.split((0.34, 0.33, 0.33), seed=seed)
+        assert [sum(success[i] for i in splits[name]) for name in ("train", "val", "test")] == [1, 1, 1]
+        assert sorted(len(v) for v in splits.values()) == [4, 4, 4]
+        shuffled = [ds.episodes[i]["success"] for i in np.random.default_rng(seed).permutation(12)]
+        plain_missed += not (any(shuffled[:4]) and any(shuffled[4:8]))  # test, then val, as dealt
+    assert plain_missed > 0
+
+
 def test_a_fresh_test_view_keeps_train_and_val_and_tests_on_every_fresh_episode(tmp_path):
     from vlashield.risk.data import load_split
     from vlashield.rollout.dataset import RolloutDataset, with_fresh_test

@@ -77,3 +77,17 @@ def test_task_conditioned_thresholds_are_chosen_per_task_on_val(monkeypatch):
     thresholds = tuning.task_thresholds(None, None, ShieldGateConfig(0.5, 0.2, 1), 0.05)
     assert 0.3 < thresholds["a"] <= 0.9  # above the success's risk, low enough to catch the failure
     assert thresholds.get("b", 1.0) > 0.97  # nothing below the success's risk keeps the budget
+
+
+def test_tuning_without_a_gate_chosen_on_val_says_what_to_do(tmp_path):
+    """A Phase 1 run whose val split left no gate setting (too few successes or failures there): tuning
+    refuses, naming the rule and the remedies instead of starting from nothing."""
+    from vlashield.evaluation.tuning import gate_levels
+
+    chosen = {"max_episode_fpr": 0.1, "fpr_rule": "point estimate (val has 0 successes)", "val": None}
+    (tmp_path / "metrics.json").write_text(json.dumps({"gate_chosen_on_val": chosen}))
+    with pytest.raises(
+        ValueError, match=r"val has 0 successes.*val needs both successes and failures"
+    ) as err:
+        gate_levels(tmp_path)
+    assert "--fractions" in str(err.value) and "rerun `vla-shield phase1`" in str(err.value)

@@ -48,7 +48,8 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     split = sub.add_parser(
         "split",
         help="train/val/test split by layout, stored in the dataset",
-        description="Write DIR/splits.json: every layout (task, seed) in one split, stratified by task.",
+        description="Write DIR/splits.json: every layout (task, seed) in one split, stratified by task "
+        "and outcome.",
     )
     split.add_argument("dir")
     split.add_argument("--fractions", default="0.7,0.15,0.15", help="train,val,test")

@@ -37,7 +37,7 @@ from vlashield.config import config_from_dict, config_to_dict, load_artifact, sa
 from vlashield.correction.potent import potent_basis
 from vlashield.correction.recovery import RecoveryData
 from vlashield.correction.subspace import PCASubspace
-from vlashield.policies.base import SitePolicy
+from vlashield.policies.base import SitePolicy, chunk_decoder
 
 __all__ = ["KINDS", "BehaviourConfig", "RecoveryCorrection", "site_jacobians", "train_correction"]
 
@@ -231,6 +231,7 @@ def train_correction(
     correction and its figures (losses, the executed-part error to the expert and to the own chunk on
     val, |delta|)."""
     cfg.validate()
+    decoder = chunk_decoder(policy)  # refuses a policy without one before any work
     if cfg.site not in data.sites:
         raise ValueError(f"{data.path} holds records of {list(data.sites)}, not of {cfg.site!r}")
     if not policy.sites[cfg.site].per_denoise_step:
@@ -269,7 +270,6 @@ def train_correction(
     own = torch.as_tensor(data.arrays["own_chunk"])
     noise = torch.as_tensor(data.arrays["noise"])
     encoded = {s: _encoded(data, policy, rows) for s, rows in (("train", train), ("val", val))}
-    decoder = policy.decoder
 
     def loss_of(rows: np.ndarray, enc: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         def decode(delta):

@@ -94,9 +94,16 @@ def gate_levels(run: str | Path) -> dict[str, ShieldGateConfig]:
     from vlashield.risk.gate import best_at_fpr
 
     run = Path(run)
-    setting = read_metrics(run, "gate_chosen_on_val", "vla-shield sweep-gate")["val"]
+    chosen = read_metrics(run, "gate_chosen_on_val", "vla-shield sweep-gate")
+    setting = chosen["val"]
     if setting is None:
-        raise ValueError(f"{run}: Phase 1 chose no gate setting on val; nothing to start the shield from")
+        raise ValueError(
+            f"{run}: Phase 1 chose no gate setting on val (episode FPR <= {chosen.get('max_episode_fpr')} "
+            f"by the {chosen.get('fpr_rule')}, with failures to detect): val needs both successes and "
+            "failures of the policy, and a setting whose false alarms fit the limit. Collect more episodes "
+            "or give val a larger share (`vla-shield dataset split DATA --fractions TRAIN,VAL,TEST`), rerun "
+            "`vla-shield phase1`, then tune again"
+        )
     sweep = run / "gate_sweep_val.json"
     rows = json.loads(sweep.read_text()) if sweep.exists() else []
     levels, seen = {}, set()

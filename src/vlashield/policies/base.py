@@ -18,7 +18,7 @@ import torch
 from vlashield.envs.actions import ActionSpec
 from vlashield.policies.sites import Capture, Delta, SiteSpec
 
-__all__ = ["ChunkDecoder", "ObservationSpec", "Policy", "SitePolicy"]
+__all__ = ["ChunkDecoder", "ObservationSpec", "Policy", "SitePolicy", "chunk_decoder"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,10 @@ class SitePolicy(Policy, Protocol):
     (:class:`~vlashield.policies.hooked.HookedPolicy` implements it for any torch module)."""
 
     name: str  # what the policy is (e.g. "tinyvla", "smolvla"), recorded in shield folders
+    # chunks for batches of observations with gradients (training a correction through the frozen
+    # policy); None where the policy has none. A plain attribute, so that the protocol's runtime
+    # check (which reads every member) never raises: :func:`chunk_decoder` refuses by name.
+    decoder: ChunkDecoder | None
     n_action_steps: int  # actions of a chunk executed before the next chunk is computed
     chunk_shape: tuple[int, ...]  # (chunk_size, action_dim)
     new_chunk: bool  # did the last select_action compute a new chunk?
@@ -106,12 +110,8 @@ class SitePolicy(Policy, Protocol):
         ...
 
     def encode(self, obs: dict[str, Any]) -> dict[str, torch.Tensor]:
-        """One observation's per-observation tensors of :class:`ChunkDecoder` (no gradient)."""
-        ...
-
-    @property
-    def decoder(self) -> ChunkDecoder:
-        """Chunks for batches of observations with gradients; NotImplementedError where a policy has none."""
+        """One observation's per-observation tensors of :class:`ChunkDecoder` (no gradient); refuses as
+        :func:`chunk_decoder` does where the policy has no decoder."""
         ...
 
     def chunk_jacobian(self, obs: dict[str, Any], site: str) -> np.ndarray:
@@ -125,3 +125,19 @@ class SitePolicy(Policy, Protocol):
     def set_state(self, state: dict[str, Any]) -> None: ...
 
     def fingerprint(self) -> str: ...
+
+
+class _WithDecoder(Protocol):
+    name: str
+    decoder: ChunkDecoder | None
+
+
+def chunk_decoder(policy: _WithDecoder) -> ChunkDecoder:
+    """``policy.decoder``, or a ``NotImplementedError`` naming the policy where it was made without one
+    (a correction trained through the frozen policy needs it)."""
+    if policy.decoder is None:
+        raise NotImplementedError(
+            f"the {policy.name} policy was made without a ChunkDecoder: corrections trained through the "
+            "policy need one (TinyVLA has it)"
+        )
+    return policy.decoder

@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from vlashield.envs.actions import ActionSpec, action_space_for
-from vlashield.policies.base import ChunkDecoder
+from vlashield.policies.base import ChunkDecoder, chunk_decoder
 from vlashield.policies.sites import Capture, Delta, SiteHooks, SiteSpec
 
 __all__ = ["HookedPolicy", "chunk_noise"]
@@ -86,7 +86,7 @@ class HookedPolicy:
         self.n_action_steps = n_action_steps
         self._predict_chunk = predict_chunk
         self._preprocess = preprocess or (lambda obs: obs)
-        self._decoder = decoder
+        self.decoder = decoder  # None: no correction can be trained through this policy
         self.hooks = SiteHooks(model, sites)
         self._queue: deque[np.ndarray] = deque()
         self.seed = 0  # the episode's seed: keys the chunk noise with the step
@@ -145,18 +145,7 @@ class HookedPolicy:
     def encode(self, obs: dict[str, Any]) -> dict[str, torch.Tensor]:
         """The per-observation tensors of :class:`ChunkDecoder` for one environment observation."""
         with torch.no_grad():
-            return self.decoder.encode(self._preprocess(obs))
-
-    @property
-    def decoder(self) -> ChunkDecoder:
-        """How to compute chunks for batches of observations with gradients (training a correction
-        through the frozen policy); a policy made without one says so."""
-        if self._decoder is None:
-            raise NotImplementedError(
-                f"the {self.name} policy was made without a ChunkDecoder: corrections trained through the "
-                "policy need one (TinyVLA has it)"
-            )
-        return self._decoder
+            return chunk_decoder(self).encode(self._preprocess(obs))
 
     def get_state(self) -> dict[str, Any]:
         """Everything a branch needs to act on as this policy would: the action queue (copies), the

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from collections import Counter, defaultdict
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -22,6 +22,25 @@ SPLITS = ("train", "val", "test")
 def episode_id(row: dict[str, Any]) -> str:
     """The stable name of an episode: ``task|variant|seed``."""
     return f"{row['task']}|{row['variant']}|{row['seed']}"
+
+
+T = TypeVar("T")
+
+
+def _outcome_class(episodes: list[dict[str, Any]]) -> int:
+    """A layout's outcome class: 0 no episode succeeded, 1 some did, 2 all did."""
+    wins = sum(bool(e["success"]) for e in episodes)
+    return 2 if wins == len(episodes) else int(wins > 0)
+
+
+def _spread_by_class(items: list[T], classes: list[int]) -> list[T]:
+    """``items`` reordered so that each class is spread evenly along the order: an item's key is its rank
+    within its class plus a half, over the class's size (ties keep the given order; one class: as given)."""
+    sizes, seen, keys = Counter(classes), Counter[int](), []
+    for c in classes:
+        keys.append((seen[c] + 0.5) / sizes[c])
+        seen[c] += 1
+    return [items[i] for i in sorted(range(len(items)), key=keys.__getitem__)]
 
 
 class RolloutDataset:
@@ -127,29 +146,34 @@ class RolloutDataset:
     def split(
         self, fractions: tuple[float, float, float] = (0.7, 0.15, 0.15), seed: int = 0
     ) -> dict[str, list[str]]:
-        """Train/val/test split by layout, stratified by task; saved to ``splits.json``.
+        """Train/val/test split by layout, stratified by task and outcome; saved to ``splits.json``.
 
         The unit is a layout, (task, seed): every episode of a layout (its nominal and perturbed runs,
         where a collection matches them) lands in one split, so no test layout was seen in training.
-        Within a task, layouts are shuffled and dealt to test, then val, until each holds its fraction
-        of the task's episodes; the rest are train."""
+        Within a task, layouts are shuffled, then ordered so that each outcome class (every episode
+        succeeded, none did, some did) is spread evenly along the order (a layout's key is its rank within
+        its class over the class's size), and dealt to test, then val, until each holds its fraction of the
+        task's episodes; the rest are train. So val and test each hold about their fraction of a task's
+        successes and of its failures: Phase 1 chooses its gate on val's successes and failures, and a
+        small collection whose shuffle put every success in train would leave it nothing to choose on."""
         if len(fractions) != 3 or any(f < 0 for f in fractions) or not np.isclose(sum(fractions), 1.0):
             raise ValueError(f"fractions must be three non-negative numbers summing to 1, got {fractions}")
         rng = np.random.default_rng(seed)
-        layouts: dict[str, dict[int, list[str]]] = defaultdict(lambda: defaultdict(list))
+        layouts: dict[str, dict[int, list[dict]]] = defaultdict(lambda: defaultdict(list))
         for e in self.episodes:
-            layouts[e["task"]][int(e["seed"])].append(e["id"])
+            layouts[e["task"]][int(e["seed"])].append(e)
         out: dict[str, list[str]] = {name: [] for name in SPLITS}
         for task in sorted(layouts):
-            groups = [sorted(layouts[task][s]) for s in sorted(layouts[task])]
-            order = rng.permutation(len(groups))
+            groups = [layouts[task][s] for s in sorted(layouts[task])]
+            shuffled = [groups[i] for i in rng.permutation(len(groups))]
+            classes = [_outcome_class(g) for g in shuffled]
             total = sum(len(g) for g in groups)
             wanted = {"test": round(fractions[2] * total), "val": round(fractions[1] * total)}
-            for i in order:
+            for group in _spread_by_class(shuffled, classes):
                 name = next((k for k in ("test", "val") if wanted[k] > 0), "train")
-                out[name] += groups[i]
+                out[name] += sorted(e["id"] for e in group)
                 if name != "train":
-                    wanted[name] -= len(groups[i])
+                    wanted[name] -= len(group)
         write_json(self.path / "splits.json", {"fractions": list(fractions), "seed": seed, **out})
         return out
 
