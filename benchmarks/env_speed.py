@@ -1,9 +1,16 @@
-"""Rendering speed of the embedded benchmark: control steps/s with a camera image every step, with and
-without the fast render settings (no shadows, reflections, multisampling), measured in one run.
+"""Rendering speed of the benchmarks, measured in one run.
 
     python benchmarks/env_speed.py [--image-size 96] [--steps 300] [--out benchmarks/results/env_speed.json]
+    python benchmarks/env_speed.py --env libero [--sizes 96,128,256] [--episodes 4]
 
-Target (issue 2): >= 80 steps/s per core at 96x96 with the fast settings. One process = one core.
+Meta-World: control steps/s with a camera image every step, with and without the fast render settings
+(no shadows, reflections, multisampling); target >= 80 steps/s per core at 96x96 with the fast settings.
+
+LIBERO (``--env libero``, ``benchmarks/results/env_speed_libero.json``): the scripted bowl expert's
+episodes on ``libero_goal/1`` with both cameras rendered every step, the scene rebuilt at every reset
+(robosuite's default, the code before ``reuse_scene``) against the scene reused, alternating episode by
+episode in one process, at each image size: reset, physics and render seconds, episodes per hour of one
+core. Target: episodes per hour at least doubled at the chosen image size. One process = one core.
 """
 
 from __future__ import annotations
@@ -11,21 +18,95 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import time
+
+import numpy as np
 
 from vlashield.envs import DEFAULT_TASKS, GL_BACKEND, EnvConfig
-from vlashield.io import write_json
+from vlashield.io import code_version, write_json
 from vlashield.rollout.check import measure_steps_per_s
+from vlashield.seeds import CHECK
+
+LIBERO_TASK = "libero_goal/1"
+
+
+def libero_episode(env, seed: int) -> dict[str, float]:
+    """One expert episode rendered every step: reset / physics / render seconds, steps, success."""
+    from vlashield.policies.scripted import scripted_expert
+
+    expert = scripted_expert(LIBERO_TASK)
+    start = time.perf_counter()
+    obs, _ = env.reset(seed)
+    expert.reset(seed)
+    times = {"reset_s": time.perf_counter() - start, "physics_s": 0.0, "render_s": 0.0}
+    done, steps, success = False, 0, False
+    while not done:
+        start = time.perf_counter()
+        dict(obs["images"])  # both cameras, as a policy or a recording reads them
+        times["render_s"] += time.perf_counter() - start
+        start = time.perf_counter()
+        obs, _, success, truncated, _ = env.step(expert.select_action(obs))
+        times["physics_s"] += time.perf_counter() - start
+        steps += 1
+        done = success or truncated
+    return times | {"steps": steps, "success": bool(success)}
+
+
+def libero_speed(sizes: list[int], episodes: int) -> dict:
+    """The module doc's LIBERO comparison: per image size, both arms' means and episodes per hour."""
+    from dataclasses import replace
+
+    from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
+
+    suite, _, index = LIBERO_TASK.partition("/")
+    rows = {}
+    for size in sizes:
+        config = LiberoConfig(suite, int(index), image_size=size)
+        envs = {"rebuilt": LiberoTaskEnv(replace(config, reuse_scene=False)), "reused": LiberoTaskEnv(config)}
+        runs: dict[str, list[dict]] = {arm: [] for arm in envs}
+        for k in range(episodes):  # alternating, so that both arms see the same machine load
+            for arm, env in envs.items():
+                runs[arm].append(libero_episode(env, CHECK.first + k))
+        row = {}
+        for arm, eps in runs.items():
+            total = sum(e["reset_s"] + e["physics_s"] + e["render_s"] for e in eps)
+            steps = sum(e["steps"] for e in eps)
+            row[arm] = {
+                "reset_s": float(np.mean([e["reset_s"] for e in eps])),
+                "physics_ms_per_step": 1e3 * sum(e["physics_s"] for e in eps) / steps,
+                "render_ms_per_step": 1e3 * sum(e["render_s"] for e in eps) / steps,
+                "steps_per_episode": steps / len(eps),
+                "success": sum(e["success"] for e in eps) / len(eps),
+                "episodes_per_hour": 3600 * len(eps) / total,
+            }
+        row["ratio"] = row["reused"]["episodes_per_hour"] / row["rebuilt"]["episodes_per_hour"]
+        rows[str(size)] = row
+        print(f"{size:4d} px  rebuilt {row['rebuilt']['episodes_per_hour']:6.0f} /h  "
+              f"reused {row['reused']['episodes_per_hour']:6.0f} /h  x{row['ratio']:.2f}")  # fmt: skip
+        for env in envs.values():
+            env.close()
+    return {"task": LIBERO_TASK, "episodes_per_arm": episodes, "cameras": "agentview, robot0_eye_in_hand",
+            "per_size": rows, "target_ratio": 2.0}  # fmt: skip
 
 
 def main() -> None:
     raw = argparse.RawDescriptionHelpFormatter
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=raw)
+    parser.add_argument("--env", choices=("metaworld", "libero"), default="metaworld")
     parser.add_argument("--image-size", type=int, default=96)
     parser.add_argument("--steps", type=int, default=300, help="timed steps per task with fast settings")
     parser.add_argument("--slow-steps", type=int, default=60, help="timed steps, default settings")
-    parser.add_argument("--out", default="benchmarks/results/env_speed.json")
+    parser.add_argument("--sizes", default="96,128,256", help="LIBERO: image sizes (px)")
+    parser.add_argument("--episodes", type=int, default=4, help="LIBERO: expert episodes per arm and size")
+    parser.add_argument("--out", default=None, help="default benchmarks/results/env_speed[_libero].json")
     args = parser.parse_args()
 
+    if args.env == "libero":
+        result = libero_speed([int(s) for s in args.sizes.split(",")], args.episodes)
+        result |= {"renderer": GL_BACKEND, "machine": platform.processor() or platform.machine(),
+                   "code": code_version()}  # fmt: skip
+        write_json(args.out or "benchmarks/results/env_speed_libero.json", result)
+        return
     rows = {}
     for task in DEFAULT_TASKS:
         fast = measure_steps_per_s(EnvConfig(task=task, image_size=args.image_size), args.steps)
@@ -48,7 +129,7 @@ def main() -> None:
         "meets_target": min(fast_all) >= 80.0,
     }
     print(json.dumps({k: v for k, v in result.items() if k != "per_task"}, indent=2))
-    write_json(args.out, result)
+    write_json(args.out or "benchmarks/results/env_speed.json", result)
 
 
 if __name__ == "__main__":

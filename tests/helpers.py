@@ -70,3 +70,24 @@ def textured_scene(seed: int, coarse_sigma: float, fine_weight: float):
     fine = gaussian_filter(rng.uniform(-1, 1, (96, 96, 3)), (0.8, 0.8, 0))
     image = (coarse - coarse.min()) / np.ptp(coarse) * 135 + 40 + fine_weight * fine
     return np.clip(image, 0, 255).round().astype(np.uint8)
+
+
+def train_killed_then_resumed(monkeypatch, train, kill_after: int):
+    """Run ``train()`` killed right after its step-``kill_after`` checkpoint, then again to its end (the
+    shared loop's resume); returns the second call's result."""
+    import pytest
+
+    from vlashield.training import loop
+
+    real_save = loop.save_checkpoint
+
+    def killed(run, model, opt, step, gen):
+        real_save(run, model, opt, step, gen)
+        if step == kill_after:
+            raise KeyboardInterrupt("killed")
+
+    monkeypatch.setattr(loop, "save_checkpoint", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train()
+    monkeypatch.setattr(loop, "save_checkpoint", real_save)
+    return train()

@@ -41,7 +41,7 @@ def test_libero_task_names_expand_and_validate():
             canonical_task(bad)
     with pytest.raises(ValueError, match="unknown task 'lift'"):
         canonical_task("lift")
-    assert task_liftable("libero_object/2") and replayer_for("libero_object/2") is None
+    assert task_liftable("libero_object/2") and replayer_for("libero_object/2") is None  # no expert there
 
 
 def test_env_option_names_a_whole_benchmark(capsys):
@@ -129,30 +129,90 @@ def test_a_perturbed_libero_episode_is_labelled_and_restores_exactly():
     assert abs(plain["privileged"][6:8] - plain["privileged"][3:5]).max() > 0.05  # two objects apart
 
 
-LIBERO_SHAPE = {"cameras": ("image", "image2"), "state_dim": 8, "action_dim": 7}  # LeRobot's LIBERO features
+class StandStill:
+    """A planted failure: the arm holds still with the gripper open for the whole episode."""
+
+    def reset(self, seed=None):
+        pass
+
+    def select_action(self, obs):
+        return np.r_[np.zeros(6), -1.0]
+
+
+@libero
+def test_a_planted_libero_stall_is_labelled_at_its_point_of_no_return():
+    """Where the bowl expert exists, a timeout's t_f is the first step from which the expert, restored
+    into the episode's saved state, can no longer finish within the horizon."""
+    from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
+    from vlashield.envs.perturbations import PerturbedEnv, make_variant
+    from vlashield.rollout.episode import run_episode
+    from vlashield.rollout.labels import LabelConfig
+    from vlashield.rollout.replay import label_trajectory, replayer_for
+
+    horizon = 120
+    env = LiberoTaskEnv(LiberoConfig("libero_goal", 1, image_size=32, max_steps=horizon))
+    traj = run_episode(PerturbedEnv(env, make_variant("nominal")), StandStill(), seed=3, keep_snapshots=True)
+    assert not traj.success and traj.length == horizon
+    replayer = replayer_for("libero_goal/1")
+    replayer.env.max_steps = horizon  # the planted episode's horizon
+    outcome, labels = label_trajectory(traj, LabelConfig(), liftable=True, replayer=replayer)
+    t_f = outcome.t_f
+    assert outcome.t_f_rule == "counterfactual" and 0 < t_f < horizon - 40  # the expert needs ~75 steps
+    assert replayer.succeeds_from(traj.snapshots[t_f - 1]) and not replayer.succeeds_from(traj.snapshots[t_f])
+    assert labels["y"][t_f:].all() and outcome.failure_type.value == "grasp_misalignment"  # never touched
+
+
+@libero
+def test_a_reused_scene_gives_the_same_episodes_as_a_rebuilt_one():
+    """robosuite's soft reset keeps the model: after a camera-shifted episode of another layout, the
+    reused scene's next episode equals the same episode in a scene rebuilt at every reset, step by step."""
+    import dataclasses
+
+    from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
+    from vlashield.envs.perturbations import PerturbedEnv, make_variant
+    from vlashield.rollout.episode import run_episode
+    from vlashield.seeds import layout_of
+
+    config = LiberoConfig(suite="libero_goal", task_id=1, image_size=48, max_steps=20)
+    reused = LiberoTaskEnv(config)
+    rebuilt = LiberoTaskEnv(dataclasses.replace(config, reuse_scene=False))
+    run_episode(PerturbedEnv(reused, make_variant("camera_shift/continuous")), FixedActions(), seed=7)
+    for family, seed in (("nominal", 3), ("action_noise/continuous", 4), ("camera_shift/continuous", 3)):
+        a, b = (
+            run_episode(PerturbedEnv(env, make_variant(family)), FixedActions(), seed=seed, keep_images=True)
+            for env in (reused, rebuilt)
+        )
+        assert reused.layout == rebuilt.layout == layout_of(seed, 50) < 30  # a training layout
+        np.testing.assert_array_equal(a.states, b.states, err_msg=family)
+        np.testing.assert_array_equal(a.executed_actions, b.executed_actions, err_msg=family)
+        for camera in config.cameras:
+            np.testing.assert_array_equal(a.images[camera], b.images[camera], err_msg=f"{family} {camera}")
+        assert a.success == b.success and a.length == b.length == 20
 
 
 @pytest.fixture(scope="module")
 def libero_smolvla(tmp_path_factory):
-    """A LIBERO-shaped tiny SmolVLA (agentview / wrist cameras, 8-d state, 7-d actions) behaviour-cloned on
+    """A LIBERO-shaped tiny SmolVLA (LeRobot's LIBERO features image / image2 for agentview / wrist, 8-d
+    state, 7-d actions, all read from the demonstrations) behaviour-cloned by `vla-shield policy train` on
     scripted libero_goal/1 demonstrations, so its episodes end both ways; its ``smolvla:PATH`` spec."""
-    import dataclasses
+    import csv
 
     from vlashield.cli.main import main
-    from vlashield.policies.smolvla import TINY, SmolVLAAdapter, build_tiny_smolvla
-    from vlashield.training.smolvla import finetune_smolvla
+    from vlashield.policies.factory import load_policy
 
     root = tmp_path_factory.mktemp("libero_smolvla")
-    demos = str(root / "demos")
+    demos, run = str(root / "demos"), root / "run"
     record = ["demos", "record", "--tasks", "libero_goal/1", "--episodes", "20", "--action-noise", "0.3"]
     record += ["--cameras", "agentview,robot0_eye_in_hand", "--image-size", "64"]
     assert main([*record, "--out", demos]) == 0
-    folder = build_tiny_smolvla(root / "policy", dataclasses.replace(TINY, **LIBERO_SHAPE))
-    policy = SmolVLAAdapter.from_pretrained(folder, device="cpu")
-    losses = finetune_smolvla(policy, (demos,), steps=1200)
-    assert losses[-1] < 0.2 * losses[0]
-    policy.save_pretrained(folder)
-    return f"smolvla:{folder}"
+    train = ["policy", "train", "--kind", "smolvla", "--data", demos, "--steps", "1200", "--threads", "1"]
+    assert main([*train, "--out", str(run)]) == 0
+    rows = list(csv.DictReader((run / "train_log.csv").open()))
+    assert float(rows[-1]["loss"]) < 0.2 * float(rows[0]["loss"])
+    policy = load_policy(f"smolvla:{run / 'final'}")
+    assert policy.observation.cameras == ("agentview", "robot0_eye_in_hand") and policy.image_size == 64
+    assert (policy.state_dim, policy.chunk_shape[1]) == (8, 7)
+    return f"smolvla:{run / 'final'}"
 
 
 @libero
@@ -178,7 +238,8 @@ def test_the_readme_commands_run_on_libero(libero_smolvla, tmp_path):
     assert {e["task"] for e in dataset.episodes} == {"libero_goal/1"}
     policy = load_policy(libero_smolvla)
     assert dataset.sites == {s: policy.sites[s].width for s in policy.capture_sites}
-    assert {e["t_f_rule"] for e in dataset.episodes if not e["success"]} <= {"stall", "event"}
+    # libero_goal/1 has the bowl expert: timeouts are labelled by counterfactual replay
+    assert {e["t_f_rule"] for e in dataset.episodes if not e["success"]} <= {"counterfactual", "event"}
     assert main(["dataset", "split", data, "--fractions", "0.34,0.33,0.33"]) == 0  # calibration needs 4 val
     assert main(["phase1", data, "--out", run, "--epochs", "2"]) == 0
     assert main(["fit-subspace", data, "--run", run]) == 0
@@ -204,7 +265,11 @@ def test_the_readme_commands_run_on_libero(libero_smolvla, tmp_path):
     assert main(["evaluate", "--shield", view, "--episodes", "2", *closed_loop, "--out", viewed]) == 0
     report = json.loads((tmp_path / "eval_view" / "closed_loop.json").read_text())
     rows = {r["perturbation"]: r for r in report["rows"] if r["task"] == "all"}
-    assert rows["camera_shift"]["rectified"] == 2 and rows["nominal"]["rectified"] == 0
+    # evaluation layouts are held out from the references (training layouts): the command chain turns the
+    # shifted wrist camera back where its fit holds, and a held-out nominal layout may draw a small
+    # spurious turn (docs/lerobot.md: layout 40's shift missed, layout 41's nominal view turned 3.1 deg)
+    assert rows["camera_shift"]["rectified"] >= 1
+    assert rows["nominal"]["rectified"] <= rows["camera_shift"]["rectified"]
 
 
 @libero
@@ -230,7 +295,7 @@ def test_the_view_rectifier_turns_libero_s_wrist_camera_back_and_finds_its_blur(
     nominal, shifted, blurred = (first_images(f) for f in ("nominal", "camera_shift", "image_blur"))
     assert view.calibrate(task, nominal) == {}
     fixes = view.calibrate(task, shifted)
-    assert set(fixes) == {wrist} and fixes[wrist].sigma is None
+    assert set(fixes) == {wrist} and fixes[wrist].blur is None
     assert 10 < np.degrees(np.abs(fixes[wrist].angles)).max() < 17  # a 15-degree shift, tilted per episode
     restored = view.restore(task, wrist, shifted[wrist], fixes[wrist])
 
@@ -238,4 +303,5 @@ def test_the_view_rectifier_turns_libero_s_wrist_camera_back_and_finds_its_blur(
         return np.abs(image.astype(float) - nominal[wrist]).mean()
 
     assert error(restored) < 0.6 * error(shifted[wrist])
-    assert abs(view.calibrate(task, blurred)["agentview"].sigma - 12.0) <= 1.0  # the benchmark's 12 px
+    blur = view.calibrate(task, blurred)["agentview"].blur
+    assert blur.kind == "gaussian" and abs(blur.size - 12.0) <= 1.0  # the benchmark's 12 px

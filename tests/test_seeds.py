@@ -13,7 +13,7 @@ SOURCES = [*ROOT.rglob("*.py"), *(ROOT.parents[1] / "benchmarks").glob("*.py")]
 
 def test_no_two_blocks_overlap_and_a_planted_overlap_is_found():
     assert overlapping() == []
-    planted = BLOCKS | {"planted": SeedBlock("planted", 6_400_000, 10, "inside evaluate")}
+    planted = BLOCKS | {"planted": SeedBlock("planted", 6_400_000, 10, "inside evaluate", "evaluate")}
     assert overlapping(planted) == [("evaluate", "planted")]
     assert 100_250 in BLOCKS["demos"] and 100_250 not in BLOCKS["check"]
 
@@ -52,3 +52,16 @@ def test_every_module_takes_its_seeds_from_the_seed_blocks(tmp_path):
         "EVAL_SEED = 6_000_000\nparser.add_argument('--eval-seed', type=int, default=6_400_000)\n"
     )
     assert literal_seeds(planted) == ["planted.py:1 EVAL_SEED = 6000000", "planted.py:2 default = 6400000"]
+
+
+def test_libero_layouts_split_by_role_and_no_training_or_tuning_seed_reaches_an_evaluation_layout():
+    from vlashield.seeds import EVALUATE, TUNE, evaluation_leaks, layout_of, layout_roles
+
+    roles = layout_roles(50)
+    assert roles == {"train": range(0, 30), "tune": range(30, 40), "evaluate": range(40, 50)}
+    assert evaluation_leaks(50) == [] and evaluation_leaks(10) == []
+    assert {layout_of(s, 50) for s in range(EVALUATE.first, EVALUATE.first + 50)} == set(roles["evaluate"])
+    assert {layout_of(s, 50) for s in range(TUNE.first, TUNE.first + 50)} == set(roles["tune"])
+    assert {layout_of(s, 50) for s in (3, 12_345_678_901)} <= set(roles["train"])  # outside blocks: train
+    planted = evaluation_leaks(50, layout=lambda seed, n: seed % n)  # the old rule: seed modulo 50
+    assert ("demos", 45) in planted and ("tune", 40) in planted

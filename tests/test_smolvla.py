@@ -102,6 +102,21 @@ def test_every_site_fires_as_documented_and_reads_have_the_documented_shapes(pol
 
 
 @lerobot
+def test_smolvla_meets_the_protocol_without_a_decoder_and_a_correction_through_it_is_refused(policy):
+    """The runtime protocol check reads every member: a policy without a ChunkDecoder passes it (the
+    member says None), and what needs the decoder refuses by name, before any work."""
+    from vlashield.correction.behaviour import BehaviourConfig, train_correction
+    from vlashield.policies import SitePolicy
+
+    assert isinstance(policy, SitePolicy) and policy.decoder is None
+    with pytest.raises(NotImplementedError, match="the smolvla policy was made without a ChunkDecoder"):
+        policy.encode(observation())
+    cfg = BehaviourConfig(site=policy.capture_sites[-1])
+    with pytest.raises(NotImplementedError, match="the smolvla policy was made without a ChunkDecoder"):
+        train_correction(None, policy, cfg)  # refused before the data is read
+
+
+@lerobot
 def test_candidates_share_one_prefix_and_match_lerobots_own_sampling(policy):
     obs = observation()
     policy.reset(4)
@@ -178,18 +193,17 @@ def trained_spec(tmp_path_factory):
     """A tiny SmolVLA behaviour-cloned on 12 scripted button-press demonstrations (it succeeds on some
     episodes and fails others, so every stage has both); its ``smolvla:PATH`` spec."""
     from vlashield.cli.main import main
-    from vlashield.policies.smolvla import SmolVLAAdapter, build_tiny_smolvla
-    from vlashield.training.smolvla import finetune_smolvla
+    from vlashield.training.smolvla import SmolVLATrainConfig, train_smolvla
 
     root = tmp_path_factory.mktemp("smolvla_trained")
     demos = root / "demos"
     record = ["demos", "record", "--out", str(demos), "--tasks", "button-press", "--episodes", "12"]
     assert main([*record, "--cameras", "corner,gripperPOV", "--image-size", "64"]) == 0
-    policy = SmolVLAAdapter.from_pretrained(build_tiny_smolvla(root / "policy"), device="cpu")
-    losses = finetune_smolvla(policy, (str(demos),), steps=600)
-    assert losses[-1] < 0.2 * losses[0]
-    policy.save_pretrained(root / "policy")
-    return f"smolvla:{root / 'policy'}"
+    losses: list[float] = []
+    cfg = SmolVLATrainConfig(data=(str(demos),), steps=600, warmup_steps=0, normalise=False, threads=1)
+    final = train_smolvla(cfg, root / "run", progress=lambda step, loss: losses.append(loss))
+    assert losses[-1] < 0.2 * losses[0]  # the smoothed loss, from the first step's
+    return f"smolvla:{final}"
 
 
 @lerobot
@@ -232,3 +246,46 @@ def test_the_pipeline_commands_run_on_smolvla(trained_spec, tmp_path):
     rows = {(r["task"], r["perturbation"]): r for r in report["rows"]}
     assert rows[("all", "nominal")]["n"] == 2 and rows[("all", "action_noise")]["n"] == 2
     assert all(0.0 <= r["shield_sr"] <= 1.0 and 0.0 <= r["base_sr"] <= 1.0 for r in rows.values())
+
+
+@lerobot
+def test_smolvla_training_resumes_after_a_kill_as_if_never_stopped(tmp_path, monkeypatch):
+    """`policy train --kind smolvla`'s trainer: killed after its step-2 checkpoint and rerun, it ends with
+    the weights of an uninterrupted run (the policy folder is built once, from the demonstrations)."""
+    from safetensors.torch import load_file
+
+    from vlashield.cli.main import main
+    from vlashield.training.smolvla import SmolVLATrainConfig, train_smolvla
+
+    from .helpers import train_killed_then_resumed
+
+    demos = tmp_path / "demos"
+    record = ["demos", "record", "--out", str(demos), "--tasks", "button-press", "--episodes", "1"]
+    assert main([*record, "--cameras", "corner,gripperPOV", "--image-size", "32"]) == 0
+    cfg = SmolVLATrainConfig(data=(str(demos),), steps=4, batch_size=4, checkpoint_every=2, threads=1)
+    straight = train_smolvla(cfg, tmp_path / "straight")
+    resumed = train_killed_then_resumed(monkeypatch, lambda: train_smolvla(cfg, tmp_path / "resumed"), 2)
+    a, b = (load_file(str(folder / "model.safetensors")) for folder in (straight, resumed))
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+
+
+@lerobot
+def test_an_offline_built_checkpoint_loads_after_it_moved(tmp_path):
+    """The checkpoint names its VLM folder by absolute path; moved (as a shipped one is), it follows its
+    own ``vlm/`` and computes the same chunks."""
+    import shutil
+
+    from vlashield.policies.factory import load_policy
+    from vlashield.policies.smolvla import build_tiny_smolvla
+
+    built = build_tiny_smolvla(tmp_path / "built")
+    before = load_policy(f"smolvla:{built}")
+    before.reset(3)
+    chunk = before.predict_action_chunk(observation())
+    shutil.move(built, tmp_path / "moved")
+    after = load_policy(f"smolvla:{tmp_path / 'moved'}")
+    after.reset(3)
+    np.testing.assert_array_equal(after.predict_action_chunk(observation()), chunk)
+    assert after.lerobot_config.vlm_model_name == str((tmp_path / "moved" / "vlm").resolve())

@@ -8,7 +8,7 @@ from vlashield.policies.tinyvla import TinyVLAPolicy
 from vlashield.training import tinyvla as T
 from vlashield.training.demos import RecordConfig, record_demos
 
-from .helpers import tiny_vla_config
+from .helpers import tiny_vla_config, train_killed_then_resumed
 
 SMALL = tiny_vla_config()
 
@@ -70,18 +70,7 @@ def test_training_lowers_loss_and_saves_a_policy(demos, tmp_path):
 
 def test_resume_after_crash_matches_uninterrupted(demos, tmp_path, monkeypatch):
     T.train(config(demos, 6), tmp_path / "straight")
-    real_save = T._save_checkpoint
-
-    def crash_after_step_4(run, model, opt, step, gen):
-        real_save(run, model, opt, step, gen)
-        if step == 4:
-            raise KeyboardInterrupt("killed")
-
-    monkeypatch.setattr(T, "_save_checkpoint", crash_after_step_4)
-    with pytest.raises(KeyboardInterrupt):
-        T.train(config(demos, 6), tmp_path / "resumed")
-    monkeypatch.setattr(T, "_save_checkpoint", real_save)
-    T.train(config(demos, 6), tmp_path / "resumed")
+    train_killed_then_resumed(monkeypatch, lambda: T.train(config(demos, 6), tmp_path / "resumed"), 4)
     a = load_file(str(tmp_path / "straight" / "final" / "model.safetensors"))
     b = load_file(str(tmp_path / "resumed" / "final" / "model.safetensors"))
     for key in a:

@@ -6,11 +6,21 @@ job below takes its first seed from its block here (tested: no two blocks overla
 a seed of its own). A block is ``size`` seeds from ``first``; a block with ``repeats`` > 1 is that many
 such runs, ``stride`` apart (demonstrations: one run per task). Fresh evaluation blocks of the benchmarks
 (6,100,000+, 6,400,000+, ...) are sub-blocks of ``evaluate``.
+
+**Layout roles.** Where a benchmark has a fixed pool of layouts (LIBERO: 50 init states per task), a
+seed picks one, and a policy evaluated on layouts it was trained on succeeds by memory. Each block has a
+role, and a seed reaches only the layouts of its block's role (:func:`layout_of`): ``train`` (demonstrations,
+training collections, reference images) the first 60% of the pool, ``tune`` (tuning, probes, strengths,
+checks) the next 20%, ``evaluate`` the last 20% (LIBERO: 0-29, 30-39, 40-49). A seed outside every block
+is a ``train`` seed, so an evaluation layout is reached only from an evaluation block (tested).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+
+import numpy as np
 
 __all__ = [
     "BLOCKS",
@@ -23,14 +33,23 @@ __all__ = [
     "COLLECT_VISION",
     "DEMOS",
     "EVALUATE",
+    "LAYOUT_ROLES",
     "POLICY_EVAL",
+    "POLICY_TUNE",
     "STRENGTHS",
     "TUNE",
     "VIEW_FIT",
     "VIEW_PROBE",
     "SeedBlock",
+    "block_of",
+    "evaluation_leaks",
+    "layout_of",
+    "layout_roles",
     "overlapping",
 ]
+
+LAYOUT_ROLES = ("train", "tune", "evaluate")  # in the order they take their share of a layout pool
+_LAYOUT_SHARES = (0.6, 0.2, 0.2)
 
 
 @dataclass(frozen=True)
@@ -41,8 +60,13 @@ class SeedBlock:
     first: int
     size: int
     what: str
+    role: str  # which layouts its seeds reach (module doc): train | tune | evaluate
     stride: int = 0
     repeats: int = 1
+
+    def __post_init__(self) -> None:
+        if self.role not in LAYOUT_ROLES:
+            raise ValueError(f"block {self.name!r}: role must be one of {LAYOUT_ROLES}, got {self.role!r}")
 
     def ranges(self) -> list[range]:
         return [
@@ -54,28 +78,49 @@ class SeedBlock:
         return any(seed in r for r in self.ranges())
 
 
-DEMOS = SeedBlock("demos", 0, 10_000, "TinyVLA's demonstrations (task k from k * stride)", 100_000, 5)
-CHECK = SeedBlock("check", 10_000, 10_000, "the benchmark check's episodes (`env check`, the demo's check)")
-POLICY_EVAL = SeedBlock("policy_eval", 500_000, 100_000, "the policy's own success rates (`policy evaluate`)")
+DEMOS = SeedBlock(
+    "demos", 0, 10_000, "the policies' demonstrations (task k from k * stride)", "train", 100_000, 5
+)
+CHECK = SeedBlock(
+    "check", 10_000, 10_000, "the benchmark check's episodes (`env check`, the demo's check)", "tune"
+)
+POLICY_EVAL = SeedBlock(
+    "policy_eval", 500_000, 100_000, "the policy's own success rates (`policy evaluate`)", "evaluate"
+)
+POLICY_TUNE = SeedBlock(
+    "policy_tune",
+    600_000,
+    100_000,
+    "choosing a policy's training settings (`policy eval --seed`; validation layouts on LIBERO)",
+    "tune",
+)
 STRENGTHS = SeedBlock(
-    "strengths", 800_000, 100_000, "perturbation strengths (benchmarks/perturbation_strengths)"
+    "strengths", 800_000, 100_000, "perturbation strengths (benchmarks/perturbation_strengths)", "tune"
 )
-COLLECT = SeedBlock("collect", 1_000_000, 500_000, "collections (the quick and paper presets)")
-COLLECT_SMOKE = SeedBlock("collect_smoke", 1_500_000, 500_000, "the smoke demo's collection")
+COLLECT = SeedBlock("collect", 1_000_000, 500_000, "collections (the quick and paper presets)", "train")
+COLLECT_SMOKE = SeedBlock("collect_smoke", 1_500_000, 500_000, "the smoke demo's collection", "train")
 COLLECT_EVAL = SeedBlock(
-    "collect_eval", 3_000_000, 1_000_000, "the eval preset's collection (headline Phase 1)"
+    "collect_eval", 3_000_000, 1_000_000, "the eval preset's collection (headline Phase 1)", "train"
 )
-TUNE = SeedBlock("tune", 5_000_000, 1_000_000, "closed-loop tuning of candidate shields")
-EVALUATE = SeedBlock("evaluate", 6_000_000, 1_000_000, "closed-loop evaluation on held-out seeds")
-COLLECT_SPEED = SeedBlock("collect_speed", 7_000_000, 100_000, "collection speed (benchmarks/collect_speed)")
-COLLECT_VISION = SeedBlock("collect_vision", 7_100_000, 400_000, "the vision preset's collection")
+TUNE = SeedBlock("tune", 5_000_000, 1_000_000, "closed-loop tuning of candidate shields", "tune")
+EVALUATE = SeedBlock("evaluate", 6_000_000, 1_000_000, "closed-loop evaluation on held-out seeds", "evaluate")
+COLLECT_SPEED = SeedBlock(
+    "collect_speed", 7_000_000, 100_000, "collection speed (benchmarks/collect_speed)", "train"
+)
+COLLECT_VISION = SeedBlock("collect_vision", 7_100_000, 400_000, "the vision preset's collection", "train")
 COLLECT_RECOVERY = SeedBlock(
-    "collect_recovery", 7_500_000, 500_000, "the recovery collection (benchmarks/recovery_correction)"
+    "collect_recovery",
+    7_500_000,
+    500_000,
+    "the recovery collection (benchmarks/recovery_correction)",
+    "train",
 )
 VIEW_PROBE = SeedBlock(
-    "view_probe", 8_000_000, 1_000_000, "probes of the view rectifier's settings and the onset"
+    "view_probe", 8_000_000, 1_000_000, "probes of the view rectifier's settings and the onset", "tune"
 )
-VIEW_FIT = SeedBlock("view_fit", 9_000_000, 1_000_000, "the view rectifier's nominal reference images")
+VIEW_FIT = SeedBlock(
+    "view_fit", 9_000_000, 1_000_000, "the view rectifier's nominal reference images", "train"
+)
 
 BLOCKS: dict[str, SeedBlock] = {
     b.name: b
@@ -83,6 +128,7 @@ BLOCKS: dict[str, SeedBlock] = {
         DEMOS,
         CHECK,
         POLICY_EVAL,
+        POLICY_TUNE,
         STRENGTHS,
         COLLECT,
         COLLECT_SMOKE,
@@ -108,3 +154,41 @@ def overlapping(blocks: dict[str, SeedBlock] = BLOCKS) -> list[tuple[str, str]]:
         if reach is None or stop > reach[0]:
             reach = (stop, name)
     return found
+
+
+def block_of(seed: int, blocks: dict[str, SeedBlock] = BLOCKS) -> SeedBlock | None:
+    """The block that holds ``seed`` (blocks do not overlap), or None."""
+    return next((b for b in blocks.values() if seed in b), None)
+
+
+def layout_roles(n_layouts: int) -> dict[str, range]:
+    """role -> the layouts of a pool of ``n_layouts`` its seeds reach (module doc; LIBERO's 50: train
+    0-29, tune 30-39, evaluate 40-49)."""
+    if n_layouts < len(LAYOUT_ROLES):
+        raise ValueError(f"a pool of {n_layouts} layouts cannot give each of {LAYOUT_ROLES} its own")
+    ends = np.round(np.cumsum(_LAYOUT_SHARES) * n_layouts).astype(int)
+    starts = np.r_[0, ends[:-1]]
+    return {role: range(int(a), int(b)) for role, a, b in zip(LAYOUT_ROLES, starts, ends)}
+
+
+def layout_of(seed: int, n_layouts: int, blocks: dict[str, SeedBlock] = BLOCKS) -> int:
+    """The layout (index into a pool of ``n_layouts``) that episode ``seed`` starts from: one of its
+    block's role (a seed outside every block: ``train``), ``seed`` modulo that role's share."""
+    block = block_of(int(seed), blocks)
+    pool = layout_roles(n_layouts)["train" if block is None else block.role]
+    return pool[int(seed) % len(pool)]
+
+
+def evaluation_leaks(
+    n_layouts: int, layout: Callable[[int, int], int] = layout_of, blocks: dict[str, SeedBlock] = BLOCKS
+) -> list[tuple[str, int]]:
+    """(block, layout) for every evaluation layout that a seed of a training or tuning block reaches
+    under ``layout`` (none under :func:`layout_of`: tested). The seeds checked are each range's first
+    ``n_layouts`` (``layout`` is taken to depend on the seed modulo at most that) and its last."""
+    evaluation = set(layout_roles(n_layouts)["evaluate"])
+    found = set()
+    for block in blocks.values():
+        if block.role != "evaluate":
+            seeds = [s for r in block.ranges() for s in (*r[:n_layouts], r[-1])]
+            found |= {(block.name, layout(s, n_layouts)) for s in seeds if layout(s, n_layouts) in evaluation}
+    return sorted(found)

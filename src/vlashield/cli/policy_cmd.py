@@ -1,4 +1,5 @@
-"""``vla-shield policy {train,eval}``: the frozen policy of the embedded benchmark (TinyVLA)."""
+"""``vla-shield policy {train,eval}``: behaviour-clone a policy on demonstrations (TinyVLA, or LeRobot's
+SmolVLA with ``--kind smolvla``) and measure its success."""
 
 from __future__ import annotations
 
@@ -13,21 +14,28 @@ from vlashield.io import write_json
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
-    sub = command_group(commands, "policy", "train and evaluate TinyVLA", __doc__)
+    sub = command_group(commands, "policy", "train and evaluate a policy", __doc__)
 
     train = sub.add_parser(
         "train",
-        help="behaviour-clone TinyVLA on expert demonstrations (resumable)",
-        description="Train TinyVLA by flow matching on demos; rerun to resume.",
+        help="behaviour-clone TinyVLA or SmolVLA on expert demonstrations (resumable)",
+        description="Train a policy by flow matching on demos (Meta-World or LIBERO: cameras, state and "
+        "action sizes are the demos'); rerun to resume.",
     )
     train.add_argument("--data", required=True, help="comma-separated demonstration folders")
     train.add_argument("--out", required=True, help="run folder (checkpoints, log, final/)")
+    train.add_argument("--kind", choices=("tinyvla", "smolvla"), default="tinyvla")
     train.add_argument("--steps", type=int, default=7_000)
-    train.add_argument("--batch-size", type=int, default=64)
-    train.add_argument("--lr", type=float, default=5e-4)
+    train.add_argument("--batch-size", type=int, default=None, help="default: 64 TinyVLA, 32 SmolVLA")
+    train.add_argument("--lr", type=float, default=None, help="default: 5e-4 TinyVLA, 1e-3 SmolVLA")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--threads", type=int, default=2, help="torch threads for training")
-    train.add_argument("--init", default="", help="TinyVLA folder to fine-tune from (weights and config)")
+    train.add_argument("--init", default="", help="policy folder to fine-tune from (weights and config)")
+    train.add_argument(
+        "--size",
+        default="tiny",
+        help="SmolVLA: the architecture built without --init (a preset of policies.smolvla.offline)",
+    )
     train.set_defaults(run=run_train)
 
     ev = sub.add_parser(
@@ -53,18 +61,32 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     ev.set_defaults(run=run_eval)
 
 
-def run_train(args: argparse.Namespace) -> int:
+def train_config(args: argparse.Namespace):
+    """The trainer's config of ``--kind`` from the flags (the config's own defaults where none is given)
+    and the function that trains it."""
+    given = {"batch_size": args.batch_size, "lr": args.lr}
+    common = {
+        "data": tuple(d for d in args.data.split(",") if d),
+        "steps": args.steps,
+        "seed": args.seed,
+        "threads": args.threads,
+        "init": args.init,
+        **{k: v for k, v in given.items() if v is not None},
+    }
+    if args.kind == "smolvla":
+        from vlashield.policies.smolvla.offline import SIZES
+        from vlashield.training.smolvla import SmolVLATrainConfig, train_smolvla
+
+        if args.size not in SIZES:
+            raise ValueError(f"unknown SmolVLA size {args.size!r}; valid: {', '.join(SIZES)}")
+        return SmolVLATrainConfig(policy=SIZES[args.size], **common), train_smolvla
     from vlashield.training.tinyvla import TrainConfig, train
 
-    cfg = TrainConfig(
-        data=tuple(d for d in args.data.split(",") if d),
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        seed=args.seed,
-        threads=args.threads,
-        init=args.init,
-    )
+    return TrainConfig(**common), train
+
+
+def run_train(args: argparse.Namespace) -> int:
+    cfg, train = train_config(args)
     with progress_bar() as bar:
         job = bar.add_task("training", total=cfg.steps)
         final = train(

@@ -10,7 +10,7 @@ import numpy as np
 
 from vlashield.envs.metaworld_env import EnvConfig, EnvSnapshot, MetaWorldTaskEnv
 from vlashield.policies.base import Policy
-from vlashield.policies.scripted import ScriptedExpert
+from vlashield.policies.scripted import scripted_expert
 from vlashield.rollout.episode import Trajectory
 from vlashield.rollout.labels import EpisodeOutcome, LabelConfig, classify_episode, step_labels
 
@@ -79,19 +79,36 @@ def continue_from(
     return False, actions
 
 
+def _replay_env(task: str, max_steps: int | None) -> Any:
+    """A render-free copy of ``task`` to restore snapshots into (LIBERO's renders only when read)."""
+    from vlashield.envs.tasks import canonical_task, is_libero
+
+    if is_libero(task):
+        from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
+
+        suite, _, index = canonical_task(task).partition("/")
+        return LiberoTaskEnv(LiberoConfig(suite, int(index), image_size=16, max_steps=max_steps or 0))
+    return MetaWorldTaskEnv(EnvConfig(task=task, max_steps=max_steps, render=False))
+
+
 class CounterfactualReplayer:
     """Restores a snapshot into a render-free copy of the task and runs a reference policy unperturbed.
 
-    The reference defaults to the task's scripted expert: "recoverable" then means physically
-    recoverable by a competent controller, not by the (possibly weaker) policy under test.
+    The reference defaults to the task's scripted expert (Meta-World's, or LIBERO's bowl expert, which
+    restarts its script from the restored state): "recoverable" then means physically recoverable by a
+    competent controller, not by the (possibly weaker) policy under test.
     """
 
     def __init__(self, task: str, max_steps: int | None = None, reference: Policy | None = None):
-        self.env = MetaWorldTaskEnv(EnvConfig(task=task, max_steps=max_steps, render=False))
-        self.reference = reference or ScriptedExpert(task)
+        self.env = _replay_env(task, max_steps)
+        self.reference = reference or scripted_expert(task)
+        self._seed: int | None = None  # the episode the copy was last reset to
 
     def succeeds_from(self, snapshot: EnvSnapshot) -> bool:
         """Can the reference finish the task from ``snapshot`` within the episode's remaining steps?"""
+        if self._seed != snapshot.seed:  # the episode's layout first (LIBERO keeps it outside the state)
+            self.env.reset(snapshot.seed)
+            self._seed = snapshot.seed
         self.env.restore(snapshot)
         self.reference.reset(snapshot.seed)
         obs = self.env.observe()
@@ -114,12 +131,11 @@ class CounterfactualReplayer:
 
 
 def replayer_for(task: str) -> CounterfactualReplayer | None:
-    """The task's counterfactual replayer, or None on LIBERO (the replayer re-simulates Meta-World with
-    its scripted experts; LIBERO's expert covers only the bowl tasks): timeouts there get the stall rule's
-    t_f."""
-    from vlashield.envs.tasks import is_libero
+    """The task's counterfactual replayer where a scripted expert exists (every Meta-World task, LIBERO's
+    bowl tasks), else None: timeouts there get the stall rule's t_f."""
+    from vlashield.policies.scripted import has_scripted_expert
 
-    return None if is_libero(task) else CounterfactualReplayer(task)
+    return CounterfactualReplayer(task) if has_scripted_expert(task) else None
 
 
 def label_trajectory(

@@ -37,7 +37,7 @@ from vlashield.policies.scripted import scripted_expert
 from vlashield.rollout.episode import run_episode, task_env
 from vlashield.rollout.store import EpisodeStore
 
-__all__ = ["DemoArrays", "RecordConfig", "load_demos", "record_demos"]
+__all__ = ["DemoArrays", "RecordConfig", "demo_cameras", "load_demos", "record_demos"]
 
 DEMO_SCHEMA = "vlashield.demos"
 
@@ -125,6 +125,20 @@ class DemoArrays:
     chunks: np.ndarray  # (N, chunk_size, A) float32: actions t..t+chunk-1, padded with the episode's last
     instructions: list[str]  # (N,) the episode's instruction
     tasks: list[str]  # (N,)
+
+
+def demo_cameras(paths: tuple[str, ...]) -> tuple[tuple[str, ...], int]:
+    """The cameras and the image size (px) the demonstration stores at ``paths`` were recorded with
+    (they must agree)."""
+    seen = set()
+    for path in paths:
+        env = EpisodeStore(path, DEMO_SCHEMA, readonly=True).config["env"]
+        seen.add((tuple(env["cameras"]), int(env["image_size"])))
+    if len(seen) != 1:
+        raise ValueError(
+            f"the demonstration stores {list(paths)} were recorded with different cameras: {seen}"
+        )
+    return next(iter(seen))
 
 
 def load_demos(paths: tuple[str, ...], cameras: tuple[str, ...], chunk_size: int) -> DemoArrays:

@@ -1,68 +1,130 @@
-"""Behaviour cloning of a SmolVLA on vla-shield's scripted demonstrations, with LeRobot's own loss.
+"""Behaviour cloning of LeRobot's ``SmolVLAPolicy`` on vla-shield's scripted demonstrations, with
+LeRobot's own flow-matching loss (``SmolVLAPolicy.forward``) on the shared loop
+(:mod:`vlashield.training.loop`: resumable, logged, checkpointed).
 
-For the embedded benchmark: ``vla-shield demos record`` stores (at the checkpoint's cameras and image
-size) become SmolVLA batches through the adapter's own preprocessor, and ``SmolVLAPolicy.forward`` (the
-flow-matching loss over action chunks) trains every parameter with AdamW. It makes the tiny offline
-SmolVLAs the LeRobot and LIBERO tests need (successes and failures from one policy; what they reach:
-docs/lerobot-training.md). A SmolVLA checkpoint for real work is fine-tuned with LeRobot's trainer on a
-LeRobot dataset instead.
+``vla-shield demos record`` stores become SmolVLA batches through the adapter's own preprocessor, cameras
+in the policy's order, and every parameter trains with AdamW. A run folder holds ``config.json``
+(:class:`SmolVLATrainConfig`), ``train_log.csv``, ``checkpoint/`` and ``final/`` (the checkpoint folder
+``load_policy("smolvla:RUN/final")`` reads: LeRobot's policy files, both processors, the VLM's config and
+tokenizer under ``final/vlm``). Without ``init`` the policy is built offline at ``policy``'s sizes (random
+weights, :mod:`vlashield.policies.smolvla.offline`) with the demonstrations' cameras, state and action
+sizes, a tokenizer trained on their instructions too, and their state and action statistics as the
+processors' normalisation; with ``init`` that checkpoint is fine-tuned.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
-import numpy as np
 import torch
 
-from vlashield.training.demos import load_demos
+from vlashield.config import config_from_dict, config_to_dict
+from vlashield.io import write_json
+from vlashield.policies.smolvla.offline import TINY, OfflineSmolVLAConfig, offline_smolvla
+from vlashield.policies.smolvla.policy_smolvla import feature_of_camera
+from vlashield.training.demos import DemoArrays, demo_cameras, load_demos
+from vlashield.training.loop import CloneConfig, run_steps
+from vlashield.training.tinyvla import random_shift
 
-__all__ = ["finetune_smolvla"]
+__all__ = ["SmolVLATrainConfig", "train_smolvla"]
 
 
-def finetune_smolvla(
-    policy,
-    demos: tuple[str, ...],
-    steps: int,
-    batch_size: int = 32,
-    lr: float = 1e-3,
-    seed: int = 0,
-    progress: Callable[[int, float], None] | None = None,
-) -> list[float]:
-    """Train ``policy`` (a :class:`SmolVLAAdapter`) in place on the demonstration stores ``demos`` for
-    ``steps`` AdamW steps; returns the loss per step. The policy is left frozen and in eval mode."""
-    model = policy.model
+@dataclass
+class SmolVLATrainConfig(CloneConfig):
+    """SmolVLA's run: the shared fields (``init``: a SmolVLA checkpoint folder to fine-tune) with its own
+    defaults, and these."""
+
+    steps: int = 6_000
+    batch_size: int = 32
+    lr: float = 1e-3
+    warmup_steps: int = 200
+    shift_pad: int = 0
+    normalise: bool = True  # the demonstrations' state / action mean and std in the processors
+    # the architecture built without ``init`` (cameras, state and action sizes, image size: the demos')
+    policy: OfflineSmolVLAConfig = field(default_factory=lambda: TINY)
+
+
+def demo_stats(data: DemoArrays) -> dict[str, dict[str, Any]]:
+    """LeRobot's dataset statistics of the state and action features (std floored at 1e-3)."""
+    actions = data.chunks[:, 0]
+    return {
+        key: {"mean": torch.from_numpy(x.mean(0)), "std": torch.from_numpy(x.std(0) + 1e-3)}
+        for key, x in (("observation.state", data.states), ("action", actions))
+    }
+
+
+def _new_policy(cfg: SmolVLATrainConfig, folder: Path):
+    """The offline SmolVLA of ``cfg.policy`` fitted to the demonstrations' shapes (module doc)."""
+    cameras, size = demo_cameras(cfg.data)
+    probe = load_demos(cfg.data, cameras, 1)
+    arch = dataclasses.replace(
+        cfg.policy,
+        cameras=tuple(feature_of_camera(c) for c in cameras),
+        image_size=size,
+        state_dim=probe.states.shape[1],
+        action_dim=probe.chunks.shape[2],
+    )
+    stats = demo_stats(probe) if cfg.normalise else None
+    return offline_smolvla(arch, folder, instructions=tuple(sorted(set(probe.instructions))), stats=stats)
+
+
+def train_smolvla(
+    cfg: SmolVLATrainConfig, run_dir: str | Path, progress: Callable[[int, float], None] | None = None
+) -> Path:
+    """Train (or resume) into ``run_dir``; returns the policy folder ``final/``."""
+    from vlashield.policies.smolvla import SmolVLAAdapter
+
+    run = Path(run_dir).resolve()
+    config_path = run / "config.json"
+    if config_path.exists():  # resuming: the saved config wins
+        cfg = config_from_dict(SmolVLATrainConfig, json.loads(config_path.read_text()))
+    else:
+        write_json(config_path, config_to_dict(cfg))
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    final = run / "final"
+    if cfg.init:
+        policy = SmolVLAAdapter.from_pretrained(cfg.init, device="cpu")
+    elif (final / "config.json").exists():  # built by an earlier call of this run: its tokenizer and stats
+        policy = SmolVLAAdapter.from_pretrained(final, device="cpu")
+    else:
+        policy = _new_policy(cfg, final)
+        policy.save_pretrained(final)
+    cameras = tuple(policy.camera_of.values())
     chunk_size, action_dim = policy.chunk_shape
-    cameras = policy.observation.cameras
-    data = load_demos(demos, cameras, chunk_size)
+    data = load_demos(cfg.data, cameras, chunk_size)
     if data.chunks.shape[-1] != action_dim or data.states.shape[-1] != policy.state_dim:
         raise ValueError(
             f"the demonstrations have {data.states.shape[-1]}-d states and {data.chunks.shape[-1]}-d "
             f"actions; the policy takes {policy.state_dim} and {action_dim}"
         )
-    size = policy.image_size
-    if data.images.shape[2:4] != (size, size):
-        raise ValueError(f"the demonstrations' images are {data.images.shape[2:4]}, the policy's {size}")
-    generator = torch.Generator().manual_seed(seed)
-    model.train()
+    if data.images.shape[2:4] != (policy.image_size, policy.image_size):
+        raise ValueError(
+            f"the demonstrations' images are {data.images.shape[2:4]}, the policy's {policy.image_size}"
+        )
+    model = policy.model
     model.requires_grad_(True)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
-    losses = []
-    try:
-        for step in range(steps):
-            idx = torch.randint(0, len(data.states), (batch_size,), generator=generator).numpy()
-            images = {key: data.images[idx, i] for i, key in enumerate(policy.camera_of)}  # cameras' order
-            batch = policy.preprocess_frames(images, data.states[idx], [data.instructions[i] for i in idx])
-            batch["action"] = torch.from_numpy(np.ascontiguousarray(data.chunks[idx]))
-            batch["action_is_pad"] = torch.zeros(batch_size, chunk_size, dtype=torch.bool)
-            loss, _ = model.forward(batch)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            losses.append(loss.item())
-            if progress is not None:
-                progress(step + 1, losses[-1])
-    finally:
-        model.eval()
-        model.requires_grad_(False)
-    return losses
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    n, features = len(data.states), list(policy.camera_of)
+
+    def loss_of(gen: torch.Generator) -> torch.Tensor:
+        idx = torch.randint(0, n, (cfg.batch_size,), generator=gen).numpy()
+        images = data.images[idx]  # (B, C, H, W, 3)
+        if cfg.shift_pad:
+            chw = torch.from_numpy(images).movedim(-1, -3).float()
+            images = random_shift(chw, cfg.shift_pad, gen).movedim(-3, -1).round().byte().numpy()
+        frames = {key: images[:, i] for i, key in enumerate(features)}
+        tasks = [data.instructions[i] for i in idx]
+        batch = policy.preprocess_frames(frames, data.states[idx], tasks, data.chunks[idx])
+        batch["action_is_pad"] = torch.zeros(cfg.batch_size, chunk_size, dtype=torch.bool)
+        return model.forward(batch)[0]
+
+    gen = torch.Generator().manual_seed(cfg.seed)
+    run_steps(run, model, opt, gen, cfg, loss_of, progress)
+    policy.save_pretrained(final)
+    return final

@@ -3,9 +3,10 @@
 Same classes as SmolVLA-base (LeRobot's ``SmolVLAPolicy`` over a SmolVLM with a Llama text model and a
 SigLIP vision model, its processors, a byte-level BPE tokenizer with SmolVLM's special tokens), at the
 sizes of an :class:`OfflineSmolVLAConfig`: ``TINY`` (~0.4 M parameters, the embedded Meta-World
-benchmark's cameras, state and action) or ``BASE`` (SmolVLA-base's dimensions, ~450 M, LIBERO's 8-d state
-and 7-d action). The VLM's config, tokenizer and processor are written under ``DIR/vlm/`` and the policy
-names that folder by absolute path (build it where it is used).
+benchmark's cameras, state and action), ``SMALL`` (for behaviour cloning on a CPU) or ``BASE``
+(SmolVLA-base's dimensions, ~450 M, LIBERO's 8-d state and 7-d action). The VLM's config, tokenizer and
+processor are written under ``DIR/vlm/`` and the policy names that folder by absolute path (build it
+where it is used).
 
 ``offline_smolvla(cfg, DIR)`` returns an adapter in memory; ``build_tiny_smolvla(DIR)`` also saves the
 checkpoint (``config.json``, ``model.safetensors``, the two processor files) for
@@ -22,7 +23,7 @@ import torch
 
 from vlashield.policies.smolvla.imports import require_lerobot
 
-__all__ = ["BASE", "TINY", "OfflineSmolVLAConfig", "build_tiny_smolvla", "offline_smolvla"]
+__all__ = ["BASE", "SIZES", "SMALL", "TINY", "OfflineSmolVLAConfig", "build_tiny_smolvla", "offline_smolvla"]
 
 SPECIAL_TOKENS = {
     "fake_image_token": "<fake_token_around_image>",
@@ -79,9 +80,27 @@ BASE = OfflineSmolVLAConfig(
     n_action_steps=50,
     num_steps=10,
 )
+# between the two, for behaviour cloning on two CPU cores (LIBERO): ~3 M parameters, 16 visual tokens a
+# camera (64 px renders padded to 128, patches of 16, pixel shuffle 2), 16-action chunks, 8 executed
+SMALL = OfflineSmolVLAConfig(
+    vlm_image_size=128,
+    text_width=128,
+    text_layers=4,
+    text_intermediate=256,
+    vision_width=64,
+    vision_layers=4,
+    vision_heads=4,
+    vision_intermediate=128,
+    chunk_size=16,
+    n_action_steps=8,
+    num_steps=5,
+)
+SIZES = {"tiny": TINY, "small": SMALL, "base": BASE}  # ``vla-shield policy train --kind smolvla --size``
 
 
-def _tokenizer(cfg: OfflineSmolVLAConfig):
+def _tokenizer(cfg: OfflineSmolVLAConfig, instructions: tuple[str, ...] = ()):
+    """A byte-level BPE trained on the embedded benchmark's instructions and ``instructions`` (any text
+    tokenizes; these words become whole tokens)."""
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
 
@@ -95,7 +114,8 @@ def _tokenizer(cfg: OfflineSmolVLAConfig):
         special_tokens=["<|endoftext|>", *SPECIAL_TOKENS.values()],
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
     )
-    bpe.train_from_iterator([text for task in TASKS.values() for text in task.instructions], trainer)
+    corpus = [text for task in TASKS.values() for text in task.instructions] + list(instructions)
+    bpe.train_from_iterator(corpus, trainer)
     return PreTrainedTokenizerFast(
         tokenizer_object=bpe,
         bos_token="<|endoftext|>",
@@ -105,12 +125,12 @@ def _tokenizer(cfg: OfflineSmolVLAConfig):
     )
 
 
-def _write_vlm(cfg: OfflineSmolVLAConfig, folder: Path) -> None:
+def _write_vlm(cfg: OfflineSmolVLAConfig, folder: Path, instructions: tuple[str, ...] = ()) -> None:
     from transformers import SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor
     from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
 
     folder.mkdir(parents=True, exist_ok=True)
-    tokenizer = _tokenizer(cfg)
+    tokenizer = _tokenizer(cfg, instructions)
     SmolVLMConfig(
         text_config={
             "model_type": "llama",
@@ -143,14 +163,22 @@ def _write_vlm(cfg: OfflineSmolVLAConfig, folder: Path) -> None:
     ).save_pretrained(folder)
 
 
-def _lerobot_parts(cfg: OfflineSmolVLAConfig, folder: Path, device: str = "cpu") -> tuple[Any, Any, Any]:
-    """(SmolVLAPolicy, preprocessor, postprocessor), random weights seeded by ``cfg.seed``, on ``device``."""
+def _lerobot_parts(
+    cfg: OfflineSmolVLAConfig,
+    folder: Path,
+    device: str = "cpu",
+    instructions: tuple[str, ...] = (),
+    stats: dict[str, dict[str, Any]] | None = None,
+) -> tuple[Any, Any, Any]:
+    """(SmolVLAPolicy, preprocessor, postprocessor), random weights seeded by ``cfg.seed``, on ``device``;
+    ``stats`` (LeRobot's dataset statistics, e.g. ``{"observation.state": {"mean": ..., "std": ...}}``)
+    set the processors' normalisation (None: none)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
-    _write_vlm(cfg, folder / "vlm")
+    _write_vlm(cfg, folder / "vlm", instructions)
     image = PolicyFeature(FeatureType.VISUAL, (3, cfg.image_size, cfg.image_size))
     config = SmolVLAConfig(
         vlm_model_name=str(folder / "vlm"),
@@ -170,16 +198,22 @@ def _lerobot_parts(cfg: OfflineSmolVLAConfig, folder: Path, device: str = "cpu")
     torch.manual_seed(cfg.seed)
     policy = SmolVLAPolicy(config).to(device).eval()
     policy.requires_grad_(False)
-    return (policy, *make_smolvla_pre_post_processors(config, dataset_stats=None))
+    return (policy, *make_smolvla_pre_post_processors(config, dataset_stats=stats))
 
 
-def offline_smolvla(cfg: OfflineSmolVLAConfig, folder: str | Path, device: str = "cpu") -> Any:
+def offline_smolvla(
+    cfg: OfflineSmolVLAConfig,
+    folder: str | Path,
+    device: str = "cpu",
+    instructions: tuple[str, ...] = (),
+    stats: dict[str, dict[str, Any]] | None = None,
+) -> Any:
     """A random-weight SmolVLA adapter of ``cfg``'s sizes on ``device`` (its VLM files under
-    ``folder/vlm``)."""
+    ``folder/vlm``, its tokenizer trained on ``instructions`` too, ``stats`` as in :func:`_lerobot_parts`)."""
     require_lerobot()
     from vlashield.policies.smolvla.policy_smolvla import SmolVLAAdapter
 
-    return SmolVLAAdapter(*_lerobot_parts(cfg, Path(folder).resolve(), device))
+    return SmolVLAAdapter(*_lerobot_parts(cfg, Path(folder).resolve(), device, instructions, stats))
 
 
 def build_tiny_smolvla(path: str | Path, cfg: OfflineSmolVLAConfig = TINY) -> Path:

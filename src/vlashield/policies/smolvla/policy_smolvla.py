@@ -38,12 +38,21 @@ from vlashield.policies.hooked import HookedPolicy
 from vlashield.policies.sites import HookPoint, SiteSpec
 from vlashield.policies.smolvla.imports import require_lerobot
 
-__all__ = ["SmolVLAAdapter", "smolvla_sites"]
+__all__ = ["LEROBOT_CAMERA_NAMES", "SmolVLAAdapter", "feature_of_camera", "smolvla_sites"]
 
 IMAGE_PREFIX = "observation.images."
 # LeRobot's LIBERO features name the cameras ``image`` (agentview) and ``image2`` (the wrist camera)
 LEROBOT_CAMERA_NAMES = {"image": "agentview", "image2": "robot0_eye_in_hand"}
 EXPERT = "model.vlm_with_expert.lm_expert"
+
+
+def feature_of_camera(camera: str) -> str:
+    """The image feature name (after ``observation.images.``) that a checkpoint gives ``camera``: LeRobot's
+    LIBERO names for LIBERO's cameras, the camera's own name otherwise (the inverse of the adapter's
+    default mapping)."""
+    return {v: k for k, v in LEROBOT_CAMERA_NAMES.items()}.get(camera, camera)
+
+
 VLM = "model.vlm_with_expert.vlm.model"
 
 
@@ -187,9 +196,14 @@ class SmolVLAAdapter(HookedPolicy):
         config = PreTrainedConfig.from_pretrained(str(path))
         if config.type != "smolvla":
             raise ValueError(f"{path} holds a {config.type!r} policy, not SmolVLA")
+        overrides: dict[str, dict[str, Any]] = {}
+        own_vlm = local / "vlm"  # an offline-built checkpoint carries its VLM files: follow them when moved
+        if own_vlm.is_dir() and not Path(config.vlm_model_name).exists():
+            config.vlm_model_name = str(own_vlm.resolve())
+            overrides["tokenizer_processor"] = {"tokenizer_name": config.vlm_model_name}
         config.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         policy = SmolVLAPolicy.from_pretrained(str(path), config=config)
-        overrides = {"device_processor": {"device": config.device}}
+        overrides["device_processor"] = {"device": config.device}
         pre, post = make_pre_post_processors(
             config, pretrained_path=str(path), preprocessor_overrides=overrides
         )
@@ -235,16 +249,23 @@ class SmolVLAAdapter(HookedPolicy):
         return self.preprocess_frames(images, state, obs["instruction"])
 
     def preprocess_frames(
-        self, images: dict[str, np.ndarray], state: np.ndarray, task: str | list[str]
+        self,
+        images: dict[str, np.ndarray],
+        state: np.ndarray,
+        task: str | list[str],
+        actions: np.ndarray | None = None,
     ) -> dict[str, Any]:
         """The preprocessor's batch from one frame or a batch of them: ``images`` image feature ->
-        (..., H, W, 3) uint8, ``state`` (..., state_dim), ``task`` an instruction (or one per frame)."""
+        (..., H, W, 3) uint8, ``state`` (..., state_dim), ``task`` an instruction (or one per frame);
+        ``actions`` (..., chunk_size, action_dim), for training, normalised as the postprocessor undoes."""
         frame: dict[str, Any] = {
             key: torch.from_numpy(np.array(image)).movedim(-1, -3).float() / 255.0
             for key, image in images.items()
         }
         frame["observation.state"] = torch.from_numpy(np.asarray(state, dtype=np.float32))
         frame["task"] = task
+        if actions is not None:
+            frame["action"] = torch.from_numpy(np.asarray(actions, dtype=np.float32))
         return self.preprocessor(frame)
 
     def _sample(self, batch: dict[str, Any], noise: torch.Tensor) -> torch.Tensor:
