@@ -15,7 +15,7 @@ LEROBOT_VENV ?= .venv-lerobot
 LEROBOT_BIN := $(LEROBOT_VENV)/bin
 LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 
-.PHONY: demo test test-fast test-integration test-lerobot lint install clean
+.PHONY: demo test test-fast test-integration test-lerobot test-lerobot-fast lint install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -57,6 +57,10 @@ test-integration: $(STAMP) test-lerobot
 
 test-lerobot: $(LEROBOT_STAMP)
 	$(LEROBOT_BIN)/python -m pytest -q -m "lerobot or libero" $(PYTEST_ARGS)
+
+# what CI runs of them: all but the LIBERO command chain (its ~15 minutes stay in make test-lerobot)
+test-lerobot-fast: $(LEROBOT_STAMP)
+	$(LEROBOT_BIN)/python -m pytest -q -m "(lerobot or libero) and not chain" $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

@@ -217,6 +217,7 @@ def libero_smolvla(tmp_path_factory):
 
 @libero
 @pytest.mark.lerobot
+@pytest.mark.chain
 def test_the_readme_commands_run_on_libero(libero_smolvla, tmp_path):
     """docs/lerobot.md's commands (README's quick start among them), one by one, on one LIBERO task."""
     import json

@@ -89,13 +89,13 @@ def run_train(args: argparse.Namespace) -> int:
     cfg, train = train_config(args)
     with progress_bar() as bar:
         job = bar.add_task("training", total=cfg.steps)
-        final = train(
-            cfg,
-            args.out,
-            progress=lambda step, loss: bar.update(
-                job, completed=step, description=f"training loss {loss:.4f}"
-            ),
-        )
+
+        def progress(step: int, loss: float) -> None:
+            # the loss in the description at the log's cadence: a new description is a new line in a log
+            shown = f"training loss {loss:.4f}" if step % cfg.log_every == 0 or step == 1 else None
+            bar.update(job, completed=step, description=shown)
+
+        final = train(cfg, args.out, progress=progress)
     out.print(f"policy saved to {final}")
     return 0
 
