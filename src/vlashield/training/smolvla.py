@@ -58,19 +58,18 @@ def demo_stats(data: DemoArrays) -> dict[str, dict[str, Any]]:
     }
 
 
-def _new_policy(cfg: SmolVLATrainConfig, folder: Path):
-    """The offline SmolVLA of ``cfg.policy`` fitted to the demonstrations' shapes (module doc)."""
-    cameras, size = demo_cameras(cfg.data)
-    probe = load_demos(cfg.data, cameras, 1)
+def _new_policy(cfg: SmolVLATrainConfig, data: DemoArrays, cameras: tuple[str, ...], folder: Path):
+    """The offline SmolVLA of ``cfg.policy`` fitted to the demonstrations ``data`` (their ``cameras``,
+    image, state and action sizes, instructions and statistics; module doc), its files in ``folder``."""
     arch = dataclasses.replace(
         cfg.policy,
         cameras=tuple(feature_of_camera(c) for c in cameras),
-        image_size=size,
-        state_dim=probe.states.shape[1],
-        action_dim=probe.chunks.shape[2],
+        image_size=data.images.shape[2],
+        state_dim=data.states.shape[1],
+        action_dim=data.chunks.shape[2],
     )
-    stats = demo_stats(probe) if cfg.normalise else None
-    return offline_smolvla(arch, folder, instructions=tuple(sorted(set(probe.instructions))), stats=stats)
+    stats = demo_stats(data) if cfg.normalise else None
+    return offline_smolvla(arch, folder, instructions=tuple(sorted(set(data.instructions))), stats=stats)
 
 
 def train_smolvla(
@@ -88,16 +87,19 @@ def train_smolvla(
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     final = run / "final"
+    policy = None
     if cfg.init:
         policy = SmolVLAAdapter.from_pretrained(cfg.init, device="cpu")
     elif (final / "config.json").exists():  # built by an earlier call of this run: its tokenizer and stats
         policy = SmolVLAAdapter.from_pretrained(final, device="cpu")
-    else:
-        policy = _new_policy(cfg, final)
+    if policy is None:  # a new one, in the demonstrations' camera order
+        cameras = demo_cameras(cfg.data)[0]
+        data = load_demos(cfg.data, cameras, cfg.policy.chunk_size)
+        policy = _new_policy(cfg, data, cameras, final)
         policy.save_pretrained(final)
-    cameras = tuple(policy.camera_of.values())
+    else:
+        data = load_demos(cfg.data, tuple(policy.camera_of.values()), policy.chunk_shape[0])
     chunk_size, action_dim = policy.chunk_shape
-    data = load_demos(cfg.data, cameras, chunk_size)
     if data.chunks.shape[-1] != action_dim or data.states.shape[-1] != policy.state_dim:
         raise ValueError(
             f"the demonstrations have {data.states.shape[-1]}-d states and {data.chunks.shape[-1]}-d "
