@@ -190,5 +190,5 @@ def evaluation_leaks(
     for block in blocks.values():
         if block.role != "evaluate":
             seeds = [s for r in block.ranges() for s in (*r[:n_layouts], r[-1])]
-            found |= {(block.name, layout(s, n_layouts)) for s in seeds if layout(s, n_layouts) in evaluation}
+            found |= {(block.name, lay) for s in seeds if (lay := layout(s, n_layouts)) in evaluation}
     return sorted(found)

@@ -3,15 +3,16 @@ of a stored episode from its seed (where the rescue test and the branches restor
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from vlashield.envs.metaworld_env import EnvConfig, EnvSnapshot, MetaWorldTaskEnv
+from vlashield.envs.metaworld_env import EnvConfig, EnvSnapshot
 from vlashield.policies.base import Policy
 from vlashield.policies.scripted import scripted_expert
-from vlashield.rollout.episode import Trajectory
+from vlashield.rollout.episode import Trajectory, task_env
 from vlashield.rollout.labels import EpisodeOutcome, LabelConfig, classify_episode, step_labels
 
 __all__ = [
@@ -81,14 +82,13 @@ def continue_from(
 
 def _replay_env(task: str, max_steps: int | None) -> Any:
     """A render-free copy of ``task`` to restore snapshots into (LIBERO's renders only when read)."""
-    from vlashield.envs.tasks import canonical_task, is_libero
+    from vlashield.envs.libero_env import LIBERO_CAMERAS
+    from vlashield.envs.tasks import is_libero
 
-    if is_libero(task):
-        from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
-
-        suite, _, index = canonical_task(task).partition("/")
-        return LiberoTaskEnv(LiberoConfig(suite, int(index), image_size=16, max_steps=max_steps or 0))
-    return MetaWorldTaskEnv(EnvConfig(task=task, max_steps=max_steps, render=False))
+    config = EnvConfig(task=task, max_steps=max_steps, render=False)
+    if is_libero(task):  # LIBERO's cameras, at the smallest size: they are never read
+        config = dataclasses.replace(config, cameras=LIBERO_CAMERAS, image_size=16)
+    return task_env(task, config)
 
 
 class CounterfactualReplayer:
