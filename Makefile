@@ -58,7 +58,7 @@ test-integration: $(STAMP) test-lerobot
 test-lerobot: $(LEROBOT_STAMP)
 	$(LEROBOT_BIN)/python -m pytest -q -m "lerobot or libero" $(PYTEST_ARGS)
 
-# what CI runs of them: all but the LIBERO command chain (its ~15 minutes stay in make test-lerobot)
+# a quicker local check: all of them but the LIBERO command chain (its ~15 minutes)
 test-lerobot-fast: $(LEROBOT_STAMP)
 	$(LEROBOT_BIN)/python -m pytest -q -m "(lerobot or libero) and not chain" $(PYTEST_ARGS)
 

@@ -190,6 +190,41 @@ def test_a_reused_scene_gives_the_same_episodes_as_a_rebuilt_one():
         assert a.success == b.success and a.length == b.length == 20
 
 
+@libero
+def test_a_scene_freed_beside_another_leaves_the_other_s_images_alone():
+    """Scenes share the process's GL state: a scene collected, or one rebuilt by hard resets, while
+    another lives must leave the living scene's renders as they were (robosuite alone turned them to
+    noise, the cause of an unmatched pair in the LIBERO command chain)."""
+    import dataclasses
+    import gc
+
+    from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
+
+    config = LiberoConfig(suite="libero_goal", task_id=1, image_size=32)
+    living = LiberoTaskEnv(config)
+
+    def first_images() -> dict[str, np.ndarray]:
+        obs, _ = living.reset(3)
+        return {camera: np.asarray(obs["images"][camera]).copy() for camera in config.cameras}
+
+    before = first_images()
+    assert all(before[camera].std() > 5 for camera in config.cameras)  # real renders, not blank ones
+    other = dataclasses.replace(config, task_id=4, image_size=16)
+    collected = LiberoTaskEnv(other)
+    np.asarray(collected.reset(5)[0]["images"]["agentview"])
+    del collected
+    gc.collect()
+    after_collected = first_images()
+    rebuilt = LiberoTaskEnv(dataclasses.replace(other, reuse_scene=False))
+    for seed in (1, 2):  # each hard reset frees the scene before
+        np.asarray(rebuilt.reset(seed)[0]["images"]["agentview"])
+    gc.collect()
+    after_rebuilt = first_images()
+    for camera in config.cameras:
+        np.testing.assert_array_equal(after_collected[camera], before[camera], err_msg=f"collected {camera}")
+        np.testing.assert_array_equal(after_rebuilt[camera], before[camera], err_msg=f"rebuilt {camera}")
+
+
 @pytest.fixture(scope="module")
 def libero_smolvla(tmp_path_factory):
     """A LIBERO-shaped tiny SmolVLA (LeRobot's LIBERO features image / image2 for agentview / wrist, 8-d

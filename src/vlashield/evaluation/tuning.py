@@ -46,7 +46,7 @@ import copy
 import functools
 import itertools
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -228,7 +228,7 @@ def tune_shield(
     out: str | Path,
     *,
     names: tuple[str, ...] = CANDIDATES,
-    extra: dict[str, str | Path] | None = None,
+    extra: Mapping[str, str | Path] | None = None,
     workers: int = 2,
     ray_address: str | None = None,
     progress: Callable[[str, int, int], None] | None = None,
