@@ -1,16 +1,20 @@
 """Rendering speed of the benchmarks, measured in one run.
 
     python benchmarks/env_speed.py [--image-size 96] [--steps 300] [--out benchmarks/results/env_speed.json]
-    python benchmarks/env_speed.py --env libero [--sizes 96,128,256] [--episodes 4]
+    python benchmarks/env_speed.py --env libero [--sizes 64,128] [--episodes 3] [--look-every 8] --out F
 
 Meta-World: control steps/s with a camera image every step, with and without the fast render settings
 (no shadows, reflections, multisampling); target >= 80 steps/s per core at 96x96 with the fast settings.
 
-LIBERO (``--env libero``, ``benchmarks/results/env_speed_libero.json``): the scripted bowl expert's
-episodes on ``libero_goal/1`` with both cameras rendered every step, the scene rebuilt at every reset
-(robosuite's default, the code before ``reuse_scene``) against the scene reused, alternating episode by
-episode in one process, at each image size: reset, physics and render seconds, episodes per hour of one
-core. Target: episodes per hour at least doubled at the chosen image size. One process = one core.
+LIBERO (``--env libero``): the scripted bowl expert's episodes on ``libero_goal/1``, three arms
+alternating episode by episode in one process, at each image size: ``before``, the code before this
+round (the scene rebuilt at every reset, robosuite's default, and both cameras rendered at every step,
+as the closed loop's pairing digests did); ``reused``, the scene reused and still rendered every step;
+``looked``, the scene reused and rendered only on the steps a policy looks (every ``--look-every``
+steps: a chunked policy's new chunks, 8 for the shipped SmolVLA's ``n_action_steps``; the digests no
+longer render). Reset, physics and render seconds, episodes per hour of one core, each arm's ratio to
+``before``. Target: episodes per hour at least doubled at the chosen image size. One process = one core.
+Results: ``env_speed_libero.json`` (before against reused only), ``env_speed_libero_looked.json``.
 """
 
 from __future__ import annotations
@@ -30,8 +34,9 @@ from vlashield.seeds import CHECK
 LIBERO_TASK = "libero_goal/1"
 
 
-def libero_episode(env, seed: int) -> dict[str, float]:
-    """One expert episode rendered every step: reset / physics / render seconds, steps, success."""
+def libero_episode(env, seed: int, look_every: int) -> dict[str, float]:
+    """One expert episode with both cameras read every ``look_every`` steps: reset / physics / render
+    seconds, steps, success."""
     from vlashield.policies.scripted import scripted_expert
 
     expert = scripted_expert(LIBERO_TASK)
@@ -42,7 +47,8 @@ def libero_episode(env, seed: int) -> dict[str, float]:
     done, steps, success = False, 0, False
     while not done:
         start = time.perf_counter()
-        dict(obs["images"])  # both cameras, as a policy or a recording reads them
+        if steps % look_every == 0:
+            dict(obs["images"])  # both cameras, as a policy or a recording reads them
         times["render_s"] += time.perf_counter() - start
         start = time.perf_counter()
         obs, _, success, truncated, _ = env.step(expert.select_action(obs))
@@ -52,8 +58,8 @@ def libero_episode(env, seed: int) -> dict[str, float]:
     return times | {"steps": steps, "success": bool(success)}
 
 
-def libero_speed(sizes: list[int], episodes: int) -> dict:
-    """The module doc's LIBERO comparison: per image size, both arms' means and episodes per hour."""
+def libero_speed(sizes: list[int], episodes: int, look_every: int) -> dict:
+    """The module doc's LIBERO comparison: per image size, each arm's means and episodes per hour."""
     from dataclasses import replace
 
     from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
@@ -62,11 +68,13 @@ def libero_speed(sizes: list[int], episodes: int) -> dict:
     rows = {}
     for size in sizes:
         config = LiberoConfig(suite, int(index), image_size=size)
-        envs = {"rebuilt": LiberoTaskEnv(replace(config, reuse_scene=False)), "reused": LiberoTaskEnv(config)}
-        runs: dict[str, list[dict]] = {arm: [] for arm in envs}
-        for k in range(episodes):  # alternating, so that both arms see the same machine load
-            for arm, env in envs.items():
-                runs[arm].append(libero_episode(env, CHECK.first + k))
+        reused = LiberoTaskEnv(config)
+        arms = {"before": (LiberoTaskEnv(replace(config, reuse_scene=False)), 1), "reused": (reused, 1),
+                "looked": (reused, look_every)}  # fmt: skip
+        runs: dict[str, list[dict]] = {arm: [] for arm in arms}
+        for k in range(episodes):  # alternating, so that every arm sees the same machine load
+            for arm, (env, every) in arms.items():
+                runs[arm].append(libero_episode(env, CHECK.first + k, every))
         row = {}
         for arm, eps in runs.items():
             total = sum(e["reset_s"] + e["physics_s"] + e["render_s"] for e in eps)
@@ -79,14 +87,15 @@ def libero_speed(sizes: list[int], episodes: int) -> dict:
                 "success": sum(e["success"] for e in eps) / len(eps),
                 "episodes_per_hour": 3600 * len(eps) / total,
             }
-        row["ratio"] = row["reused"]["episodes_per_hour"] / row["rebuilt"]["episodes_per_hour"]
+        before = row["before"]["episodes_per_hour"]
+        row["ratio"] = {arm: row[arm]["episodes_per_hour"] / before for arm in ("reused", "looked")}
         rows[str(size)] = row
-        print(f"{size:4d} px  rebuilt {row['rebuilt']['episodes_per_hour']:6.0f} /h  "
-              f"reused {row['reused']['episodes_per_hour']:6.0f} /h  x{row['ratio']:.2f}")  # fmt: skip
-        for env in envs.values():
+        print(f"{size:4d} px  before {before:6.0f} /h  reused x{row['ratio']['reused']:.2f}  "
+              f"looked x{row['ratio']['looked']:.2f}")  # fmt: skip
+        for env in {id(env): env for env, _ in arms.values()}.values():
             env.close()
     return {"task": LIBERO_TASK, "episodes_per_arm": episodes, "cameras": "agentview, robot0_eye_in_hand",
-            "per_size": rows, "target_ratio": 2.0}  # fmt: skip
+            "look_every": look_every, "per_size": rows, "target_ratio": 2.0}  # fmt: skip
 
 
 def main() -> None:
@@ -96,16 +105,17 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, default=96)
     parser.add_argument("--steps", type=int, default=300, help="timed steps per task with fast settings")
     parser.add_argument("--slow-steps", type=int, default=60, help="timed steps, default settings")
-    parser.add_argument("--sizes", default="96,128,256", help="LIBERO: image sizes (px)")
-    parser.add_argument("--episodes", type=int, default=4, help="LIBERO: expert episodes per arm and size")
+    parser.add_argument("--sizes", default="64,128", help="LIBERO: image sizes (px)")
+    parser.add_argument("--episodes", type=int, default=3, help="LIBERO: expert episodes per arm and size")
+    parser.add_argument("--look-every", type=int, default=8, help="LIBERO: steps between a policy's looks")
     parser.add_argument("--out", default=None, help="default benchmarks/results/env_speed[_libero].json")
     args = parser.parse_args()
 
     if args.env == "libero":
-        result = libero_speed([int(s) for s in args.sizes.split(",")], args.episodes)
+        result = libero_speed([int(s) for s in args.sizes.split(",")], args.episodes, args.look_every)
         result |= {"renderer": GL_BACKEND, "machine": platform.processor() or platform.machine(),
                    "code": code_version()}  # fmt: skip
-        write_json(args.out or "benchmarks/results/env_speed_libero.json", result)
+        write_json(args.out or "benchmarks/results/env_speed_libero_looked.json", result)
         return
     rows = {}
     for task in DEFAULT_TASKS:

@@ -17,6 +17,32 @@ def test_images_render_lazily_and_refuse_when_stale(make_env):
         obs["images"]["corner"]  # never rendered, and the state has changed since
 
 
+def test_digests_render_only_what_the_policy_looked_at(make_env):
+    """keep_digests renders nothing itself: a policy that looks every third step leaves the other
+    steps unrendered ("state:-"), and the digests of what it saw match a run that looked at every step."""
+    from vlashield.rollout.episode import same_observation
+
+    class LooksEvery:
+        def __init__(self, every: int):
+            self.every, self.t = every, 0
+
+        def reset(self, seed):
+            self.t = 0
+
+        def select_action(self, obs):
+            if self.t % self.every == 0:
+                np.asarray(obs["images"]["corner"])
+            self.t += 1
+            return np.zeros(4)
+
+    env = make_env("push", max_steps=9)
+    sparse, dense = (run_episode(env, LooksEvery(k), seed=2, keep_digests=True).observations for k in (3, 1))
+    assert [d.endswith(":-") for d in sparse] == [t % 3 != 0 for t in range(9)]
+    assert not any(d.endswith(":-") for d in dense)
+    assert all(same_observation(a, b) for a, b in zip(sparse, dense))
+    assert sparse[::3] == dense[::3]
+
+
 def test_same_seed_same_goal_and_instruction(make_env):
     a, b = make_env("pick-place"), make_env("pick-place")
     oa, ia = a.reset(17)

@@ -582,20 +582,18 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
 def test_the_pairing_check_compares_raw_observations_up_to_the_first_different_action():
     from vlashield.evaluation.closed_loop import pairing_error
 
-    base = {"observations": ["o0", "o1", "o2", "o3"], "actions": ["a0", "a1", "a2", "a3"]}
-    assert pairing_error(base, ["o0", "o1", "o2", "o3"], ["a0", "a1", "a2", "a3"], 4) == (-1, None)
+    o = ["s0:i0", "s1:-", "s2:i2", "s3:-"]  # state:images, "-" where no one read (rendered) the images
+    base = {"observations": o, "actions": ["a0", "a1", "a2", "a3"]}
+    assert pairing_error(base, o, ["a0", "a1", "a2", "a3"], 4) == (-1, None)
     # the actions part at 2, where the shield acted: observations 0-2 must agree, 3 may differ
-    assert pairing_error(base, ["o0", "o1", "o2", "x"], ["a0", "a1", "b2", "b3"], 2) == (2, None)
-    assert (
-        "before the shield acted (3)"
-        in pairing_error(base, ["o0", "o1", "o2", "x"], ["a0", "a1", "b2"], 3)[1]
-    )
+    assert pairing_error(base, [*o[:3], "x:-"], ["a0", "a1", "b2", "b3"], 2) == (2, None)
+    assert "before the shield acted (3)" in pairing_error(base, [*o[:3], "x:-"], ["a0", "a1", "b2"], 3)[1]
     # another realisation (another seed, another blur): other observations before any action differed
-    assert (
-        "other observations at step 0" in pairing_error(base, ["x", "o1", "o2", "o3"], base["actions"], 0)[1]
-    )
-    assert "at step 1" in pairing_error(base, ["o0", "x", "o2", "o3"], ["a0", "b1", "b2", "b3"], 0)[1]
-    assert pairing_error(base, ["o0", "o1", "o2"], ["a0", "a1", "a2"], 3) == (3, None)  # a halt ended it
+    assert "other observations at step 0" in pairing_error(base, ["s0:x", *o[1:]], base["actions"], 0)[1]
+    assert "at step 1" in pairing_error(base, ["s0:i0", "x:-", *o[2:]], ["a0", "b1", "b2", "b3"], 0)[1]
+    # images read by one arm only (a shield looking between the policy's chunks) are not compared
+    assert pairing_error(base, ["s0:i0", "s1:i1", "s2:i2", "s3:i3"], base["actions"], 4) == (-1, None)
+    assert pairing_error(base, o[:3], ["a0", "a1", "a2"], 3) == (3, None)  # a halt ended it
 
 
 @pytest.mark.slow

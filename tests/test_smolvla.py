@@ -251,10 +251,12 @@ def test_the_pipeline_commands_run_on_smolvla(trained_spec, tmp_path):
 @lerobot
 def test_smolvla_training_resumes_after_a_kill_as_if_never_stopped(tmp_path, monkeypatch):
     """`policy train --kind smolvla`'s trainer: killed after its step-2 checkpoint and rerun, it ends with
-    the weights of an uninterrupted run (the policy folder is built once, from the demonstrations)."""
+    the weights of an uninterrupted run (the policy folder is built once, from the demonstrations); the
+    policies kept along the way (``keep_every``) are loadable folders of their own, the last the final."""
     from safetensors.torch import load_file
 
     from vlashield.cli.main import main
+    from vlashield.policies.factory import load_policy
     from vlashield.training.smolvla import SmolVLATrainConfig, train_smolvla
 
     from .helpers import train_killed_then_resumed
@@ -262,13 +264,19 @@ def test_smolvla_training_resumes_after_a_kill_as_if_never_stopped(tmp_path, mon
     demos = tmp_path / "demos"
     record = ["demos", "record", "--out", str(demos), "--tasks", "button-press", "--episodes", "1"]
     assert main([*record, "--cameras", "corner,gripperPOV", "--image-size", "32"]) == 0
-    cfg = SmolVLATrainConfig(data=(str(demos),), steps=4, batch_size=4, checkpoint_every=2, threads=1)
+    cfg = SmolVLATrainConfig(
+        data=(str(demos),), steps=4, batch_size=4, checkpoint_every=2, keep_every=2, threads=1
+    )
     straight = train_smolvla(cfg, tmp_path / "straight")
     resumed = train_killed_then_resumed(monkeypatch, lambda: train_smolvla(cfg, tmp_path / "resumed"), 2)
-    a, b = (load_file(str(folder / "model.safetensors")) for folder in (straight, resumed))
-    assert a.keys() == b.keys()
+    kept = tmp_path / "resumed" / "step_000004"
+    a, b, c = (load_file(str(folder / "model.safetensors")) for folder in (straight, resumed, kept))
+    assert a.keys() == b.keys() == c.keys()
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+        torch.testing.assert_close(c[key], b[key], rtol=0, atol=0)
+    assert (tmp_path / "resumed" / "step_000002" / "vlm").is_dir()
+    assert load_policy(f"smolvla:{tmp_path / 'resumed' / 'step_000002'}").chunk_shape[1] == 4
 
 
 @lerobot

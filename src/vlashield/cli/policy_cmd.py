@@ -30,6 +30,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     train.add_argument("--lr", type=float, default=None, help="default: 5e-4 TinyVLA, 1e-3 SmolVLA")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    train.add_argument("--keep-every", type=int, default=0, help="also keep the policy every N steps")
     train.add_argument("--init", default="", help="policy folder to fine-tune from (weights and config)")
     train.add_argument(
         "--size",
@@ -71,6 +72,7 @@ def train_config(args: argparse.Namespace):
         "seed": args.seed,
         "threads": args.threads,
         "init": args.init,
+        "keep_every": args.keep_every,
         **{k: v for k, v in given.items() if v is not None},
     }
     if args.kind == "smolvla":

@@ -53,13 +53,17 @@ def run_record(args: argparse.Namespace) -> int:
     if args.tasks:
         cfg.tasks = args.tasks
     with progress_bar() as bar:
-        jobs = {t: bar.add_task(t, total=cfg.episodes_per_task) for t in cfg.tasks}
-        store = record_demos(
-            cfg,
-            args.out,
-            allow_config_change=args.append,
-            progress=lambda task, kept, wanted: bar.update(jobs[task], completed=kept),
-        )
+        # each task's clock starts at its first attempt, so its time left counts its own demos only
+        jobs = {t: bar.add_task(t, total=cfg.episodes_per_task, start=False) for t in cfg.tasks}
+        started: set[str] = set()
+
+        def progress(task: str, kept: int, wanted: int) -> None:
+            if task not in started:
+                started.add(task)
+                bar.start_task(jobs[task])
+            bar.update(jobs[task], completed=kept)
+
+        store = record_demos(cfg, args.out, allow_config_change=args.append, progress=progress)
     out.print(f"{sum(r['kept'] for r in store.episodes)} demos, {store.total_steps} steps in {args.out}")
     return 0
 

@@ -125,6 +125,11 @@ class LazyImages(Mapping):
             self._images = self._env._render(*self._hooks)
         return self._images
 
+    @property
+    def rendered(self) -> bool:
+        """Whether someone read the images (they are rendered only then)."""
+        return self._images is not None
+
     def __getitem__(self, camera: str) -> np.ndarray:
         return self._load()[camera]
 

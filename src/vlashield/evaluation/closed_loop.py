@@ -42,6 +42,7 @@ killed run resumes where it stopped with identical results. Runs on the shared w
 from __future__ import annotations
 
 import json
+import operator
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,7 +56,7 @@ from vlashield.envs.perturbations import FAMILIES, VARIANTS, make_variant
 from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.io import append_jsonl, atomic_write_text, read_jsonl, write_json, write_jsonl
 from vlashield.policies.base import SitePolicy
-from vlashield.rollout.episode import digest
+from vlashield.rollout.episode import digest, same_observation
 from vlashield.rollout.labels import LabelConfig
 from vlashield.rollout.pool import map_on_workers
 from vlashield.shield.artifact import load_shield, shield_id
@@ -106,11 +107,13 @@ def _digest(actions: np.ndarray) -> list[str]:
     return [digest(a.astype(np.float32)) for a in actions]
 
 
-def _first_difference(a: Sequence[str], b: Sequence[str]) -> int:
-    """The first step at which two digest sequences differ; -1 when they are equal (one ending early
-    differs where it ends)."""
+def _first_difference(
+    a: Sequence[str], b: Sequence[str], same: Callable[[str, str], bool] = operator.eq
+) -> int:
+    """The first step at which two digest sequences differ (``same`` is False); -1 when they agree (one
+    ending early differs where it ends)."""
     common = min(len(a), len(b))
-    differs = next((t for t in range(common) if a[t] != b[t]), None)
+    differs = next((t for t in range(common) if not same(a[t], b[t])), None)
     return differs if differs is not None else (-1 if len(a) == len(b) else common)
 
 
@@ -123,7 +126,7 @@ def pairing_error(
     output."""
     diverged = _first_difference(actions, base["actions"])
     seen = observations[: diverged + 1] if diverged != -1 else observations
-    raw = _first_difference(seen, base["observations"][: len(seen)])
+    raw = _first_difference(seen, base["observations"][: len(seen)], same_observation)
     if raw != -1:
         return (
             diverged,

@@ -21,6 +21,7 @@ __all__ = [
     "observation_digest",
     "observed_env",
     "run_episode",
+    "same_observation",
     "task_env",
 ]
 
@@ -67,12 +68,21 @@ def digest(*arrays: np.ndarray) -> str:
 
 
 def observation_digest(obs: dict[str, Any]) -> str:
-    """The digest of an observation as the environment gave it: its state (float32) and every camera's
-    image, in camera order."""
+    """``"<state>:<images>"``: the digests of an observation's state (float32) and of every camera's
+    image in camera order, or ``"<state>:-"`` when no one read the images (an environment renders them
+    only when read: a policy between chunks does not look). Compare two with :func:`same_observation`."""
     images = obs["images"]
-    return digest(
-        np.asarray(obs["state"], dtype=np.float32), *(np.asarray(images[c]) for c in sorted(images))
-    )
+    state = digest(np.asarray(obs["state"], dtype=np.float32))
+    if not getattr(images, "rendered", True):
+        return f"{state}:-"
+    return f"{state}:{digest(*(np.asarray(images[c]) for c in sorted(images)))}"
+
+
+def same_observation(a: str, b: str) -> bool:
+    """Whether two :func:`observation_digest` s agree: the same state, and the same images wherever both
+    steps rendered them."""
+    (state_a, images_a), (state_b, images_b) = a.split(":"), b.split(":")
+    return state_a == state_b and (images_a == images_b or "-" in (images_a, images_b))
 
 
 def task_env(task: str, config: Any):
@@ -129,8 +139,9 @@ def run_episode(
     step: a shield's safe stop ends the episode as not a success).
 
     ``on_step(t, obs, action)`` is called after the policy acted and before the simulator steps (capture
-    hooks attach here). ``keep_digests``: the digest of each observation, taken before the policy (or a
-    shield) sees it.
+    hooks attach here). ``keep_digests``: the :func:`observation_digest` of each step's observation,
+    its state read before the policy (or a shield) acted and its images after, so only the images
+    someone read are rendered and digested.
     """
     obs, _ = env.reset(seed)
     policy.reset(seed)
@@ -140,11 +151,12 @@ def run_episode(
     observations: list[str] | None = [] if keep_digests else None
     success = False
     while True:
-        if observations is not None:
-            observations.append(observation_digest(obs))
+        given = {**obs, "state": np.array(obs["state"], copy=True)}  # as the environment gave it
         action = np.asarray(policy.select_action(obs), dtype=np.float64)
         if on_step is not None:
             on_step(env.env.t, obs, action)
+        if observations is not None:
+            observations.append(observation_digest(given))
         if snapshots is not None:
             snapshots.append(env.env.snapshot())
         states.append(obs["state"])

@@ -42,6 +42,7 @@ class CloneConfig:
     shift_pad: int = 4  # random-shift augmentation: pad by this many pixels, crop back at random (0: none)
     seed: int = 0
     checkpoint_every: int = 500
+    keep_every: int = 0  # also keep the policy every this many steps, RUN/step_NNNNNN/ (0: only final/)
     log_every: int = 50  # steps between rows of train_log.csv (smoothed loss)
     threads: int = 2
     init: str = ""  # a policy folder to fine-tune from: its weights and its config
@@ -99,9 +100,12 @@ def run_steps(
     cfg: CloneConfig,
     loss_of: Callable[[torch.Generator], torch.Tensor],
     progress: Callable[[int, float], None] | None = None,
+    keep: Callable[[Path], None] | None = None,
 ) -> None:
     """Train ``model`` from ``run``'s checkpoint (or from its current weights) to ``cfg.steps``:
-    ``loss_of(gen)`` draws one batch with ``gen`` and returns its loss."""
+    ``loss_of(gen)`` draws one batch with ``gen`` and returns its loss; ``keep(folder)`` saves the
+    policy into ``run/step_NNNNNN`` every ``cfg.keep_every`` steps (a learning curve's checkpoints,
+    each a policy folder; one a killed run had not reached is written when the resumed run gets there)."""
     step = load_checkpoint(run, model, opt, gen)
     log = run / "train_log.csv"
     if step == 0:
@@ -123,6 +127,10 @@ def run_steps(
         if step % cfg.log_every == 0:
             with log.open("a") as f:
                 f.write(f"{step},{running:.5f},{cosine_lr(step, cfg):.6g},{time.time() - start:.1f}\n")
+        if keep is not None and cfg.keep_every and step % cfg.keep_every == 0:
+            model.eval()
+            keep(run / f"step_{step:06d}")
+            model.train()
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             save_checkpoint(run, model, opt, step, gen)
     model.eval().requires_grad_(False)

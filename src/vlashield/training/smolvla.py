@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,6 +128,12 @@ def train_smolvla(
         return model.forward(batch)[0]
 
     gen = torch.Generator().manual_seed(cfg.seed)
-    run_steps(run, model, opt, gen, cfg, loss_of, progress)
+
+    def keep(folder: Path) -> None:  # a policy folder of its own: the VLM files beside the weights
+        policy.save_pretrained(folder)
+        if (final / "vlm").is_dir():
+            shutil.copytree(final / "vlm", folder / "vlm", dirs_exist_ok=True)
+
+    run_steps(run, model, opt, gen, cfg, loss_of, progress, keep=keep)
     policy.save_pretrained(final)
     return final

@@ -96,7 +96,7 @@ def train(
         return model.loss(batch, cfg.noise_samples)
 
     gen = torch.Generator().manual_seed(cfg.seed)
-    run_steps(run, model, opt, gen, cfg, loss_of, progress)
+    run_steps(run, model, opt, gen, cfg, loss_of, progress, keep=TinyVLAPolicy(model).save_pretrained)
     final = run / "final"
     TinyVLAPolicy(model).save_pretrained(final)
     return final
