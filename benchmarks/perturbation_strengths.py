@@ -4,6 +4,8 @@
         [--defaults-only]
     python benchmarks/perturbation_strengths.py --suite corruptions --episodes 4
     python benchmarks/perturbation_strengths.py --suite action_domain --episodes 4 --expert-episodes 4
+    python benchmarks/perturbation_strengths.py --policy smolvla:RUN/final --tasks libero_goal/1,... \
+        --out benchmarks/results/perturbation_strengths_libero.json
 
 The band: the learned policy's success between 0.3 and 0.8 per variant, averaged over tasks, so that there
 are failures to predict and successes to protect; and the scripted expert, which reads the true state,
@@ -21,7 +23,8 @@ picked. The image corruptions leave the state-based expert untouched, so its flo
 there (still measured). A combination is measured at its parts' defaults. ``--suite action_domain``
 measures the action-expert-domain variants past Table 1 (``ACTION_DOMAIN_GRID``,
 ``vlashield.envs.action_domain``) into ``benchmarks/results/action_domain_strengths.json`` by the same
-rule.
+rule. ``--tasks`` measures other tasks (LIBERO's bowl tasks: the bowl expert is the expert half), on the
+seed block's layouts (``seeds.STRENGTHS`` is a tuning block: LIBERO's tuning layouts).
 """
 
 from __future__ import annotations
@@ -31,9 +34,11 @@ import json
 from pathlib import Path
 
 from vlashield import seeds
+from vlashield.cli.common import task_list
 from vlashield.envs.perturbations import CORRUPTION_VARIANTS, VARIANTS
+from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
-from vlashield.io import write_json
+from vlashield.io import code_version, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rollout.check import expert_success
 
@@ -97,6 +102,7 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--policy", default="pretrained")
+    parser.add_argument("--tasks", type=task_list, default=DEFAULT_TASKS, help="default: the five-task suite")
     parser.add_argument("--episodes", type=int, default=6, help="policy episodes per task and strength")
     parser.add_argument(
         "--expert-episodes", type=int, default=10, help="expert episodes per task and strength"
@@ -114,7 +120,12 @@ def main() -> None:
     previous = Path(args.out)
     fingerprint = load_policy(args.policy).fingerprint()
     earlier = json.loads(previous.read_text()) if previous.exists() else {}
-    same = earlier.get("policy_fingerprint") == fingerprint and "variants" in earlier
+    tasks = list(args.tasks)  # earlier rows are kept only for the same policy and tasks
+    same = (
+        earlier.get("policy_fingerprint") == fingerprint
+        and earlier.get("tasks", list(DEFAULT_TASKS)) == tasks
+        and "variants" in earlier
+    )
     table: dict[str, dict[str, dict]] = earlier["variants"] if same else {}
     for variant in args.variants.split(","):
         table[variant] = {} if not args.defaults_only else table.get(variant, {})
@@ -125,6 +136,7 @@ def main() -> None:
         for strength in (*grid, *(() if same_default else (None,))):
             cfg = PolicyEvalConfig(
                 policy=args.policy,
+                tasks=args.tasks,
                 families=(variant,),
                 episodes=args.episodes,
                 seed=args.seed,
@@ -133,7 +145,9 @@ def main() -> None:
             )
             report = evaluate_policy(cfg)[variant]
             mean = report.pop("mean")
-            expert = expert_success(variant, args.expert_episodes, args.seed, strength=strength)
+            expert = expert_success(
+                variant, args.expert_episodes, args.seed, strength=strength, tasks=args.tasks
+            )
             expert_min = min(r["success_rate"] for r in expert.values())
             key = "default" if strength is None else str(strength)
             table[variant][key] = {
@@ -146,7 +160,8 @@ def main() -> None:
                 f"{variant:26s} strength {key:<7s} policy {mean:.2f}  expert min over tasks {expert_min:.2f}",
                 flush=True,
             )
-            write_json(args.out, {"partial": True, "variants": table, "policy_fingerprint": fingerprint})
+            partial = {"partial": True, "variants": table, "policy_fingerprint": fingerprint, "tasks": tasks}
+            write_json(args.out, partial)
     for name, rows in table.items():  # a default on the grid is that grid point: no row of its own
         spec = VARIANTS[name]
         if not spec.task_strengths and str(spec.strength) in rows:
@@ -158,6 +173,8 @@ def main() -> None:
     }
     result = {
         "policy_fingerprint": fingerprint,
+        "tasks": tasks,
+        "code": code_version(),
         "episodes_per_task": args.episodes,
         "expert_episodes_per_task": args.expert_episodes,
         "seed": args.seed,

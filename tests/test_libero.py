@@ -89,6 +89,28 @@ def test_the_libero_expert_succeeds_and_its_demos_record(tmp_path):
 
 
 @libero
+def test_env_check_runs_on_a_libero_bowl_task(tmp_path, capsys):
+    """`vla-shield env check` on LIBERO: rendered with LIBERO's cameras, the bowl expert's success per
+    family (the physical ones reach it, the visual ones leave the state-based expert alone)."""
+    import json
+
+    from vlashield.cli.main import main
+
+    args = ["env", "check", "--tasks", "libero_goal/1", "--episodes", "1", "--speed-steps", "5"]
+    assert main([*args, "--out", str(tmp_path / "check.json")]) == 0
+    report = json.loads((tmp_path / "check.json").read_text())
+    assert report["cameras"] == ["agentview", "robot0_eye_in_hand"]
+    assert report["steps_per_s"]["libero_goal/1"] > 0
+    nominal = report["expert_success"]["nominal"]["libero_goal/1"]
+    assert nominal["n"] == 1 and nominal["success_rate"] == 1.0
+    assert set(report["expert_success"]) == {
+        "nominal", "action_noise/continuous", "joint_noise/continuous", "joint_noise/intermittent",
+        "image_blur/continuous", "camera_shift/continuous",
+    }  # fmt: skip
+    assert "libero_goal/1" in capsys.readouterr().out
+
+
+@libero
 def test_a_perturbed_libero_episode_is_labelled_and_restores_exactly():
     from vlashield.envs.libero_env import LiberoConfig, LiberoTaskEnv
     from vlashield.envs.perturbations import PerturbedEnv, PerturbedSnapshot, make_variant

@@ -1,5 +1,7 @@
 """The benchmark check: renderer in use, rendering speed per task, scripted-expert success per task
 under nominal conditions and under each physically distinct perturbation variant at its default strength.
+Meta-World's tasks, or LIBERO's bowl tasks (``libero_goal/1``: the ones with a scripted expert, rendered
+with LIBERO's cameras).
 
 The scripted expert reads the privileged state, not pixels, so vision-upstream families (blur, camera)
 leave it untouched by construction; its rows show which perturbations do physical damage. A variant that
@@ -17,14 +19,21 @@ from typing import Any
 
 from vlashield import seeds
 from vlashield.envs import GL_BACKEND
-from vlashield.envs.metaworld_env import EnvConfig, MetaWorldTaskEnv
+from vlashield.envs.metaworld_env import EnvConfig
 from vlashield.envs.perturbations import PerturbedEnv, make_variant
-from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.policies.scripted import ScriptedExpert
-from vlashield.rollout.episode import run_episode
+from vlashield.envs.tasks import DEFAULT_TASKS, is_libero
+from vlashield.policies.scripted import scripted_expert
+from vlashield.rollout.episode import run_episode, state_env, task_env
 from vlashield.stats import SuccessRate
 
-__all__ = ["CHECK_VARIANTS", "CheckConfig", "expert_success", "measure_steps_per_s", "run_check"]
+__all__ = [
+    "CHECK_VARIANTS",
+    "CheckConfig",
+    "expert_success",
+    "measure_steps_per_s",
+    "rendered_config",
+    "run_check",
+]
 
 # Nominal, each family's continuous variant, and the joint kicks (the one windowed variant with its own
 # strength); the other windowed variants are weaker schedules of a continuous one.
@@ -48,10 +57,18 @@ class CheckConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
 
 
+def rendered_config(task: str, env_cfg: EnvConfig) -> EnvConfig:
+    """``env_cfg`` for ``task``: on a LIBERO task, LIBERO's cameras instead of Meta-World's."""
+    from vlashield.envs.libero_env import LIBERO_CAMERAS
+
+    cameras = LIBERO_CAMERAS if is_libero(task) else env_cfg.cameras
+    return dataclasses.replace(env_cfg, task=task, cameras=cameras)
+
+
 def measure_steps_per_s(env_cfg: EnvConfig, steps: int, seed: int = 0) -> float:
     """Control steps per second with an image rendered every step (expert actions, resets excluded)."""
-    env = MetaWorldTaskEnv(env_cfg)
-    expert = ScriptedExpert(env_cfg.task)
+    env = task_env(env_cfg.task, env_cfg)
+    expert = scripted_expert(env_cfg.task)
     elapsed, done = 0.0, 0
     obs, _ = env.reset(seed)
     while done < steps:
@@ -79,12 +96,12 @@ def expert_success(
     The expert is state-based: these runs render no pixels (image hooks then see no images)."""
     out = {}
     for task in tasks:
-        state_env = MetaWorldTaskEnv(EnvConfig(task=task, render=False))
-        env = PerturbedEnv(state_env, make_variant(variant, strength, task))
-        expert = ScriptedExpert(task)
+        copy = state_env(task)
+        env = PerturbedEnv(copy, make_variant(variant, strength, task))
+        expert = scripted_expert(task)
         wins = sum(run_episode(env, expert, seed + i).success for i in range(episodes))
         out[task] = SuccessRate(wins, episodes).to_dict()
-        state_env.close()
+        copy.close()
     return out
 
 
@@ -96,7 +113,7 @@ def run_check(cfg: CheckConfig, progress: Callable[[int, int], None] | None = No
     report: dict[str, Any] = {
         "renderer": GL_BACKEND,
         "image_size": cfg.env.image_size,
-        "cameras": list(cfg.env.cameras),
+        "cameras": sorted({c for t in cfg.tasks for c in rendered_config(t, cfg.env).cameras}),
         "fast_render": cfg.env.fast_render,
         "steps_per_s": {},
         "expert_success": {variant: {} for variant in cfg.variants},
@@ -105,7 +122,7 @@ def run_check(cfg: CheckConfig, progress: Callable[[int, int], None] | None = No
     }
     cells = 0
     for task in cfg.tasks:
-        env_cfg = dataclasses.replace(cfg.env, task=task)
+        env_cfg = rendered_config(task, cfg.env)
         report["steps_per_s"][task] = measure_steps_per_s(env_cfg, cfg.speed_steps)
         for variant in cfg.variants:
             report["expert_success"][variant] |= expert_success(

@@ -22,6 +22,7 @@ __all__ = [
     "observed_env",
     "run_episode",
     "same_observation",
+    "state_env",
     "task_env",
 ]
 
@@ -100,6 +101,19 @@ def task_env(task: str, config: Any):
     from vlashield.envs.metaworld_env import MetaWorldTaskEnv
 
     return MetaWorldTaskEnv(dataclasses.replace(config, task=task))
+
+
+def state_env(task: str, max_steps: int | None = None):
+    """A copy of ``task`` for controllers that read the state, not pixels (scripted experts, replays):
+    Meta-World renders nothing; LIBERO keeps its cameras at the smallest size (rendered only if read)."""
+    from vlashield.envs.libero_env import LIBERO_CAMERAS
+    from vlashield.envs.metaworld_env import EnvConfig
+    from vlashield.envs.tasks import is_libero
+
+    config = EnvConfig(task=task, max_steps=max_steps, render=False)
+    if is_libero(task):
+        config = dataclasses.replace(config, cameras=LIBERO_CAMERAS, image_size=16)
+    return task_env(task, config)
 
 
 def observed_env(task: str, policy: SitePolicy):

@@ -3,16 +3,15 @@ of a stored episode from its seed (where the rescue test and the branches restor
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from vlashield.envs.metaworld_env import EnvConfig, EnvSnapshot
+from vlashield.envs.metaworld_env import EnvSnapshot
 from vlashield.policies.base import Policy
 from vlashield.policies.scripted import scripted_expert
-from vlashield.rollout.episode import Trajectory, task_env
+from vlashield.rollout.episode import Trajectory, state_env
 from vlashield.rollout.labels import EpisodeOutcome, LabelConfig, classify_episode, step_labels
 
 __all__ = [
@@ -80,17 +79,6 @@ def continue_from(
     return False, actions
 
 
-def _replay_env(task: str, max_steps: int | None) -> Any:
-    """A render-free copy of ``task`` to restore snapshots into (LIBERO's renders only when read)."""
-    from vlashield.envs.libero_env import LIBERO_CAMERAS
-    from vlashield.envs.tasks import is_libero
-
-    config = EnvConfig(task=task, max_steps=max_steps, render=False)
-    if is_libero(task):  # LIBERO's cameras, at the smallest size: they are never read
-        config = dataclasses.replace(config, cameras=LIBERO_CAMERAS, image_size=16)
-    return task_env(task, config)
-
-
 class CounterfactualReplayer:
     """Restores a snapshot into a render-free copy of the task and runs a reference policy unperturbed.
 
@@ -100,7 +88,7 @@ class CounterfactualReplayer:
     """
 
     def __init__(self, task: str, max_steps: int | None = None, reference: Policy | None = None):
-        self.env = _replay_env(task, max_steps)
+        self.env = state_env(task, max_steps)
         self.reference = reference or scripted_expert(task)
         self._seed: int | None = None  # the episode the copy was last reset to
 
