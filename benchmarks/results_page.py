@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vlashield.stats import mcnemar_exact, paired_difference_interval
+from vlashield.stats import PairedOutcomes
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -66,21 +66,18 @@ REMEDY = {
 }
 
 
-def counts(row: dict) -> dict[str, int]:
+def counts(row: dict) -> PairedOutcomes:
     """A closed-loop row's paired counts."""
     n, rescues, harms = int(row["n"]), int(row["rescues"]), int(row["harms"])
     both = round(row["base_sr"] * n) - harms
-    return {"both": both, "rescues": rescues, "harms": harms, "neither": n - both - rescues - harms}
+    return PairedOutcomes(both, rescues, harms, n - both - rescues - harms)
 
 
 def pooled(rows: list[dict]) -> dict:
     """The pooled figures of several blocks' rows of one family."""
-    c = {k: sum(counts(r)[k] for r in rows) for k in ("both", "rescues", "harms", "neither")}
-    n = sum(c.values())
-    low, high = paired_difference_interval(c["both"], c["rescues"], c["harms"], c["neither"])
-    return {"n": n, "base_sr": (c["both"] + c["harms"]) / n, "shield_sr": (c["both"] + c["rescues"]) / n,
-            "delta": (c["rescues"] - c["harms"]) / n, "ci": (low, high), "rescues": c["rescues"],
-            "harms": c["harms"], "p": mcnemar_exact(c["rescues"], c["harms"]),
+    c = sum((counts(r) for r in rows), PairedOutcomes())
+    return {"n": c.n, "base_sr": c.base_sr, "shield_sr": c.treated_sr, "delta": c.delta,
+            "ci": tuple(c.delta_ci95()), "rescues": c.rescues, "harms": c.harms, "p": c.p_value(),
             "rectified": sum(int(r.get("rectified") or 0) for r in rows)}  # fmt: skip
 
 

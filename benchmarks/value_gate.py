@@ -46,7 +46,7 @@ from vlashield.policies.factory import load_policy
 from vlashield.shield import ValueGateConfig, load_shield
 from vlashield.shield.artifact import fit_value_shield
 from vlashield.shield.value_gate import branch_table, engagement_value, realised
-from vlashield.stats import mcnemar_exact
+from vlashield.stats import PairedOutcomes
 
 PERTURBED = [f for f in FAMILIES if f != "nominal"]
 
@@ -100,16 +100,14 @@ def versus(pairs: list[dict], other: list[dict]) -> dict:
         for p in pairs
         if (k := (p["task"], p["family"], p["seed"])) in theirs
     ]
-    wins = sum(a and not b for a, b in common)
-    losses = sum(b and not a for a, b in common)
-    n = len(common)
+    c = PairedOutcomes.of((other, value) for value, other in common)  # the value gate as the treated arm
     return {
-        "pairs": n,
-        "value_sr": sum(a for a, _ in common) / n if n else None,
-        "other_sr": sum(b for _, b in common) / n if n else None,
-        "wins": wins,
-        "losses": losses,
-        "p_value": mcnemar_exact(wins, losses),
+        "pairs": c.n,
+        "value_sr": c.treated_sr if c.n else None,
+        "other_sr": c.base_sr if c.n else None,
+        "wins": c.rescues,
+        "losses": c.harms,
+        "p_value": c.p_value(),
     }
 
 

@@ -61,7 +61,7 @@ from vlashield.rectification.deblur import Blur, detail
 from vlashield.rectification.policy import RectifiedPolicy
 from vlashield.rectification.view import ViewConfig, ViewRectifier, fit_view
 from vlashield.rollout.episode import EpisodeEnvs, observed_env, run_episode
-from vlashield.stats import SuccessRate, mcnemar_exact, paired_difference_interval
+from vlashield.stats import PairedOutcomes, SuccessRate
 
 sys.path.insert(0, str(Path(__file__).parent))
 from perturbation_strengths import GRID  # the benchmark's blur strengths
@@ -121,11 +121,9 @@ def paired(rows: list[dict], arm: str, against: str) -> dict[str, Any]:
     pairs = [
         (other[k], r["success"]) for r in rows if r["arm"] == arm and (k := (r["task"], r["seed"])) in other
     ]
-    both = sum(b and a for b, a in pairs)
-    rescues, harms = sum(a and not b for b, a in pairs), sum(b and not a for b, a in pairs)
-    interval = paired_difference_interval(both, rescues, harms, len(pairs) - both - rescues - harms)
-    return {"delta_sr": (rescues - harms) / len(pairs), "rescues": rescues, "harms": harms,
-            "delta_ci95": list(interval), "p_value": mcnemar_exact(rescues, harms)}  # fmt: skip
+    c = PairedOutcomes.of(pairs)
+    return {"delta_sr": c.delta, "rescues": c.rescues, "harms": c.harms, "delta_ci95": c.delta_ci95(),
+            "p_value": c.p_value()}  # fmt: skip
 
 
 def closed_loop(args, policy, probe, arms, seed, order: Callable[[str, dict], tuple]) -> dict[str, Any]:

@@ -28,3 +28,17 @@ def test_mcnemar_and_paired_interval():
         truth = (0.8 * 0.6 + 0.2 * 0.7) - 0.6
         covered += lo <= truth <= hi
     assert 0.91 <= covered / 400 <= 0.99
+
+
+def test_paired_outcomes_count_pairs_pool_blocks_and_give_the_paired_figures():
+    from vlashield.stats import PairedOutcomes, mcnemar_exact, paired_difference_interval
+
+    pairs = [(True, True)] * 30 + [(False, True)] * 5 + [(True, False)] * 2 + [(False, False)] * 13
+    c = PairedOutcomes.of(pairs)  # (base success, treated success)
+    assert (c.both, c.rescues, c.harms, c.neither, c.n) == (30, 5, 2, 13, 50)
+    assert (c.base_sr, c.treated_sr, c.delta) == (32 / 50, 35 / 50, 3 / 50)
+    assert c.delta_ci95() == list(paired_difference_interval(30, 5, 2, 13))
+    assert c.p_value() == mcnemar_exact(5, 2)
+    pooled = c + PairedOutcomes.of([(False, True), (True, True)])
+    assert (pooled.both, pooled.rescues, pooled.n) == (31, 6, 52)
+    assert sum([c, c], PairedOutcomes()) == PairedOutcomes(60, 10, 4, 26)

@@ -13,13 +13,15 @@ one statistic on the same episodes, so it carries their correlation.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import binomtest, norm
 
 __all__ = [
+    "PairedOutcomes",
     "SuccessRate",
     "episode_bootstrap",
     "mcnemar_exact",
@@ -89,6 +91,57 @@ def paired_difference_interval(
     upper = math.sqrt(max((u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2, 0.0))
     d = p1 - p2
     return max(-1.0, d - lower), min(1.0, d + upper)
+
+
+@dataclass(frozen=True)
+class PairedOutcomes:
+    """The paired outcomes of two arms run on the same episodes (a base arm and a treated one: a shield,
+    an actuator, a correction): ``both`` succeeded, ``rescues`` (treated only), ``harms`` (base only),
+    ``neither``. The one place paired figures are computed from; ``+`` pools blocks."""
+
+    both: int = 0
+    rescues: int = 0
+    harms: int = 0
+    neither: int = 0
+
+    @classmethod
+    def of(cls, pairs: Iterable[tuple[bool, bool]]) -> PairedOutcomes:
+        """From ``(base success, treated success)`` pairs."""
+        counts = Counter((bool(b), bool(t)) for b, t in pairs)
+        return cls(counts[True, True], counts[False, True], counts[True, False], counts[False, False])
+
+    def __add__(self, other: PairedOutcomes) -> PairedOutcomes:
+        return PairedOutcomes(
+            self.both + other.both,
+            self.rescues + other.rescues,
+            self.harms + other.harms,
+            self.neither + other.neither,
+        )
+
+    @property
+    def n(self) -> int:
+        return self.both + self.rescues + self.harms + self.neither
+
+    @property
+    def base_sr(self) -> float:
+        return (self.both + self.harms) / self.n
+
+    @property
+    def treated_sr(self) -> float:
+        return (self.both + self.rescues) / self.n
+
+    @property
+    def delta(self) -> float:
+        """SR(treated) - SR(base)."""
+        return (self.rescues - self.harms) / self.n
+
+    def delta_ci95(self) -> list[float]:
+        """Newcombe's paired interval of :attr:`delta` (:func:`paired_difference_interval`)."""
+        return list(paired_difference_interval(self.both, self.rescues, self.harms, self.neither))
+
+    def p_value(self) -> float:
+        """Exact McNemar over the discordant pairs."""
+        return mcnemar_exact(self.rescues, self.harms)
 
 
 def episode_bootstrap(

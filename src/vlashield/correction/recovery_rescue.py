@@ -29,7 +29,7 @@ from vlashield.correction.rescue import arm_rates
 from vlashield.io import read_json, write_json
 from vlashield.policies.base import SitePolicy
 from vlashield.rollout.dataset import RolloutDataset
-from vlashield.stats import mcnemar_exact
+from vlashield.stats import PairedOutcomes
 
 __all__ = ["corrected_branch", "recovery_rescue", "rescue_summary"]
 
@@ -111,11 +111,8 @@ def rescue_summary(rows: list[dict[str, Any]], arms: list[str]) -> dict[str, Any
     for arm in (*arms, "expert"):
         out[arm] = arm_rates(failing, safe, arm, ("family", "failure_type"))
     out["mcnemar"] = {
-        f"{a} vs {b}": {
-            "a_only": (n_a := sum(bool(r[a]) and not r[b] for r in failing)),
-            "b_only": (n_b := sum(bool(r[b]) and not r[a] for r in failing)),
-            "p": mcnemar_exact(n_a, n_b),
-        }
+        f"{a} vs {b}": {"a_only": (c := PairedOutcomes.of((r[b], r[a]) for r in failing)).rescues,
+                        "b_only": c.harms, "p": c.p_value()}
         for a in arms if a != "random" for b in arms if b != a
     }  # fmt: skip
     return out

@@ -52,7 +52,7 @@ from vlashield.rollout.pool import map_on_workers
 from vlashield.rollout.store import EpisodeStore, read_json
 from vlashield.shield.actuators import ACTUATORS, COMBINABLE
 from vlashield.shield.artifact import shield_id
-from vlashield.stats import mcnemar_exact, paired_difference_interval, wilson_interval
+from vlashield.stats import PairedOutcomes, wilson_interval
 
 __all__ = [
     "BranchConfig",
@@ -230,20 +230,18 @@ def read_branches(out: str | Path) -> list[dict[str, Any]]:
 
 def _value(pairs: list[tuple[bool, bool]]) -> dict[str, Any]:
     """Value of intervention over (bare success, arm success) pairs: mean, paired interval, counts."""
-    n = len(pairs)
-    both = sum(b and a for b, a in pairs)
-    rescues = sum(a and not b for b, a in pairs)
-    harms = sum(b and not a for b, a in pairs)
-    failing = sum(not b for b, _ in pairs)
+    paired = PairedOutcomes.of(pairs)
+    n, rescues, harms = paired.n, paired.rescues, paired.harms
+    failing = rescues + paired.neither
     return {
         "n": n,
-        "bare_sr": sum(b for b, _ in pairs) / n,
-        "arm_sr": sum(a for _, a in pairs) / n,
-        "value": (rescues - harms) / n,
-        "value_ci95": list(paired_difference_interval(both, rescues, harms, n - both - rescues - harms)),
+        "bare_sr": paired.base_sr,
+        "arm_sr": paired.treated_sr,
+        "value": paired.delta,
+        "value_ci95": paired.delta_ci95(),
         "rescues": rescues,
         "harms": harms,
-        "p_value": mcnemar_exact(rescues, harms),
+        "p_value": paired.p_value(),
         "rescue_rate": rescues / failing if failing else None,
         "rescue_ci95": list(wilson_interval(rescues, failing)),
         "harm_rate": harms / (n - failing) if n > failing else None,

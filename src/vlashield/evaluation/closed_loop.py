@@ -62,7 +62,7 @@ from vlashield.rollout.pool import map_on_workers
 from vlashield.shield.artifact import load_shield, shield_id
 from vlashield.shield.routing import DOMAINS
 from vlashield.stages import code_fingerprint
-from vlashield.stats import mcnemar_exact, paired_difference_interval, wilson_interval
+from vlashield.stats import PairedOutcomes, wilson_interval
 
 __all__ = [
     "ClosedLoopConfig",
@@ -256,24 +256,22 @@ def pairs_row(task: str, family: str, pairs: list[dict[str, Any]]) -> dict[str, 
     n = len(pairs)
     base = [p["base"]["success"] for p in pairs]
     shield = [p["shield_success"] for p in pairs]
-    both = sum(b and s for b, s in zip(base, shield))
-    rescues = sum(s and not b for b, s in zip(base, shield))
-    harms = sum(b and not s for b, s in zip(base, shield))
+    paired = PairedOutcomes.of(zip(base, shield))
     tp, fp = sum(p["tp"] for p in pairs), sum(p["fp"] for p in pairs)
     steps = sum(p["shield_length"] for p in pairs)
     return {
         "task": task,
         "perturbation": family,
         "n": n,
-        "shield_sr": sum(shield) / n,
-        "base_sr": sum(base) / n,
-        "delta_sr": (sum(shield) - sum(base)) / n,
+        "shield_sr": paired.treated_sr,
+        "base_sr": paired.base_sr,
+        "delta_sr": paired.delta,
         "shield_ci95": list(wilson_interval(sum(shield), n)),
         "base_ci95": list(wilson_interval(sum(base), n)),
-        "delta_ci95": list(paired_difference_interval(both, rescues, harms, n - both - rescues - harms)),
-        "rescues": rescues,
-        "harms": harms,
-        "p_value": mcnemar_exact(rescues, harms),
+        "delta_ci95": paired.delta_ci95(),
+        "rescues": paired.rescues,
+        "harms": paired.harms,
+        "p_value": paired.p_value(),
         "trigger_rate": sum(p["entries"] > 0 for p in pairs) / n,
         "fpr": _ratio(fp, sum(p["neg"] for p in pairs)),
         "tpr": _ratio(tp, sum(p["pos"] for p in pairs)),

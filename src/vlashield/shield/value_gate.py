@@ -294,21 +294,19 @@ def engagement_value(arms: Sequence[str | None], table: Mapping[str, Any]) -> di
     """What engaging ``arms[i]`` (None: nothing) at each of ``table``'s states realises: the mean value per
     state with Newcombe's paired interval (success with the rule vs bare), rescues, harms, triggers, false
     triggers (at y = 0 states) and triggers per actuator."""
-    from vlashield.stats import paired_difference_interval
+    from vlashield.stats import PairedOutcomes
 
     bare = np.asarray(table["bare_success"], dtype=bool)
     value = np.array([table["value"][a][i] if a is not None else 0 for i, a in enumerate(arms)])
     fired = np.array([a is not None for a in arms])
     negatives = ~np.asarray(table["y"], dtype=bool)
-    rescues, harms = int((value > 0).sum()), int((value < 0).sum())
-    both = int((bare & (value == 0)).sum())
-    n = len(value)
+    paired = PairedOutcomes.of(zip(bare, bare.astype(int) + value == 1))  # success with the rule
     return {
-        "states": n,
+        "states": paired.n,
         "mean_value": float(value.mean()),
-        "value_ci95": list(paired_difference_interval(both, rescues, harms, n - both - rescues - harms)),
-        "rescues": rescues,
-        "harms": harms,
+        "value_ci95": paired.delta_ci95(),
+        "rescues": paired.rescues,
+        "harms": paired.harms,
         "triggers": int(fired.sum()),
         "false_triggers": int((fired & negatives).sum()),
         "negatives": int(negatives.sum()),
