@@ -10,7 +10,7 @@ from pathlib import Path
 import vlashield
 
 PACKAGE = Path(vlashield.__file__).parent
-GROUND = ("config", "io", "layout", "seeds", "stages", "stats")  # modules at the package root
+GROUND = ("config", "fitting", "io", "layout", "seeds", "stages", "stats")  # modules at the package root
 LAYERS = (  # lowest first; rooms of one layer do not import each other
     ("ground",),
     ("envs",),

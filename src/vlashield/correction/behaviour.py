@@ -37,6 +37,7 @@ from vlashield.config import config_from_dict, config_to_dict, load_artifact, sa
 from vlashield.correction.potent import potent_basis
 from vlashield.correction.recovery import RecoveryData
 from vlashield.correction.subspace import PCASubspace
+from vlashield.fitting import BestState, fit_early_stopped
 from vlashield.policies.base import SitePolicy, chunk_decoder
 
 __all__ = ["KINDS", "BehaviourConfig", "RecoveryCorrection", "site_jacobians", "train_correction"]
@@ -288,8 +289,9 @@ def train_correction(
     params = [p for p in head.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
-    history, best, best_epoch, best_state = [], float("inf"), 0, None
-    for epoch in range(1, cfg.max_epochs + 1):
+    history: list[dict[str, float]] = []
+
+    def train_epoch(epoch: int) -> None:
         head.train()
         order = rng.permutation(len(train))
         for i in range(0, len(order), cfg.batch_size):
@@ -299,22 +301,23 @@ def train_correction(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+
+    def validate(epoch: int) -> float:
         head.eval()
         with torch.no_grad():
             val_loss, parts = loss_of(val, encoded["val"])
         history.append(
             {"epoch": epoch, "val_loss": float(val_loss), **{f"val_{k}": v for k, v in parts.items()}}
         )
-        if float(val_loss) < best:
-            best, best_epoch = float(val_loss), epoch
-            best_state = {k: v.clone() for k, v in head.state_dict().items()}
-        if progress is not None:
-            progress(epoch, cfg.max_epochs)
-        if epoch - best_epoch >= cfg.patience:
-            break
-    assert best_state is not None
-    head.load_state_dict(best_state)
+        return float(val_loss)
+
+    kept = BestState(head)
+    stopped = fit_early_stopped(
+        train_epoch, validate, kept.keep, max_epochs=cfg.max_epochs, patience=cfg.patience, progress=progress
+    )
+    kept.restore()
     head.eval()
+    best, best_epoch = stopped.best_score, stopped.best_epoch
     parts = {k: history[best_epoch - 1][f"val_{k}"] for k in ("failing", "safe")}  # the kept epoch's
     with torch.no_grad():
         zero = ((own[val][:, :n_exec] - target[val]) ** 2).sum(dim=(1, 2))

@@ -39,6 +39,7 @@ from vlashield.correction.classes import class_masks
 from vlashield.correction.corrector import Corrector
 from vlashield.correction.modeling_correction import ResidualFlow
 from vlashield.correction.targets import conceptor_targets, target_maps
+from vlashield.fitting import BestState, fit_early_stopped
 from vlashield.risk.data import StepData, window_indices
 from vlashield.rollout.labels import FAILURE_TYPES
 
@@ -208,9 +209,7 @@ def train_flow(
             gen = torch.Generator().manual_seed(cfg.seed + 7)
             return float(flow.loss(val_batch[0], conditioner(*val_batch[1:]), gen))
 
-    best, best_epoch = float("inf"), 0
-    best_state: tuple[dict[str, Any], dict[str, Any]] | None = None
-    for epoch in range(1, cfg.max_epochs + 1):
+    def train_epoch(epoch: int) -> None:
         flow.train()
         order = rng.permutation(len(train.a))
         for i in range(0, len(order), cfg.batch_size):
@@ -220,24 +219,21 @@ def train_flow(
             loss.backward()
             opt.step()
         flow.eval()
-        current = val_loss()
-        if current < best:
-            best, best_epoch = current, epoch
-            best_state = (
-                {k: v.clone() for k, v in flow.state_dict().items()},
-                {k: v.clone() for k, v in conditioner.state_dict().items()},
-            )
-        if progress is not None:
-            progress(epoch, cfg.max_epochs)
-        if epoch - best_epoch >= cfg.patience:
-            break
-    assert best_state is not None  # the first epoch's validation loss is finite
-    flow.load_state_dict(best_state[0])
-    conditioner.load_state_dict(best_state[1])
+
+    best = BestState(flow, conditioner)
+    stopped = fit_early_stopped(
+        train_epoch,
+        lambda epoch: val_loss(),
+        best.keep,
+        max_epochs=cfg.max_epochs,
+        patience=cfg.patience,
+        progress=progress,
+    )
+    best.restore()
     figures, norms = _figures(cfg, flow, conditioner, val, corrector, max_norm)
     figures |= {
-        "val_loss": best,
-        "best_epoch": best_epoch,
+        "val_loss": stopped.best_score,
+        "best_epoch": stopped.best_epoch,
         "max_norm": max_norm,
         "seconds": round(time.time() - started, 1),
     }

@@ -24,7 +24,6 @@ are. Every detector is scikit-learn-shaped: ``fit(train, val)`` then ``score(dat
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -38,6 +37,7 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.preprocessing import StandardScaler
 from torch import nn
 
+from vlashield.fitting import BestState, fit_early_stopped
 from vlashield.risk.data import StepData
 from vlashield.risk.metrics import prefailure_mask, time_matched
 
@@ -198,9 +198,8 @@ class SafeDetector:
             ema_fn = torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema_decay)
             averaged = torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=ema_fn)
         judged = model if averaged is None else averaged.module
-        best, since = float("inf"), 0
-        best_state: dict[str, Any] | None = None
-        for _ in range(cfg.epochs):
+
+        def train_epoch(epoch: int) -> None:
             model.train()
             order = rng.permutation(len(tr))
             for a in range(0, len(order), cfg.episodes_per_batch):
@@ -210,18 +209,15 @@ class SafeDetector:
                 opt.step()
                 if averaged is not None:
                     averaged.update_parameters(model)
+
+        def val_bce(epoch: int) -> float:
             judged.eval()
             with torch.no_grad():
-                val_bce = float(self._loss(judged, va))
-            if val_bce < best:
-                best, since = val_bce, 0
-                best_state = copy.deepcopy(judged.state_dict())
-            else:
-                since += 1
-                if since >= cfg.patience:
-                    break
-        assert best_state is not None  # the first epoch's validation loss is finite
-        judged.load_state_dict(best_state)
+                return float(self._loss(judged, va))
+
+        best = BestState(judged)
+        fit_early_stopped(train_epoch, val_bce, best.keep, max_epochs=cfg.epochs, patience=cfg.patience)
+        best.restore()
         self.model_ = judged.eval()
         return self
 

@@ -26,6 +26,7 @@ import torch
 from sklearn.metrics import roc_auc_score
 
 from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
+from vlashield.fitting import fit_early_stopped
 from vlashield.io import atomic_write_text, write_json
 from vlashield.risk.calibration import calibrator_from_dict
 from vlashield.risk.data import StepData, window_indices
@@ -224,44 +225,49 @@ def train_risk_head(
     starts = train.starts
     weights = train.loss_weights(cfg.post_failure_weight)
     curves = _Curves(run, cfg.curves, config_to_dict(cfg))
-    best, best_epoch, started = float("inf"), -1, time.time()
+    started = time.time()
     averaged = None
     if cfg.ema_decay:
         ema_fn = torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema_decay)
         averaged = torch.optim.swa_utils.AveragedModel(head, multi_avg_fn=ema_fn)
     judged = head if averaged is None else cast(RiskHead, averaged.module)
+    rows: dict[int, dict[str, Any]] = {}  # epoch -> its curve row: training means, validation figures
+
+    def train_epoch(epoch: int) -> None:
+        head.train()
+        order = rng.permutation(len(train))
+        sums: dict[str, float] = {}
+        n_batches = 0
+        for a in range(0, len(order) - cfg.batch_size + 1, cfg.batch_size):
+            index = order[a : a + cfg.batch_size]
+            out = head(*_batch(train, index, cfg.head.window, starts))
+            total, terms = _losses(cfg, out, train, index, weights)
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(head.parameters(), 1.0)
+            opt.step()
+            if averaged is not None:
+                averaged.update_parameters(head)
+            for k, v in {"loss": total, **terms}.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            n_batches += 1
+        rows[epoch] = {"epoch": epoch, **{f"train_{k}": v / max(1, n_batches) for k, v in sums.items()}}
+
+    def validate(epoch: int) -> float:
+        row = rows[epoch] | _evaluate(judged, cfg, val, cfg.seed)
+        row["seconds"] = round(time.time() - started, 1)
+        curves.log(row)
+        return row[cfg.selected_on]
+
     try:
-        for epoch in range(1, cfg.max_epochs + 1):
-            head.train()
-            order = rng.permutation(len(train))
-            sums: dict[str, float] = {}
-            n_batches = 0
-            for a in range(0, len(order) - cfg.batch_size + 1, cfg.batch_size):
-                index = order[a : a + cfg.batch_size]
-                out = head(*_batch(train, index, cfg.head.window, starts))
-                total, terms = _losses(cfg, out, train, index, weights)
-                opt.zero_grad(set_to_none=True)
-                total.backward()
-                torch.nn.utils.clip_grad_norm_(head.parameters(), 1.0)
-                opt.step()
-                if averaged is not None:
-                    averaged.update_parameters(head)
-                for k, v in {"loss": total, **terms}.items():
-                    sums[k] = sums.get(k, 0.0) + float(v.detach())
-                n_batches += 1
-            row = {"epoch": epoch, **{f"train_{k}": v / max(1, n_batches) for k, v in sums.items()}}
-            row |= _evaluate(judged, cfg, val, cfg.seed)
-            row["seconds"] = round(time.time() - started, 1)
-            curves.log(row)
-            if row[cfg.selected_on] < best:
-                best, best_epoch = row[cfg.selected_on], epoch
-                save_risk_head(judged, run)
-            if progress is not None:
-                progress(epoch, cfg.max_epochs)
-            if epoch - best_epoch >= cfg.patience:
-                if progress is not None:
-                    progress(epoch, epoch)  # early stop: the bar ends full
-                break
+        fit_early_stopped(
+            train_epoch,
+            validate,
+            lambda epoch: save_risk_head(judged, run),
+            max_epochs=cfg.max_epochs,
+            patience=cfg.patience,
+            progress=progress,
+        )
     finally:
         curves.close()
     return load_risk_head(run)
