@@ -4,10 +4,11 @@
     python benchmarks/libero_policy.py final --policy smolvla:RUN/step_NNNNNN [--episodes 50]
 
 ``curve``: every policy a training run kept (``RUN/step_NNNNNN`` from ``policy train --keep-every``, then
-``RUN/final``) on nominal episodes from ``seeds.POLICY_TUNE``: LIBERO's tuning layouts (30-39 of each
-task's 50), never used for demonstrations. Per task success with Wilson intervals, pooled success, and
-the chosen checkpoint: the highest pooled success, the earlier on a tie. Resumable: a checkpoint already
-in the results file is kept. ``benchmarks/results/libero_policy_curve.json``.
+``RUN/final`` once the run has finished; a run still training is measured on what it kept so far) on
+nominal episodes from ``seeds.POLICY_TUNE``: LIBERO's tuning layouts (30-39 of each task's 50), never
+used for demonstrations. Per task success with Wilson intervals, pooled success, and the chosen
+checkpoint: the highest pooled success, the earlier on a tie. Resumable: a checkpoint already in the
+results file is kept. ``benchmarks/results/libero_policy_curve.json``.
 
 ``final``: the chosen policy on ``seeds.POLICY_EVAL`` (evaluation layouts 40-49), nominal, ``--episodes``
 per task. Targets (docs/lerobot.md): pooled >= 0.80 and every task >= 0.60, with intervals.
@@ -43,7 +44,9 @@ def nominal_success(policy: str, tasks: tuple[str, ...], episodes: int, seed: in
 
 def curve(args: argparse.Namespace) -> None:
     run = Path(args.run)
-    kept = [*sorted(run.glob("step_*")), run / "final"]
+    steps = json.loads((run / "config.json").read_text())["steps"]
+    done = json.loads((run / "checkpoint" / "trainer.json").read_text())["step"]
+    kept = [*sorted(run.glob("step_*")), *([run / "final"] if done >= steps else [])]  # final: once trained
     found = json.loads(CURVE.read_text()) if CURVE.exists() else {}
     rows = found.get("rows", {}) if found.get("run") == str(run) else {}
     for folder in kept:
