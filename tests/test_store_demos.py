@@ -34,6 +34,16 @@ def test_demos_schema_readable_without_vlashield(tmp_path):
     row = pq.read_table(tmp_path / "d" / "episodes.parquet").to_pylist()[0]
     assert row["instruction"] and row["task"] == "button-press"
 
+    # `demos info --out`: the summary with the recording's config and the code version
+    import json
+
+    from vlashield.cli.main import main
+
+    assert main(["demos", "info", str(tmp_path / "d"), "--out", str(tmp_path / "info.json")]) == 0
+    info = json.loads((tmp_path / "info.json").read_text())
+    assert info["per_task"]["button-press"]["kept"] == 3 and info["config"]["episodes_per_task"] == 3
+    assert 0 < info["per_task"]["button-press"]["expert_success_rate"] <= 1 and "commit" in info["code"]
+
 
 def test_dart_noise_keeps_clean_labels(tmp_path):
     cfg = RecordConfig(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from rich.table import Table
 
@@ -39,6 +40,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     info = sub.add_parser("info", help="summarise a demonstration dataset", description="Summarise DIR.")
     info.add_argument("dir", help="dataset folder")
     info.add_argument("--json", action="store_true", help="print JSON")
+    info.add_argument("--out", help="also write the summary, the recording's config and the code version")
     info.set_defaults(run=run_info)
 
 
@@ -69,20 +71,36 @@ def run_record(args: argparse.Namespace) -> int:
 
 
 def summarise(path: str) -> dict:
+    """Per task: attempts, kept demonstrations, their steps, the expert's success rate over attempts and,
+    on LIBERO, the layouts (init states) the kept ones start from."""
     import pyarrow.parquet as pq
+
+    from vlashield.envs.tasks import is_libero
+    from vlashield.seeds import layout_of
 
     rows = pq.read_table(f"{path}/episodes.parquet").to_pylist()
     summary: dict = {}
     for row in rows:
-        s = summary.setdefault(row["task"], {"attempts": 0, "kept": 0, "steps": 0})
+        s = summary.setdefault(row["task"], {"attempts": 0, "kept": 0, "steps": 0, "successes": 0})
         s["attempts"] += 1
         s["kept"] += int(row["kept"])
+        s["successes"] += int(row["success"])
         s["steps"] += row["stop"] - row["start"]
+    for task, s in summary.items():
+        s["expert_success_rate"] = s.pop("successes") / s["attempts"]
+        if is_libero(task):  # LIBERO's 50 init states per task
+            kept = {row["seed"] for row in rows if row["task"] == task and row["kept"]}
+            s["layouts"] = sorted({layout_of(seed, 50) for seed in kept})
     return summary
 
 
 def run_info(args: argparse.Namespace) -> int:
     summary = summarise(args.dir)
+    if args.out:
+        from vlashield.io import code_version, write_json
+
+        config = json.loads((Path(args.dir) / "store.json").read_text())["config"]
+        write_json(args.out, {"dir": args.dir, "config": config, "per_task": summary, "code": code_version()})
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
