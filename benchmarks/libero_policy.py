@@ -42,7 +42,7 @@ def nominal_success(policy: str, tasks: tuple[str, ...], episodes: int, seed: in
     return {"per_task": per_task, "pooled": pooled, "policy": policy}
 
 
-def curve(args: argparse.Namespace) -> None:
+def curve(args: argparse.Namespace, code: dict) -> None:
     run = Path(args.run)
     steps = json.loads((run / "config.json").read_text())["steps"]
     done = json.loads((run / "checkpoint" / "trainer.json").read_text())["step"]
@@ -54,7 +54,7 @@ def curve(args: argparse.Namespace) -> None:
             continue
         row = nominal_success(f"smolvla:{folder}", args.tasks, args.episodes, seeds.POLICY_TUNE.first,
                               args.workers)  # fmt: skip
-        rows[folder.name] = row
+        rows[folder.name] = row | {"code": code}  # a resumed curve may span code versions
         print(
             f"{folder.name}: pooled {row['pooled']['success_rate']:.2f} "
             + " ".join(f"{t} {r['success_rate']:.2f}" for t, r in row["per_task"].items()),
@@ -63,13 +63,13 @@ def curve(args: argparse.Namespace) -> None:
         chosen = max(rows, key=lambda k: (rows[k]["pooled"]["success_rate"], -list(rows).index(k)))
         write_json(CURVE, {"run": str(run), "tasks": list(args.tasks), "episodes_per_task": args.episodes,
                            "seed": seeds.POLICY_TUNE.first, "rows": rows, "chosen": chosen,
-                           "code": code_version()})  # fmt: skip
+                           "code": code})  # fmt: skip
 
 
-def final(args: argparse.Namespace) -> None:
+def final(args: argparse.Namespace, code: dict) -> None:
     result = nominal_success(args.policy, args.tasks, args.episodes, seeds.POLICY_EVAL.first, args.workers)
     rates = [r["success_rate"] for r in result["per_task"].values()]
-    result |= {"seed": seeds.POLICY_EVAL.first, "episodes_per_task": args.episodes, "code": code_version(),
+    result |= {"seed": seeds.POLICY_EVAL.first, "episodes_per_task": args.episodes, "code": code,
                "target": {"pooled": 0.8, "per_task": 0.6},
                "met": result["pooled"]["success_rate"] >= 0.8 and min(rates) >= 0.6}  # fmt: skip
     write_json(FINAL, result)
@@ -89,7 +89,8 @@ def main() -> None:
     sub.choices["curve"].add_argument("--run", required=True, help="a policy train run folder")
     sub.choices["final"].add_argument("--policy", required=True, help="the chosen smolvla:PATH")
     args = parser.parse_args()
-    (curve if args.what == "curve" else final)(args)
+    code = code_version()  # the code this run loaded, before anything can change under it
+    (curve if args.what == "curve" else final)(args, code)
 
 
 if __name__ == "__main__":
