@@ -48,20 +48,21 @@ def curve(args: argparse.Namespace, code: dict) -> None:
     done = json.loads((run / "checkpoint" / "trainer.json").read_text())["step"]
     kept = [*sorted(run.glob("step_*")), *([run / "final"] if done >= steps else [])]  # final: once trained
     found = json.loads(CURVE.read_text()) if CURVE.exists() else {}
-    rows = found.get("rows", {}) if found.get("run") == str(run) else {}
+    rows = found.get("rows", {}) if found.get("run") == run.name else {}  # the run's name: no machine path
     for folder in kept:
         if folder.name in rows or not (folder / "model.safetensors").exists():
             continue
         row = nominal_success(f"smolvla:{folder}", args.tasks, args.episodes, seeds.POLICY_TUNE.first,
                               args.workers)  # fmt: skip
-        rows[folder.name] = row | {"code": code}  # a resumed curve may span code versions
+        # the policy as RUN/<checkpoint>, without this machine's path; a resumed curve may span code versions
+        rows[folder.name] = row | {"policy": f"smolvla:RUN/{folder.name}", "code": code}
         print(
             f"{folder.name}: pooled {row['pooled']['success_rate']:.2f} "
             + " ".join(f"{t} {r['success_rate']:.2f}" for t, r in row["per_task"].items()),
             flush=True,
         )
         chosen = max(rows, key=lambda k: (rows[k]["pooled"]["success_rate"], -list(rows).index(k)))
-        write_json(CURVE, {"run": str(run), "tasks": list(args.tasks), "episodes_per_task": args.episodes,
+        write_json(CURVE, {"run": run.name, "tasks": list(args.tasks), "episodes_per_task": args.episodes,
                            "seed": seeds.POLICY_TUNE.first, "rows": rows, "chosen": chosen,
                            "code": code})  # fmt: skip
 

@@ -100,7 +100,7 @@ def run_info(args: argparse.Namespace) -> int:
         from vlashield.io import code_version, write_json
 
         config = json.loads((Path(args.dir) / "store.json").read_text())["config"]
-        write_json(args.out, {"dir": args.dir, "config": config, "per_task": summary, "code": code_version()})
+        write_json(args.out, {"config": config, "per_task": summary, "code": code_version()})
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
