@@ -165,7 +165,8 @@ def run_episode(
     observations: list[str] | None = [] if keep_digests else None
     success = False
     while True:
-        given = {**obs, "state": np.array(obs["state"], copy=True)}  # as the environment gave it
+        # the state as the environment gave it, kept only where digests are
+        given = {**obs, "state": np.array(obs["state"], copy=True)} if observations is not None else obs
         action = np.asarray(policy.select_action(obs), dtype=np.float64)
         if on_step is not None:
             on_step(env.env.t, obs, action)
