@@ -123,7 +123,8 @@ def test_progress_prints_plain_lines_where_the_console_is_not_a_terminal(monkeyp
         assert [line[: len(want)] for line, want in zip(printed, lines)] == lines
         assert len(printed) == len(lines)  # the finished task prints no line of its own (its bar shows it)
         if not terminal:
-            assert "s left" in printed[0] and "3/3" in log.getvalue()  # the final bar
+            # the estimate: the rate since the first count (a resumed job's first count is its start)
+            assert "s left" not in printed[0] and "s left" in printed[1] and "3/3" in log.getvalue()
 
 
 def test_a_bar_shared_by_several_candidates_logs_each_of_them(monkeypatch):
@@ -147,3 +148,27 @@ def test_a_bar_shared_by_several_candidates_logs_each_of_them(monkeypatch):
     printed = [line for line in log.getvalue().splitlines() if line.startswith("tuning pairs: ")]
     assert any(line.startswith("tuning pairs: replan: 1/2") for line in printed), printed
     assert any(line.startswith("tuning pairs: residual: 1/2") for line in printed), printed
+
+
+def test_a_resumed_job_estimates_its_time_left_from_where_it_resumed(monkeypatch):
+    """A training resumed at step 900 of 1000 that takes 0.02 s a step has about 2 s left, not the 0.02 s
+    that counting all 900 earlier steps into this run's time would say."""
+    import io
+    import re
+    import time
+
+    from rich.console import Console
+
+    from vlashield.cli import common
+
+    def work(progress):
+        for done in range(900, 1000, 10):
+            progress(done, 1000)
+            time.sleep(0.2)  # 10 steps of 0.02 s
+
+    log = io.StringIO()
+    monkeypatch.setattr(common, "console", Console(file=log, force_terminal=False, width=100))
+    monkeypatch.setattr(common, "LOG_EVERY_S", 0.01)
+    common.with_progress("training", work)
+    left = [float(x) for x in re.findall(r"~(\d+) s left", log.getvalue())]
+    assert left and all(0 <= x <= 3 for x in left) and left[0] >= 1, log.getvalue()

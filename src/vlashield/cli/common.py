@@ -69,11 +69,13 @@ LOG_EVERY_S = 30.0  # where the console is not a terminal: a plain progress line
 class LoggedProgress(Progress):
     """rich's progress bar. Where its console is not a terminal (a log file, CI, ``nohup``) rich draws only
     the final state, so a long job would look stuck: there each task also prints a plain line at most every
-    ``LOG_EVERY_S`` seconds while it runs, ``<description>: <done>/<total>, <elapsed> s[, ~<eta> s left]``."""
+    ``LOG_EVERY_S`` seconds while it runs, ``<description>: <done>/<total>, <elapsed> s[, ~<eta> s left]``;
+    the estimate is the rate since the task's first count (a resumed job starts part way)."""
 
     def __init__(self, *columns: Any, **kwargs: Any):
         super().__init__(*columns, **kwargs)
         self._logged: dict[TaskID, tuple[float, str]] = {}  # task -> (elapsed s, description) last printed
+        self._first: dict[TaskID, tuple[float, float]] = {}  # task -> (elapsed s, count) at its first update
 
     def update(self, task_id: TaskID, **kwargs: Any) -> None:
         super().update(task_id, **kwargs)
@@ -81,6 +83,9 @@ class LoggedProgress(Progress):
             return
         task = next(t for t in self.tasks if t.id == task_id)
         elapsed = task.elapsed or 0.0
+        since, first = self._first.setdefault(task_id, (elapsed, task.completed))
+        if task.completed < first:  # a shared bar's next part counts from 0 again
+            since, first = self._first[task_id] = (elapsed, task.completed)
         last, described = self._logged.get(task_id, (0.0, task.description))
         # a bar reused for several parts (one per candidate) says each new part at once; rich's own
         # `finished` stays set once a part completes, so the count is compared instead
@@ -90,7 +95,8 @@ class LoggedProgress(Progress):
             return
         self._logged[task_id] = (elapsed, task.description)
         done, total = int(task.completed), task.total
-        left = f", ~{elapsed * (total - done) / done:.0f} s left" if total and done else ""
+        rate = (done - first) / (elapsed - since) if elapsed > since else 0.0  # since the first count
+        left = f", ~{(total - done) / rate:.0f} s left" if total and rate > 0 else ""
         of = f"/{total:.0f}" if total else ""
         self.console.print(f"{task.description}: {done}{of}, {elapsed:.0f} s{left}", highlight=False)
 
