@@ -55,7 +55,7 @@ from vlashield import seeds
 from vlashield.envs.perturbation_base import Schedule
 from vlashield.envs.perturbations import ImageBlur, PerturbedEnv, make_variant
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.io import append_jsonl, code_version, read_jsonl, wall_times, write_json
+from vlashield.io import ResumableRows, code_version, wall_times, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.deblur import Blur, detail
 from vlashield.rectification.policy import RectifiedPolicy
@@ -76,14 +76,11 @@ RESULT = "benchmarks/results/view_probe_{}.json"
 def episodes(args, policy, probe: str, arms: dict[str, tuple[Callable, ViewRectifier | None]], seed: int):
     """Every (arm, task, seed) episode of ``arms`` (name -> (perturbation for a task, rectifier or None)),
     read from ``RUN/<probe>.jsonl`` where done, run and appended there otherwise; the rows."""
-    log = Path(args.run) / f"{probe}.jsonl"
-    log.parent.mkdir(parents=True, exist_ok=True)
-    rows = read_jsonl(log) if log.exists() else []
-    done = {(r["arm"], r["task"], r["seed"]) for r in rows}
+    log = ResumableRows(Path(args.run) / f"{probe}.jsonl", ("arm", "task", "seed"))
     envs, started = EpisodeEnvs(policy), time.time()
     todo = [(a, t, s) for a in arms for t in args.tasks for s in range(seed, seed + args.episodes)]
     for i, (arm, task, s) in enumerate(todo):
-        if (arm, task, s) in done:
+        if (arm, task, s) in log:
             continue
         perturb, rectifier = arms[arm]
         env = PerturbedEnv(envs(task, "nominal").env, perturb(task))
@@ -91,10 +88,9 @@ def episodes(args, policy, probe: str, arms: dict[str, tuple[Callable, ViewRecti
         trajectory = run_episode(env, actor, s)
         row = {"arm": arm, "task": task, "seed": s, "success": bool(trajectory.success),
                "steps": trajectory.length, "rectified": bool(getattr(actor, "rectified", False))}  # fmt: skip
-        append_jsonl(log, row)
-        rows.append(row)
+        log.append(row)
         print(f"{probe}: {i + 1}/{len(todo)} {arm} {task} {s} ({time.time() - started:.0f} s)", flush=True)
-    return [r for r in rows if r["arm"] in arms and r["task"] in args.tasks]
+    return [r for r in log.rows if r["arm"] in arms and r["task"] in args.tasks]
 
 
 def rate(outcomes: list[bool]) -> dict[str, Any]:

@@ -15,7 +15,7 @@ from vlashield.evaluation.closed_loop import (
     closed_loop_rows,
     pair_outcomes,
 )
-from vlashield.io import read_jsonl
+from vlashield.io import ResumableRows, read_jsonl
 from vlashield.shield.artifact import shield_id
 
 
@@ -97,6 +97,23 @@ def test_read_jsonl_drops_a_torn_last_line(tmp_path):
     path = tmp_path / "pairs.jsonl"
     path.write_text(json.dumps({"a": 1}) + "\n" + '{"a": 2')
     assert read_jsonl(path) == [{"a": 1}]
+
+
+def test_resumable_rows_resume_past_a_torn_line_and_only_for_their_own_config(tmp_path):
+    """A row appended after a torn one is read back (the torn line goes from the file on opening, not
+    glued to the next row); a ``.json`` log of another config starts afresh."""
+    path = tmp_path / "pairs.jsonl"
+    path.write_text(json.dumps({"seed": 1, "ok": True}) + "\n" + '{"seed": 2, "o')
+    log = ResumableRows(path, ("seed",))
+    assert (1,) in log and (2,) not in log
+    log.append({"seed": 2, "ok": False})
+    again = ResumableRows(path, ("seed",))
+    assert again.rows == [{"seed": 1, "ok": True}, {"seed": 2, "ok": False}] and again.done == {(1,), (2,)}
+
+    rows = tmp_path / "rows.json"
+    ResumableRows(rows, ("episode", "step"), {"budget": (4, 8)}).append({"episode": "e0", "step": 3})
+    assert ResumableRows(rows, ("episode", "step"), {"budget": (4, 8)}).done == {("e0", 3)}
+    assert ResumableRows(rows, ("episode", "step"), {"budget": (4, 9)}).rows == []
 
 
 EVALUATE = """

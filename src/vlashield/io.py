@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "ResumableRows",
     "append_jsonl",
     "atomic_write_bytes",
     "atomic_write_text",
@@ -114,6 +115,42 @@ def append_jsonl(path: str | os.PathLike, row: dict[str, Any]) -> None:
         f.write(json.dumps(row) + "\n")
         f.flush()
         os.fsync(f.fileno())
+
+
+class ResumableRows:
+    """The rows a killed run resumes from, each identified by the values of its ``key`` fields.
+
+    ``PATH.jsonl``: one JSON line per row, appended and fsync'd (a torn last line is dropped from the file
+    on opening). ``PATH.json``: ``{"config": made_with, "rows": [...]}``, rewritten atomically after each
+    row, and read back only where its config equals ``made_with`` (another config starts afresh).
+    """
+
+    def __init__(self, path: str | os.PathLike, key: tuple[str, ...], made_with: Any = None):
+        self.path, self.key, self.made_with = Path(path), key, json_ready(made_with)
+        if self.path.suffix == ".jsonl":
+            self.rows = read_jsonl(self.path)
+            if self.path.exists():
+                write_jsonl(self.path, self.rows)
+        else:
+            saved = read_json(self.path) if self.path.exists() else {}
+            self.rows = saved.get("rows", []) if saved.get("config") == self.made_with else []
+        self.done = {self.key_of(row) for row in self.rows}
+
+    def key_of(self, row: dict[str, Any]) -> tuple:
+        return tuple(row[k] for k in self.key)
+
+    def __contains__(self, key: tuple) -> bool:
+        return key in self.done
+
+    def append(self, row: dict[str, Any]) -> None:
+        """Keep ``row``, on disk before this returns."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rows.append(row)
+        self.done.add(self.key_of(row))
+        if self.path.suffix == ".jsonl":
+            append_jsonl(self.path, row)
+        else:
+            write_json(self.path, {"config": self.made_with, "rows": self.rows}, indent=1)
 
 
 def update_metrics(run: str | os.PathLike, updates: dict[str, Any]) -> dict[str, Any]:

@@ -26,7 +26,7 @@ from typing import Any
 from vlashield.correction.behaviour import RecoveryCorrection
 from vlashield.correction.recovery import RecoveryData, replay_points
 from vlashield.correction.rescue import arm_rates
-from vlashield.io import read_json, write_json
+from vlashield.io import ResumableRows
 from vlashield.policies.base import SitePolicy
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.stats import PairedOutcomes
@@ -76,13 +76,10 @@ def recovery_rescue(
     arms = [*corrections, *(["random"] if "residual" in corrections else [])]
     made_with = {"arms": arms, "budget": budget, "seed": seed, "points": points.path.name,
                  "corrections": {k: c.meta.get("figures") for k, c in corrections.items()}}  # fmt: skip
-    rows_path = Path(rows_path)
-    saved = read_json(rows_path) if rows_path.exists() else {}
-    rows = saved.get("rows", []) if saved.get("config") == made_with else []
-    done = {(r["episode"], r["step"]) for r in rows}
+    rows = ResumableRows(rows_path, ("episode", "step"), made_with)
     todo: dict[str, dict[int, dict]] = {}
     for r in points.rows:
-        if (r["episode"], r["step"]) not in done:
+        if (r["episode"], r["step"]) not in rows:
             todo.setdefault(r["episode"], {})[int(r["step"])] = r
 
     def at(env, obs, p: dict, snapshot, state) -> None:
@@ -93,12 +90,11 @@ def recovery_rescue(
             random_seed = seed if arm == "random" else None
             row[arm] = corrected_branch(env, snapshot, state, policy, p, budget, correction, random_seed)
         rows.append(row)
-        write_json(rows_path, {"config": made_with, "rows": rows}, indent=1)
         if progress is not None:
-            progress(len(rows), len(points.rows))
+            progress(len(rows.rows), len(points.rows))
 
     replay_points(dataset, policy, todo, at)
-    return rescue_summary(rows, arms)
+    return rescue_summary(rows.rows, arms)
 
 
 def rescue_summary(rows: list[dict[str, Any]], arms: list[str]) -> dict[str, Any]:

@@ -28,7 +28,6 @@ with the same config and the same flows resumes.
 from __future__ import annotations
 
 import hashlib
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +40,7 @@ from vlashield.config import config_to_dict
 from vlashield.correction.corrector import Corrector, open_corrector
 from vlashield.correction.online import ResidualCorrection
 from vlashield.correction.training import ROLES
-from vlashield.io import write_json
+from vlashield.io import ResumableRows
 from vlashield.policies.base import SitePolicy
 from vlashield.risk.gate import GateConfig, gate_trace
 from vlashield.risk.model import RiskHead
@@ -259,13 +258,11 @@ def run_rescue(
             for role in cfg.roles
         }
     }
-    saved = json.loads(path.read_text()) if path.exists() else {}
-    rows = saved.get("rows", []) if saved.get("config") == made_with else []
-    done = {(r["episode"], r["point"]) for r in rows}
+    rows = ResumableRows(path, ("episode", "point"), made_with)
     brancher = _Brancher(dataset, policy, head, corrector, run, cfg)
     for i, pt in enumerate(points):
         e = pt["episode"]
-        if (e["id"], pt["point"]) not in done:
+        if (e["id"], pt["point"]) not in rows:
             env, _, snapshot, state = brancher.replay(e, pt["step"])
             row = {
                 "episode": e["id"],
@@ -279,10 +276,9 @@ def run_rescue(
             for role in cfg.roles:
                 row[role] = brancher.branch(e, env, snapshot, state, role, pt["step"])
             rows.append(row)
-            write_json(path, {"config": made_with, "rows": rows}, indent=1)
         if progress is not None:
             progress(i + 1, len(points))
-    summary = rescue_summary(rows, cfg.roles) | {"config": config_to_dict(cfg), "gate": setting}
+    summary = rescue_summary(rows.rows, cfg.roles) | {"config": config_to_dict(cfg), "gate": setting}
     flows = read_metrics(run, "flows", "vla-shield train-flow")
     for role in cfg.roles:
         flows[role] |= {

@@ -54,7 +54,7 @@ from vlashield import seeds
 from vlashield.config import config_to_dict
 from vlashield.envs.perturbations import FAMILIES, VARIANTS, make_variant
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.io import append_jsonl, atomic_write_text, read_jsonl, write_json, write_jsonl
+from vlashield.io import ResumableRows, atomic_write_text, write_json
 from vlashield.policies.base import SitePolicy
 from vlashield.rollout.episode import digest, same_observation
 from vlashield.rollout.labels import LabelConfig
@@ -403,17 +403,15 @@ def evaluate_shield(
             raise ValueError(f"{out} holds an evaluation of another shield or config; use a new folder")
     else:
         write_json(config_path, made_with)
-    pairs = read_jsonl(out / PAIRS)
-    write_jsonl(out / PAIRS, pairs)  # drops a torn line
-    done = {(p["task"], p["family"], p["seed"]) for p in pairs}
-    cache_path = Path(base_cache) if base_cache is not None else None
+    pairs = ResumableRows(out / PAIRS, ("task", "family", "seed"))
+    cache = ResumableRows(base_cache, ("task", "family", "seed")) if base_cache is not None else None
     made = _base_provenance(cfg, shield.policy)
     cached = {
-        (b["task"], b["family"], b["seed"]): b["base"]
-        for b in (read_jsonl(cache_path) if cache_path is not None else [])
+        cache.key_of(b): b["base"]
+        for b in (cache.rows if cache is not None else [])
         if b.get("made") == made(b["task"], b["family"])
     }
-    todo = [(t, f, s, cached.get((t, f, s))) for t, f, s in cfg.pairs() if (t, f, s) not in done]
+    todo = [(t, f, s, cached.get((t, f, s))) for t, f, s in cfg.pairs() if (t, f, s) not in pairs]
     for pair in map_on_workers(
         PairWorker,
         lambda i: (cfg.policy, str(shield_dir), config_to_dict(cfg.labels)),
@@ -422,21 +420,11 @@ def evaluate_shield(
         ray_address=ray_address,
         progress=progress,
     ):
-        append_jsonl(out / PAIRS, pair)
         pairs.append(pair)
-        key = (pair["task"], pair["family"], pair["seed"])
-        if cache_path is not None and key not in cached:
-            append_jsonl(
-                cache_path,
-                {
-                    "task": key[0],
-                    "family": key[1],
-                    "seed": key[2],
-                    "made": made(*key[:2]),
-                    "base": pair["base"],
-                },
-            )
-    rows = closed_loop_rows(pairs)
+        key = pairs.key_of(pair)
+        if cache is not None and key not in cached:
+            cache.append(dict(zip(cache.key, key)) | {"made": made(*key[:2]), "base": pair["base"]})
+    rows = closed_loop_rows(pairs.rows)
     report = {"config": config_to_dict(cfg), "shield": made_with["shield"], "rows": rows}
     write_json(out / "closed_loop.json", report)
     atomic_write_text(out / "closed_loop.md", closed_loop_markdown(rows))
