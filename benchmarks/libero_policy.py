@@ -1,6 +1,7 @@
 """The LIBERO SmolVLA's learning curve on validation layouts, and its success on evaluation layouts.
 
     python benchmarks/libero_policy.py curve --run RUN [--episodes 10] [--tasks T1,T2,...]
+    python benchmarks/libero_policy.py steps --folder RUN/step_NNNNNN [--values 2,4,8,16] [--episodes 10]
     python benchmarks/libero_policy.py final --policy smolvla:RUN/step_NNNNNN [--episodes 50]
 
 ``curve``: every policy a training run kept (``RUN/step_NNNNNN`` from ``policy train --keep-every``, then
@@ -9,6 +10,11 @@ nominal episodes from ``seeds.POLICY_TUNE``: LIBERO's tuning layouts (30-39 of e
 used for demonstrations. Per task success with Wilson intervals, pooled success, and the chosen
 checkpoint: the highest pooled success, the earlier on a tie. Resumable: a checkpoint already in the
 results file is kept. ``benchmarks/results/libero_policy_curve.json``.
+
+``steps``: one kept policy re-planning every k actions (``n_action_steps``, each of ``--values``; the
+chunk stays the trained one's) on the same validation episodes, each as a policy folder of its own
+(``RUN/action_steps/<checkpoint>-k<k>``: the checkpoint's files linked, its ``config.json`` with ``k``).
+Resumable. ``benchmarks/results/libero_policy_action_steps.json``.
 
 ``final``: the chosen policy on ``seeds.POLICY_EVAL`` (evaluation layouts 40-49), nominal, ``--episodes``
 per task. Targets (docs/lerobot.md): pooled >= 0.80 and every task >= 0.60, with intervals.
@@ -30,6 +36,7 @@ from vlashield.stats import SuccessRate
 TASKS = ("libero_goal/1", "libero_goal/4", "libero_spatial/0", "libero_spatial/1")
 CURVE = Path("benchmarks/results/libero_policy_curve.json")
 FINAL = Path("benchmarks/results/libero_policy_final.json")
+ACTION_STEPS = Path("benchmarks/results/libero_policy_action_steps.json")
 
 
 def nominal_success(policy: str, tasks: tuple[str, ...], episodes: int, seed: int, workers: int) -> dict:
@@ -67,6 +74,38 @@ def curve(args: argparse.Namespace, code: dict) -> None:
                            "code": code})  # fmt: skip
 
 
+def replanning_every(folder: Path, k: int) -> Path:
+    """``folder``'s policy acting on the first ``k`` actions of each chunk: a folder beside the run's
+    checkpoints whose ``config.json`` says ``n_action_steps = k``, every other file linked."""
+    variant = folder.parent / "action_steps" / f"{folder.name}-k{k}"
+    variant.mkdir(parents=True, exist_ok=True)
+    for item in folder.iterdir():
+        if item.name != "config.json" and not (variant / item.name).exists():
+            (variant / item.name).symlink_to(item.resolve(), target_is_directory=item.is_dir())
+    config = json.loads((folder / "config.json").read_text())
+    if not 1 <= k <= config["chunk_size"]:
+        raise ValueError(f"n_action_steps {k} is outside 1..{config['chunk_size']} (the chunk size)")
+    write_json(variant / "config.json", config | {"n_action_steps": k})
+    return variant
+
+
+def action_steps(args: argparse.Namespace, code: dict) -> None:
+    folder = Path(args.folder).resolve()
+    name = f"RUN/{folder.name}"  # without this machine's path
+    found = json.loads(ACTION_STEPS.read_text()) if ACTION_STEPS.exists() else {}
+    rows = found.get("rows", {}) if found.get("policy") == f"{folder.parent.name}/{folder.name}" else {}
+    for k in args.values:
+        if str(k) in rows:
+            continue
+        row = nominal_success(f"smolvla:{replanning_every(folder, k)}", args.tasks, args.episodes,
+                              seeds.POLICY_TUNE.first, args.workers)  # fmt: skip
+        rows[str(k)] = row | {"policy": f"smolvla:{name} with n_action_steps={k}", "code": code}
+        print(f"n_action_steps {k}: pooled {row['pooled']['success_rate']:.2f}", flush=True)
+        write_json(ACTION_STEPS, {"policy": f"{folder.parent.name}/{folder.name}", "tasks": list(args.tasks),
+                                  "episodes_per_task": args.episodes, "seed": seeds.POLICY_TUNE.first,
+                                  "rows": rows, "code": code})  # fmt: skip
+
+
 def final(args: argparse.Namespace, code: dict) -> None:
     result = nominal_success(args.policy, args.tasks, args.episodes, seeds.POLICY_EVAL.first, args.workers)
     rates = [r["success_rate"] for r in result["per_task"].values()]
@@ -82,16 +121,19 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     sub = parser.add_subparsers(dest="what", required=True)
-    for name, episodes in (("curve", 10), ("final", 50)):
+    for name, episodes in (("curve", 10), ("steps", 10), ("final", 50)):
         p = sub.add_parser(name)
         p.add_argument("--tasks", type=task_list, default=TASKS)
         p.add_argument("--episodes", type=int, default=episodes, help="nominal episodes per task")
         p.add_argument("--workers", type=int, default=2)
     sub.choices["curve"].add_argument("--run", required=True, help="a policy train run folder")
+    sub.choices["steps"].add_argument("--folder", required=True, help="a kept policy folder RUN/step_N")
+    sub.choices["steps"].add_argument("--values", type=lambda s: [int(k) for k in s.split(",")],
+                                      default=[2, 4, 8, 16], help="n_action_steps to try")  # fmt: skip
     sub.choices["final"].add_argument("--policy", required=True, help="the chosen smolvla:PATH")
     args = parser.parse_args()
     code = code_version()  # the code this run loaded, before anything can change under it
-    (curve if args.what == "curve" else final)(args, code)
+    {"curve": curve, "steps": action_steps, "final": final}[args.what](args, code)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,8 @@ the ``closed_loop`` and ``risk_head`` tables.
   (``vlashield.stats``), as for a single block.
 - ``recovery_rescue FILE``: the oracle-trigger rescue test of corrections learned from recoveries
   (``benchmarks/recovery_correction.py``): per arm, rescue of failing and harm at safe test points with
-  Wilson intervals, and each correction's exact McNemar p against the random control.
+  Wilson intervals, and each correction's exact McNemar p against the random control, by episode (its
+  points are not independent) and by point, from the rows file.
 - ``view_rectification FILE``: a shield with view rectification against the policy alone per family
   (``benchmarks/view_rectification.py``), with the pooled perturbed families where the file has them and
   the same shield without the rectifier beside.
@@ -43,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vlashield.correction.rescues import arm_mcnemar
 from vlashield.stats import PairedOutcomes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -170,14 +172,17 @@ def recovery_rescue_table(name: str) -> str:
     arms = [a for a in rescue if a not in ("failing_points", "safe_points", "failing_episodes", "mcnemar")]
     arms.sort(key=lambda a: (a == "expert", a == "random", a.startswith("action"), a != "residual", a))
     lines = [
-        "| arm | rescue (failing points) | harm (safe points) | McNemar p vs random |",
+        "| arm | rescue (failing points) | harm (safe points) | McNemar p vs random: by episode (by point) |",
         "|---|---|---|---:|",
     ]
+    rows = json.loads((RESULTS / f"{Path(name).stem}_rows.json").read_text())["rows"]
+    failing = [r for r in rows if r["kind"] == "failing"]
     for arm in arms:
         harm = _rate(rescue[arm]["harm"]) if "harm" in rescue[arm] else "-"
-        p = rescue["mcnemar"].get(f"{arm} vs random", {}).get("p")
-        lines.append(f"| {label(arm)} | {_rate(rescue[arm]['rescue'])} | {harm} | "
-                     f"{'-' if p is None else f'{p:.2g}'} |")  # fmt: skip
+        # from the rows: results files made before the by-episode test hold only the by-point one
+        test = arm_mcnemar(failing, arm, "random") if arm not in ("random", "expert") else None
+        p = "-" if test is None else f"{test['episodes']['p']:.2g} ({test['p']:.2g})"
+        lines.append(f"| {label(arm)} | {_rate(rescue[arm]['rescue'])} | {harm} | {p} |")
     points = (f"{rescue['failing_points']} failing test points ({rescue['failing_episodes']} episodes), "
               f"{rescue['safe_points']} safe; correction on for {d['budget']} steps")  # fmt: skip
     return "\n".join([*lines, "", f"{points}. Rendered by `python benchmarks/results_page.py` from "

@@ -351,6 +351,22 @@ def test_rescue_points_and_summary():
     )
 
 
+def test_arms_are_compared_by_episode_as_well_as_by_point():
+    """Eight points of two episodes that only the residual rescues: by point p = 2 / 2^8, by episode only
+    two episodes, p = 0.5; an episode where both rescue the same number of points is a tie."""
+    from vlashield.correction.rescues import rescue_summary
+
+    failed = [{"episode": e, "residual": True, "random": False, "expert": True, "family": "f"}
+              for e in ("e0", "e1") for _ in range(4)]  # fmt: skip
+    failed += [{"episode": "e2", "residual": r, "random": not r, "expert": True, "family": "f"}
+               for r in (False, True)]  # fmt: skip
+    s = rescue_summary(failed, [], ("residual", "random"), ("family",), controls=("random",))
+    test = s["mcnemar"]["residual vs random"]
+    assert (test["a_only"], test["b_only"]) == (9, 1) and test["p"] < 0.03
+    assert test["episodes"] == {"a_more": 2, "b_more": 0, "n": 3, "p": 0.5}
+    assert set(s["mcnemar"]) == {"residual vs random"}  # the control is compared with nothing
+
+
 @pytest.mark.slow
 def test_rescue_test_replays_stored_episodes_and_branches_every_role(tmp_path, tiny_run, tiny_policy_dir):
     """End to end on a random tiny policy: it fails everything, so the conceptors are written by hand."""

@@ -13,8 +13,9 @@ and, from the identical saved state, continued to success or the horizon once pe
   store's ``expert_success``.
 
 rescue = successes among failing points, harm = failures among safe points (Wilson 95%), and per
-control the exact McNemar p of the correction against it on the failing points. Rows are saved after
-every point (``rows``), and a rerun with the same arms and budget resumes.
+control the exact McNemar p of the correction against it on the failing points, by point and by episode
+(:mod:`vlashield.correction.rescues`). Rows are saved after every point (``rows``), and a rerun with the
+same arms and budget resumes.
 """
 
 from __future__ import annotations
@@ -23,13 +24,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from vlashield.correction import rescues
 from vlashield.correction.behaviour import RecoveryCorrection
 from vlashield.correction.recovery import RecoveryData, replay_points
-from vlashield.correction.rescue import arm_rates
 from vlashield.io import ResumableRows
 from vlashield.policies.base import SitePolicy
 from vlashield.rollout.dataset import RolloutDataset
-from vlashield.stats import PairedOutcomes
 
 __all__ = ["corrected_branch", "recovery_rescue", "rescue_summary"]
 
@@ -98,17 +98,11 @@ def recovery_rescue(
 
 
 def rescue_summary(rows: list[dict[str, Any]], arms: list[str]) -> dict[str, Any]:
-    """Rescue (failing points) and harm (safe points) per arm, rescue per family and failure type, the
-    expert's rescue, and McNemar p of each correction against the other arms on the failing points."""
+    """The recovery rescue test over its ``rows``: point and episode counts and
+    :func:`rescues.rescue_summary` by family and failure type, the random control compared with none."""
     failing = [r for r in rows if r["kind"] == "failing"]
     safe = [r for r in rows if r["kind"] == "safe"]
-    out: dict[str, Any] = {"failing_points": len(failing), "safe_points": len(safe),
-                           "failing_episodes": len({r["episode"] for r in failing})}  # fmt: skip
-    for arm in (*arms, "expert"):
-        out[arm] = arm_rates(failing, safe, arm, ("family", "failure_type"))
-    out["mcnemar"] = {
-        f"{a} vs {b}": {"a_only": (c := PairedOutcomes.of((r[b], r[a]) for r in failing)).rescues,
-                        "b_only": c.harms, "p": c.p_value()}
-        for a in arms if a != "random" for b in arms if b != a
-    }  # fmt: skip
-    return out
+    counts = {"failing_points": len(failing), "safe_points": len(safe),
+              "failing_episodes": len({r["episode"] for r in failing})}  # fmt: skip
+    keys = ("family", "failure_type")
+    return counts | rescues.rescue_summary(failing, safe, tuple(arms), keys, controls=("random",))

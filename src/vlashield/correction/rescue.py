@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from vlashield.config import config_to_dict
+from vlashield.correction import rescues
 from vlashield.correction.corrector import Corrector, open_corrector
 from vlashield.correction.online import ResidualCorrection
 from vlashield.correction.training import ROLES
@@ -46,9 +47,8 @@ from vlashield.risk.gate import GateConfig, gate_trace
 from vlashield.risk.model import RiskHead
 from vlashield.risk.monitor import RiskMonitor
 from vlashield.rollout.dataset import RolloutDataset
-from vlashield.stats import wilson_interval
 
-__all__ = ["RescueConfig", "arm_rates", "rate_entry", "rescue_points", "rescue_summary", "run_rescue"]
+__all__ = ["RescueConfig", "rescue_points", "rescue_summary", "run_rescue"]
 
 ROWS = "rescue_rows.json"
 
@@ -178,37 +178,13 @@ class _Brancher:
         return continue_from(env, obs, corrected)[0]
 
 
-def rate_entry(hits: int, n: int) -> dict[str, Any]:
-    return {
-        "rate": hits / n if n else float("nan"),
-        "ci95": list(wilson_interval(hits, n)),
-        "hits": hits,
-        "n": n,
-    }
-
-
 def rescue_summary(rows: list[dict[str, Any]], roles: tuple[str, ...]) -> dict[str, Any]:
-    """Rescue and harm rates per role (and the expert's rescue rate), rescue by failure type and family."""
+    """Phase 2's rescue test over its ``rows``: point counts and :func:`rescues.rescue_summary` by failure
+    type, family and point."""
     failed = [r for r in rows if not r["bare_success"]]
     kept = [r for r in rows if r["bare_success"]]
-    out: dict[str, Any] = {"failed_points": len(failed), "successful_points": len(kept)}
-    for role in (*roles, "expert"):
-        out[role] = arm_rates(failed, kept, role, ("failure_type", "family", "point"))
-    return out
-
-
-def arm_rates(failed: list[dict], kept: list[dict], arm: str, keys: tuple[str, ...]) -> dict[str, Any]:
-    """One arm's rescue among the ``failed`` rows, its harm among the ``kept`` ones (none for the expert,
-    which only takes over failing states) and its rescue by each of ``keys`` (row fields)."""
-    entry = {"rescue": rate_entry(sum(bool(r[arm]) for r in failed), len(failed))}
-    if arm != "expert":
-        entry["harm"] = rate_entry(sum(not r[arm] for r in kept), len(kept))
-    for key in keys:
-        entry[f"rescue_by_{key}"] = {
-            g: rate_entry(sum(bool(r[arm]) for r in failed if r[key] == g), sum(r[key] == g for r in failed))
-            for g in sorted({r[key] for r in failed})
-        }
-    return entry
+    counts = {"failed_points": len(failed), "successful_points": len(kept)}
+    return counts | rescues.rescue_summary(failed, kept, roles, ("failure_type", "family", "point"))
 
 
 def run_rescue(
