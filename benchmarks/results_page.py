@@ -52,9 +52,16 @@ RESULTS = ROOT / "benchmarks" / "results"
 README = ROOT / "README.md"
 
 # (results file, seed block, how its per-family "all tasks" rows are read): every block on which the
-# quick demo's paper+view shield (shield id 1e07d5718c58c62c where the file records it) was evaluated
+# quick demo's paper+view shield (shield id 1e07d5718c58c62c where the file records it) was evaluated.
+# Pooled from each row's totals (n, base SR, rescues, harms fix the paired 2x2 table exactly); the
+# blocks' pair files were not committed, so single pairs cannot be audited.
 BLOCKS = (
     ("view_rectification_blur.json", 6_400_000, lambda d: d["arms"]["view"]),
+    (  # image_blur only, after the blur's sigma was fitted over the mask's interior
+        "view_rectification_blur_interior.json",
+        6_500_000,
+        lambda d: {r["perturbation"]: r for r in d["rows"] if r["task"] == "all"},
+    ),
     (
         "view_rectification_onset_families.json",
         6_800_000,

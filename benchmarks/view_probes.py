@@ -55,7 +55,7 @@ from vlashield import seeds
 from vlashield.envs.perturbation_base import Schedule
 from vlashield.envs.perturbations import ImageBlur, PerturbedEnv, make_variant
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.io import ResumableRows, code_version, wall_times, write_json
+from vlashield.io import ResumableRows, code_version, read_json, wall_times, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.deblur import Blur, detail
 from vlashield.rectification.policy import RectifiedPolicy
@@ -125,7 +125,8 @@ def paired(rows: list[dict], arm: str, against: str) -> dict[str, Any]:
 def closed_loop(args, policy, probe, arms, seed, order: Callable[[str, dict], tuple]) -> dict[str, Any]:
     """Run ``arms`` and summarise each; the choice: of the candidate arms (every arm but the policy alone)
     the one ``order(arm, its summary)`` ranks first (smallest key). With ``--heldout SEED`` only the arms
-    ``--arms`` names (and the policy alone) run, from SEED: a choice re-measured once on held-out seeds."""
+    ``--arms`` names (and the policy alone) run, from SEED: the probe's choice, read from its own results
+    file and never re-picked from the held-out rows, re-measured once on held-out seeds."""
     if args.heldout is not None:
         unknown = [a for a in args.arms if a not in arms]
         if unknown or not args.arms:
@@ -137,7 +138,13 @@ def closed_loop(args, policy, probe, arms, seed, order: Callable[[str, dict], tu
     rows = episodes(args, policy, probe, arms, seed)
     summary = {arm: arm_summary(rows, arm, args.tasks) for arm in arms}
     candidates = [a for a in arms if a != BARE]
-    choice = min(candidates, key=lambda a: order(a, summary[a]))
+    if args.heldout is None:
+        choice = min(candidates, key=lambda a: order(a, summary[a]))
+    else:  # carried over from the probe seeds
+        probed = Path(args.result.format(probe))
+        choice = read_json(probed)["choice"] if probed.exists() else None
+        if choice not in candidates:
+            raise SystemExit(f"--heldout re-measures the choice in {probed} ({choice}); --arms must name it")
     out = {"arms": summary, "choice": choice, "seed": seed, "heldout": args.heldout is not None,
            "episodes": sorted(rows, key=lambda r: (r["arm"], r["task"], r["seed"]))}  # fmt: skip
     if args.heldout is not None:  # the choice against each other arm, pair by pair
