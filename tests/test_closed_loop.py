@@ -195,3 +195,41 @@ def test_a_handover_shield_is_refused_on_tasks_without_a_scripted_expert(tmp_pat
     with pytest.raises(ValueError, match=r"scripted expert, which tasks \['libero_10/3'\] do not have"):
         evaluate_shield(tmp_path / "shield", cfg, tmp_path / "out", workers=0)
     assert not (tmp_path / "out").exists()  # refused before anything ran or was written
+
+
+@pytest.mark.slow
+def test_a_pair_whose_knock_comes_at_another_step_in_the_shielded_arm_is_caught(
+    tmp_path, tiny_run, tiny_policy_dir
+):
+    """The base arm knocked at step 40, the shielded one (planted) at step 60: the pair is refused from
+    the realisations, whatever the observations up to where the arms' actions part."""
+    import dataclasses
+
+    from vlashield.config import config_to_dict
+    from vlashield.envs.perturbation_base import Schedule
+    from vlashield.envs.perturbations import PerturbedEnv, make_variant
+    from vlashield.evaluation.closed_loop import PairWorker
+    from vlashield.policies.factory import load_policy
+    from vlashield.rollout.labels import LabelConfig
+    from vlashield.shield import ActuatorConfig, ShieldConfig, ShieldGateConfig, build_shield, save_shield
+
+    _, run = tiny_run
+    policy = load_policy(tiny_policy_dir)
+    gate = ShieldGateConfig(delta_high=0.5, delta_low=0.2, exit_steps=2)
+    save_shield(build_shield(run, policy, ShieldConfig(gate, ActuatorConfig())), tmp_path / "shield", run)
+    worker = PairWorker(
+        tiny_policy_dir, str(tmp_path / "shield"), config_to_dict(LabelConfig(timeout_rule="stall"))
+    )
+    base = worker.base("push", "camera_knock/step40", 3)
+    assert base["realisation"]["perturbations"][0]["schedule"]["start"] == 40
+    assert worker.run("push", "camera_knock/step40", 3, base)["seed"] == 3  # matched as it is
+
+    envs = worker.envs
+
+    def knocked_later(task: str, variant: str, strength=None) -> PerturbedEnv:
+        knock = dataclasses.replace(make_variant(variant, strength, task), schedule=Schedule(start=60))
+        return PerturbedEnv(envs(task, variant).env, knock)
+
+    worker.envs = knocked_later
+    with pytest.raises(RuntimeError, match="the pair is not matched: the arms' perturbations differ"):
+        worker.run("push", "camera_knock/step40", 3, base)

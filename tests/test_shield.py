@@ -1,5 +1,6 @@
 """The runtime shield: gate mechanisms, streaming risk, actuators, pairing, fail-safe, the shield folder."""
 
+import functools
 import json
 
 import numpy as np
@@ -583,7 +584,9 @@ def test_the_pairing_check_compares_raw_observations_up_to_the_first_different_a
     from vlashield.evaluation.closed_loop import pairing_error
 
     o = ["s0:i0", "s1:-", "s2:i2", "s3:-"]  # state:images, "-" where no one read (rendered) the images
-    base = {"observations": o, "actions": ["a0", "a1", "a2", "a3"]}
+    knock = {"seed": 0, "perturbations": [{"name": "camera_knock/step40", "schedule": {"start": 40}}]}
+    base = {"observations": o, "actions": ["a0", "a1", "a2", "a3"], "realisation": knock}
+    pairing_error = functools.partial(pairing_error, realisation=knock)  # the same perturbation in both arms
     assert pairing_error(base, o, ["a0", "a1", "a2", "a3"], 4) == (-1, None)
     # the actions part at 2, where the shield acted: observations 0-2 must agree, 3 may differ
     assert pairing_error(base, [*o[:3], "x:-"], ["a0", "a1", "b2", "b3"], 2) == (2, None)
@@ -594,6 +597,11 @@ def test_the_pairing_check_compares_raw_observations_up_to_the_first_different_a
     # images read by one arm only (a shield looking between the policy's chunks) are not compared
     assert pairing_error(base, ["s0:i0", "s1:i1", "s2:i2", "s3:i3"], base["actions"], 4) == (-1, None)
     assert pairing_error(base, o[:3], ["a0", "a1", "a2"], 3) == (3, None)  # a halt ended it
+    # a rectified pair (its actions part at step 0) whose knock comes at another step: caught, although
+    # no observation after step 0 is compared
+    later = {"seed": 0, "perturbations": [{"name": "camera_knock/step40", "schedule": {"start": 60}}]}
+    error = pairing_error(base, [o[0], "x:x", "y:y", "z:z"], ["b0", "b1", "b2", "b3"], 0, realisation=later)
+    assert error[0] == 0 and "perturbations differ" in error[1]
 
 
 @pytest.mark.slow

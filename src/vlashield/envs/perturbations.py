@@ -22,6 +22,7 @@ follows step t use index t + 1 (the reset observation is index 0).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -352,6 +353,16 @@ class PerturbedEnv:
             p.on_reset(self.env, self.seed)
         info["perturbed"] = any(p.active(0) for p in self.perturbations)
         return self._observe(0), info
+
+    def realisation(self) -> dict[str, Any]:
+        """What every perturbation draw of this episode is a function of (module doc): the seed, and per
+        perturbation its family and fields (the name keys its random stream; strength, schedule). Two
+        runs with equal realisations see the same perturbation at every step, whatever they do; the
+        pairing check compares them over the whole episode, not only up to where the actions part."""
+        return {
+            "seed": self.seed,
+            "perturbations": [{"family": p.family, **dataclasses.asdict(p)} for p in self.perturbations],
+        }
 
     def snapshot(self) -> PerturbedSnapshot:
         """The simulator's state and the episode seed: with the seed-keyed draws, all a branch needs."""

@@ -3,8 +3,10 @@
 A *pair* is one (task, perturbation family, seed): both arms reset the environment and the policy from
 the same seed, so they see the same layout, instruction and perturbation realisation, and the policy
 draws the same chunk noise at the same step (keyed on (seed, step)); they differ only by what the shield
-does. Each pair's run checks this (:func:`pairing_error`; an error otherwise): what the environment gave
-(raw images and state, before the shield touched them) must be the same in both arms up to the first
+does. Each pair's run checks this (:func:`pairing_error`; an error otherwise): the perturbation's
+realisation (``PerturbedEnv.realisation``: the seed, each perturbation's spec and the name that keys
+its random stream, so every step's draw) must be the same in both arms, what the environment gave
+(raw images and state, before the shield touched them) the same in both arms up to the first
 step at which the actions handed to it differ, and those actions the same up to the first step at which
 the shield changed the policy's input (a rectified image) or output (any step not taken by the bare
 policy, and every step from a fault on: the policy then runs with what the shield left it, e.g. a chunk
@@ -54,7 +56,7 @@ from vlashield import seeds
 from vlashield.config import config_to_dict
 from vlashield.envs.perturbations import FAMILIES, VARIANTS, make_variant
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.io import ResumableRows, atomic_write_text, write_json
+from vlashield.io import ResumableRows, atomic_write_text, json_ready, write_json
 from vlashield.policies.base import SitePolicy
 from vlashield.rollout.episode import digest, same_observation
 from vlashield.rollout.labels import LabelConfig
@@ -118,13 +120,16 @@ def _first_difference(
 
 
 def pairing_error(
-    base: dict[str, Any], observations: list[str], actions: list[str], changed: int
+    base: dict[str, Any], observations: list[str], actions: list[str], changed: int, realisation: dict
 ) -> tuple[int, str | None]:
     """The first step at which a shielded run's actions left its ``base`` arm's (-1: never), and why the
-    two are not paired, or None: the raw observations (digests) must agree up to and with that step, and
-    the actions up to ``changed``, the first step at which the shield changed the policy's input or
-    output."""
+    two are not paired, or None: the perturbation's ``realisation`` (``PerturbedEnv.realisation``: what
+    its draws at every step are a function of) must be the base arm's, the raw observations (digests)
+    must agree up to and with that step, and the actions up to ``changed``, the first step at which the
+    shield changed the policy's input or output."""
     diverged = _first_difference(actions, base["actions"])
+    if realisation != base["realisation"]:
+        return diverged, f"the arms' perturbations differ: {base['realisation']} vs {realisation}"
     seen = observations[: diverged + 1] if diverged != -1 else observations
     raw = _first_difference(seen, base["observations"][: len(seen)], same_observation)
     if raw != -1:
@@ -189,6 +194,7 @@ class PairWorker:
             "y": "".join(str(int(v)) for v in labels["y"]),
             "actions": _digest(traj.actions),
             "observations": traj.observations,
+            "realisation": json_ready(env.realisation()),
             "policy_calls": int(sum(calls)),
         }
 
@@ -197,9 +203,8 @@ class PairWorker:
 
         base = base or self.base(task, family, seed)
         shield = self.shield
-        traj = run_episode(
-            self.envs(task, family), shield, seed, keep_digests=True, stop=lambda: shield.halted
-        )
+        env = self.envs(task, family)
+        traj = run_episode(env, shield, seed, keep_digests=True, stop=lambda: shield.halted)
         trace = shield.trace
         gated = np.array([e["mode"] not in ("bare", "unshielded") for e in trace])
         rectified = np.array([bool(e.get("rectified")) for e in trace])  # a view-rectifying shield's steps
@@ -210,7 +215,8 @@ class PairWorker:
         digests = _digest(traj.actions)
         first_acted = int(np.argmax(acted)) if acted.any() else len(trace)
         assert traj.observations is not None  # kept: keep_digests
-        diverged, error = pairing_error(base, traj.observations, digests, first_acted)
+        realisation = json_ready(env.realisation())
+        diverged, error = pairing_error(base, traj.observations, digests, first_acted, realisation)
         if error is not None:
             raise RuntimeError(f"{task} {family} seed {seed}: the pair is not matched: {error}")
         common = min(len(digests), base["length"])
