@@ -162,7 +162,7 @@ def main() -> None:
     )
     parser.add_argument("--policy", default="pretrained")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation pairs per task and family")
-    parser.add_argument("--eval-seed", type=int, default=seeds.EVALUATE.first + 900_000)
+    parser.add_argument("--eval-seed", type=int, default=seeds.SAMPLES["corruption_suite"].first)
     parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     parser.add_argument("--families", default=",".join(FAMILIES))
     parser.add_argument("--workers", type=int, default=2)

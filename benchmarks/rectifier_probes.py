@@ -14,7 +14,7 @@ do; ``min_explained`` stays at its default 0.5); the shipped setting is re-run o
 rectified share per variant is recorded (``chosen_rectified``). Also the time per calibration, and the
 Wiener deconvolution written here against ``skimage.restoration.wiener`` on the same image and PSF.
 
-Probe seeds ``seeds.VIEW_PROBE`` + 600,000 (none used by any tuning or evaluation).
+Probe seeds ``seeds.SAMPLES["rectifier_probes"]`` (8,600,000+; none used by any tuning or evaluation).
 ``benchmarks/results/rectifier_probes.json``.
 """
 
@@ -79,7 +79,7 @@ def main() -> None:
     )
     parser.add_argument("--policy", default="pretrained")
     parser.add_argument("--episodes", type=int, default=6, help="probe episodes per task and cell")
-    parser.add_argument("--seed", type=int, default=seeds.VIEW_PROBE.first + 600_000)
+    parser.add_argument("--seed", type=int, default=seeds.SAMPLES["rectifier_probes"].first)
     parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     parser.add_argument("--out", default="benchmarks/results/rectifier_probes.json")
     args = parser.parse_args()

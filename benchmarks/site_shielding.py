@@ -73,7 +73,7 @@ def main() -> None:
     parser.add_argument("--out", required=True, help="shields and pairs")
     parser.add_argument("--policy", default="pretrained")
     parser.add_argument("--episodes", type=int, default=4, help="pairs per task and family")
-    parser.add_argument("--eval-seed", type=int, default=seeds.EVALUATE.first + 200_000)
+    parser.add_argument("--eval-seed", type=int, default=seeds.SAMPLES["site_shielding"].first)
     parser.add_argument("--families", default=",".join(FAMILIES))
     parser.add_argument("--arms", default="expert,vision,routed", help="which of the three to evaluate")
     parser.add_argument("--workers", type=int, default=2)

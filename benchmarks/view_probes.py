@@ -66,7 +66,9 @@ from vlashield.stats import PairedOutcomes, SuccessRate
 sys.path.insert(0, str(Path(__file__).parent))
 from perturbation_strengths import GRID  # the benchmark's blur strengths
 
-PROBE = seeds.VIEW_PROBE.first
+PROBE = seeds.SAMPLES["view_probe_fill"].first
+BLUR_IMAGES = seeds.SAMPLES["view_probe_blur_range"].first
+ONSET_IMAGES = seeds.SAMPLES["view_probe_onset_ratio"].first
 BARE = "policy alone"
 WRIST = "gripperPOV"  # the camera turned back (the corner one orbits: docs/correction.md)
 RESULT = "benchmarks/results/view_probe_{}.json"
@@ -177,7 +179,7 @@ def probe_nsr(args, policy, view: ViewRectifier) -> dict[str, Any]:
     for nsr in candidates:
         arms[f"nsr {nsr:g}"] = (blur, with_config(view, dataclasses.replace(view.config, wiener_nsrs=(nsr,))))
     order = lambda a, s: (-s["success_rate"], float(a.split()[1]))  # noqa: E731
-    out = closed_loop(args, policy, "nsr", arms, PROBE + 100_000, order)
+    out = closed_loop(args, policy, "nsr", arms, seeds.SAMPLES["view_probe_nsr"].first, order)
     return out | {"candidates": list(candidates), "shipped": min(ViewConfig.wiener_nsrs),
                   "chosen": float(out["choice"].split()[1])}  # fmt: skip
 
@@ -191,7 +193,7 @@ def probe_onset_step(args, policy, view: ViewRectifier) -> dict[str, Any]:
     candidates = (20, 30, 50)
     arms = {f"blur from step {s}": (late(s), None) for s in candidates}
     order = lambda a, s: (s["success_rate"], int(a.split()[-1]))  # noqa: E731
-    out = closed_loop(args, policy, "onset_step", arms, PROBE + 500_400, order)
+    out = closed_loop(args, policy, "onset_step", arms, seeds.SAMPLES["view_probe_onset_step"].first, order)
     return out | {"candidates": list(candidates), "shipped": 20,
                   "chosen": int(out["choice"].split()[-1])}  # fmt: skip
 
@@ -232,9 +234,9 @@ def probe_min_degrees(args, policy, view: ViewRectifier) -> dict[str, Any]:
 
 def probe_blur_range(args, policy, view: ViewRectifier) -> dict[str, Any]:
     sigmas, grid = (2.0, 4.0, 6.0, 8.0, 12.0, 16.0, 20.0), GRID["image_blur/continuous"]
-    shots = {0.0: first_images(args, policy, "nominal", PROBE + 200_000)}
+    shots = {0.0: first_images(args, policy, "nominal", BLUR_IMAGES)}
     for sigma in sigmas:
-        shots[sigma] = first_images(args, policy, "image_blur", PROBE + 200_000, sigma)
+        shots[sigma] = first_images(args, policy, "image_blur", BLUR_IMAGES, sigma)
     images = {sigma: [(t, c, img) for (t, _), shot in s.items() for c, img in shot.items()]
               for sigma, s in shots.items()}  # fmt: skip
     found: dict[str, Any] = {}
@@ -269,14 +271,14 @@ def probe_blur_range(args, policy, view: ViewRectifier) -> dict[str, Any]:
             "chosen": {"min_sigma": ViewConfig.min_sigma, "max_sigma": max_sigma},
             "shipped_safe": bool(looked[f"{ViewConfig.min_sigma:g}"]["safe"])
             and max_sigma == ViewConfig.max_sigma,
-            "seed": PROBE + 200_000}  # fmt: skip
+            "seed": BLUR_IMAGES}  # fmt: skip
 
 
 def probe_onset_ratio(args, policy, view: ViewRectifier) -> dict[str, Any]:
     envs, ratios, rng = EpisodeEnvs(policy), {}, np.random.default_rng(0)  # (the blur draws nothing)
     blurs = {s: ImageBlur(strength=s, name=f"blur{s:g}") for s in (2.0, 4.0, 12.0)}
     for task in args.tasks:
-        for s in range(PROBE + 500_200, PROBE + 500_200 + args.onset_episodes):
+        for s in range(ONSET_IMAGES, ONSET_IMAGES + args.onset_episodes):
             trajectory = run_episode(envs(task, "nominal"), policy, s, keep_images=True)
             for camera, frames in trajectory.images.items():
                 chunks = frames[:: policy.n_action_steps]
@@ -295,7 +297,7 @@ def probe_onset_ratio(args, policy, view: ViewRectifier) -> dict[str, Any]:
     low = 2 * max(v["max"] for c in cameras for k, v in table[c].items() if k != "nominal")
     high = min(table[c]["nominal"]["min"] for c in cameras) / 2
     candidates = (0.01, 0.02, 0.05, 0.1, 0.2)
-    return {"ratios": table, "candidates": list(candidates), "seed": PROBE + 500_200,
+    return {"ratios": table, "candidates": list(candidates), "seed": ONSET_IMAGES,
             **safe_check(0.05, low, high, candidates)}  # fmt: skip
 
 

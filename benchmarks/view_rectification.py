@@ -77,7 +77,7 @@ def main() -> None:
     parser.add_argument("--out", required=True)
     parser.add_argument("--policy", default="pretrained")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation pairs per task and family")
-    parser.add_argument("--eval-seed", type=int, default=seeds.EVALUATE.first + 400_000)
+    parser.add_argument("--eval-seed", type=int, default=seeds.SAMPLES["view_rectification_blur"].first)
     parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--name", help="the view candidate's name at tuning (default: TUNE's choice + view)")

@@ -5,7 +5,7 @@ import ast
 from pathlib import Path
 
 import vlashield
-from vlashield.seeds import BLOCKS, SeedBlock, overlapping
+from vlashield.seeds import BLOCKS, SAMPLES, SeedBlock, misplaced_samples, overlapping
 
 ROOT = Path(vlashield.__file__).parent
 SOURCES = [*ROOT.rglob("*.py"), *(ROOT.parents[1] / "benchmarks").glob("*.py")]
@@ -18,11 +18,34 @@ def test_no_two_blocks_overlap_and_a_planted_overlap_is_found():
     assert 100_250 in BLOCKS["demos"] and 100_250 not in BLOCKS["check"]
 
 
+def test_every_sample_lies_inside_a_block_of_its_role_and_a_planted_overlap_is_found():
+    assert misplaced_samples() == []
+    # a benchmark's fresh block planted over the corruption suite's held-out seeds
+    planted = SAMPLES | {"planted": SeedBlock("planted", 6_920_000, 1_000, "a new benchmark", "evaluate")}
+    assert misplaced_samples(planted) == ["corruption_suite overlaps planted"]
+    tuning = SAMPLES | {"tuning": SeedBlock("tuning", 7_050_000, 1_000, "tuning seeds", "tune")}
+    assert misplaced_samples(tuning) == ["tuning lies outside every tune block"]  # in collect_speed
+    across = {"across": SeedBlock("across", 6_999_000, 2_000, "past evaluate's end", "evaluate")}
+    assert misplaced_samples(across) == ["across lies outside every evaluate block"]
+
+
 def literal_seeds(path: Path) -> list[str]:
     """``name = <int literal>`` or ``name=<int literal>`` (argparse's ``default=`` beside a ``--...seed``
-    flag too) with a seed-like name and a literal of 10,000 or more: a seed block written by hand."""
+    flag too) with a seed-like name and a literal of 10,000 or more: a seed block written by hand; and a
+    block's first seed plus a literal of 10,000 or more (``EVALUATE.first + 900_000``): a sample of a
+    block written as an offset, which :func:`misplaced_samples` cannot check."""
     found = []
     for node in ast.walk(ast.parse(path.read_text())):
+        if (
+            isinstance(node, ast.BinOp)
+            and isinstance(node.op, ast.Add)
+            and isinstance(node.left, ast.Attribute)
+            and node.left.attr == "first"
+            and isinstance(node.right, ast.Constant)
+            and isinstance(node.right.value, int)
+            and node.right.value >= 10_000
+        ):
+            found.append(f"{path.name}:{node.lineno} {ast.unparse(node)}")
         pairs = []
         if isinstance(node, ast.AnnAssign | ast.Assign):
             targets = node.targets if isinstance(node, ast.Assign) else [node.target]
@@ -50,8 +73,13 @@ def test_every_module_takes_its_seeds_from_the_seed_blocks(tmp_path):
     planted = tmp_path / "planted.py"
     planted.write_text(
         "EVAL_SEED = 6_000_000\nparser.add_argument('--eval-seed', type=int, default=6_400_000)\n"
+        "seed = seeds.EVALUATE.first + 900_000\n"
     )
-    assert literal_seeds(planted) == ["planted.py:1 EVAL_SEED = 6000000", "planted.py:2 default = 6400000"]
+    assert literal_seeds(planted) == [
+        "planted.py:1 EVAL_SEED = 6000000",
+        "planted.py:2 default = 6400000",
+        "planted.py:3 seeds.EVALUATE.first + 900000",
+    ]
 
 
 def test_libero_layouts_split_by_role_and_no_training_or_tuning_seed_reaches_an_evaluation_layout():

@@ -4,8 +4,12 @@ An episode's seed fixes its layout, instruction, perturbation realisation and th
 so a seed used to train, tune or choose something must never reappear where a result is measured. Each
 job below takes its first seed from its block here (tested: no two blocks overlap, and no module writes
 a seed of its own). A block is ``size`` seeds from ``first``; a block with ``repeats`` > 1 is that many
-such runs, ``stride`` apart (demonstrations: one run per task). Fresh evaluation blocks of the benchmarks
-(6,100,000+, 6,400,000+, ...) are sub-blocks of ``evaluate``.
+such runs, ``stride`` apart (demonstrations: one run per task).
+
+**Samples.** A measurement that needs seeds no other measurement used (a benchmark's fresh held-out
+block, a probe's) takes a *sample*: a named stretch of one block, of that block's role (:data:`SAMPLES`;
+tested: each lies inside a block of its role and no two overlap, so a benchmark's seeds are never
+written as an offset of a block).
 
 **Layout roles.** Where a benchmark has a fixed pool of layouts (LIBERO: 50 init states per task), a
 seed picks one, and a policy evaluated on layouts it was trained on succeeds by memory. Each block has a
@@ -36,6 +40,7 @@ __all__ = [
     "LAYOUT_ROLES",
     "POLICY_EVAL",
     "POLICY_TUNE",
+    "SAMPLES",
     "STRENGTHS",
     "TUNE",
     "VIEW_FIT",
@@ -45,6 +50,7 @@ __all__ = [
     "evaluation_leaks",
     "layout_of",
     "layout_roles",
+    "misplaced_samples",
     "overlapping",
 ]
 
@@ -142,6 +148,46 @@ BLOCKS: dict[str, SeedBlock] = {
         VIEW_FIT,
     )
 }
+
+
+# (module doc) the closed loop's held-out samples of ``evaluate``, then the probes' samples of ``view_probe``
+_E, _T = "evaluate", "tune"
+SAMPLES: dict[str, SeedBlock] = {
+    s.name: s
+    for s in (
+        SeedBlock("evaluate_main", 6_000_000, 100_000, "`vla-shield evaluate`'s default, always-on arms", _E),
+        SeedBlock("evaluate_eval_run", 6_100_000, 100_000, "the eval preset's evaluation, value gate", _E),
+        SeedBlock("site_shielding", 6_200_000, 100_000, "benchmarks/site_shielding", _E),
+        SeedBlock("view_rectification", 6_300_000, 100_000, "the first view rectifier", _E),
+        SeedBlock("view_rectification_blur", 6_400_000, 100_000, "the quick demo's shield", _E),
+        SeedBlock("view_rectification_blur_interior", 6_500_000, 100_000, "the blur's sigma refit", _E),
+        SeedBlock("view_rectification_intermittent", 6_600_000, 100_000, "blur that comes and goes", _E),
+        SeedBlock("view_rectification_onset", 6_700_000, 100_000, "a blur from step 20", _E),
+        SeedBlock("view_rectification_onset_families", 6_800_000, 100_000, "onset, every family", _E),
+        SeedBlock("corruption_suite", 6_900_000, 50_000, "benchmarks/corruption_suite", _E),
+        SeedBlock("view_probe_heldout", 6_950_000, 50_000, "view_probes --heldout", _E),
+        SeedBlock("view_probe_fill", 8_000_000, 100_000, "the fill probe, the turn probe's images", _T),
+        SeedBlock("view_probe_nsr", 8_100_000, 100_000, "the Wiener ratio probe", _T),
+        SeedBlock("view_probe_blur_range", 8_200_000, 100_000, "the blur range probe's images", _T),
+        SeedBlock("view_probe_onset_ratio", 8_500_200, 200, "the onset ratio probe's images", _T),
+        SeedBlock("view_probe_onset_step", 8_500_400, 99_600, "the onset step probe", _T),
+        SeedBlock("rectifier_probes", 8_600_000, 100_000, "benchmarks/rectifier_probes", _T),
+    )
+}
+
+
+def misplaced_samples(
+    samples: dict[str, SeedBlock] = SAMPLES, blocks: dict[str, SeedBlock] = BLOCKS
+) -> list[str]:
+    """Why a sample is misplaced: it overlaps another, or lies outside every block of its role (none in
+    :data:`SAMPLES`: tested)."""
+    found = [f"{a} overlaps {b}" for a, b in overlapping(samples)]
+    for sample in samples.values():
+        parent = block_of(sample.first, blocks)
+        inside = parent is not None and all(r[-1] in parent for r in sample.ranges())
+        if not inside or parent.role != sample.role:
+            found.append(f"{sample.name} lies outside every {sample.role} block")
+    return found
 
 
 def overlapping(blocks: dict[str, SeedBlock] = BLOCKS) -> list[tuple[str, str]]:
