@@ -193,6 +193,44 @@ def test_grasp_slip_opens_the_gripper_for_its_steps_from_an_onset_drawn_per_epis
     assert len(onsets) > 1
 
 
+def test_a_grasp_slip_opens_the_gripper_of_the_simulator_it_runs_in():
+    """The gripper's index is read from the environment's declared action space (LIBERO's is 6, not
+    Meta-World's 3); an action space with no gripper is refused."""
+    from types import SimpleNamespace
+
+    from vlashield.envs.actions import LIBERO_ACTIONS, ActionSpec
+
+    slip = E.make_variant("grasp_slip/continuous")
+    slip.on_reset(SimpleNamespace(action_space=LIBERO_ACTIONS), 4)
+    assert slip.action(np.ones(7), np.random.default_rng(0)).tolist() == [1.0] * 6 + [-1.0]
+    with pytest.raises(ValueError, match="needs a gripper"):
+        slip.on_reset(SimpleNamespace(action_space=ActionSpec(7)), 4)
+
+
+def test_policies_declare_their_action_space_and_none_is_guessed_from_the_action_size():
+    """TinyVLA's config names its space (checked against its action size); a policy that declares none is
+    generic, even with LIBERO's 7-d actions."""
+    import dataclasses
+
+    import torch
+
+    from vlashield.envs.actions import LIBERO_ACTIONS, METAWORLD_ACTIONS
+    from vlashield.policies.hooked import HookedPolicy
+    from vlashield.policies.tinyvla import TinyVLAConfig
+
+    assert TinyVLAConfig().action_space == "metaworld"
+    with pytest.raises(ValueError, match="the metaworld action space has 4-d actions, not 7-d"):
+        dataclasses.replace(TinyVLAConfig(), action_dim=7).validate()
+    with pytest.raises(ValueError, match="unknown action space 'mujoco'"):
+        dataclasses.replace(TinyVLAConfig(), action_space="mujoco").validate()
+    predict = lambda batch, noise: noise  # noqa: E731
+    generic = HookedPolicy(torch.nn.Linear(1, 1), {}, predict, chunk_shape=(8, 7), n_action_steps=4)
+    assert generic.action_space.name == "generic" and generic.action_space.gripper is None
+    declared = HookedPolicy(torch.nn.Linear(1, 1), {}, predict, chunk_shape=(8, 7), n_action_steps=4,
+                            action_space=LIBERO_ACTIONS)  # fmt: skip
+    assert declared.action_space.gripper == 6 != METAWORLD_ACTIONS.gripper
+
+
 def test_an_action_noise_burst_ends():
     burst = E.make_variant("action_noise/burst20")
     assert [t for t in range(100) if burst.active(t)] == list(range(20, 50))

@@ -329,7 +329,7 @@ def test_halt_and_fail_closed_act_in_the_policy_action_space(parts):
     from vlashield.shield import Shield
 
     _, run, metaworld = parts
-    policy = TinyVLAPolicy(TinyVLA(replace(tiny_vla_config(), action_dim=7)))
+    policy = TinyVLAPolicy(TinyVLA(replace(tiny_vla_config(), action_dim=7, action_space="libero")))
     assert policy.action_space == LIBERO_ACTIONS
     obs, _ = env_for(metaworld, "nominal").reset(3)  # the tiny policy reads Meta-World's observation
     trigger = ShieldGateConfig(delta_high=0.0, delta_low=0.0)  # enters after the first step

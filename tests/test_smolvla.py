@@ -297,3 +297,21 @@ def test_an_offline_built_checkpoint_loads_after_it_moved(tmp_path):
     after.reset(3)
     np.testing.assert_array_equal(after.predict_action_chunk(observation()), chunk)
     assert after.lerobot_config.vlm_model_name == str((tmp_path / "moved" / "vlm").resolve())
+
+
+def test_a_checkpoint_declares_its_action_space_and_one_without_is_generic(tmp_path):
+    """The folder's ``vlashield.json`` names the space (written by save_pretrained); a checkpoint without
+    it (a hub one) is generic rather than guessed from its action size; a declared space of another
+    size is refused."""
+    import json
+
+    from vlashield.envs.actions import METAWORLD_ACTIONS
+    from vlashield.policies.smolvla import SmolVLAAdapter, build_tiny_smolvla
+
+    built = build_tiny_smolvla(tmp_path / "built")
+    assert json.loads((built / "vlashield.json").read_text()) == {"action_space": "metaworld"}
+    assert SmolVLAAdapter.from_pretrained(built).action_space == METAWORLD_ACTIONS
+    (built / "vlashield.json").unlink()
+    assert SmolVLAAdapter.from_pretrained(built).action_space.name == "generic"
+    with pytest.raises(ValueError, match="the libero action space has 7-d actions, not 4-d"):
+        SmolVLAAdapter.from_pretrained(built, action_space="libero")

@@ -27,7 +27,6 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from vlashield.envs.actions import METAWORLD_ACTIONS
 from vlashield.envs.perturbation_base import ACTION_EXPERT, EPISODE_DRAW, Perturbation
 
 if TYPE_CHECKING:
@@ -74,16 +73,20 @@ class GraspSlip(Perturbation):
     family: ClassVar[str] = "grasp_slip"
     stage: ClassVar[str | None] = ACTION_EXPERT
     _onset: int = field(default=0, init=False, repr=False)
+    _gripper: int = field(default=0, init=False, repr=False)
 
     def on_reset(self, env: MetaWorldTaskEnv, seed: int) -> None:
         self._onset = int(self.rng(seed, EPISODE_DRAW).integers(*SLIP_WINDOW))
+        if env.action_space.gripper is None:
+            raise ValueError(f"a grasp slip needs a gripper; {env.action_space.name} actions have none")
+        self._gripper = env.action_space.gripper  # the simulator's own gripper index
 
     def active(self, t: int) -> bool:
         return super().active(t) and self._onset <= t < self._onset + round(self.strength)
 
     def action(self, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         slipped = np.array(action, dtype=np.float64)
-        slipped[METAWORLD_ACTIONS.gripper] = -1.0  # PerturbedEnv wraps Meta-World
+        slipped[self._gripper] = -1.0
         return slipped
 
 

@@ -9,7 +9,9 @@ Meta-World      4     0, 1, 2      3        0.01 (its action_scale 1/100)
 LIBERO          7     0, 1, 2      6        0.05 (robosuite OSC_POSE's output_max; 3-5: rotation)
 ==============  ====  ===========  =======  ==============================================================
 
-The gripper command is -1 open, +1 closed in both.
+The gripper command is -1 open, +1 closed in both. Every policy declares the space its actions are in
+(TinyVLA's config, a SmolVLA checkpoint's ``vlashield.json``; none: a generic space that names no hand),
+and every environment holds its own (``action_space``); nothing is read from an action's size.
 """
 
 from __future__ import annotations
@@ -18,7 +20,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["LIBERO_ACTIONS", "METAWORLD_ACTIONS", "ActionSpec", "action_space_for"]
+from vlashield.envs.tasks import is_libero
+
+__all__ = [
+    "ACTION_SPACES",
+    "LIBERO_ACTIONS",
+    "METAWORLD_ACTIONS",
+    "ActionSpec",
+    "named_action_space",
+    "task_action_space",
+]
 
 
 @dataclass(frozen=True)
@@ -28,6 +39,7 @@ class ActionSpec:
     where the action space has none (a generic policy's)."""
 
     dim: int
+    name: str = "generic"
     translation: tuple[int, int, int] | None = None
     gripper: int | None = None
     metres_per_unit: float = 0.0
@@ -54,10 +66,23 @@ class ActionSpec:
         return action
 
 
-METAWORLD_ACTIONS = ActionSpec(4, translation=(0, 1, 2), gripper=3, metres_per_unit=0.01)
-LIBERO_ACTIONS = ActionSpec(7, translation=(0, 1, 2), gripper=6, metres_per_unit=0.05)
+METAWORLD_ACTIONS = ActionSpec(4, "metaworld", translation=(0, 1, 2), gripper=3, metres_per_unit=0.01)
+LIBERO_ACTIONS = ActionSpec(7, "libero", translation=(0, 1, 2), gripper=6, metres_per_unit=0.05)
+ACTION_SPACES = {s.name: s for s in (METAWORLD_ACTIONS, LIBERO_ACTIONS)}
 
 
-def action_space_for(dim: int) -> ActionSpec:
-    """The simulator action space of size ``dim`` (module doc), or one that names no hand or gripper."""
-    return {4: METAWORLD_ACTIONS, 7: LIBERO_ACTIONS}.get(dim, ActionSpec(dim))
+def task_action_space(task: str) -> ActionSpec:
+    """The action space of the simulator ``task`` runs in."""
+    return LIBERO_ACTIONS if is_libero(task) else METAWORLD_ACTIONS
+
+
+def named_action_space(name: str, dim: int) -> ActionSpec:
+    """The action space a policy declares by ``name`` (module doc; ``"generic"``: one of ``dim`` numbers
+    that names no hand or gripper), checked against the policy's action size ``dim``."""
+    if name == "generic":
+        return ActionSpec(dim)
+    if name not in ACTION_SPACES:
+        raise ValueError(f"unknown action space {name!r}; valid: generic, {', '.join(ACTION_SPACES)}")
+    if ACTION_SPACES[name].dim != dim:
+        raise ValueError(f"the {name} action space has {ACTION_SPACES[name].dim}-d actions, not {dim}-d")
+    return ACTION_SPACES[name]

@@ -48,6 +48,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from vlashield.envs.actions import LIBERO_ACTIONS
 from vlashield.envs.metaworld_env import (
     EnvSnapshot,
     LazyImages,
@@ -155,6 +156,7 @@ class LiberoTaskEnv:
     """One LIBERO task, rendered for a policy (module doc)."""
 
     camera_pivot = (0.0, 0.0, 0.9)  # LIBERO's table top, metres
+    action_space = LIBERO_ACTIONS  # what ``step`` takes (vlashield.envs.actions)
 
     def __init__(self, config: LiberoConfig | None = None):
         self.config = config or LiberoConfig()

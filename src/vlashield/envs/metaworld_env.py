@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
+from vlashield.envs.actions import METAWORLD_ACTIONS
 from vlashield.envs.rendering import CameraRenderer, apply_fast_render_settings
 from vlashield.envs.tasks import TaskSpec, get_task
 
@@ -149,6 +150,8 @@ class MetaWorldTaskEnv:
     ``obs`` is a dict: ``images`` {camera: (H, W, 3) uint8}, ``state`` (4,) float32 [hand xyz (m), gripper],
     ``instruction`` str, ``task`` str, ``privileged`` (39,) float64 Meta-World observation.
     """
+
+    action_space = METAWORLD_ACTIONS  # what ``step`` takes (vlashield.envs.actions)
 
     def __init__(self, config: EnvConfig | None = None):
         self.config = config or EnvConfig()

@@ -13,7 +13,9 @@ Example: shielding your own model whose action expert is ``model.decoder.blocks[
         for k in (2, 5)
     }
     policy = HookedPolicy(model, sites, predict_chunk=lambda batch, noise: model.sample(batch, noise),
-                          chunk_shape=(50, 7), preprocess=my_obs_to_batch, n_action_steps=4)
+                          chunk_shape=(50, 7), preprocess=my_obs_to_batch, n_action_steps=4,
+                          action_space=LIBERO_ACTIONS)  # the space its actions are in: halts hold the
+                                                        # gripper, retries move the hand (envs.actions)
     with policy.read(["expert.layer.5"]) as capture:
         action = policy.select_action(obs)
     capture.latest()["expert.layer.5"]        # (1, 512)
@@ -39,7 +41,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from vlashield.envs.actions import ActionSpec, action_space_for
+from vlashield.envs.actions import ActionSpec
 from vlashield.policies.base import ChunkDecoder, chunk_decoder
 from vlashield.policies.sites import Capture, Delta, SiteHooks, SiteSpec
 
@@ -79,8 +81,8 @@ class HookedPolicy:
         self.name = name
         self.chunk_shape = tuple(chunk_shape)
         self.noise_shape = tuple(noise_shape or chunk_shape)  # wider where the model pads its actions
-        # the simulator's action space of this size unless the caller names one
-        self.action_space = action_space or action_space_for(self.chunk_shape[1])
+        # the space the caller declares; none: a generic one, naming no hand or gripper
+        self.action_space = action_space or ActionSpec(self.chunk_shape[1])
         if self.action_space.dim != self.chunk_shape[1]:
             raise ValueError(f"a {self.action_space.dim}-d action space for {self.chunk_shape[1]}-d chunks")
         self.n_action_steps = n_action_steps

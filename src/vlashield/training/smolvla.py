@@ -8,8 +8,8 @@ in the policy's order, and every parameter trains with AdamW. A run folder holds
 ``load_policy("smolvla:RUN/final")`` reads: LeRobot's policy files, both processors, the VLM's config and
 tokenizer under ``final/vlm``). Without ``init`` the policy is built offline at ``policy``'s sizes (random
 weights, :mod:`vlashield.policies.smolvla.offline`) with the demonstrations' cameras, state and action
-sizes, a tokenizer trained on their instructions too, and their state and action statistics as the
-processors' normalisation; with ``init`` that checkpoint is fine-tuned.
+sizes and action space, a tokenizer trained on their instructions too, and their state and action
+statistics as the processors' normalisation; with ``init`` that checkpoint is fine-tuned.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from typing import Any
 import torch
 
 from vlashield.config import config_from_dict, config_to_dict
+from vlashield.envs.actions import task_action_space
 from vlashield.io import write_json
 from vlashield.policies.smolvla.offline import TINY, OfflineSmolVLAConfig, offline_smolvla
 from vlashield.policies.smolvla.policy_smolvla import feature_of_camera
@@ -62,12 +63,16 @@ def demo_stats(data: DemoArrays) -> dict[str, dict[str, Any]]:
 def _new_policy(cfg: SmolVLATrainConfig, data: DemoArrays, cameras: tuple[str, ...], folder: Path):
     """The offline SmolVLA of ``cfg.policy`` fitted to the demonstrations ``data`` (their ``cameras``,
     image, state and action sizes, instructions and statistics; module doc), its files in ``folder``."""
+    spaces = {task_action_space(t).name for t in data.tasks}
+    if len(spaces) != 1:
+        raise ValueError(f"the demonstrations' tasks act in several action spaces: {sorted(spaces)}")
     arch = dataclasses.replace(
         cfg.policy,
         cameras=tuple(feature_of_camera(c) for c in cameras),
         image_size=data.images.shape[2],
         state_dim=data.states.shape[1],
         action_dim=data.chunks.shape[2],
+        action_space=spaces.pop(),
     )
     stats = demo_stats(data) if cfg.normalise else None
     return offline_smolvla(arch, folder, instructions=tuple(sorted(set(data.instructions))), stats=stats)

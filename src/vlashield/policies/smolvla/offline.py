@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 
+from vlashield.envs.actions import named_action_space
 from vlashield.policies.smolvla.imports import require_lerobot
 
 __all__ = ["BASE", "SIZES", "SMALL", "TINY", "OfflineSmolVLAConfig", "build_tiny_smolvla", "offline_smolvla"]
@@ -41,6 +42,7 @@ class OfflineSmolVLAConfig:
     vlm_image_size: int = 64  # SigLIP's input (SmolVLA resizes with padding to it); patches of 16
     state_dim: int = 4
     action_dim: int = 4
+    action_space: str = "metaworld"  # the space the actions are in (vlashield.envs.actions)
     text_width: int = 64
     text_layers: int = 4  # the expert has as many, 0.75 as wide
     text_heads: int = 4
@@ -65,6 +67,7 @@ BASE = OfflineSmolVLAConfig(
     vlm_image_size=512,
     state_dim=8,
     action_dim=7,
+    action_space="libero",
     text_width=960,
     text_layers=16,
     text_heads=15,
@@ -213,7 +216,8 @@ def offline_smolvla(
     require_lerobot()
     from vlashield.policies.smolvla.policy_smolvla import SmolVLAAdapter
 
-    return SmolVLAAdapter(*_lerobot_parts(cfg, Path(folder).resolve(), device, instructions, stats))
+    parts = _lerobot_parts(cfg, Path(folder).resolve(), device, instructions, stats)
+    return SmolVLAAdapter(*parts, action_space=named_action_space(cfg.action_space, cfg.action_dim))
 
 
 def build_tiny_smolvla(path: str | Path, cfg: OfflineSmolVLAConfig = TINY) -> Path:

@@ -33,6 +33,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from vlashield.envs.actions import ActionSpec, named_action_space
+from vlashield.io import read_json, write_json
 from vlashield.policies.base import ObservationSpec
 from vlashield.policies.hooked import HookedPolicy
 from vlashield.policies.sites import HookPoint, SiteSpec
@@ -41,6 +43,7 @@ from vlashield.policies.smolvla.imports import require_lerobot
 __all__ = ["LEROBOT_CAMERA_NAMES", "SmolVLAAdapter", "feature_of_camera", "smolvla_sites"]
 
 IMAGE_PREFIX = "observation.images."
+DECLARED = "vlashield.json"  # beside LeRobot's files: what its config has no field for (the action space)
 # LeRobot's LIBERO features name the cameras ``image`` (agentview) and ``image2`` (the wrist camera)
 LEROBOT_CAMERA_NAMES = {"image": "agentview", "image2": "robot0_eye_in_hand"}
 EXPERT = "model.vlm_with_expert.lm_expert"
@@ -119,7 +122,12 @@ class SmolVLAAdapter(HookedPolicy):
     """
 
     def __init__(
-        self, policy: Any, preprocessor: Any, postprocessor: Any, cameras: dict[str, str] | None = None
+        self,
+        policy: Any,
+        preprocessor: Any,
+        postprocessor: Any,
+        cameras: dict[str, str] | None = None,
+        action_space: ActionSpec | None = None,
     ):
         require_lerobot()
         cfg = policy.config
@@ -160,14 +168,21 @@ class SmolVLAAdapter(HookedPolicy):
             n_action_steps=cfg.n_action_steps,
             preprocess=self._batch,
             name="smolvla",
+            action_space=action_space,
         )
 
     @classmethod
     def from_pretrained(
-        cls, path: str | Path, device: str | None = None, cameras: dict[str, str] | None = None
+        cls,
+        path: str | Path,
+        device: str | None = None,
+        cameras: dict[str, str] | None = None,
+        action_space: str | None = None,
     ) -> SmolVLAAdapter:
         """A SmolVLA checkpoint (a local folder or, on a machine with hub access, a hub id) with the
-        processors saved beside it; ``device`` defaults to CUDA when available."""
+        processors saved beside it; ``device`` defaults to CUDA when available. ``action_space``: the
+        space its actions are in (vlashield.envs.actions); by default the one the folder's
+        ``vlashield.json`` declares (written by :meth:`save_pretrained`), else a generic one."""
         require_lerobot()
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import make_pre_post_processors
@@ -208,13 +223,19 @@ class SmolVLAAdapter(HookedPolicy):
             config, pretrained_path=str(path), preprocessor_overrides=overrides
         )
         policy.requires_grad_(False)
-        return cls(policy.eval(), pre, post, cameras)
+        declared = local / DECLARED
+        if action_space is None and declared.exists():
+            action_space = read_json(declared)["action_space"]
+        space = named_action_space(action_space or "generic", policy.config.action_feature.shape[0])
+        return cls(policy.eval(), pre, post, cameras, space)
 
     def save_pretrained(self, path: str | Path) -> None:
-        """The checkpoint folder ``from_pretrained`` reads: LeRobot's policy files and both processors."""
+        """The checkpoint folder ``from_pretrained`` reads: LeRobot's policy files, both processors, and
+        what LeRobot's config has no field for (``vlashield.json``: the action space)."""
         self.model.save_pretrained(Path(path))
         for processor in (self.preprocessor, self.postprocessor):
             processor.save_pretrained(Path(path))
+        write_json(Path(path) / DECLARED, {"action_space": self.action_space.name})
 
     @property
     def observation(self) -> ObservationSpec:

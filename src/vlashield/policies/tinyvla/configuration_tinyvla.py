@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from vlashield.envs.actions import named_action_space
 from vlashield.envs.tasks import TASKS
 
 
@@ -20,6 +21,7 @@ class TinyVLAConfig:
     image_size: int = 96
     state_dim: int = 4
     action_dim: int = 4
+    action_space: str = "metaworld"  # the space the actions are in (vlashield.envs.actions; "generic")
     chunk_size: int = 8  # actions predicted per chunk
     n_action_steps: int = 4  # actions executed from each chunk before predicting again
 
@@ -50,6 +52,7 @@ class TinyVLAConfig:
     state_std: tuple[float, ...] = (0.1, 0.1, 0.07, 0.4)
 
     def validate(self) -> None:
+        named_action_space(self.action_space, self.action_dim)  # a known space of this size
         if not 8 <= self.expert_layers <= 16:
             raise ValueError(f"expert_layers must be 8-16 (SmolVLA-shaped), got {self.expert_layers}")
         if self.image_size % 16:

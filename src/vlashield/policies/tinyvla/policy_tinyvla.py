@@ -8,6 +8,7 @@ from pathlib import Path
 from safetensors.torch import load_file
 
 from vlashield.config import config_from_dict, config_to_dict, save_tensors
+from vlashield.envs.actions import named_action_space
 from vlashield.io import write_json
 from vlashield.policies.base import ChunkDecoder, ObservationSpec
 from vlashield.policies.hooked import HookedPolicy
@@ -74,6 +75,7 @@ class TinyVLAPolicy(HookedPolicy):
             n_action_steps=cfg.n_action_steps,
             preprocess=self.processor,
             name="tinyvla",
+            action_space=named_action_space(cfg.action_space, cfg.action_dim),
             decoder=ChunkDecoder(
                 encode=lambda batch: {
                     "context": model.embed_prefix(batch["images"], batch["tokens"]),
