@@ -53,7 +53,9 @@ def curve(args: argparse.Namespace, code: dict) -> None:
     run = Path(args.run)
     steps = json.loads((run / "config.json").read_text())["steps"]
     done = json.loads((run / "checkpoint" / "trainer.json").read_text())["step"]
-    kept = [*sorted(run.glob("step_*")), *([run / "final"] if done >= steps else [])]  # final: once trained
+    # final: once trained, unless kept as the last step's folder too (the same weights)
+    final = done >= steps and not (run / f"step_{steps:06d}").exists()
+    kept = [*sorted(run.glob("step_*")), *([run / "final"] if final else [])]
     found = json.loads(CURVE.read_text()) if CURVE.exists() else {}
     rows = found.get("rows", {}) if found.get("run") == run.name else {}  # the run's name: no machine path
     for folder in kept:

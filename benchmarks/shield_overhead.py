@@ -82,13 +82,13 @@ def main() -> None:
     result = time_modes(actors, obs, rounds, {"inactive": 1.05, "residual": 1.20}, own)
     result["view_watching_to_inactive"] = result["step_ms"]["view_watching"] / result["step_ms"]["inactive"]
     result["targets"]["view_watching_to_inactive_met"] = result["view_watching_to_inactive"] <= 1.05
-    if actors["view_watching"].trace[0]["view"]:
+    if actors["view_watching"].trace[0].view.found:
         raise RuntimeError("the rectifier found something on a nominal image: it would not be watching")
     viewer = actors["view"]
     undid = (("view", "degrees"), ("view_blur", "blur"), ("view_onset", "degrees"), ("view_light", "light"),
              ("view_noise", "noise"))  # fmt: skip
     for mode, undone in undid:
-        if not any(undone in fix for fix in actors[mode].trace[0]["view"].values()):
+        if not any(undone in fix for fix in actors[mode].trace[0].view.found.values()):
             raise RuntimeError(
                 f"the {mode} shield found no {undone}: it would have timed the inactive shield"
             )
@@ -105,7 +105,7 @@ def first_step_ms(viewer: Shield, obs: dict[str, Any]) -> float:
     for seed in range(1, 6):
         viewer.reset(seed)
         viewer.select_action(obs)
-        times.append(viewer.trace[0]["view_ms"])
+        times.append(viewer.trace[0].view.ms)
     return float(np.median(times))
 
 
@@ -152,7 +152,7 @@ def time_modes(
     step_ms = {m: 1e3 * float(np.median(v)) for m, v in per_step.items()}
     ratio = {m: step_ms[m] / step_ms["bare"] for m in step_ms}
     own_ms = {  # the shield's own work per step, outside the policy's calls (its hooks run inside them)
-        m: float(np.mean([e["ms"] - e["policy_ms"] - e.get("view_ms", 0.0) for e in actor.trace]))
+        m: float(np.mean([e.ms - e.policy_ms - e.view.ms for e in actor.trace]))
         for m, actor in actors.items()
         if getattr(actor, "trace", None)
     }

@@ -24,10 +24,10 @@ KEYS = ("episode", "step", "arm", "success", "steps_to_outcome", "halted", "poli
 def test_forced_gate_is_active_for_exactly_its_steps_and_never_enters_alone():
     gate = ForcedGate()
     assert not gate.active and gate.step(0.99).active is False  # high risk alone never enters
-    assert gate.engage(3).event == "enter:forced" and gate.active
+    assert str(gate.engage(3)) == "enter:forced" and gate.active
     events = [gate.step(0.1) for _ in range(4)]
     assert [e.active for e in events] == [True, True, False, False]
-    assert events[2].event == "exit:budget"
+    assert str(events[2]) == "exit:budget"
     gate.engage(None)
     assert all(gate.step(0.0).active for _ in range(50))
     with pytest.raises(ValueError, match="finite"):
@@ -279,8 +279,9 @@ def test_a_value_gated_shield_decides_from_its_features_without_moving_the_polic
     np.testing.assert_array_equal(
         traj.actions, bare.actions
     )  # the features' chunks left the policy as it was
-    assert sum("value_gain" in e for e in never.trace) == len(never.trace) - 1  # all but step 0 (no reading)
-    assert sum(e["policy_calls"] for e in never.trace) > bare.length / policy.n_action_steps
+    # every step but step 0 (no reading yet) asked the value gate
+    assert sum(e.value_gain is not None for e in never.trace) == len(never.trace) - 1
+    assert sum(e.policy_calls for e in never.trace) > bare.length / policy.n_action_steps
 
     gate.threshold = float("-inf")  # engages its best arm as soon as it has a reading
     with_value_gate(root / "shield", gate, root / "always", policy)
@@ -288,17 +289,15 @@ def test_a_value_gated_shield_decides_from_its_features_without_moving_the_polic
     assert always.config.value_gate and always.value_gate.threshold == float("-inf")
     assert always.config.actuators.actuators == arms
     first_40(always)
-    first = always.trace[1]["events"][0]
-    assert (
-        first.startswith("enter:value:") and first.split(":")[2] in arms and always.trace[1]["mode"] != "bare"
-    )
+    first = str(always.trace[1].events[0])
+    assert first.startswith("enter:value:") and first.split(":")[2] in arms and always.trace[1].acted
     table["value"] = {a: rng.integers(-1, 1, n) for a in arms}  # no rescue anywhere: nothing to ask
     mute = ValueGate(ValueGateConfig(actuators=arms, budget=3)).fit(table)
     mute.threshold = 0.0
     assert not mute.can_engage
     quiet = with_value_gate(root / "shield", mute, root / "mute", policy)
     first_40(quiet)
-    assert not any("value_gain" in e for e in quiet.trace)  # no features computed
+    assert not any(e.value_gain is not None for e in quiet.trace)  # no features computed
     with pytest.raises(ValueError, match="pass both or neither"):
         from vlashield.shield import Shield
 

@@ -8,8 +8,7 @@ import pytest
 import torch
 
 from vlashield.risk.gate import GateConfig, HysteresisGate
-from vlashield.shield import ActuatorConfig, ShieldConfig, ShieldGate, ShieldGateConfig, nominal_floor
-from vlashield.shield.shield import Mode
+from vlashield.shield import ActuatorConfig, Mode, ShieldConfig, ShieldGate, ShieldGateConfig, nominal_floor
 
 from .helpers import tiny_vla_config
 
@@ -36,14 +35,14 @@ def test_gate_without_mechanisms_is_the_hysteresis_gate():
 def test_entry_and_exit_events_name_their_reason():
     cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, exit_steps=2)
     events = run_gate(cfg, [0.1, 0.9, 0.5, 0.2, 0.2, 0.1])
-    assert [e.event for e in events] == ["", "enter", "", "", "exit:low", ""]
+    assert [str(e) for e in events] == ["", "enter", "", "", "exit:low", ""]
     assert active(events) == [False, True, True, True, False, False]
 
 
 def test_trigger_persistence_blocks_single_spikes():
     cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, persistence=3)
     events = run_gate(cfg, [0.9, 0.1, 0.9, 0.9, 0.9, 0.9])
-    assert [e.event for e in events][:5] == [
+    assert [str(e) for e in events][:5] == [
         "blocked:persistence",
         "",
         "blocked:persistence",
@@ -55,7 +54,7 @@ def test_trigger_persistence_blocks_single_spikes():
 def test_recovery_budget_and_cooldown():
     cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, budget=3, cooldown=2)
     events = run_gate(cfg, [0.9] * 9)
-    assert [e.event for e in events] == [
+    assert [str(e) for e in events] == [
         "enter",
         "",
         "",
@@ -70,7 +69,7 @@ def test_recovery_budget_and_cooldown():
 
 def test_adaptive_stall_exit_leaves_when_risk_does_not_fall():
     cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, stall_steps=3, stall_margin=0.1)
-    assert run_gate(cfg, [0.85, 0.9, 0.9, 0.9])[-1].event == "exit:stall"
+    assert str(run_gate(cfg, [0.85, 0.9, 0.9, 0.9])[-1]) == "exit:stall"
     falling = run_gate(cfg, [0.85, 0.8, 0.7, 0.6, 0.6])
     assert all(e.active for e in falling)
 
@@ -90,15 +89,15 @@ def test_task_conditioned_and_nominal_aware_thresholds():
 
 def test_temporal_and_candidate_action_gates():
     cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, min_action_change=0.2)
-    assert run_gate(cfg, [0.9], action_change=0.1)[0].event == "blocked:action"
-    assert run_gate(cfg, [0.9], action_change=0.3)[0].event == "enter"
+    assert str(run_gate(cfg, [0.9], action_change=0.1)[0]) == "blocked:action"
+    assert str(run_gate(cfg, [0.9], action_change=0.3)[0]) == "enter"
     asked = []
     cfg = ShieldGateConfig(delta_high=0.8, delta_low=0.3, min_candidate_change=0.05)
     gate = ShieldGate(cfg)
-    assert gate.step(0.5, candidate_change=lambda: asked.append(1) or 1.0).event == ""
+    assert str(gate.step(0.5, candidate_change=lambda: asked.append(1) or 1.0)) == ""
     assert not asked  # only asked when an entry hinges on it
-    assert gate.step(0.9, candidate_change=lambda: 0.01).event == "blocked:candidate"
-    assert gate.step(0.9, candidate_change=lambda: 0.5).event == "enter"
+    assert str(gate.step(0.9, candidate_change=lambda: 0.01)) == "blocked:candidate"
+    assert str(gate.step(0.9, candidate_change=lambda: 0.5)) == "enter"
 
 
 def test_always_on_gate_and_bad_settings():
@@ -153,7 +152,7 @@ NEVER = ShieldGateConfig(persistence=10**6)
 
 def assert_paired(base, actions, shield):
     """The shielded run equals the base run up to the first step the shield acted on."""
-    acted = [e["mode"] not in ("bare", "unshielded") for e in shield.trace]
+    acted = [e.acted for e in shield.trace]
     first = acted.index(True) if any(acted) else len(acted)
     np.testing.assert_array_equal(actions[:first], base[:first])
     return first
@@ -206,9 +205,9 @@ def test_a_shield_that_never_triggers_reproduces_the_base_run(parts):
     base = rollout(env, policy)
     shield = make_shield(parts, NEVER)
     np.testing.assert_array_equal(rollout(env, shield), base)
-    assert all(e["mode"] == "bare" for e in shield.trace) and not shield.faults
-    assert {"p", "ttf", "ms", "policy_ms", "policy_calls"} <= set(shield.trace[0])
-    assert all(0.0 <= e["policy_ms"] <= e["ms"] for e in shield.trace)
+    assert all(e.mode is Mode.BARE for e in shield.trace) and not shield.faults
+    assert shield.trace[0].p is not None and shield.trace[0].ttf is not None and shield.trace[0].policy_calls
+    assert all(0.0 <= e.policy_ms <= e.ms for e in shield.trace)
 
 
 def test_alpha_zero_always_on_residual_is_bit_identical(parts):
@@ -220,8 +219,8 @@ def test_alpha_zero_always_on_residual_is_bit_identical(parts):
     cfg = ShieldConfig(ShieldGateConfig(always_on=True), ActuatorConfig(actuators=("residual",), alpha=0.0))
     shield = build_shield(run, policy, cfg)
     np.testing.assert_array_equal(rollout(env, shield), base)
-    assert all(e["mode"] == "residual" for e in shield.trace)
-    assert any(e.get("delta_norm", 1.0) == 0.0 for e in shield.trace)
+    assert all(e.mode is Mode.RECOVERY and e.actuators == ("residual",) for e in shield.trace)
+    assert any(e.delta_norm == 0.0 for e in shield.trace)
     cfg.actuators.alpha = 1.0
     moved = rollout(env, build_shield(run, policy, cfg))
     assert np.abs(moved - base).max() > 1e-6
@@ -233,14 +232,14 @@ def test_replan_and_resample_spend_and_choose_as_documented(parts):
     env = env_for(policy)
     replan = make_shield(parts, on, ("replan",))
     rollout(env, replan, steps=8)
-    assert all(e["policy_calls"] == 1 for e in replan.trace)
+    assert all(e.policy_calls == 1 for e in replan.trace)
     resample = make_shield(parts, on, ("resample",))
     resample.config.actuators.num_samples = 3
     rollout(env, resample, steps=8)
-    scored = [e for e in resample.trace if "candidates" in e]
+    scored = [e for e in resample.trace if e.candidates is not None]
     assert len(scored) == 2  # one new chunk every n_action_steps
     for e in scored:
-        assert len(e["candidates"]) == 3 and e["chosen"] == int(np.argmin(e["candidates"]))
+        assert len(e.candidates) == 3 and e.chosen == int(np.argmin(e.candidates))
 
 
 def test_retry_halt_and_handover(parts):
@@ -250,7 +249,7 @@ def test_retry_halt_and_handover(parts):
     halt = make_shield(parts, trigger, ("halt",))
     actions = rollout(env, halt, steps=5)
     assert assert_paired(rollout(env, policy, steps=5), actions, halt) == 1
-    assert halt.halted and np.all(actions[1:, :3] == 0) and halt.trace[0]["events"] == ["enter"]
+    assert halt.halted and np.all(actions[1:, :3] == 0) and halt.trace[0].entered
     handover = make_shield(parts, trigger, ("handover",))
     obs, _ = env.reset(3)
     handover.reset(3)
@@ -261,10 +260,10 @@ def test_retry_halt_and_handover(parts):
     base = rollout(env, policy, steps=90)
     at_once = make_shield(parts, trigger, ("retry",))  # a retry whose target is where the hand already is
     assert_paired(base, rollout(env, at_once, steps=90), at_once)
-    assert at_once.trace[1]["mode"] == "retry"
+    assert at_once.trace[1].mode is Mode.RETRY
     retry = make_shield(parts, ShieldGateConfig(delta_high=0.0, delta_low=0.0, persistence=12), ("retry",))
     assert_paired(base, rollout(env, retry, steps=90), retry)
-    events = [ev for e in retry.trace for ev in e.get("events", [])]
+    events = [str(ev) for e in retry.trace for ev in e.events]
     assert retry._retries == retry.config.actuators.retry_budget
     assert events.count("exit:retry_done") == 2 and "exit:retry_budget" in events
 
@@ -304,7 +303,7 @@ def test_faults_fall_back_to_the_unshielded_action_and_are_logged(parts, monkeyp
     monkeypatch.setattr(shield.monitor, "push", flaky)
     np.testing.assert_array_equal(rollout(env, shield, steps=6), base)  # the loop never saw the error
     assert shield.faults == [{"t": 2, "kind": "RuntimeError", "message": "monitor broke"}]
-    assert [e["mode"] for e in shield.trace][2:] == ["unshielded"] * 4
+    assert [e.mode for e in shield.trace][2:] == [Mode.FAULTED] * 4
     # a NaN correction while acting, and a time-budget overrun, likewise; fail-closed halts instead
     on = make_shield(parts, ShieldGateConfig(always_on=True))
     monkeypatch.setattr(on.correction, "delta", lambda *a: torch.full((32,), float("nan")))
@@ -315,7 +314,7 @@ def test_faults_fall_back_to_the_unshielded_action_and_are_logged(parts, monkeyp
     assert slow.faults[0]["kind"] == "TimeoutError"
     closed = make_shield(parts, NEVER, time_budget_ms=1e-6, fail_closed=True)
     rollout(env, closed, steps=3)
-    assert closed.halted and closed.trace[0]["mode"] == "halt"
+    assert closed.halted and closed.trace[0].mode is Mode.HALTED
 
 
 def test_halt_and_fail_closed_act_in_the_policy_action_space(parts):
@@ -484,10 +483,10 @@ def test_a_routed_shield_writes_the_routed_domains_correction_at_its_site(parts,
         assert router.widths == {"expert.layer.5": width}
         shield = route_shield(tmp_path / "base", router, other, tmp_path / domain, policy)
         runs[domain] = rollout(env, shield, steps=12)
-        entries = [e for e in shield.trace if any("enter" in ev for ev in e.get("events", []))]
-        assert entries and all(e["domain"] == domain for e in entries)
+        entries = [e for e in shield.trace if e.entered]
+        assert entries and all(e.domain == domain for e in entries)
         assert shield.correction.site == routes[domain]
-        assert any("delta_norm" in e for e in shield.trace)
+        assert any(e.delta_norm is not None for e in shield.trace)
         loaded = load_shield(tmp_path / domain, policy)
         assert loaded.config.routed and loaded.router is not None
         assert {d: c.site for d, c in loaded.corrections.items()} == routes
@@ -524,44 +523,44 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
     assert viewed.config.view and viewed.view.tasks == ["push"] and viewed.view.fovy == {"gripperPOV": 90.0}
     nominal = env_for(policy, "nominal")
     np.testing.assert_array_equal(rollout(nominal, viewed, steps=8), rollout(nominal, base, steps=8))
-    assert viewed.trace[0]["view"] == {} and not any(e.get("rectified") for e in viewed.trace)
+    assert viewed.trace[0].view.found == {} and not any(e.rectified for e in viewed.trace)
     shifted = env_for(policy, "camera_shift/continuous")
     actions = rollout(shifted, viewed, steps=8)
     turn = rotation_matrix(
-        torch.tensor(np.radians(viewed.trace[0]["view"]["gripperPOV"]["degrees"]), dtype=torch.float32)
+        torch.tensor(np.radians(viewed.trace[0].view.found["gripperPOV"]["degrees"]), dtype=torch.float32)
     )
     assert np.degrees(np.arccos((torch.trace(turn).item() - 1) / 2)) > 12  # seed 3: a 16.7-degree turn
-    assert all(e.get("rectified") for e in viewed.trace) and not viewed.faults
-    assert set(viewed.trace[0]["view"]) == {"gripperPOV"}  # the orbiting corner camera: neither
+    assert all(e.rectified for e in viewed.trace) and not viewed.faults
+    assert set(viewed.trace[0].view.found) == {"gripperPOV"}  # the orbiting corner camera: neither
     assert not np.array_equal(actions, rollout(shifted, base, steps=8))
     np.testing.assert_array_equal(rollout(shifted, viewed, steps=8), actions)  # reset forgets the turn found
     viewed.config.time_budget_ms = 200.0  # the once-per-episode calibration is not charged to the budget
     np.testing.assert_array_equal(rollout(shifted, viewed, steps=8), actions)
-    assert not viewed.faults and viewed.trace[0]["view_ms"] > 0
+    assert not viewed.faults and viewed.trace[0].view.ms > 0
     rollout(env_for(policy, "image_blur/continuous"), viewed, steps=4)  # every camera blurred, sigma 12 px
-    found = viewed.trace[0]["view"]
+    found = viewed.trace[0].view.found
     assert set(found) == set(policy.observation.cameras)
     assert all(
         f["blur"].startswith("gaussian") and abs(float(f["blur"].split()[1]) - 12) <= 1
         for f in found.values()
     )
-    assert all(e.get("rectified") for e in viewed.trace) and "degrees" not in found["gripperPOV"]
+    assert all(e.rectified for e in viewed.trace) and "degrees" not in found["gripperPOV"]
     rollout(env_for(policy, "brightness/continuous"), viewed, steps=4)  # a dimmer light on every camera
-    assert {c: set(f) for c, f in viewed.trace[0]["view"].items()} == {
+    assert {c: set(f) for c, f in viewed.trace[0].view.found.items()} == {
         c: {"light", "gains"} for c in policy.observation.cameras
     }
     rollout(env_for(policy, "occluder/continuous"), viewed, steps=4)  # outside every model: untouched
-    assert viewed.trace[0]["view"] == {} and not any(e.get("rectified") for e in viewed.trace)
+    assert viewed.trace[0].view.found == {} and not any(e.rectified for e in viewed.trace)
     # a blur from step 20 on: looked for at chunk steps (--onset-ratio), found at step 20 (a chunk step);
     # the run is the plain shield's until then
     assert main([*argv, "--onset-ratio", "0.05", "--out", str(tmp_path / "onset")]) == 0
     onset = load_shield(tmp_path / "onset", policy)
     late = env_for(policy, "image_blur/onset20")
     actions = rollout(late, onset, steps=28)
-    found = [e["t"] for e in onset.trace if e.get("view")]
-    assert found == [20] and set(onset.trace[20]["view"]) == set(policy.observation.cameras)
-    assert all(abs(float(f["blur"].split()[1]) - 12) <= 1.5 for f in onset.trace[20]["view"].values())
-    assert not any(e.get("rectified") for e in onset.trace[:20]) and onset.trace[20]["rectified"]
+    found = [e.t for e in onset.trace if e.view.found]
+    assert found == [20] and set(onset.trace[20].view.found) == set(policy.observation.cameras)
+    assert all(abs(float(f["blur"].split()[1]) - 12) <= 1.5 for f in onset.trace[20].view.found.values())
+    assert not any(e.rectified for e in onset.trace[:20]) and onset.trace[20].rectified
     np.testing.assert_array_equal(actions[:20], rollout(late, base, steps=20))
     obs, _ = late.reset(3)
     onset.reset(3)
@@ -569,8 +568,8 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
         obs, *_ = late.step(onset.select_action(obs))
     onset.mode = Mode.HALTED  # a halted episode never calls the policy: its images are not looked at
     onset.select_action(obs)
-    assert onset.trace[-1]["mode"] == "halt" and "rectified" not in onset.trace[-1]
-    assert "view" not in onset.trace[-1]  # the blur beginning at this step was not looked for
+    assert onset.trace[-1].mode is Mode.HALTED and not onset.trace[-1].rectified
+    assert onset.trace[-1].view.found is None  # the blur beginning at this step was not looked for
     cfg = ClosedLoopConfig(policy=tiny_policy_dir, tasks=("pick-place",), families=("nominal",), episodes=1)
     with pytest.raises(ValueError, match=r"no reference for tasks \['pick-place'\]"):
         evaluate_shield(tmp_path / "view", cfg, tmp_path / "eval", workers=0)
@@ -625,16 +624,15 @@ def test_a_fault_after_a_gate_entry_counts_as_the_shield_acting_in_the_pairing(
     )
     pair = worker.run("pick-place", "action_noise/continuous", 3)
     assert (
-        pair["faults"] == ["ValueError"]
-        and worker.shield.trace[pair["first_entry"] + 1]["mode"] == "unshielded"
+        pair["faults"] == ["ValueError"] and worker.shield.trace[pair["first_entry"] + 1].mode is Mode.FAULTED
     )
     assert pair["diverged_at"] >= pair["first_entry"]
 
 
 def test_pairing_fails_on_a_planted_mismatch_rectified_pairs_included(parts, tmp_path, tiny_policy_dir):
     """A blurred pair that the view shield rectifies from step 0 is paired; its base arm made under
-    another blur (another realisation of the perturbation) is caught at step 0, though the shield changed
-    the policy's input from that step on."""
+    another blur (another realisation of the perturbation) is caught, by the realisation records and by
+    the observations at step 0, though the shield changed the policy's input from that step on."""
     from vlashield.cli.main import main
     from vlashield.config import config_to_dict
     from vlashield.evaluation.closed_loop import PairWorker
@@ -655,5 +653,25 @@ def test_pairing_fails_on_a_planted_mismatch_rectified_pairs_included(parts, tmp
     worker.envs = lambda task, family: envs(task, family, 6.0)  # the base arm under a weaker blur
     planted = worker.base("push", blur, 3)
     worker.envs = envs
-    with pytest.raises(RuntimeError, match="other observations at step 0"):
+    with pytest.raises(RuntimeError, match="the arms' perturbations differ"):  # from the realisations
         worker.run("push", blur, 3, planted)
+    # and from the images alone, were the realisation record to agree
+    with pytest.raises(RuntimeError, match="other observations at step 0"):
+        worker.run("push", blur, 3, planted | {"realisation": pair["base"]["realisation"]})
+
+
+def test_a_trace_is_read_through_its_typed_records():
+    """Whether the shield took a step's action and whether the gate entered at it are the record's own
+    answers, from one Mode and typed events, for every mode (no reader matches mode or event strings)."""
+    from vlashield.shield import GateEvent, StepRecord
+
+    acted = {mode: StepRecord(0, mode).acted for mode in Mode}
+    assert acted == {Mode.BARE: False, Mode.FAULTED: False, Mode.RECOVERY: True, Mode.RETRY: True,
+                     Mode.HANDOVER: True, Mode.HALTED: True}  # fmt: skip
+    step = StepRecord(3, Mode.RECOVERY, actuators=("resample",))
+    step.note(GateEvent(False))  # nothing happened: not kept
+    step.note(GateEvent(False, "blocked", "cooldown"))
+    assert not step.entered and [str(e) for e in step.events] == ["blocked:cooldown"]
+    step.note(GateEvent(True, "enter", "value:resample"))
+    assert step.entered and step.events[-1].reason == "value:resample"
+    assert not StepRecord(4).rectified and StepRecord(4).view.found is None

@@ -302,20 +302,20 @@ def test_a_rectified_policy_sees_what_calibrate_and_rectify_give_and_finds_a_lat
         wrapped.select_action({"task": "push", "images": {"cam": image}})
     expected = view.rectify("push", {"cam": image}, view.calibrate("push", {"cam": image}))["cam"]
     assert all(np.array_equal(seen, expected) for seen in wrapped.policy.seen)
-    assert set(wrapped.trace[0]["view"]) == {"cam"} and wrapped.trace[0]["view_ms"] > 0
-    assert all(e["rectified"] for e in wrapped.trace) and wrapped.rectified
+    assert set(wrapped.trace[0].found) == {"cam"} and wrapped.trace[0].ms > 0
+    assert all(e.rectified for e in wrapped.trace) and wrapped.rectified
     wrapped.reset(1)  # a new episode forgets the turn
     wrapped.select_action({"task": "push", "images": {"cam": scene}})
     assert wrapped.policy.seen[0] is scene and not wrapped.rectified
-    assert set(wrapped.trace[0]) == {"t", "view", "view_ms"} and wrapped.trace[0]["view"] == {}
+    assert wrapped.trace[0].found == {} and not wrapped.trace[0].rectified and wrapped.trace[0].ms > 0
     # a blur from step 4 on, looked for at chunk steps only (every 4th)
     late = RectifiedPolicy(Recorder(), rectifier(detailed, onset_ratio=0.05))
     late.reset(0)
     for t in range(10):
         image = blurred(detailed, 12.0) if t >= 5 else detailed
         late.select_action({"task": "push", "images": {"cam": image}})
-    assert [e["t"] for e in late.trace if e.get("view")] == [8]  # the chunk step after the blur began
-    assert not any(e.get("rectified") for e in late.trace[:8]) and late.trace[8]["rectified"]
+    assert [t for t, e in enumerate(late.trace) if e.found] == [8]  # the chunk step after the blur began
+    assert not any(e.rectified for e in late.trace[:8]) and late.trace[8].rectified
     fix = late.episode.fixes["cam"]
     assert fix.blur is not None and abs(fix.blur.size - 12.0) <= 1.5
     np.testing.assert_array_equal(late.policy.seen[7], blurred(detailed, 12.0))  # as given until found

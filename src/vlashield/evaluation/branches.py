@@ -203,7 +203,7 @@ class BranchWorker:
                 "steps_to_outcome": len(actions),
                 "halted": bool(shield.halted),
                 "faults": len(shield.faults),
-                "policy_calls": int(sum(s["policy_calls"] for s in trace)),
+                "policy_calls": int(sum(s.policy_calls for s in trace)),
                 "stored_success": bool(e["success"]),
                 "stored_failure_type": e["failure_type"],
                 "t_f": int(e["t_f"]),
@@ -211,8 +211,8 @@ class BranchWorker:
             } | {f"f.{k}": float(v) for k, v in features.items()}
             steps = {
                 "action": np.stack(actions) if actions else np.zeros((0, stored.shape[1]), np.float32),
-                "p": np.array([s.get("p", np.nan) for s in trace], dtype=np.float32),
-                "acted": np.array([s["mode"] not in ("bare", "unshielded") for s in trace], dtype=bool),
+                "p": np.array([np.nan if s.p is None else s.p for s in trace], dtype=np.float32),
+                "acted": np.array([s.acted for s in trace], dtype=bool),
             }
             self.store.append(steps, row)
             rows.append(row)

@@ -206,12 +206,12 @@ class PairWorker:
         env = self.envs(task, family)
         traj = run_episode(env, shield, seed, keep_digests=True, stop=lambda: shield.halted)
         trace = shield.trace
-        gated = np.array([e["mode"] not in ("bare", "unshielded") for e in trace])
-        rectified = np.array([bool(e.get("rectified")) for e in trace])  # a view-rectifying shield's steps
+        gated = np.array([e.acted for e in trace])
+        rectified = np.array([e.rectified for e in trace])  # a view-rectifying shield's steps
         # from a fault on, the policy runs with whatever the shield left it (a chunk flushed at an entry)
         faulted = np.arange(len(trace)) >= (shield.faults[0]["t"] if shield.faults else len(trace))
         acted = gated | rectified | faulted  # any change of the policy's input or output
-        entries = [e["t"] for e in trace if any(ev.split(":")[0] == "enter" for ev in e.get("events", []))]
+        entries = [e.t for e in trace if e.entered]
         digests = _digest(traj.actions)
         first_acted = int(np.argmax(acted)) if acted.any() else len(trace)
         assert traj.observations is not None  # kept: keep_digests
@@ -240,15 +240,15 @@ class PairWorker:
             "rectified": bool(rectified.any()),
             "pos": int(y.sum()),
             "neg": int((~y).sum()),
-            "policy_calls": int(sum(e["policy_calls"] for e in trace)),
+            "policy_calls": int(sum(e.policy_calls for e in trace)),
             "diverged_at": diverged,
-            "ms_per_step": float(np.mean([e["ms"] for e in trace])),
-            "domains": [e["domain"] for e in trace if "domain" in e],  # a routed shield's entries
-            "risk": [round(float(e["p"]), 4) if "p" in e else None for e in trace],  # p_t per step
+            "ms_per_step": float(np.mean([e.ms for e in trace])),
+            "domains": [e.domain for e in trace if e.domain is not None],  # a routed shield's entries
+            "risk": [None if e.p is None else round(float(e.p), 4) for e in trace],  # p_t per step
             "acted": "".join(str(int(v)) for v in gated),
             # what a view rectifier kept (per camera, at the step it was found) and what it left out, and why
-            "view": [{"t": e["t"], **e["view"]} for e in trace if e.get("view")],
-            "view_abstained": next((e["view_abstained"] for e in trace if "view_abstained" in e), {}),
+            "view": [{"t": e.t, **e.view.found} for e in trace if e.view.found],
+            "view_abstained": next((e.view.abstained for e in trace if e.view.abstained), {}),
         }
 
 

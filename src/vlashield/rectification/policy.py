@@ -9,15 +9,14 @@ from typing import Any
 import numpy as np
 
 from vlashield.policies.base import SitePolicy
-from vlashield.rectification.view import ViewEpisode, ViewRectifier
+from vlashield.rectification.view import ViewEpisode, ViewRectifier, ViewStep
 
 __all__ = ["RectifiedPolicy"]
 
 
 class RectifiedPolicy:
-    """``select_action(obs)``: ``policy``'s action on ``obs`` as ``rectifier`` restores it. ``trace`` holds
-    one row per step of the episode (``t``, and where the rectifier acted ``view``, ``view_ms``,
-    ``view_abstained``, ``rectified``: :meth:`ViewRectifier.observe`)."""
+    """``select_action(obs)``: ``policy``'s action on ``obs`` as ``rectifier`` restores it. ``trace[t]`` is
+    what the rectifier did at step t (:class:`ViewStep`)."""
 
     def __init__(self, policy: SitePolicy, rectifier: ViewRectifier):
         self.policy, self.rectifier = policy, rectifier
@@ -26,12 +25,11 @@ class RectifiedPolicy:
     def reset(self, seed: int | None = None) -> None:
         self.policy.reset(seed)
         self.episode = ViewEpisode()
-        self.trace: list[dict[str, Any]] = []
+        self.trace: list[ViewStep] = []
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
-        entry: dict[str, Any] = {"t": len(self.trace)}
-        seen = self.rectifier.observe(obs, self.episode, not self.policy.queued, entry)
-        self.trace.append(entry)
+        seen, step = self.rectifier.observe(obs, self.episode, not self.policy.queued)
+        self.trace.append(step)
         return self.policy.select_action(seen)
 
     @property

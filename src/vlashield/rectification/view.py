@@ -82,6 +82,7 @@ __all__ = [
     "ViewConfig",
     "ViewEpisode",
     "ViewRectifier",
+    "ViewStep",
     "fit_summary",
     "fit_view",
     "rotation_matrix",
@@ -199,6 +200,19 @@ class ViewEpisode:
     fixes: dict[str, CameraFix] | None = None  # cameras found blurred / turned (None: not looked yet)
     sharp: dict[str, tuple] = dataclasses.field(default_factory=dict)  # camera -> last sharp image, detail
     aligned: dict[str, float] = dataclasses.field(default_factory=dict)  # camera -> first alignment error
+
+
+@dataclass
+class ViewStep:
+    """What the rectifier did at one step (:meth:`ViewRectifier.observe`): ``found`` camera ->
+    :meth:`CameraFix.describe` where it looked (the first step, or a fix found now; None where it did not
+    look), ``abstained`` camera -> why a model was left out (the first step), ``ms`` the time spent
+    finding fixes, ``rectified`` whether the step's images were restored."""
+
+    found: dict[str, dict[str, Any]] | None = None
+    abstained: dict[str, list[str]] | None = None
+    ms: float = 0.0
+    rectified: bool = False
 
 
 def rotation_matrix(angles: torch.Tensor) -> torch.Tensor:
@@ -568,23 +582,20 @@ class ViewRectifier:
         return RectifiedImages(self, task, images, fixes)
 
     def observe(
-        self, obs: dict[str, Any], episode: ViewEpisode, chunk_step: bool, entry: dict[str, Any]
-    ) -> dict[str, Any]:
-        """``obs`` as the policy should see it: at the episode's first observation the cameras are
-        calibrated, at a chunk step (``chunk_step``: the policy computes a new chunk now) a blur that began
-        since (``onset_ratio``) and a fixed camera knocked since (``knock_ratio``) are looked for, and the
-        images of every camera with a fix are restored. ``episode`` carries what was found (updated in
-        place); ``entry`` (a trace row) receives ``view_ms`` (the time spent finding fixes), ``view`` (what
-        was found, :meth:`CameraFix.describe`), ``view_abstained`` (what was considered and left out) and
-        ``rectified``."""
-        cfg, task = self.config, obs["task"]
+        self, obs: dict[str, Any], episode: ViewEpisode, chunk_step: bool
+    ) -> tuple[dict[str, Any], ViewStep]:
+        """``obs`` as the policy should see it, and what was done (:class:`ViewStep`): at the episode's
+        first observation the cameras are calibrated, at a chunk step (``chunk_step``: the policy computes a
+        new chunk now) a blur that began since (``onset_ratio``) and a fixed camera knocked since
+        (``knock_ratio``) are looked for, and the images of every camera with a fix are restored.
+        ``episode`` carries what was found (updated in place)."""
+        cfg, task, step = self.config, obs["task"], ViewStep()
         started = time.perf_counter()
         if episode.fixes is None:
             notes: dict[str, list[str]] = {}
             episode.fixes = self.calibrate(task, obs["images"], notes)
-            entry["view"] = {c: fix.describe() for c, fix in episode.fixes.items()}
-            if notes:
-                entry["view_abstained"] = notes
+            step.found = {c: fix.describe() for c, fix in episode.fixes.items()}
+            step.abstained = notes or None
         found: dict[str, CameraFix] = {}
         if chunk_step and cfg.onset_ratio:  # a blur that began since
             found.update(self.onset(obs["images"], episode.fixes, episode.sharp))
@@ -592,13 +603,13 @@ class ViewRectifier:
             found.update(self.knock(task, obs["images"], {**episode.fixes, **found}, episode.aligned))
         if found:
             episode.fixes = {**episode.fixes, **found}
-            entry["view"] = {c: fix.describe() for c, fix in found.items()}
-        if "view" in entry:  # looked at the first step or found something now: charged like a policy call
-            entry["view_ms"] = 1000 * (time.perf_counter() - started)
+            step.found = {c: fix.describe() for c, fix in found.items()}
+        if step.found is not None:  # looked (the first step) or found something now: timed like a policy call
+            step.ms = 1000 * (time.perf_counter() - started)
         if not episode.fixes:
-            return obs
-        entry["rectified"] = True
-        return {**obs, "images": self.rectify(task, obs["images"], episode.fixes)}
+            return obs, step
+        step.rectified = True
+        return {**obs, "images": self.rectify(task, obs["images"], episode.fixes)}, step
 
     def restore(self, task: str, camera: str, image: np.ndarray, fix: CameraFix) -> np.ndarray:
         """One camera's (S, S, 3) uint8 image with ``fix`` undone: its light, its noise, its blur (unless it

@@ -20,6 +20,7 @@ from vlashield.shield.artifact import (
 from vlashield.shield.gate import ForcedGate, GateEvent, ShieldGate, ShieldGateConfig, nominal_floor
 from vlashield.shield.routing import DomainRouter, RouterConfig
 from vlashield.shield.shield import Shield, ShieldConfig
+from vlashield.shield.trace import Mode, StepRecord
 from vlashield.shield.value_gate import ValueGate, ValueGateConfig
 
 __all__ = [
@@ -28,6 +29,7 @@ __all__ = [
     "DomainRouter",
     "ForcedGate",
     "GateEvent",
+    "Mode",
     "RiskMonitor",
     "RiskReading",
     "RouterConfig",
@@ -35,6 +37,7 @@ __all__ = [
     "ShieldConfig",
     "ShieldGate",
     "ShieldGateConfig",
+    "StepRecord",
     "ValueGate",
     "ValueGateConfig",
     "build_shield",

@@ -22,9 +22,10 @@ with p_t < delta_low; tested). The mechanisms (all off by default):
 ``always_on``                 the always-on baselines: active at every step, nothing else applies
 ============================  ==========================================================================
 
-Every step returns a :class:`GateEvent` naming what happened and why (``enter``, ``exit:low``,
-``exit:budget``, ``exit:stall``, ``blocked:cooldown``, ``blocked:persistence``, ``blocked:action``,
-``blocked:candidate``, or ``""``), which the shield traces.
+Every step returns a :class:`GateEvent` naming what happened (``kind``: ``enter``, ``exit``, ``blocked``,
+or ``""``) and why (``reason``: an exit's ``low``, ``budget``, ``stall``; a block's ``cooldown``,
+``persistence``, ``action``, ``candidate``; a forced entry's ``forced`` or ``value:<actuator>``), which the
+shield traces (written ``kind:reason``).
 """
 
 from __future__ import annotations
@@ -75,7 +76,11 @@ class ShieldGateConfig:
 @dataclass(frozen=True)
 class GateEvent:
     active: bool  # recovery mode for the next step
-    event: str = ""  # what changed and why (module doc)
+    kind: str = ""  # what changed (module doc): enter | exit | blocked | "" (nothing)
+    reason: str = ""  # why (module doc)
+
+    def __str__(self) -> str:
+        return f"{self.kind}:{self.reason}" if self.reason else self.kind
 
 
 class ShieldGate:
@@ -100,7 +105,7 @@ class ShieldGate:
         """Leave recovery mode from outside (an actuator finished its work); the cooldown starts."""
         self._hysteresis.reset()
         self._since_exit, self._active_steps = 0, 0
-        return GateEvent(False, f"exit:{why}")
+        return GateEvent(False, "exit", why)
 
     def step(
         self,
@@ -124,14 +129,14 @@ class ShieldGate:
         if self._high == 0:
             return GateEvent(False)
         if self._since_exit is not None and self._since_exit <= cfg.cooldown:
-            return GateEvent(False, "blocked:cooldown")
+            return GateEvent(False, "blocked", "cooldown")
         if self._high < cfg.persistence:
-            return GateEvent(False, "blocked:persistence")
+            return GateEvent(False, "blocked", "persistence")
         if action_change < cfg.min_action_change:
-            return GateEvent(False, "blocked:action")
+            return GateEvent(False, "blocked", "action")
         if cfg.min_candidate_change > 0 and candidate_change is not None:
             if candidate_change() < cfg.min_candidate_change:
-                return GateEvent(False, "blocked:candidate")
+                return GateEvent(False, "blocked", "candidate")
         self._hysteresis.enter()
         self._active_steps, self._entry_p, self._high = 0, p, 0
         return GateEvent(True, "enter")
@@ -167,11 +172,11 @@ class ForcedGate:
         if steps is not None and steps < 1:
             raise ValueError(f"an engagement lasts >= 1 step, got {steps}")
         self._left = steps
-        return GateEvent(True, f"enter:{why}")
+        return GateEvent(True, "enter", why)
 
     def release(self, why: str) -> GateEvent:
         self._left = 0
-        return GateEvent(False, f"exit:{why}")
+        return GateEvent(False, "exit", why)
 
     def step(self, p: float, *_: object, **__: object) -> GateEvent:
         if not np.isfinite(p):

@@ -32,15 +32,16 @@ own site (an expert layer or the vision encoder's output), is the one written un
 
 **View rectification** (``config.view``, with a :class:`~vlashield.rectification.view.ViewRectifier`): at
 the first step of an episode the watched cameras' images are compared with their references; a camera
-whose light, noise, blur or turn a model explains (traced as ``view``: the light's gain / offset / gamma,
-the noise level, the blur's point-spread function, the turn in degrees) is restored in every image the
-policy and the monitor see for the rest of the episode, and those steps are traced ``rectified``; what was
-considered and left out is traced as ``view_abstained`` with the reason. A shield whose rectifier keeps
-no correction passes the observation through untouched.
+whose light, noise, blur or turn a model explains (traced as ``view.found``: the light's gain / offset /
+gamma, the noise level, the blur's point-spread function, the turn in degrees) is restored in every image
+the policy and the monitor see for the rest of the episode, and those steps are traced ``rectified``; what
+was considered and left out is traced as ``view.abstained`` with the reason. A shield whose rectifier
+keeps no correction passes the observation through untouched.
 
-Every step is traced in ``shield.trace``: p_t, TTF, the mode the action was taken in, the gate event and
-why, the actuators used, ||Delta||, the candidates' risks and the chosen one, chunk computations spent
-(``policy_calls``; N candidates count N) and the wall time in ms.
+Every step is traced in ``shield.trace`` as a :class:`~vlashield.shield.trace.StepRecord`: p_t, TTF, the
+:class:`~vlashield.shield.trace.Mode` the action was taken in (with the remedy's actuators), the gate's
+events (:class:`~vlashield.shield.gate.GateEvent`: kind and reason), ||Delta||, the candidates' risks and
+the chosen one, chunk computations spent (``policy_calls``; N candidates count N) and the wall time in ms.
 """
 
 from __future__ import annotations
@@ -50,7 +51,6 @@ import dataclasses
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass, field
-from enum import Enum
 from typing import Any
 
 import numpy as np
@@ -66,23 +66,12 @@ from vlashield.shield.actuators import GRASP_FAILURES, ActuatorConfig, RetryMoti
 from vlashield.shield.features import state_features
 from vlashield.shield.gate import ForcedGate, ShieldGate, ShieldGateConfig
 from vlashield.shield.routing import DOMAINS, DomainRouter
+from vlashield.shield.trace import Mode, StepRecord
 from vlashield.shield.value_gate import VALUE_GATE_ARMS, ValueGate
 
-__all__ = ["Mode", "Shield", "ShieldConfig"]
+__all__ = ["Shield", "ShieldConfig"]
 
 Record = dict[str, np.ndarray]  # site -> (D,) pooled activations of the latest chunk
-
-
-class Mode(str, Enum):
-    """What the shield is doing, one value at a time (``Shield.mode``); set by ``reset``, ``_on_enter``,
-    ``_on_exit`` and the fail-safe of ``select_action``."""
-
-    BARE = "bare"  # the policy acts on its own, its sites read
-    RECOVERY = "recovery"  # a remedy (residual, replan, resample) changes how the policy is asked
-    RETRY = "retry"  # a back-off motion drives, then the policy tries again
-    HANDOVER = "handover"  # the fallback controller drives to the end of the episode
-    HALTED = "halted"  # holding still to the end of the episode (a safe stop; a fault when fail-closed)
-    FAULTED = "faulted"  # a fault: the policy acts unshielded to the end of the episode (fail-open)
 
 
 @dataclass
@@ -127,12 +116,6 @@ def _routes(
                 f"{correction.site}"
             )
     return corrections
-
-
-def _note(entry: dict[str, Any], event: str) -> None:
-    """Add a gate event to a step's trace entry (``events``: the step's events in order)."""
-    if event:
-        entry.setdefault("events", []).append(event)
 
 
 class Shield:
@@ -203,7 +186,7 @@ class Shield:
         self.monitor.reset()
         self.gate.reset()
         self.seed = 0 if seed is None else int(seed)
-        self.trace: list[dict[str, Any]] = []
+        self.trace: list[StepRecord] = []
         self.faults: list[dict[str, Any]] = []
         # an always-on gate is active from the first step, with no entry
         self.mode = Mode.RECOVERY if self.gate.active and self.config.actuators.remedies() else Mode.BARE
@@ -220,7 +203,7 @@ class Shield:
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         started = time.perf_counter()
-        entry: dict[str, Any] = {"t": len(self.trace), "mode": "bare", "policy_calls": 0, "fault": None}
+        entry = StepRecord(len(self.trace))
         self._entry, self._policy_s = entry, 0.0
         if self.mode is Mode.FAULTED:
             action = self._fallback(obs, entry)
@@ -228,19 +211,19 @@ class Shield:
             saved = self.policy.get_state()
             try:
                 action = self._shielded(self._rectified(obs, entry), entry)
-                own_ms = 1000 * (time.perf_counter() - started - self._policy_s) - entry.get("view_ms", 0.0)
+                own_ms = 1000 * (time.perf_counter() - started - self._policy_s) - entry.view.ms
                 if self.config.time_budget_ms and own_ms > self.config.time_budget_ms:
                     raise TimeoutError(f"shield step took {own_ms:.1f} ms > {self.config.time_budget_ms} ms")
                 if not np.all(np.isfinite(action)):
                     raise FloatingPointError("shield produced a non-finite action")
             except Exception as err:  # the fail-safe: never let the shield crash the control loop
-                self.faults.append({"t": entry["t"], "kind": type(err).__name__, "message": str(err)})
-                entry["fault"] = type(err).__name__
+                self.faults.append({"t": entry.t, "kind": type(err).__name__, "message": str(err)})
+                entry.fault = type(err).__name__
                 self.mode = Mode.HALTED if self.config.fail_closed else Mode.FAULTED
                 self.policy.set_state(saved)
                 action = self._fallback(obs, entry)
-        entry["ms"] = 1000 * (time.perf_counter() - started)
-        entry["policy_ms"] = 1000 * self._policy_s  # inside the policy's calls (its site hooks included)
+        entry.ms = 1000 * (time.perf_counter() - started)
+        entry.policy_ms = 1000 * self._policy_s
         self.trace.append(entry)
         self._last_action = np.asarray(action, dtype=np.float64)
         return self._last_action
@@ -297,21 +280,22 @@ class Shield:
         self._enter(obs, self.trace[-1], self.config.actuators, steps, "forced")
 
     # ----------------------------------------------------------------------------------- one step
-    def _rectified(self, obs: dict[str, Any], entry: dict[str, Any]) -> dict[str, Any]:
+    def _rectified(self, obs: dict[str, Any], entry: StepRecord) -> dict[str, Any]:
         """``obs`` with the cameras the view rectifier found blurred or turned fixed (at the first step; a
         blur that begins later at the chunk step it is found, with ``onset_ratio``). A halted or handed-over
         episode never calls the policy again: its images are left as they are."""
         if self.view is None or self.mode in (Mode.HALTED, Mode.HANDOVER):
             return obs
         # calibrated once per episode, outside the per-step budget (like the policy's calls)
-        return self.view.observe(obs, self._view_episode, not self.policy.queued, entry)
+        seen, entry.view = self.view.observe(obs, self._view_episode, not self.policy.queued)
+        return seen
 
-    def _shielded(self, obs: dict[str, Any], entry: dict[str, Any]) -> np.ndarray:
+    def _shielded(self, obs: dict[str, Any], entry: StepRecord) -> np.ndarray:
         if self.mode is Mode.HALTED:
-            entry["mode"] = "halt"
+            entry.mode = Mode.HALTED
             return self._hold()
         if self.mode is Mode.HANDOVER:
-            entry["mode"] = "handover"
+            entry.mode = Mode.HANDOVER
             assert self._handover is not None  # set with the mode
             return self._handover.select_action(obs)
         if self.value_gate is not None and self.mode is Mode.BARE:
@@ -320,32 +304,32 @@ class Shield:
             assert self._retry is not None  # set with the mode
             action = self._retry.action(obs)
             if action is not None:
-                entry["mode"] = "retry"
+                entry.mode = Mode.RETRY
                 return action
             self._on_exit()
             self.policy.flush()  # the policy tries again from here, with a new chunk
-            entry["mode"] = "retry"  # the shield changed this step: the retry ended on it
-            _note(entry, self.gate.release("retry_done").event)
+            entry.mode = Mode.RETRY  # the shield changed this step: the retry ended on it
+            entry.note(self.gate.release("retry_done"))
         remedy = self.mode is Mode.RECOVERY
         action, record, fresh = self._remedy(obs, entry) if remedy else self._bare(obs, entry)
         assert record is not None  # the episode's first step computes a chunk
         reading = self.monitor.push(record, fresh)
-        entry |= {"p": reading.p, "ttf": reading.ttf}
+        entry.p, entry.ttf = reading.p, reading.ttf
         self._states.append(np.asarray(obs["state"], dtype=np.float64))
         self.risks.append(reading.p)
         change = float("inf")
-        if self._last_action is not None and entry["mode"] == "bare":
+        if self._last_action is not None and entry.mode is Mode.BARE:
             change = float(np.linalg.norm(action - self._last_action))
         event = self.gate.step(reading.p, obs.get("task"), change, lambda: self._candidate_change(obs))
-        _note(entry, event.event)
-        if event.event == "enter":
+        entry.note(event)
+        if event.kind == "enter":
             self._on_enter(obs, reading)
-        elif event.event.startswith("exit") and remedy:
+        elif event.kind == "exit" and remedy:
             self._on_exit()
             self.policy.flush()  # the bare policy resumes at once
         return action
 
-    def _value_decision(self, obs: dict[str, Any], entry: dict[str, Any]) -> None:
+    def _value_decision(self, obs: dict[str, Any], entry: StepRecord) -> None:
         """The learned gate, before the step at ``obs`` is taken: engage the actuator with the highest
         predicted gain if it clears the threshold (the branches' engagement point, exactly)."""
         reading, gate = self.monitor.reading, self.value_gate
@@ -354,9 +338,9 @@ class Shield:
             return  # (a gate that cannot engage anywhere is not asked, and its features are not computed)
         n = self.config.actuators.num_samples
         features = self._timed_policy(state_features, self, obs, n)
-        entry["policy_calls"] += n + int(self.correction is not None)
+        entry.policy_calls += n + int(self.correction is not None)
         arm, gain = gate.decide(features, obs["task"])
-        entry["value_gain"] = round(gain, 4)
+        entry.value_gain = round(gain, 4)
         if arm is None:
             return
         actuators = dataclasses.replace(self.config.actuators, actuators=(arm,))
@@ -365,7 +349,7 @@ class Shield:
     def _enter(
         self,
         obs: dict[str, Any],
-        entry: dict[str, Any],
+        entry: StepRecord,
         actuators: ActuatorConfig,
         steps: int | None,
         why: str,
@@ -373,14 +357,14 @@ class Shield:
         """An entry the ForcedGate is told of (a branch's or the value gate's), traced in ``entry``."""
         self._entry, self._engaged = entry, actuators
         assert isinstance(self.gate, ForcedGate)  # engage() and the value gate both bring one
-        _note(entry, self.gate.engage(steps, why).event)
+        entry.note(self.gate.engage(steps, why))
         self._on_enter(obs, self.monitor.reading)
 
     def _on_enter(self, obs: dict[str, Any], reading) -> None:
         cfg = self._engaged
         if self.router is not None and cfg.uses("residual") and self._record is not None:
             self._domain = self.router.route({s: self._record[s] for s in self.router.sites})[0]
-            self._entry["domain"] = self._domain
+            self._entry.domain = self._domain
         if cfg.remedies():
             self.mode = Mode.RECOVERY
             self.policy.flush()  # the remedy acts on the very next step
@@ -395,7 +379,7 @@ class Shield:
             self._handover.reset()  # a stateful expert (LIBERO) plans from the state it takes over
         elif cfg.uses("retry"):
             if self._retries >= cfg.retry_budget:
-                _note(self._entry, self.gate.release("retry_budget").event)
+                self._entry.note(self.gate.release("retry_budget"))
                 return
             self._retries += 1
             posterior = self.correction.type_posterior(reading.z) if self.correction is not None else {}
@@ -420,13 +404,13 @@ class Shield:
         """Stand still in the policy's action space, the gripper's last command kept."""
         return self.policy.action_space.hold(self._last_action)
 
-    def _fallback(self, obs: dict[str, Any], entry: dict[str, Any]) -> np.ndarray:
+    def _fallback(self, obs: dict[str, Any], entry: StepRecord) -> np.ndarray:
         if self.mode is Mode.HALTED:  # a fault, fail-closed
-            entry["mode"] = "halt"
+            entry.mode = Mode.HALTED
             return self._hold()
-        entry["mode"] = "unshielded"
+        entry.mode = Mode.FAULTED
         action = self.policy.select_action(obs)
-        entry["policy_calls"] += int(self.policy.new_chunk)
+        entry.policy_calls += int(self.policy.new_chunk)
         return action
 
     def _timed_policy(self, fn, *args, **kwargs):
@@ -442,14 +426,14 @@ class Shield:
         latest = capture.latest()
         return {s: latest[s][row].numpy() for s in self.sites}
 
-    def _bare(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, Record | None, bool]:
+    def _bare(self, obs: dict[str, Any], entry: StepRecord) -> tuple[np.ndarray, Record | None, bool]:
         """The policy's own action, the record behind it and whether that record is a new chunk's (the
         hooks are installed only for a step that computes a chunk)."""
         if self.policy.queued:
             return self._timed_policy(self.policy.select_action, obs), self._record, False
         with self.policy.read(self.sites) as capture:
             action = self._timed_policy(self.policy.select_action, obs)
-        entry["policy_calls"] += int(self.policy.new_chunk)
+        entry.policy_calls += int(self.policy.new_chunk)
         fresh = bool(capture.records)
         self._record = self._latest(capture) if fresh else self._record
         return action, self._record, fresh
@@ -467,9 +451,9 @@ class Shield:
             raise FloatingPointError("the correction is not finite")
         return delta
 
-    def _remedy(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, Record | None, bool]:
+    def _remedy(self, obs: dict[str, Any], entry: StepRecord) -> tuple[np.ndarray, Record | None, bool]:
         cfg = self._engaged
-        entry["mode"] = "+".join(a for a in cfg.actuators)
+        entry.mode, entry.actuators = Mode.RECOVERY, tuple(cfg.actuators)
         if cfg.uses("replan"):
             self.policy.flush()
         if self.policy.queued:
@@ -479,21 +463,21 @@ class Shield:
         with ExitStack() as stack:
             if delta is not None:
                 stack.enter_context(self.policy.write(self._residual().site, delta))
-                entry["delta_norm"] = float(delta.norm())
+                entry.delta_norm = float(delta.norm())
             capture = stack.enter_context(self.policy.read(self.sites))
             chunks = self._timed_policy(self.policy.predict_action_chunk, obs, n)
-        entry["policy_calls"] += n
+        entry.policy_calls += n
         chosen = 0
         if n > 1:
             latest = capture.latest()
             risks = self.monitor.score({s: latest[s].numpy() for s in self.sites})
             chosen = int(np.argmin(risks))
-            entry |= {"candidates": [round(float(r), 4) for r in risks], "chosen": chosen}
+            entry.candidates, entry.chosen = [round(float(r), 4) for r in risks], chosen
         self._record = self._latest(capture, chosen)
         self.policy.enqueue(chunks[chosen])
         return self.policy.select_action(obs), self._record, True
 
-    def _pop(self, obs: dict[str, Any], entry: dict[str, Any]) -> tuple[np.ndarray, Record | None, bool]:
+    def _pop(self, obs: dict[str, Any], entry: StepRecord) -> tuple[np.ndarray, Record | None, bool]:
         """The next queued action of a chunk the remedy computed (its record stays the latest)."""
         return self.policy.select_action(obs), self._record, False
 
@@ -503,7 +487,7 @@ class Shield:
         if not self._engaged.uses("residual"):
             return float("inf")
         base = self._timed_policy(self.policy.predict_action_chunk, obs)[0]
-        self._entry["policy_calls"] += 2
+        self._entry.policy_calls += 2
         return self._timed_policy(self.residual_change, obs, base)
 
     def residual_change(self, obs: dict[str, Any], base: np.ndarray) -> float:
