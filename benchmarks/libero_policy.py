@@ -1,6 +1,6 @@
 """The LIBERO SmolVLA's learning curve on validation layouts, and its success on evaluation layouts.
 
-    python benchmarks/libero_policy.py curve --run RUN [--episodes 10] [--tasks T1,T2,...]
+    python benchmarks/libero_policy.py curve --run RUN [--episodes 10] [--tasks T1,T2,...] [--result FILE]
     python benchmarks/libero_policy.py steps --folder RUN/step_NNNNNN [--values 2,4,8,16] [--episodes 10]
     python benchmarks/libero_policy.py final --policy smolvla:RUN/step_NNNNNN [--episodes 50]
 
@@ -9,7 +9,7 @@
 nominal episodes from ``seeds.POLICY_TUNE``: LIBERO's tuning layouts (30-39 of each task's 50), never
 used for demonstrations. Per task success with Wilson intervals, pooled success, and the chosen
 checkpoint: the highest pooled success, the earlier on a tie. Resumable: a checkpoint already in the
-results file is kept. ``benchmarks/results/libero_policy_curve.json``.
+results file is kept. ``benchmarks/results/libero_policy_curve.json`` (``--result``: another run's file).
 
 ``steps``: one kept policy re-planning every k actions (``n_action_steps``, each of ``--values``; the
 chunk stays the trained one's) on the same validation episodes, each as a policy folder of its own
@@ -56,7 +56,8 @@ def curve(args: argparse.Namespace, code: dict) -> None:
     # final: once trained, unless kept as the last step's folder too (the same weights)
     final = done >= steps and not (run / f"step_{steps:06d}").exists()
     kept = [*sorted(run.glob("step_*")), *([run / "final"] if final else [])]
-    found = json.loads(CURVE.read_text()) if CURVE.exists() else {}
+    result = Path(args.result)
+    found = json.loads(result.read_text()) if result.exists() else {}
     rows = found.get("rows", {}) if found.get("run") == run.name else {}  # the run's name: no machine path
     for folder in kept:
         if folder.name in rows or not (folder / "model.safetensors").exists():
@@ -71,7 +72,7 @@ def curve(args: argparse.Namespace, code: dict) -> None:
             flush=True,
         )
         chosen = max(rows, key=lambda k: (rows[k]["pooled"]["success_rate"], -list(rows).index(k)))
-        write_json(CURVE, {"run": run.name, "tasks": list(args.tasks), "episodes_per_task": args.episodes,
+        write_json(result, {"run": run.name, "tasks": list(args.tasks), "episodes_per_task": args.episodes,
                            "seed": seeds.POLICY_TUNE.first, "rows": rows, "chosen": chosen,
                            "code": code})  # fmt: skip
 
@@ -129,6 +130,7 @@ def main() -> None:
         p.add_argument("--episodes", type=int, default=episodes, help="nominal episodes per task")
         p.add_argument("--workers", type=int, default=2)
     sub.choices["curve"].add_argument("--run", required=True, help="a policy train run folder")
+    sub.choices["curve"].add_argument("--result", default=str(CURVE), help="the curve's results file")
     sub.choices["steps"].add_argument("--folder", required=True, help="a kept policy folder RUN/step_N")
     sub.choices["steps"].add_argument("--values", type=lambda s: [int(k) for k in s.split(",")],
                                       default=[2, 4, 8, 16], help="n_action_steps to try")  # fmt: skip
