@@ -12,23 +12,23 @@ joint noise; benchmarks/recovery_collect_state_bias.json: the state bias; seeds 
 split here 50 / 15 / 35 % by layout if it is not split yet. TEST: another collection whose episodes are
 all test points (benchmarks/recovery_collect_test.json), in place of DATA's test split.
 
-1. Recovery data (``vlashield.correction.recovery``): train and val points (every 4th step of
+1. Recovery data (``vlashield.recovery.data``): train and val points (every 4th step of
    [t_f - 2H, t_f] of failed episodes of ``--families``, two random points of successful ones) ->
    ``DIR/points``; test points (t_f - 2H, t_f - H and t_f of failed episodes, one random point of
    successful ones, of at most ``--safe-episodes`` of them) -> ``DIR/test_points``.
-2. Training (``vlashield.correction.behaviour``): the residual for every candidate site, U_k (full or
+2. Training (``vlashield.recovery.corrections``): the residual for every candidate site, U_k (full or
    potent-restricted), safe weight and bound on |delta| (``auto``: the 95th percentile of the site's
    spread, or a number), and the action head per site and safe weight, early-stopped on val; per kind the
    candidate with the lowest val executed-chunk error to the expert at failing points plus change at
    safe points is chosen (val only). Beside them, how much of the expert's change of the executed
    actions at the val failing points a delta at the chosen site can reach to first order, through the
    whole site and through U_k (``potent.reachable_share``). ``--train-only`` stops here.
-3. DAgger (``vlashield.correction.dagger``): per round, the current residual's branches from the
+3. DAgger (``vlashield.recovery.dagger``): per round, the current residual's branches from the
    recoverable train and val failing points, their states relabelled by the expert -> ``DIR/dagger<r>``;
    the chosen residual's config retrained on the points and every round so far (the round's val figures
    and its branches' success from the training points are kept); the action head is retrained on the
    same union after the last round.
-4. The rescue test (``vlashield.correction.recovery_rescue``) of the residual of every round, the action
+4. The rescue test (``vlashield.recovery.rescue``) of the residual of every round, the action
    head and the random control on the test points; the expert's success from the same points is the
    ceiling.
 
@@ -48,20 +48,20 @@ import numpy as np
 import torch
 
 from vlashield.config import config_to_dict
-from vlashield.correction.behaviour import (
+from vlashield.correction.phase2 import rescue_table
+from vlashield.correction.potent import reachable_share
+from vlashield.io import code_version, read_json, wall_times, write_json
+from vlashield.policies.factory import load_policy
+from vlashield.recovery.corrections import (
     KINDS,
     BehaviourConfig,
     RecoveryCorrection,
     site_jacobians,
     train_correction,
 )
-from vlashield.correction.dagger import collect_dagger
-from vlashield.correction.phase2 import rescue_table
-from vlashield.correction.potent import reachable_share
-from vlashield.correction.recovery import RecoveryConfig, RecoveryData, collect_recovery
-from vlashield.correction.recovery_rescue import recovery_rescue
-from vlashield.io import code_version, read_json, wall_times, write_json
-from vlashield.policies.factory import load_policy
+from vlashield.recovery.dagger import collect_dagger
+from vlashield.recovery.data import RecoveryConfig, RecoveryData, collect_recovery
+from vlashield.recovery.rescue import recovery_rescue
 from vlashield.rollout.dataset import RolloutDataset
 
 

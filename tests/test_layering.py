@@ -18,6 +18,7 @@ LAYERS = (  # lowest first; rooms of one layer do not import each other
     ("rollout",),
     ("risk", "training"),
     ("correction", "rectification"),
+    ("recovery",),
     ("shield",),
     ("evaluation",),
     ("report",),

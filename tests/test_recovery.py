@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from vlashield.correction.recovery import RecoveryConfig, recovery_points
+from vlashield.recovery.data import RecoveryConfig, recovery_points
 
 
 def _episode(i, success, t_f, length, family="action_noise"):
@@ -71,8 +71,8 @@ def test_the_chunk_decoder_computes_the_chunk_the_policy_acts_on_with_and_withou
 @pytest.fixture(scope="module")
 def recovery(tmp_path_factory, tiny_run, tiny_policy_dir):
     """Recovery points of the tiny run's collection (every split; the tiny policy fails every episode)."""
-    from vlashield.correction.recovery import collect_recovery
     from vlashield.policies.factory import load_policy
+    from vlashield.recovery.data import collect_recovery
 
     ds, _ = tiny_run
     out = tmp_path_factory.mktemp("recovery") / "points"
@@ -87,7 +87,7 @@ def recovery(tmp_path_factory, tiny_run, tiny_policy_dir):
 @pytest.mark.slow
 def _recoverable(out):
     """The tiny run's recovery points with every point called recoverable (its expert rescues nothing)."""
-    from vlashield.correction.recovery import RecoveryData
+    from vlashield.recovery.data import RecoveryData
 
     data = RecoveryData(out)
     for row in data.rows:
@@ -96,8 +96,8 @@ def _recoverable(out):
 
 
 def test_recovery_data_records_the_policy_and_the_expert_at_the_replayed_state(recovery):
-    from vlashield.correction.recovery import RecoveryData, collect_recovery
     from vlashield.policies.scripted import ScriptedExpert
+    from vlashield.recovery.data import RecoveryData, collect_recovery
     from vlashield.rollout.episode import EpisodeEnvs
     from vlashield.rollout.replay import replay_stored
 
@@ -128,7 +128,7 @@ def test_recovery_data_records_the_policy_and_the_expert_at_the_replayed_state(r
 
 @pytest.mark.slow
 def test_a_residual_trained_through_the_policy_moves_its_chunk_towards_the_expert(recovery, tmp_path):
-    from vlashield.correction.behaviour import BehaviourConfig, RecoveryCorrection, train_correction
+    from vlashield.recovery.corrections import BehaviourConfig, RecoveryCorrection, train_correction
 
     _, policy, out, _, _ = recovery
     data = _recoverable(out)
@@ -160,9 +160,9 @@ def test_a_residual_trained_through_the_policy_moves_its_chunk_towards_the_exper
 
 @pytest.mark.slow
 def test_the_rescue_test_branches_every_arm_and_resumes(recovery, tmp_path):
-    from vlashield.correction.behaviour import BehaviourConfig, RecoveryCorrection, train_correction
-    from vlashield.correction.recovery import RecoveryData
-    from vlashield.correction.recovery_rescue import recovery_rescue
+    from vlashield.recovery.corrections import BehaviourConfig, RecoveryCorrection, train_correction
+    from vlashield.recovery.data import RecoveryData
+    from vlashield.recovery.rescue import recovery_rescue
 
     ds, policy, out, _, _ = recovery
     data = _recoverable(out)
@@ -243,9 +243,9 @@ def test_the_training_gradient_through_the_frozen_expert_matches_finite_differen
 def test_a_dagger_round_records_the_corrected_branch_states_and_resumes(recovery, tmp_path):
     import hashlib
 
-    from vlashield.correction.behaviour import BehaviourConfig, train_correction
-    from vlashield.correction.dagger import collect_dagger
-    from vlashield.correction.recovery import RecoveryData
+    from vlashield.recovery.corrections import BehaviourConfig, train_correction
+    from vlashield.recovery.dagger import collect_dagger
+    from vlashield.recovery.data import RecoveryData
     from vlashield.rollout.episode import EpisodeEnvs
     from vlashield.rollout.replay import replay_stored
 

@@ -23,7 +23,7 @@ def test_the_committed_tables_are_what_the_results_render():
             f"{path.name}'s tables differ: run python benchmarks/results_page.py"
         )
     text = (ROOT / "README.md").read_text()
-    stale = text.replace("| image_blur | 200 |", "| image_blur | 201 |", 1)
+    stale = text.replace("| image_blur | 300 |", "| image_blur | 301 |", 1)
     assert stale != text and page.render(stale) == text  # a hand-edited figure is rendered back
     with pytest.raises(ValueError, match="results:risk_head"):
         page.render(text.replace("<!-- results:risk_head -->", ""), page.REQUIRED["README.md"])

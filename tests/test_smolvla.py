@@ -105,8 +105,8 @@ def test_every_site_fires_as_documented_and_reads_have_the_documented_shapes(pol
 def test_smolvla_meets_the_protocol_without_a_decoder_and_a_correction_through_it_is_refused(policy):
     """The runtime protocol check reads every member: a policy without a ChunkDecoder passes it (the
     member says None), and what needs the decoder refuses by name, before any work."""
-    from vlashield.correction.behaviour import BehaviourConfig, train_correction
     from vlashield.policies import SitePolicy
+    from vlashield.recovery.corrections import BehaviourConfig, train_correction
 
     assert isinstance(policy, SitePolicy) and policy.decoder is None
     with pytest.raises(NotImplementedError, match="the smolvla policy was made without a ChunkDecoder"):

@@ -104,8 +104,8 @@ def add_recovery_parser(commands: argparse._SubParsersAction) -> None:
 
 
 def run_recovery_data(args: argparse.Namespace) -> int:
-    from vlashield.correction.recovery import RecoveryConfig, collect_recovery
     from vlashield.policies.factory import load_policy
+    from vlashield.recovery.data import RecoveryConfig, collect_recovery
     from vlashield.rollout.dataset import RolloutDataset
 
     cfg = RecoveryConfig(

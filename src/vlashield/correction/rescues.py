@@ -1,6 +1,6 @@
 """Rescue and harm at branch points, one summary for both rescue tests (Phase 2's flows,
 :mod:`vlashield.correction.rescue`; the corrections learned from recoveries,
-:mod:`vlashield.correction.recovery_rescue`).
+:mod:`vlashield.recovery.rescue`).
 
 A row is one branch point: ``episode`` (its id), the row fields named in ``keys``, and per arm whether
 the branch succeeded. Rescue = successes among the points of failed episodes, harm = failures among

@@ -4,8 +4,8 @@ relabelled by the expert.
 From every recoverable failing point (the expert succeeds from it) of a recovery store's train and val
 splits, the episode is replayed from its
 seed and continued with the correction on for ``budget`` steps (the rescue test's branch,
-:func:`~vlashield.correction.recovery_rescue.corrected_branch`); before each corrected chunk after the
-first, the state is recorded as a new failing point exactly as :mod:`vlashield.correction.recovery`
+:func:`~vlashield.recovery.rescue.corrected_branch`); before each corrected chunk after the
+first, the state is recorded as a new failing point exactly as :mod:`vlashield.recovery.data`
 records one (the frozen policy's own chunk and site records there, the expert's next chunk, whether the
 expert succeeds from it), with its ``origin`` (the source point's step) and ``round``. Training on the
 union of the store and its rounds (``RecoveryData.union``) teaches the correction the states its own
@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from vlashield.correction.behaviour import RecoveryCorrection
-from vlashield.correction.recovery import SCHEMA, Recorder, RecoveryData, point_row, replay_points
-from vlashield.correction.recovery_rescue import corrected_branch
 from vlashield.io import read_json, write_json
 from vlashield.policies.base import SitePolicy
+from vlashield.recovery.corrections import RecoveryCorrection
+from vlashield.recovery.data import SCHEMA, Recorder, RecoveryData, point_row, replay_points
+from vlashield.recovery.rescue import corrected_branch
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.rollout.store import EpisodeStore
 

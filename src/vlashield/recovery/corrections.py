@@ -1,5 +1,5 @@
 """Corrections learned from recoveries: trained on what the scripted expert does from the states the frozen
-policy fails from (:mod:`vlashield.correction.recovery`), back-propagating through the frozen policy.
+policy fails from (:mod:`vlashield.recovery.data`), back-propagating through the frozen policy.
 
 Condition c = [the site's record of the policy's own chunk at the state, in U_k coordinates and
 standardised on train; the task one-hot]. U_k: the top-k principal directions of the training points'
@@ -35,10 +35,10 @@ from torch import nn
 
 from vlashield.config import config_from_dict, config_to_dict, load_artifact, save_artifact
 from vlashield.correction.potent import potent_basis
-from vlashield.correction.recovery import RecoveryData
 from vlashield.correction.subspace import PCASubspace
 from vlashield.fitting import BestState, fit_early_stopped
 from vlashield.policies.base import SitePolicy, chunk_decoder
+from vlashield.recovery.data import RecoveryData
 
 __all__ = ["KINDS", "BehaviourConfig", "RecoveryCorrection", "site_jacobians", "train_correction"]
 

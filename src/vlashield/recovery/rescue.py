@@ -5,7 +5,7 @@ failing points of failed action- and joint-noise episodes and random points of s
 with the expert's success from it (the ceiling). At each point the episode is replayed from its seed
 and, from the identical saved state, continued to success or the horizon once per arm:
 
-- each correction (:class:`~vlashield.correction.behaviour.RecoveryCorrection`, named by its kind): for
+- each correction (:class:`~vlashield.recovery.corrections.RecoveryCorrection`, named by its kind): for
   ``budget`` steps from the point, every new chunk is the correction's chunk;
 - ``random``: the residual's chunk with its delta turned to a direction uniform on U_k's sphere (the
   same norm), drawn per chunk from (seed, episode seed, step);
@@ -25,10 +25,10 @@ from pathlib import Path
 from typing import Any
 
 from vlashield.correction import rescues
-from vlashield.correction.behaviour import RecoveryCorrection
-from vlashield.correction.recovery import RecoveryData, replay_points
 from vlashield.io import ResumableRows
 from vlashield.policies.base import SitePolicy
+from vlashield.recovery.corrections import RecoveryCorrection
+from vlashield.recovery.data import RecoveryData, replay_points
 from vlashield.rollout.dataset import RolloutDataset
 
 __all__ = ["corrected_branch", "recovery_rescue", "rescue_summary"]
