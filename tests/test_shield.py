@@ -511,7 +511,7 @@ def test_a_view_shield_turns_a_turned_camera_back_deblurs_and_leaves_a_nominal_r
     evaluate refuses tasks without a reference; a config without its rectifier is refused."""
     from vlashield.cli.main import main
     from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
-    from vlashield.rectification.view import rotation_matrix
+    from vlashield.rectification.turn import rotation_matrix
     from vlashield.shield import Shield, load_shield, save_shield
 
     _, run, policy = parts

@@ -9,7 +9,8 @@ import torch
 from scipy.ndimage import gaussian_filter
 
 from vlashield.rectification.deblur import Blur, detail, estimate_blur, mask_interior, wiener_deconvolve
-from vlashield.rectification.view import ViewConfig, ViewRectifier, rotation_matrix, warp_rotation
+from vlashield.rectification.turn import rotation_matrix, warp_rotation
+from vlashield.rectification.view import ViewConfig, ViewRectifier
 
 FOVY = 90.0
 
