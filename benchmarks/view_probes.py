@@ -70,7 +70,7 @@ PROBE = seeds.SAMPLES["view_probe_fill"].first
 BLUR_IMAGES = seeds.SAMPLES["view_probe_blur_range"].first
 ONSET_IMAGES = seeds.SAMPLES["view_probe_onset_ratio"].first
 BARE = "policy alone"
-WRIST = "gripperPOV"  # the camera turned back (the corner one orbits: docs/correction.md)
+WRIST = "gripperPOV"  # the camera turned back (the corner one orbits: docs/rectification.md)
 RESULT = "benchmarks/results/view_probe_{}.json"
 
 

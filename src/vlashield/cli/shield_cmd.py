@@ -177,7 +177,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         "each episode's first images with it: a camera of --blur-cameras whose light, noise or blur (more "
         "than --min-sigma px) a model explains is restored, one of --cameras turned by more than "
         "--min-degrees is warped back, in every image of the episode, each correction only where it brings "
-        "the image closer to the nominal view by --min-gain (docs/correction.md).",
+        "the image closer to the nominal view by --min-gain (docs/rectification.md).",
     )
     vw.add_argument("--shield", required=True, help="shield folder to add view rectification to")
     vw.add_argument(

@@ -32,7 +32,7 @@ times it was at the first chunk, re-aligned by a homography that passes the fit-
 (:meth:`ViewRectifier.knock`).
 
 What it cannot do: a camera that also moved (the benchmark's corner camera orbits the workspace under
-``camera_shift``) shows parallax that no homography undoes (docs/correction.md has the measurement), and
+``camera_shift``) shows parallax that no homography undoes (docs/rectification.md has the measurement), and
 images that do not look like the reference at reset (another initial pose) give no reliable estimate; the
 tests keep such cameras as they are. A strong blur gives back the coarse layout, not the detail.
 
@@ -107,7 +107,7 @@ class ViewConfig:
     min_explained: float = 0.5  # a blur model must explain this share of the mismatch with the reference
     # the Wiener filter's noise-to-signal ratios tried, none below the image's own (the one that restores
     # the first image best is kept: the least, for a Gaussian blur); the least chosen on probe seeds
-    # (benchmarks/view_probes.py, docs/correction.md; 1e-3 until the probe was re-run with 40 episodes per
+    # (benchmarks/view_probes.py, docs/rectification.md; 1e-3 until the probe was re-run with 40 episodes per
     # task); larger ones damp the ringing of disks and lines, whose transfer functions cross zero
     wiener_nsrs: tuple[float, ...] = (3e-5, 1e-2, 3e-2)
     light: bool = True  # undo a change of light (gain, offset, gamma)
@@ -118,7 +118,7 @@ class ViewConfig:
     # reference by at least this share (chosen on probe seeds: benchmarks/rectifier_probes.py)
     min_gain: float = 0.2
     # a blur that begins after the first step: looked for where a chunk's image keeps less than this share
-    # of its camera's last sharp detail (0: off; what nominal and blurred images keep: docs/correction.md)
+    # of its camera's last sharp detail (0: off; what nominal and blurred images keep: docs/rectification.md)
     onset_ratio: float = 0.0
     # a knock mid-episode: a restored camera that is not turned back (a fixed one) whose chunk image lies
     # further from its reference than this many times its first image did is re-aligned (0: off)
