@@ -239,28 +239,13 @@ def train_correction(
         raise ValueError(f"{cfg.site} is not an action-expert site: the residual acts in the expert")
     torch.manual_seed(cfg.seed)
     started = time.time()
-    n_exec = policy.n_action_steps
     records = data.arrays[f"site.{cfg.site}"].astype(np.float64)
     usable = np.asarray([r["kind"] == "safe" or bool(r["expert_success"]) for r in data.rows])
     train, val = (np.intersect1d(data.select(s), np.flatnonzero(usable)) for s in ("train", "val"))
     if len(train) == 0 or len(val) == 0:
         raise ValueError(f"{data.path} needs recoverable or safe points in both train and val")
-    within, potent_rank = None, None
-    if cfg.potent:
-        picked = np.random.default_rng(cfg.seed).permutation(train)[: cfg.potent_points]
-        within = potent_basis(site_jacobians(data, policy, cfg.site, picked))[0]
-        potent_rank = int(within.shape[1])
-        cfg = replace(cfg, n_components=min(cfg.n_components, potent_rank))
-    subspace = PCASubspace(cfg.n_components).fit(records[train], within)
-    max_norm = cfg.max_norm or float(
-        np.quantile(np.linalg.norm(records[train] - subspace.mean_, axis=1), 0.95)
-    )
-    tasks = sorted({data.rows[i]["task"] for i in train})
-    out = cfg.n_components if cfg.kind == "residual" else n_exec * policy.chunk_shape[1]
-    head = _Head(cfg.n_components, len(tasks), cfg.hidden, out)
-    meta = {"policy_fingerprint": policy.fingerprint(), "chunk_shape": list(policy.chunk_shape),
-            "recovery": data.path.name}  # fmt: skip
-    model = RecoveryCorrection(cfg, subspace, head, tasks, max_norm, n_exec, meta)
+    model, potent_rank = _new_correction(data, policy, cfg, records, train)
+    cfg, head, n_exec = model.config, model.head, model.n_action_steps
     a_all, task_all = model.condition(records, [r["task"] for r in data.rows])
     with torch.no_grad():
         head.c_mean.copy_(a_all[train].mean(0))
@@ -286,6 +271,40 @@ def train_correction(
         total = parts["failing"] + cfg.safe_weight * parts["safe"] + cfg.l2 * (f**2).sum(1).mean()
         return total, {k: float(v.detach()) for k, v in parts.items()}
 
+    stopped, history = _fit_head(head, loss_of, train, val, encoded, cfg, progress)
+    best, best_epoch = stopped.best_score, stopped.best_epoch
+    parts = {k: history[best_epoch - 1][f"val_{k}"] for k in ("failing", "safe")}  # the kept epoch's
+    with torch.no_grad():
+        zero = ((own[val][:, :n_exec] - target[val]) ** 2).sum(dim=(1, 2))
+        norms = model.delta(a_all[val], task_all[val]).norm(dim=1) if cfg.kind == "residual" else None
+    fail_val = failing[val]
+    figures = {
+        "train_points": len(train), "val_points": len(val), "best_epoch": best_epoch, "val_loss": best,
+        "val_failing_error": parts["failing"], "val_safe_change": parts["safe"],
+        "val_failing_error_uncorrected": _mean(zero, fail_val),
+        "delta_norm_failing": _mean(norms, fail_val),
+        "delta_norm_safe": _mean(norms, ~fail_val),
+        "max_norm": model.max_norm,
+        "explained_variance": float(model.subspace.explained_variance_ratio_.sum()),
+        "potent_rank": potent_rank, "n_components": cfg.n_components,
+        "history": history, "seconds": round(time.time() - started, 1),
+    }  # fmt: skip
+    model.meta["figures"] = {k: v for k, v in figures.items() if k != "history"}
+    return model, figures
+
+
+def _fit_head(
+    head: nn.Module,
+    loss_of: Callable[[np.ndarray, dict[str, torch.Tensor]], tuple[torch.Tensor, dict[str, float]]],
+    train: np.ndarray,
+    val: np.ndarray,
+    encoded: dict[str, dict[str, torch.Tensor]],
+    cfg: BehaviourConfig,
+    progress: Callable[[int, int], None] | None,
+):
+    """AdamW on ``head`` over shuffled batches of the ``train`` points, early-stopped on the ``val`` loss
+    (``loss_of(rows, encoded prefixes)`` -> (loss, its parts)); the best epoch's weights are left in
+    ``head`` (eval mode). Returns the stopping record and the per-epoch val history."""
     params = [p for p in head.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
@@ -317,21 +336,29 @@ def train_correction(
     )
     kept.restore()
     head.eval()
-    best, best_epoch = stopped.best_score, stopped.best_epoch
-    parts = {k: history[best_epoch - 1][f"val_{k}"] for k in ("failing", "safe")}  # the kept epoch's
-    with torch.no_grad():
-        zero = ((own[val][:, :n_exec] - target[val]) ** 2).sum(dim=(1, 2))
-        norms = model.delta(a_all[val], task_all[val]).norm(dim=1) if cfg.kind == "residual" else None
-    fail_val = failing[val]
-    figures = {
-        "train_points": len(train), "val_points": len(val), "best_epoch": best_epoch, "val_loss": best,
-        "val_failing_error": parts["failing"], "val_safe_change": parts["safe"],
-        "val_failing_error_uncorrected": _mean(zero, fail_val),
-        "delta_norm_failing": _mean(norms, fail_val),
-        "delta_norm_safe": _mean(norms, ~fail_val),
-        "max_norm": max_norm, "explained_variance": float(subspace.explained_variance_ratio_.sum()),
-        "potent_rank": potent_rank, "n_components": cfg.n_components,
-        "history": history, "seconds": round(time.time() - started, 1),
-    }  # fmt: skip
-    model.meta["figures"] = {k: v for k, v in figures.items() if k != "history"}
-    return model, figures
+    return stopped, history
+
+
+def _new_correction(
+    data: RecoveryData, policy: SitePolicy, cfg: BehaviourConfig, records: np.ndarray, train: np.ndarray
+) -> tuple[RecoveryCorrection, int | None]:
+    """The untrained correction of ``cfg`` on the ``train`` points' site ``records`` (N, D): its
+    subspace (within the site's potent space where ``cfg.potent``, whose rank caps ``n_components``), its
+    bound (``max_norm``, or the records' 95th-percentile spread), its head; and the potent rank."""
+    within, potent_rank = None, None
+    if cfg.potent:
+        picked = np.random.default_rng(cfg.seed).permutation(train)[: cfg.potent_points]
+        within = potent_basis(site_jacobians(data, policy, cfg.site, picked))[0]
+        potent_rank = int(within.shape[1])
+        cfg = replace(cfg, n_components=min(cfg.n_components, potent_rank))
+    subspace = PCASubspace(cfg.n_components).fit(records[train], within)
+    max_norm = cfg.max_norm or float(
+        np.quantile(np.linalg.norm(records[train] - subspace.mean_, axis=1), 0.95)
+    )
+    tasks = sorted({data.rows[i]["task"] for i in train})
+    n_exec = policy.n_action_steps
+    out = cfg.n_components if cfg.kind == "residual" else n_exec * policy.chunk_shape[1]
+    head = _Head(cfg.n_components, len(tasks), cfg.hidden, out)
+    meta = {"policy_fingerprint": policy.fingerprint(), "chunk_shape": list(policy.chunk_shape),
+            "recovery": data.path.name}  # fmt: skip
+    return RecoveryCorrection(cfg, subspace, head, tasks, max_norm, n_exec, meta), potent_rank
