@@ -268,7 +268,7 @@ def libero_smolvla(tmp_path_factory):
     assert float(rows[-1]["loss"]) < 0.2 * float(rows[0]["loss"])
     policy = load_policy(f"smolvla:{run / 'final'}")
     assert policy.observation.cameras == ("agentview", "robot0_eye_in_hand") and policy.image_size == 64
-    assert (policy.state_dim, policy.chunk_shape[1]) == (8, 7)
+    assert (policy.state_dim, policy.chunk_shape[1]) == (8, 7) and policy.action_space.name == "libero"
     return f"smolvla:{run / 'final'}"
 
 

@@ -231,6 +231,16 @@ def test_policies_declare_their_action_space_and_none_is_guessed_from_the_action
     assert declared.action_space.gripper == 6 != METAWORLD_ACTIONS.gripper
 
 
+def test_a_policy_is_refused_on_another_simulator_s_tasks():
+    """The shipped TinyVLA declares Meta-World's actions: a LIBERO task is refused before its scene is
+    built (LIBERO need not be installed to say so)."""
+    from vlashield.policies.factory import load_policy
+    from vlashield.rollout.episode import observed_env
+
+    with pytest.raises(ValueError, match="acts in metaworld actions, and libero_goal/1 is a libero task"):
+        observed_env("libero_goal/1", load_policy("pretrained"))
+
+
 def test_an_action_noise_burst_ends():
     burst = E.make_variant("action_noise/burst20")
     assert [t for t in range(100) if burst.active(t)] == list(range(20, 50))

@@ -117,9 +117,17 @@ def state_env(task: str, max_steps: int | None = None):
 
 
 def observed_env(task: str, policy: SitePolicy):
-    """The task's environment rendered the way ``policy`` sees it (its cameras and image size)."""
+    """The task's environment rendered the way ``policy`` sees it (its cameras and image size); a policy
+    that declares another simulator's action space is refused."""
+    from vlashield.envs.actions import task_action_space
     from vlashield.envs.metaworld_env import EnvConfig
 
+    declared, runs_in = policy.action_space.name, task_action_space(task).name
+    if declared not in ("generic", runs_in):
+        raise ValueError(
+            f"this {policy.name} policy acts in {declared} actions, and {task} is a {runs_in} task: "
+            "a policy trained for another simulator"
+        )
     seen = policy.observation
     return task_env(task, EnvConfig(cameras=seen.cameras, image_size=seen.image_size))
 
