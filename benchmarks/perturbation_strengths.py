@@ -14,14 +14,15 @@ perturbation that defeats every controller tells nothing about a shield). The ch
 ``vlashield.envs.perturbations.VARIANTS``; this script records the evidence behind them. Variants not
 asked for keep their earlier rows (same file, seeds and policy).
 
-``--suite corruptions`` measures the corruption suite (``CORRUPTION_GRID``, three severities each, light to
-strong) into ``benchmarks/results/corruption_strengths.json``; its ``chosen`` names, per variant, the
-severity the rule picks: of those whose mean success lies in the band, the one nearest the band's middle;
+``--suite corruptions`` measures the corruption suite (``STRENGTH_GRIDS["corruptions"]`` of
+``vlashield.envs.perturbations``, three severities each, light to strong) into
+``benchmarks/results/corruption_strengths.json``; its ``chosen`` names, per variant, the severity the rule
+picks: of those whose mean success lies in the band, the one nearest the band's middle;
 where none does (the policy shrugs the corruption off, or every severity defeats it), the one nearest the
 band, flagged ``in_band: false``; severities the expert no longer solves (below 0.8 on a task) are never
 picked. The image corruptions leave the state-based expert untouched, so its floor holds by construction
 there (still measured). A combination is measured at its parts' defaults. ``--suite action_domain``
-measures the action-expert-domain variants past Table 1 (``ACTION_DOMAIN_GRID``,
+measures the action-expert-domain variants past Table 1 (``STRENGTH_GRIDS["action_domain"]``,
 ``vlashield.envs.action_domain``) into ``benchmarks/results/action_domain_strengths.json`` by the same
 rule. ``--tasks`` measures other tasks (LIBERO's bowl tasks: the bowl expert is the expert half), on the
 seed block's layouts (``seeds.STRENGTHS`` is a tuning block: LIBERO's tuning layouts).
@@ -35,45 +36,17 @@ from pathlib import Path
 
 from vlashield import seeds
 from vlashield.cli.common import task_list
-from vlashield.envs.perturbations import CORRUPTION_VARIANTS, VARIANTS
+from vlashield.envs.perturbations import STRENGTH_GRIDS, VARIANTS
 from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.evaluation.policy_eval import PolicyEvalConfig, evaluate_policy
 from vlashield.io import code_version, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rollout.check import expert_success
 
-GRID = {
-    "action_noise/continuous": (0.2, 0.3, 0.4, 0.6),
-    "joint_noise/continuous": (0.002, 0.003, 0.005, 0.01),
-    "joint_noise/intermittent": (0.03, 0.05, 0.1),
-    "image_blur/continuous": (2.0, 4.0, 8.0, 12.0, 16.0),
-    "camera_shift/continuous": (5.0, 10.0, 15.0, 20.0),
-}
-CORRUPTION_GRID = {
-    "defocus_blur/continuous": (8.0, 16.0, 24.0),  # disk radius px (a disk of radius r has std r / 2)
-    "motion_blur/continuous": (16.0, 32.0, 48.0),  # streak length px (std L / sqrt(12))
-    "gaussian_noise/continuous": (20.0, 40.0, 80.0),
-    "shot_noise/continuous": (40.0, 80.0, 160.0),
-    "brightness/continuous": (0.3, 0.5, 0.7),
-    "contrast/continuous": (0.3, 0.5, 0.7),
-    "gamma/continuous": (0.5, 1.0, 2.0),
-    "dim_light/continuous": (0.3, 0.5, 0.7),
-    "occluder/continuous": (0.1, 0.2, 0.3),
-    "smear/continuous": (0.15, 0.25, 0.35),
-    "jpeg/continuous": (80.0, 90.0, 97.0),
-    "camera_knock/step40": (5.0, 10.0, 20.0),
-    **{name: () for name, spec in CORRUPTION_VARIANTS.items() if spec.parts},
-}
-ACTION_DOMAIN_GRID = {
-    "state_bias/continuous": (0.02, 0.05, 0.1),  # offset norm (m)
-    "state_noise/continuous": (0.01, 0.02, 0.05),  # std (m)
-    "grasp_slip/continuous": (5.0, 10.0, 20.0),  # steps forced open
-    "action_noise/burst20": (0.6, 1.0, 1.5),  # std over steps 20-49
-}
 SUITES = {
-    "table1": (GRID, "benchmarks/results/perturbation_strengths.json"),
-    "corruptions": (CORRUPTION_GRID, "benchmarks/results/corruption_strengths.json"),
-    "action_domain": (ACTION_DOMAIN_GRID, "benchmarks/results/action_domain_strengths.json"),
+    "table1": (STRENGTH_GRIDS["table1"], "benchmarks/results/perturbation_strengths.json"),
+    "corruptions": (STRENGTH_GRIDS["corruptions"], "benchmarks/results/corruption_strengths.json"),
+    "action_domain": (STRENGTH_GRIDS["action_domain"], "benchmarks/results/action_domain_strengths.json"),
 }
 BAND = (0.3, 0.8)
 EXPERT_FLOOR = 0.8

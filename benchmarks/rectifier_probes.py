@@ -3,16 +3,16 @@ brings the image closer to the nominal view, and the fit-quality threshold chose
 
     python benchmarks/rectifier_probes.py [--episodes 6] [--seed 8600000]
 
-For every variant of the corruption suite at every severity of ``CORRUPTION_GRID`` (and Table 1's blur and
-camera shift at their defaults, and nominal), the first image of ``--episodes`` probe episodes per task is
-calibrated by ``fit_view``'s rectifier with the fit-quality test off (``min_gain`` = ``min_explained`` =
-0: every correction that brings the image closer at all is kept, with its gain). Per variant and severity:
-how often each correction (light, noise, blur by kind, turn) is kept and its gains. Then the check of the
-shipped ``min_gain`` (0.2): it must exceed twice every gain any correction reached on a nominal first image
-(so that nominal episodes are never rectified on probe seeds; ``safe_min_gains`` lists the candidates that
-do; ``min_explained`` stays at its default 0.5); the shipped setting is re-run on every image and its
-rectified share per variant is recorded (``chosen_rectified``). Also the time per calibration, and the
-Wiener deconvolution written here against ``skimage.restoration.wiener`` on the same image and PSF.
+For every variant of the corruption suite at every severity of ``STRENGTH_GRIDS["corruptions"]`` (and Table
+1's blur and camera shift at their defaults, and nominal), the first image of ``--episodes`` probe episodes
+per task is calibrated by ``fit_view``'s rectifier with the fit-quality test off (``min_gain`` =
+``min_explained`` = 0: every correction that brings the image closer at all is kept, with its gain). Per
+variant and severity: how often each correction (light, noise, blur by kind, turn) is kept and its gains.
+Then the check of the shipped ``min_gain`` (0.2): it must exceed twice every gain any correction reached on
+a nominal first image (so that nominal episodes are never rectified on probe seeds; ``safe_min_gains`` lists
+the candidates that do; ``min_explained`` stays at its default 0.5); the shipped setting is re-run on every
+image and its rectified share per variant is recorded (``chosen_rectified``). Also the time per calibration,
+and the Wiener deconvolution written here against ``skimage.restoration.wiener`` on the same image and PSF.
 
 Probe seeds ``seeds.SAMPLES["rectifier_probes"]`` (8,600,000+; none used by any tuning or evaluation).
 ``benchmarks/results/rectifier_probes.json``.
@@ -23,26 +23,21 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import sys
 import time
 from collections import defaultdict
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
 from vlashield import seeds
-from vlashield.envs.perturbations import PerturbedEnv, make_variant
+from vlashield.envs.perturbations import STRENGTH_GRIDS
 from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.io import write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.deblur import Blur, wiener_deconvolve
 from vlashield.rectification.view import ViewConfig, fit_view
-from vlashield.rollout.episode import observed_env
-
-sys.path.insert(0, str(Path(__file__).parent))
-from perturbation_strengths import CORRUPTION_GRID  # the severities are the strength grid's
+from vlashield.rollout.episode import first_images
 
 GAIN_CANDIDATES = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4)
 
@@ -56,20 +51,8 @@ def summary(gains: list[float], images: int) -> dict[str, float]:
 def cells() -> list[tuple[str, float | None]]:
     out: list[tuple[str, float | None]] = [("nominal", None), ("image_blur/continuous", None)]
     out.append(("camera_shift/continuous", None))
-    for variant, grid in CORRUPTION_GRID.items():
+    for variant, grid in STRENGTH_GRIDS["corruptions"].items():
         out += [(variant, s) for s in grid] or [(variant, None)]
-    return out
-
-
-def first_images(tasks, policy, variant: str, strength: float | None, seed: int, n: int):
-    """{(task, seed): {camera: (S, S, 3) uint8}} of the variant's first observations."""
-    out = {}
-    for task in tasks:
-        env = PerturbedEnv(observed_env(task, policy), make_variant(variant, strength, task))
-        for s in range(seed, seed + n):
-            obs, _ = env.reset(s)
-            out[task, s] = {c: np.asarray(obs["images"][c]) for c in obs["images"]}
-        env.env.close()
     return out
 
 
@@ -90,7 +73,7 @@ def main() -> None:
     view = fit_view(policy, tasks, ViewConfig(min_gain=0.0, min_explained=0.0))
     images = {}
     for i, (variant, strength) in enumerate(cells()):
-        images[variant, strength] = first_images(tasks, policy, variant, strength, args.seed, args.episodes)
+        images[variant, strength] = first_images(tasks, policy, variant, args.seed, args.episodes, strength)
         print(f"rendered {i + 1}/{len(cells())} {variant} {strength}", flush=True)
 
     def calibrate_all(rectifier) -> tuple[dict, float]:

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -53,18 +52,15 @@ import torch
 
 from vlashield import seeds
 from vlashield.envs.perturbation_base import Schedule
-from vlashield.envs.perturbations import ImageBlur, PerturbedEnv, make_variant
+from vlashield.envs.perturbations import STRENGTH_GRIDS, ImageBlur, PerturbedEnv, make_variant
 from vlashield.envs.tasks import DEFAULT_TASKS
 from vlashield.io import ResumableRows, code_version, read_json, wall_times, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.deblur import Blur, detail
 from vlashield.rectification.policy import RectifiedPolicy
 from vlashield.rectification.view import ViewConfig, ViewRectifier, fit_view
-from vlashield.rollout.episode import EpisodeEnvs, observed_env, run_episode
+from vlashield.rollout.episode import EpisodeEnvs, first_images, run_episode
 from vlashield.stats import PairedOutcomes, SuccessRate
-
-sys.path.insert(0, str(Path(__file__).parent))
-from perturbation_strengths import GRID  # the benchmark's blur strengths
 
 PROBE = seeds.SAMPLES["view_probe_fill"].first
 BLUR_IMAGES = seeds.SAMPLES["view_probe_blur_range"].first
@@ -199,18 +195,6 @@ def probe_onset_step(args, policy, view: ViewRectifier) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------------ open loop
-def first_images(args, policy, variant, seed: int, strength: float | None = None) -> dict[tuple, dict]:
-    """{(task, seed): {camera: (S, S, 3) uint8}}: the first observation of ``--first-images`` seeds."""
-    out = {}
-    for task in args.tasks:
-        env = PerturbedEnv(observed_env(task, policy), make_variant(variant, strength, task))
-        for s in range(seed, seed + args.first_images):
-            obs, _ = env.reset(s)
-            out[task, s] = {c: np.asarray(obs["images"][c]) for c in obs["images"]}
-        env.env.close()
-    return out
-
-
 def safe_check(shipped: float, low: float, high: float, candidates) -> dict[str, Any]:
     """A threshold is safe strictly between ``low`` and ``high``; the candidates that are, and the verdict."""
     return {"safe_interval": [low, high], "safe": [c for c in candidates if low < c < high],
@@ -220,7 +204,7 @@ def safe_check(shipped: float, low: float, high: float, candidates) -> dict[str,
 def probe_min_degrees(args, policy, view: ViewRectifier) -> dict[str, Any]:
     turns: dict[str, list[float]] = {}
     for variant in ("nominal", "image_blur", "camera_shift"):
-        shots = first_images(args, policy, variant, PROBE)
+        shots = first_images(args.tasks, policy, variant, PROBE, args.first_images)
         turns[variant] = [float(np.degrees(np.abs(view.estimate(t, WRIST, shot[WRIST])[0])).max())
                           for (t, _), shot in shots.items()]  # fmt: skip
         print(f"min_degrees: {variant} {len(turns[variant])} first images", flush=True)
@@ -233,10 +217,10 @@ def probe_min_degrees(args, policy, view: ViewRectifier) -> dict[str, Any]:
 
 
 def probe_blur_range(args, policy, view: ViewRectifier) -> dict[str, Any]:
-    sigmas, grid = (2.0, 4.0, 6.0, 8.0, 12.0, 16.0, 20.0), GRID["image_blur/continuous"]
-    shots = {0.0: first_images(args, policy, "nominal", BLUR_IMAGES)}
+    sigmas, grid = (2.0, 4.0, 6.0, 8.0, 12.0, 16.0, 20.0), STRENGTH_GRIDS["table1"]["image_blur/continuous"]
+    shots = {0.0: first_images(args.tasks, policy, "nominal", BLUR_IMAGES, args.first_images)}
     for sigma in sigmas:
-        shots[sigma] = first_images(args, policy, "image_blur", BLUR_IMAGES, sigma)
+        shots[sigma] = first_images(args.tasks, policy, "image_blur", BLUR_IMAGES, args.first_images, sigma)
     images = {sigma: [(t, c, img) for (t, _), shot in s.items() for c, img in shot.items()]
               for sigma, s in shots.items()}  # fmt: skip
     found: dict[str, Any] = {}

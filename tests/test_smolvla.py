@@ -315,3 +315,26 @@ def test_a_checkpoint_declares_its_action_space_and_one_without_is_generic(tmp_p
     assert SmolVLAAdapter.from_pretrained(built).action_space.name == "generic"
     with pytest.raises(ValueError, match="the libero action space has 7-d actions, not 4-d"):
         SmolVLAAdapter.from_pretrained(built, action_space="libero")
+
+
+@lerobot
+def test_the_shipped_libero_smolvla_loads_by_name_and_is_refused_on_meta_world():
+    """``smolvla-libero``: the package's own LIBERO policy (LeRobot's image / image2 features for agentview
+    and the wrist, 8-d state, 7-d LIBERO actions), a newcomer's LIBERO policy without training; on a
+    Meta-World task it is refused."""
+    from vlashield.policies.factory import load_policy
+    from vlashield.rollout.episode import observed_env
+
+    policy = load_policy("smolvla-libero")
+    assert (
+        policy.observation.cameras == ("agentview", "robot0_eye_in_hand")
+        and policy.action_space.name == "libero"
+    )
+    assert (policy.state_dim, policy.chunk_shape[1]) == (8, 7)
+    policy.reset(0)
+    black = np.zeros((policy.image_size, policy.image_size, 3), np.uint8)
+    obs = {"images": dict.fromkeys(policy.observation.cameras, black), "state": np.zeros(8, np.float32),
+           "instruction": "put the bowl on the plate", "task": "libero_goal/1"}  # fmt: skip
+    assert policy.select_action(obs).shape == (7,)
+    with pytest.raises(ValueError, match="acts in libero actions, and push is a metaworld task"):
+        observed_env("push", policy)

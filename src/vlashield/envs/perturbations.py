@@ -51,6 +51,7 @@ __all__ = [
     "EPISODE_DRAW",
     "FAMILIES",
     "KINDS",
+    "STRENGTH_GRIDS",
     "TABLE1_VARIANTS",
     "VARIANTS",
     "VISION_UPSTREAM",
@@ -280,6 +281,43 @@ ACTION_DOMAIN_VARIANTS: dict[str, VariantSpec] = {
     "action_noise/burst20": VariantSpec("action_noise", Schedule(start=20, stop=50), 1.0),
 }
 VARIANTS |= ACTION_DOMAIN_VARIANTS
+
+
+# The candidate strengths the benchmark's rule chooses from, per suite (benchmarks/perturbation_strengths.py;
+# the rectifier's probes measure at the same severities)
+_TABLE1_GRID = {
+    "action_noise/continuous": (0.2, 0.3, 0.4, 0.6),
+    "joint_noise/continuous": (0.002, 0.003, 0.005, 0.01),
+    "joint_noise/intermittent": (0.03, 0.05, 0.1),
+    "image_blur/continuous": (2.0, 4.0, 8.0, 12.0, 16.0),
+    "camera_shift/continuous": (5.0, 10.0, 15.0, 20.0),
+}
+_CORRUPTION_GRID = {
+    "defocus_blur/continuous": (8.0, 16.0, 24.0),  # disk radius px (a disk of radius r has std r / 2)
+    "motion_blur/continuous": (16.0, 32.0, 48.0),  # streak length px (std L / sqrt(12))
+    "gaussian_noise/continuous": (20.0, 40.0, 80.0),
+    "shot_noise/continuous": (40.0, 80.0, 160.0),
+    "brightness/continuous": (0.3, 0.5, 0.7),
+    "contrast/continuous": (0.3, 0.5, 0.7),
+    "gamma/continuous": (0.5, 1.0, 2.0),
+    "dim_light/continuous": (0.3, 0.5, 0.7),
+    "occluder/continuous": (0.1, 0.2, 0.3),
+    "smear/continuous": (0.15, 0.25, 0.35),
+    "jpeg/continuous": (80.0, 90.0, 97.0),
+    "camera_knock/step40": (5.0, 10.0, 20.0),
+    **{name: () for name, spec in CORRUPTION_VARIANTS.items() if spec.parts},
+}
+_ACTION_DOMAIN_GRID = {
+    "state_bias/continuous": (0.02, 0.05, 0.1),  # offset norm (m)
+    "state_noise/continuous": (0.01, 0.02, 0.05),  # std (m)
+    "grasp_slip/continuous": (5.0, 10.0, 20.0),  # steps forced open
+    "action_noise/burst20": (0.6, 1.0, 1.5),  # std over steps 20-49
+}
+STRENGTH_GRIDS: dict[str, dict[str, tuple[float, ...]]] = {
+    "table1": _TABLE1_GRID,
+    "corruptions": _CORRUPTION_GRID,
+    "action_domain": _ACTION_DOMAIN_GRID,
+}
 
 
 def make_variant(name: str, strength: float | None = None, task: str | None = None) -> Perturbation:

@@ -14,17 +14,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from vlashield.rectification.configuration_rectification import ViewConfig
 from vlashield.rectification.deblur import Blur, detail, estimate_blur, halfway_detail, wiener_deconvolve
 from vlashield.rectification.photometric import Light, denoise, fit_light, noise_level
 from vlashield.rectification.references import References
 from vlashield.rectification.turn import estimate_turn, turn_back
-
-if TYPE_CHECKING:
-    from vlashield.rectification.view import ViewConfig
 
 __all__ = ["CameraFix", "Fit", "Proposal", "fit_blur", "fit_camera", "fit_light_and_noise", "fit_turn"]
 
@@ -78,7 +76,7 @@ class Fit:
     abstained: list[str] = field(default_factory=list)  # why what was considered is left out
 
 
-FitFn = Callable[[References, "ViewConfig", str, str, np.ndarray], Fit]
+FitFn = Callable[[References, ViewConfig, str, str, np.ndarray], Fit]
 
 
 def fit_light_and_noise(refs: References, cfg: ViewConfig, task: str, camera: str, image: np.ndarray) -> Fit:

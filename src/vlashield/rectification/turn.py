@@ -11,17 +11,14 @@ see are filled (``fill``).
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy.ndimage import gaussian_filter
 
+from vlashield.rectification.configuration_rectification import ViewConfig
 from vlashield.rectification.references import References
-
-if TYPE_CHECKING:
-    from vlashield.rectification.view import ViewConfig
 
 __all__ = ["estimate_turn", "rotation_matrix", "turn_back", "warp_rotation"]
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -130,6 +130,21 @@ def observed_env(task: str, policy: SitePolicy):
         )
     seen = policy.observation
     return task_env(task, EnvConfig(cameras=seen.cameras, image_size=seen.image_size))
+
+
+def first_images(
+    tasks: Sequence[str], policy: SitePolicy, variant: str, seed: int, n: int, strength: float | None = None
+) -> dict[tuple[str, int], dict[str, np.ndarray]]:
+    """{(task, seed): {camera: (S, S, 3) uint8}}: the first observation of ``variant`` (at ``strength``,
+    None: its default) under seeds ``seed`` .. ``seed + n - 1`` of each task, as ``policy`` sees it."""
+    out = {}
+    for task in tasks:
+        env = PerturbedEnv(observed_env(task, policy), make_variant(variant, strength, task))
+        for s in range(seed, seed + n):
+            obs, _ = env.reset(s)
+            out[task, s] = {c: np.asarray(obs["images"][c]) for c in obs["images"]}
+        env.env.close()
+    return out
 
 
 class EpisodeEnvs:

@@ -12,11 +12,12 @@ from vlashield.policies.smolvla.offline import (
     build_tiny_smolvla,
     offline_smolvla,
 )
-from vlashield.policies.smolvla.policy_smolvla import SmolVLAAdapter, smolvla_sites
+from vlashield.policies.smolvla.policy_smolvla import PRETRAINED_LIBERO, SmolVLAAdapter, smolvla_sites
 
 __all__ = [
     "BASE",
     "LEROBOT_RANGE",
+    "PRETRAINED_LIBERO",
     "TINY",
     "OfflineSmolVLAConfig",
     "SmolVLAAdapter",

@@ -43,6 +43,8 @@ from vlashield.policies.smolvla.imports import require_lerobot
 __all__ = ["LEROBOT_CAMERA_NAMES", "SmolVLAAdapter", "feature_of_camera", "smolvla_sites"]
 
 IMAGE_PREFIX = "observation.images."
+# the SmolVLA shipped with vla-shield (``load_policy("smolvla-libero")``; how it was trained: docs/lerobot.md)
+PRETRAINED_LIBERO = Path(__file__).parent / "pretrained_libero"
 DECLARED = "vlashield.json"  # beside LeRobot's files: what its config has no field for (the action space)
 # LeRobot's LIBERO features name the cameras ``image`` (agentview) and ``image2`` (the wrist camera)
 LEROBOT_CAMERA_NAMES = {"image": "agentview", "image2": "robot0_eye_in_hand"}
