@@ -43,8 +43,11 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/vla-shield demo
 
+# two workers, one per core (each test file on one of them, so a module's fixtures are built once)
+XDIST ?= -n 2 --dist loadfile
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q $(XDIST) $(PYTEST_ARGS)
 
 # the suite without the tests marked slow (end-to-end runs, kill-and-resume): under 3 minutes
 test-fast: $(STAMP)
