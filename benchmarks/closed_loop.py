@@ -24,7 +24,7 @@ from pathlib import Path
 from vlashield import seeds
 from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
 from vlashield.evaluation.tuning import tune_shield
-from vlashield.io import write_json
+from vlashield.io import code_version, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.shield import build_shield, load_shield, save_shield
@@ -108,6 +108,7 @@ def main() -> None:
         "--no-always-on", action="store_true", help="skip the always-on arm (its target is then not measured)"
     )
     args = parser.parse_args()
+    code = code_version()  # the code this run loaded, before anything can change under it
     out, started = Path(args.out), time.time()
     policy = load_policy(args.policy)
 
@@ -169,6 +170,7 @@ def main() -> None:
         "seconds_this_call": round(time.time() - started),  # a resumed call counts only its own work
     }
     print(json.dumps(result["targets"], indent=2))
+    result["code"] = code
     write_json(args.result, result)
 
 

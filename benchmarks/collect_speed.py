@@ -17,7 +17,7 @@ import tempfile
 from collections import defaultdict
 
 from vlashield import seeds
-from vlashield.io import write_json
+from vlashield.io import code_version, write_json
 from vlashield.rollout.collect import CollectConfig, collect
 from vlashield.rollout.dataset import RolloutDataset
 
@@ -46,6 +46,7 @@ def main() -> None:
     parser.add_argument("--policy", default="pretrained")
     parser.add_argument("--out", default="benchmarks/results/collect_speed.json")
     args = parser.parse_args()
+    code = code_version()  # the code this run loaded, before anything can change under it
     tasks = ("pick-place", "push", "drawer-open", "door-open", "button-press")
     variants = {
         "nominal": 1,
@@ -81,6 +82,7 @@ def main() -> None:
         per_worker_one >= 40.0 and result["scaling_2_vs_1"] >= 1.7 and stored <= 1.1 * raw
     )
     print(json.dumps(result, indent=2))
+    result["code"] = code
     write_json(args.out, result)
 
 

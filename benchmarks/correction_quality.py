@@ -27,7 +27,7 @@ import torch
 
 from vlashield.correction.phase2 import run_fit_subspace, run_potent, run_train_flow
 from vlashield.correction.training import FlowConfig
-from vlashield.io import write_json
+from vlashield.io import code_version, write_json
 from vlashield.rollout.dataset import RolloutDataset
 
 
@@ -40,6 +40,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3, help="flow training seeds")
     parser.add_argument("--out", default="benchmarks/results/correction_quality.json")
     args = parser.parse_args()
+    code = code_version()  # the code this run loaded, before anything can change under it
     torch.set_num_threads(1)
     from vlashield.policies.factory import load_policy
 
@@ -80,6 +81,7 @@ def main() -> None:
             "rescue": "not measured here: vla-shield rescue-test on a larger collection (docstring)",
         },
     }
+    result["code"] = code
     write_json(args.out, result)
     print(json.dumps(result["targets"], indent=2))
     print(f"wrote {args.out}")

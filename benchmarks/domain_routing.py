@@ -16,7 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from vlashield.io import write_json
+from vlashield.io import code_version, write_json
 from vlashield.risk.data import load_split
 from vlashield.rollout.dataset import RolloutDataset
 from vlashield.shield.routing import (
@@ -36,6 +36,7 @@ def main() -> None:
     parser.add_argument("--data", required=True)
     parser.add_argument("--result", default="benchmarks/results/domain_routing.json")
     args = parser.parse_args()
+    code = code_version()  # the code this run loaded, before anything can change under it
     dataset = RolloutDataset(args.data)
     splits = {name: load_split(dataset, name) for name in ("train", "val", "test")}
     result = {"data": dataset.provenance() | {"sites": list(dataset.sites)}, "step_sets": {}}
@@ -56,6 +57,7 @@ def main() -> None:
             entry[name] = routing_quality(router, *test)
         result["step_sets"][which] = entry
     print(json.dumps(result["step_sets"], indent=1))
+    result["code"] = code
     write_json(Path(args.result), result)
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from vlashield.envs import EnvConfig, MetaWorldTaskEnv
-from vlashield.io import write_json
+from vlashield.io import code_version, write_json
 from vlashield.policies.tinyvla import PRETRAINED_DIR, TinyVLAPolicy
 
 
@@ -29,6 +29,7 @@ def main() -> None:
     parser.add_argument("--chunks", type=int, default=40, help="timed chunks per mode")
     parser.add_argument("--out", default="benchmarks/results/policy_speed.json")
     args = parser.parse_args()
+    code = code_version()  # the code this run loaded, before anything can change under it
     torch.set_num_threads(1)
 
     policy = TinyVLAPolicy.from_pretrained(args.policy)
@@ -64,6 +65,7 @@ def main() -> None:
         "meets_target": step_ms["capture"] <= 15.0,
     }
     print(json.dumps(result, indent=2))
+    result["code"] = code
     write_json(args.out, result)
 
 

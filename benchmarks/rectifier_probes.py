@@ -33,7 +33,7 @@ import torch
 from vlashield import seeds
 from vlashield.envs.perturbations import STRENGTH_GRIDS
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.io import write_json
+from vlashield.io import code_version, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.deblur import Blur, wiener_deconvolve
 from vlashield.rectification.view import ViewConfig, fit_view
@@ -66,6 +66,7 @@ def main() -> None:
     parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     parser.add_argument("--out", default="benchmarks/results/rectifier_probes.json")
     args = parser.parse_args()
+    code = code_version()  # the code this run loaded, before anything can change under it
     started, tasks = time.time(), tuple(args.tasks.split(","))
     torch.set_num_threads(1)  # one thread, like every worker (the timings are per core)
     cv2.setNumThreads(1)
@@ -145,6 +146,7 @@ def main() -> None:
         "rows": rows,
         "wall_s": time.time() - started,
     }
+    result["code"] = code
     write_json(args.out, result)
     for name, row in rows.items():
         kinds = ", ".join(

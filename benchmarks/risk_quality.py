@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from vlashield.config import config_from_dict, config_to_dict
-from vlashield.io import write_json
+from vlashield.io import code_version, write_json
 from vlashield.risk.baselines import BASELINES
 from vlashield.risk.phase1 import ABLATION_RUNS, HEAD_VARIANTS, with_variant
 from vlashield.risk.summary import table3_markdown
@@ -162,6 +162,7 @@ def main() -> None:
         "--variant", choices=sorted(HEAD_VARIANTS), help="skip stage 1: use this head variant"
     )
     args = parser.parse_args()
+    code = code_version()  # the code this run loaded, before anything can change under it
     args.no_ablation = args.no_ablation or args.variant is not None
     dataset = RolloutDataset(args.data)
     if dataset.splits() is None:
@@ -253,6 +254,7 @@ def main() -> None:
         "targets": judge(rows),
         "table3": table3,
     }
+    result["code"] = code
     write_json(args.out, result)
     if table3:
         print(table3_markdown(table3))

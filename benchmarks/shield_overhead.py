@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlashield.io import write_json
+from vlashield.io import code_version, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.rectification.view import ViewConfig, ViewRectifier, fit_view
 from vlashield.rollout.episode import EpisodeEnvs
@@ -47,6 +47,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="timed control steps per mode")
     parser.add_argument("--out", default="benchmarks/results/shield_overhead.json")
     args = parser.parse_args()
+    code = code_version()  # the code this run loaded, before anything can change under it
     torch.set_num_threads(1)
 
     policy = load_policy(args.policy)
@@ -95,6 +96,7 @@ def main() -> None:
     result["view_calibration_ms"] = first_step_ms(viewer, obs)
     result["view_watching_calibration_ms"] = first_step_ms(actors["view_watching"], nominal)
     print(json.dumps(result, indent=2))
+    result["code"] = code
     write_json(args.out, result)
 
 

@@ -27,7 +27,7 @@ import torch
 from shield_overhead import time_modes
 from vlashield.correction.phase2 import run_fit_subspace, run_train_flow
 from vlashield.correction.training import FlowConfig
-from vlashield.io import write_json
+from vlashield.io import code_version, write_json
 from vlashield.policies.smolvla import BASE, TINY, offline_smolvla
 from vlashield.risk.phase1 import run_probe, run_train
 from vlashield.risk.training import RiskTrainConfig
@@ -65,6 +65,7 @@ def main() -> None:
     parser.add_argument("--samples", default="2,4", help="N of the resample modes")
     parser.add_argument("--out", default="benchmarks/results/smolvla_overhead.json")
     args = parser.parse_args()
+    code = code_version()  # the code this run loaded, before anything can change under it
     torch.set_num_threads(1)
     cfg = BASE if args.size == "base" else TINY
     with tempfile.TemporaryDirectory() as tmp:
@@ -106,6 +107,7 @@ def main() -> None:
         **result,
     }
     print(json.dumps(result, indent=2))
+    result["code"] = code
     write_json(args.out, result)
 
 

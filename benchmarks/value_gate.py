@@ -41,7 +41,7 @@ from vlashield import seeds
 from vlashield.envs.perturbations import FAMILIES
 from vlashield.evaluation.branches import branch_manifest, branch_sets, read_branches
 from vlashield.evaluation.closed_loop import ClosedLoopConfig, evaluate_shield
-from vlashield.io import read_jsonl, write_json
+from vlashield.io import code_version, read_jsonl, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.shield import ValueGateConfig, load_shield
 from vlashield.shield.artifact import fit_value_shield
@@ -158,6 +158,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--result", default="benchmarks/results/value_gate.json")
     args = parser.parse_args()
+    code = code_version()  # the code this run loaded, before anything can change under it
     started, out, roots = time.time(), Path(args.out), [Path(b) for b in args.branches]
     policy = load_policy(args.policy)
     base = load_shield(args.shield, policy)
@@ -181,6 +182,7 @@ def main() -> None:
     plot(test, Path(args.result).with_suffix(".png"))
     print(json.dumps(result["offline_test"]["all"], indent=1), flush=True)
     if args.episodes == 0:  # offline only
+        result["code"] = code
         write_json(args.result, result)
         return
 
@@ -230,6 +232,7 @@ def main() -> None:
         "seconds_this_call": round(time.time() - started),
     }
     print(json.dumps(result["targets"], indent=1))
+    result["code"] = code
     write_json(args.result, result)
 
 

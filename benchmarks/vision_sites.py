@@ -34,7 +34,7 @@ from vlashield.correction.phase2 import layer_quotas, run_fit_subspace, run_trai
 from vlashield.correction.rescue import RescueConfig, run_rescue
 from vlashield.correction.training import FlowConfig
 from vlashield.envs.perturbations import FAMILIES
-from vlashield.io import read_metrics, write_json
+from vlashield.io import code_version, read_metrics, write_json
 from vlashield.policies.factory import load_policy
 from vlashield.risk.data import load_split
 from vlashield.rollout.dataset import RolloutDataset
@@ -63,6 +63,7 @@ def main() -> None:
     parser.add_argument("--vision-site", default="vision.out")
     parser.add_argument("--result", default="benchmarks/results/vision_sites.json")
     args = parser.parse_args()
+    code = code_version()  # the code this run loaded, before anything can change under it
     started, out = time.time(), Path(args.out)
     dataset, policy = RolloutDataset(args.data), load_policy(args.policy)
     train = load_split(dataset, "train")
@@ -104,6 +105,7 @@ def main() -> None:
             indent=1,
         )
     )
+    result["code"] = code
     write_json(args.result, result)
 
 
