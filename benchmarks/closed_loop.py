@@ -1,4 +1,4 @@
-"""Closed-loop targets of issue 13: the tuned shield, the paper-faithful one, the handover ceiling and the
+"""Closed-loop targets of the shield: the tuned shield, the paper-faithful one, the handover ceiling and the
 always-on version of the chosen remedy, each paired against the base policy on held-out seeds.
 
     python benchmarks/closed_loop.py --data DATA --run RUN --out DIR [--tune-episodes 3] [--episodes 20]

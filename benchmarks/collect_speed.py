@@ -4,7 +4,7 @@
 
 Throughput counts control steps with six-site capture, labelling and writing (images off), timed by the
 workers themselves (Ray start-up excluded): per worker = its steps / its busy seconds; pool throughput =
-all steps / (last finish - first start). Targets (issue 4): >= 40 steps/s per worker; 2 workers >= 1.7x
+all steps / (last finish - first start). Targets: >= 40 steps/s per worker; 2 workers >= 1.7x
 one. Size: stored activation bytes per step per site against the raw float16 size (compression ratio).
 """
 

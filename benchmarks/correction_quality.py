@@ -7,7 +7,7 @@ QUICK_DIR is a split ``quick`` collection and PHASE1_RUN a Phase 1 run folder on
 leaves both: ``runs/demo/dataset`` and ``runs/demo/phase1``). The run folder is copied, so the demo's
 own artifacts stay as they were. For each flow seed: ``fit-subspace`` then ``train-flow`` (all three
 roles), timed together in this process (one torch thread); then one ``potent`` split (one held-out
-episode per task). Targets (issue 12): fitting subspace + conceptors + flow within 5 minutes; the
+episode per task). Targets: fitting subspace + conceptors + flow within 5 minutes; the
 conceptor residual's norm at least 10x both controls' (reported as the ratio per seed, per-sample and
 noise-free). The oracle-trigger rescue test is not run here: the quick preset's test split holds one or
 two failed action- or joint-noise episodes, too few for a rate; run ``vla-shield rescue-test`` on a larger

@@ -1,4 +1,4 @@
-"""Issue 16 item 3: can the failure domain (action-expert vs vision-upstream) be read from the sites, and
+"""Can the failure domain (action-expert vs vision-upstream) be read from the sites, and
 from which? A :class:`~vlashield.shield.routing.DomainRouter` fit on the training split, C chosen on val,
 judged once on test, reading the expert sites, the vision sites, or both.
 

@@ -2,7 +2,8 @@
 
     python benchmarks/libero_policy.py curve --run RUN [--episodes 10] [--tasks T1,T2,...] [--result FILE]
     python benchmarks/libero_policy.py steps --folder RUN/step_NNNNNN [--values 2,4,8,16] [--episodes 10]
-    python benchmarks/libero_policy.py final --policy smolvla:RUN/step_NNNNNN [--episodes 50]
+    python benchmarks/libero_policy.py final --folder RUN/step_NNNNNN --action-steps K [--episodes 50]
+    python benchmarks/libero_policy.py ship --folder RUN/step_NNNNNN --action-steps K
 
 ``curve``: every policy a training run kept (``RUN/step_NNNNNN`` from ``policy train --keep-every``, then
 ``RUN/final`` once the run has finished; a run still training is measured on what it kept so far) on
@@ -16,6 +17,10 @@ chunk stays the trained one's) on the same validation episodes, each as a policy
 (``RUN/action_steps/<checkpoint>-k<k>``: the checkpoint's files linked, its ``config.json`` with ``k``).
 Resumable. ``benchmarks/results/libero_policy_action_steps.json``.
 
+``ship``: the chosen checkpoint, re-planning every ``K`` actions, copied into the package as
+``load_policy("smolvla-libero")`` (``vlashield/policies/smolvla/pretrained_libero``): its VLM files named
+relative to the folder, no machine path, and ``vlashield.json`` saying what it is and where it was chosen.
+
 ``final``: the chosen policy on ``seeds.POLICY_EVAL`` (evaluation layouts 40-49), nominal, ``--episodes``
 per task. Targets (docs/lerobot.md): pooled >= 0.80 and every task >= 0.60, with intervals.
 ``benchmarks/results/libero_policy_final.json``.
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 
 from vlashield import seeds
@@ -109,10 +115,35 @@ def action_steps(args: argparse.Namespace, code: dict) -> None:
                                   "rows": rows, "code": code})  # fmt: skip
 
 
+def ship(args: argparse.Namespace, code: dict) -> None:
+    from vlashield.policies.smolvla import PRETRAINED_LIBERO
+
+    folder = Path(args.folder).resolve()
+    if PRETRAINED_LIBERO.exists():
+        shutil.rmtree(PRETRAINED_LIBERO)
+    shutil.copytree(replanning_every(folder, args.action_steps), PRETRAINED_LIBERO)  # links followed
+    config = json.loads((PRETRAINED_LIBERO / "config.json").read_text())
+    write_json(PRETRAINED_LIBERO / "config.json", config | {"vlm_model_name": "vlm"})  # relative: its own
+    processor = json.loads((PRETRAINED_LIBERO / "policy_preprocessor.json").read_text())
+    for step in processor["steps"]:
+        if "tokenizer_name" in step["config"]:
+            step["config"]["tokenizer_name"] = "vlm"
+    write_json(PRETRAINED_LIBERO / "policy_preprocessor.json", processor)
+    declared = json.loads((folder / "vlashield.json").read_text())
+    write_json(PRETRAINED_LIBERO / "vlashield.json", declared | {
+        "policy": f"smolvla:{folder.parent.name}/{folder.name} with n_action_steps={args.action_steps}",
+        "chosen_on": [str(CURVE), str(ACTION_STEPS)], "code": code})  # fmt: skip
+    print(f"shipped to {PRETRAINED_LIBERO}")
+
+
 def final(args: argparse.Namespace, code: dict) -> None:
-    result = nominal_success(args.policy, args.tasks, args.episodes, seeds.POLICY_EVAL.first, args.workers)
+    folder = Path(args.folder).resolve()
+    policy = f"smolvla:{replanning_every(folder, args.action_steps)}"
+    result = nominal_success(policy, args.tasks, args.episodes, seeds.POLICY_EVAL.first, args.workers)
     rates = [r["success_rate"] for r in result["per_task"].values()]
-    result |= {"seed": seeds.POLICY_EVAL.first, "episodes_per_task": args.episodes, "code": code,
+    result |= {"policy": f"smolvla:RUN/{folder.name}", "run": folder.parent.name,  # no machine path
+               "n_action_steps": args.action_steps,
+               "seed": seeds.POLICY_EVAL.first, "episodes_per_task": args.episodes, "code": code,
                "target": {"pooled": 0.8, "per_task": 0.6},
                "met": result["pooled"]["success_rate"] >= 0.8 and min(rates) >= 0.6}  # fmt: skip
     write_json(FINAL, result)
@@ -134,10 +165,12 @@ def main() -> None:
     sub.choices["steps"].add_argument("--folder", required=True, help="a kept policy folder RUN/step_N")
     sub.choices["steps"].add_argument("--values", type=lambda s: [int(k) for k in s.split(",")],
                                       default=[2, 4, 8, 16], help="n_action_steps to try")  # fmt: skip
-    sub.choices["final"].add_argument("--policy", required=True, help="the chosen smolvla:PATH")
+    for chosen in (sub.choices["final"], sub.add_parser("ship")):
+        chosen.add_argument("--folder", required=True, help="the chosen kept policy folder RUN/step_N")
+        chosen.add_argument("--action-steps", type=int, required=True, help="the chosen n_action_steps")
     args = parser.parse_args()
     code = code_version()  # the code this run loaded, before anything can change under it
-    {"curve": curve, "steps": action_steps, "final": final}[args.what](args, code)
+    {"curve": curve, "steps": action_steps, "final": final, "ship": ship}[args.what](args, code)
 
 
 if __name__ == "__main__":

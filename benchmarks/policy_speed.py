@@ -3,7 +3,7 @@
     python benchmarks/policy_speed.py [--policy DIR] [--chunks 40] [--out FILE.json]
 
 Per-step time = chunk time / n_action_steps (the action queue computes one chunk every n_action_steps
-steps), rendering excluded. Target (issue 3): <= 15 ms per step including capture of six expert sites;
+steps), rendering excluded. Target: <= 15 ms per step including capture of six expert sites;
 the capture overhead is reported as a ratio to the bare step, measured in the same run, interleaved.
 """
 

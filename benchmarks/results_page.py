@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from vlashield.correction.rescues import arm_mcnemar
+from vlashield.envs.perturbations import FAMILIES as PERTURBATION_FAMILIES
 from vlashield.stats import PairedOutcomes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,7 +69,7 @@ BLOCKS = (
         lambda d: {r["perturbation"]: r for r in d["rows_without_onset"] if r["task"] == "all"},
     ),
 )
-FAMILIES = ("nominal", "action_noise", "joint_noise", "image_blur", "camera_shift")
+FAMILIES = tuple(PERTURBATION_FAMILIES)  # nominal and the paper's four, in Table 1's order
 REMEDY = {
     "image_blur": "view rectifier: deblurring",
     "camera_shift": "view rectifier: the wrist camera turned back",
@@ -562,6 +563,45 @@ def view_probe_table(name: str) -> str:
     return "\n".join([*lines, "", note])
 
 
+def _success(entry: dict) -> str:
+    low, high = entry["ci95"]
+    return f"{entry['success_rate']:.2f} [{low:.2f}, {high:.2f}]"
+
+
+def libero_policy_table() -> str:
+    """The LIBERO SmolVLA (benchmarks/libero_policy.py): the curve over its kept checkpoints and its
+    re-planning settings on validation layouts, then the chosen one on held-out evaluation layouts."""
+    curve = json.loads((RESULTS / "libero_policy_curve.json").read_text())
+    tasks = curve["tasks"]
+    lines = [
+        "| layouts | policy | n_action_steps | pooled [95%] | " + " | ".join(tasks) + " | episodes / task |",
+        "|---|---|---:|---|" + "---:|" * len(tasks) + "---:|",
+    ]
+
+    def row(layouts: str, policy: str, k: str, r: dict, n: int) -> str:
+        per = " | ".join(f"{r['per_task'][t]['success_rate']:.2f}" for t in tasks)
+        return f"| {layouts} | {policy} | {k} | {_success(r['pooled'])} | {per} | {n} |"
+
+    for name, r in curve["rows"].items():
+        lines.append(row("validation 30-39", f"{curve['run']}/{name}", "8", r, curve["episodes_per_task"]))
+    steps_file = RESULTS / "libero_policy_action_steps.json"
+    sources = ["libero_policy_curve.json"]
+    if steps_file.exists():
+        steps = json.loads(steps_file.read_text())
+        sources.append(steps_file.name)
+        for k, r in sorted(steps["rows"].items(), key=lambda kv: int(kv[0])):
+            lines.append(row("validation 30-39", steps["policy"], k, r, steps["episodes_per_task"]))
+    final_file = RESULTS / "libero_policy_final.json"
+    if final_file.exists():
+        final = json.loads(final_file.read_text())
+        sources.append(final_file.name)
+        policy = f"{final['run']}/{final['policy'].split('/')[-1]}"
+        lines.append(row("**evaluation 40-49**", policy, str(final["n_action_steps"]), final,
+                         final["episodes_per_task"]))  # fmt: skip
+    files = ", ".join(f"`benchmarks/results/{f}`" for f in sources)
+    return "\n".join([*lines, "", f"Rendered by `python benchmarks/results_page.py` from {files}."])
+
+
 TABLES = {
     "closed_loop": closed_loop_table,
     "policy_eval": policy_eval_table,
@@ -577,6 +617,7 @@ TABLES = {
     "risk_runs": risk_runs_table,
     "closed_loop_arms": closed_loop_arms_table,
     "env_check": env_check_table,
+    "libero_policy": libero_policy_table,
 }
 REQUIRED = {"README.md": ("closed_loop", "risk_head")}
 MARKER = re.compile(r"(<!-- results:(\w+)(?: ([\w.]+))? -->\n).*?(\n<!-- /results:\2 -->)", re.S)

@@ -16,7 +16,7 @@ reported apart as ``view_calibration_ms``, the median over five more episodes' f
 camera_shift's image: sharp, so only the check's cost), ``view_watching`` (the rectifier on a nominal
 image: it finds nothing and passes the images through), ``view_light`` and ``view_noise`` (brightness's
 and gaussian_noise's first images: the light undone, the noise taken out, for every chunk).
-Targets (issue 13): inactive <= 1.05 x bare, residual <= 1.20 x bare; (issue 32) view_watching <= 1.05 x
+Targets: inactive <= 1.05 x bare, residual <= 1.20 x bare; view_watching <= 1.05 x
 inactive; resample and the acting view modes reported.
 """
 

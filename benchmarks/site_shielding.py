@@ -1,4 +1,4 @@
-"""Issue 16 items 3-4 closed loop: shielding at the action expert, at the vision encoder, or at the site a
+"""Closed loop: shielding at the action expert, at the vision encoder, or at the site a
 failure-domain router names, on the same pairs of held-out seeds.
 
     python benchmarks/site_shielding.py --data DATA --work WORK --out OUT [--episodes 4]
@@ -21,7 +21,7 @@ Each is evaluated paired against the base policy (``evaluate_shield``, base arms
 exact McNemar p, per-step FPR, calls and ms per step, and the routed shield's entries per domain.
 ``benchmarks/results/site_shielding.json``.
 
-Targets (issue 16): on the vision-upstream families (image_blur, camera_shift) Delta SR >= +0.05 with
+Targets: on the vision-upstream families (image_blur, camera_shift) Delta SR >= +0.05 with
 vision-site shielding, or a measured account of why the value there is zero (benchmarks/vision_sites.py:
 the rescue test and conceptor mass at vision sites); over all perturbed families mean Delta SR >= +0.10 at
 per-step FPR <= 0.05.

@@ -9,7 +9,7 @@ epoch each) run on a synthetic dataset with the policy's fingerprint and capture
 what trained ones cost. One fixed observation (random images at the checkpoint's size), one torch thread
 on the CPU; modes and timing as in shield_overhead.py (``time_modes``): ``bare``, ``inactive`` (capture +
 streaming risk, the gate never enters), ``residual`` (always on), ``resample_N`` (N candidates sharing
-one prefix pass). Targets (issue 15): inactive <= 1.05 x bare, residual <= 1.10 x bare. Needs
+one prefix pass). Targets: inactive <= 1.05 x bare, residual <= 1.10 x bare. Needs
 ``vla-shield[lerobot]``.
 """
 

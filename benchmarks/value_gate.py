@@ -1,4 +1,4 @@
-"""Issue 16's learned gate: fit on counterfactual branches, judged offline on held-out branches and closed
+"""The learned value gate: fit on counterfactual branches, judged offline on held-out branches and closed
 loop on held-out seeds against the hysteresis gate on the same pairs.
 
     python benchmarks/value_gate.py --branches DIR [DIR ...] --shield BASE --out OUT [--episodes 20]
@@ -21,7 +21,7 @@ pool and for each DIR alone.
    each ``--compare`` arm's pairs (e.g. the hysteresis gate chosen by tune-shield) on the same pairs.
 4. ``benchmarks/results/value_gate.json`` and ``value_gate.png`` (realised value per actuator by risk).
 
-Targets (issue 16): mean Delta SR > 0 on every family where the test branches show a positive value of an
+Targets: mean Delta SR > 0 on every family where the test branches show a positive value of an
 actuator the gate may engage (the handover is a ceiling, not one of them),
 per-step FPR <= 0.05, nominal SR within 0.02 of base, and above the best hysteresis gate's mean Delta SR
 on the same pairs; over all perturbed families mean Delta SR >= +0.10 at FPR <= 0.05.

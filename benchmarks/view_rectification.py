@@ -22,7 +22,7 @@ re-measured by benchmarks/view_probes.py), none of the seeds below.
    the pairs behind it (task, family, seed, both arms' outcomes and lengths, what the rectifier kept) in
    ``view_rectification_pairs.jsonl`` beside it.
 
-Targets (issue 16): vision-upstream Delta SR >= +0.05; over all perturbed families mean Delta SR >= +0.10
+Targets: vision-upstream Delta SR >= +0.05; over all perturbed families mean Delta SR >= +0.10
 at per-step FPR <= 0.05.
 """
 

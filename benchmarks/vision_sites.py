@@ -1,4 +1,4 @@
-"""Issue 16 item 4: shielding at the vision encoder. Does the conceptor mass pattern invert at vision sites
+"""Shielding at the vision encoder. Does the conceptor mass pattern invert at vision sites
 (the paper's §6 hypothesis), and does a correction injected at ``vision.out`` rescue image-blur and
 viewpoint failures that an expert-site correction cannot?
 

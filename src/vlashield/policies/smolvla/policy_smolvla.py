@@ -214,8 +214,9 @@ class SmolVLAAdapter(HookedPolicy):
         if config.type != "smolvla":
             raise ValueError(f"{path} holds a {config.type!r} policy, not SmolVLA")
         overrides: dict[str, dict[str, Any]] = {}
-        own_vlm = local / "vlm"  # an offline-built checkpoint carries its VLM files: follow them when moved
-        if own_vlm.is_dir() and not Path(config.vlm_model_name).exists():
+        # an offline-built checkpoint carries its VLM files: follow them when moved, or named relatively
+        own_vlm, named = local / "vlm", Path(config.vlm_model_name)
+        if own_vlm.is_dir() and (not named.is_absolute() or not named.exists()):
             config.vlm_model_name = str(own_vlm.resolve())
             overrides["tokenizer_processor"] = {"tokenizer_name": config.vlm_model_name}
         config.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
