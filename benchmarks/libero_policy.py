@@ -14,7 +14,8 @@ results file is kept. ``benchmarks/results/libero_policy_curve.json`` (``--resul
 
 ``steps``: one kept policy re-planning every k actions (``n_action_steps``, each of ``--values``; the
 chunk stays the trained one's) on the same validation episodes, each as a policy folder of its own
-(``RUN/action_steps/<checkpoint>-k<k>``: the checkpoint's files linked, its ``config.json`` with ``k``).
+(``RUN/action_steps/<checkpoint>-k<k>``: the checkpoint's files linked, its ``config.json`` with ``k``),
+and the chosen k: the highest pooled success, on a tie the larger k (fewer chunk computations).
 Resumable. ``benchmarks/results/libero_policy_action_steps.json``.
 
 ``ship``: the chosen checkpoint, re-planning every ``K`` actions, copied into the package as
@@ -110,9 +111,11 @@ def action_steps(args: argparse.Namespace, code: dict) -> None:
                               seeds.POLICY_TUNE.first, args.workers)  # fmt: skip
         rows[str(k)] = row | {"policy": f"smolvla:{name} with n_action_steps={k}", "code": code}
         print(f"n_action_steps {k}: pooled {row['pooled']['success_rate']:.2f}", flush=True)
+        # the highest pooled success; on a tie the larger k (fewer chunk computations)
+        chosen = max(rows, key=lambda k: (rows[k]["pooled"]["success_rate"], int(k)))
         write_json(ACTION_STEPS, {"policy": f"{folder.parent.name}/{folder.name}", "tasks": list(args.tasks),
                                   "episodes_per_task": args.episodes, "seed": seeds.POLICY_TUNE.first,
-                                  "rows": rows, "code": code})  # fmt: skip
+                                  "rows": rows, "chosen": int(chosen), "code": code})  # fmt: skip
 
 
 def ship(args: argparse.Namespace, code: dict) -> None:
