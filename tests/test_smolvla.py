@@ -299,6 +299,7 @@ def test_an_offline_built_checkpoint_loads_after_it_moved(tmp_path):
     assert after.lerobot_config.vlm_model_name == str((tmp_path / "moved" / "vlm").resolve())
 
 
+@lerobot
 def test_a_checkpoint_declares_its_action_space_and_one_without_is_generic(tmp_path):
     """The folder's ``vlashield.json`` names the space (written by save_pretrained); a checkpoint without
     it (a hub one) is generic rather than guessed from its action size; a declared space of another
