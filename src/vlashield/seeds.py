@@ -184,8 +184,7 @@ def misplaced_samples(
     found = [f"{a} overlaps {b}" for a, b in overlapping(samples)]
     for sample in samples.values():
         parent = block_of(sample.first, blocks)
-        inside = parent is not None and all(r[-1] in parent for r in sample.ranges())
-        if not inside or parent.role != sample.role:
+        if parent is None or parent.role != sample.role or any(r[-1] not in parent for r in sample.ranges()):
             found.append(f"{sample.name} lies outside every {sample.role} block")
     return found
 

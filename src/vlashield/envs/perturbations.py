@@ -285,14 +285,14 @@ VARIANTS |= ACTION_DOMAIN_VARIANTS
 
 # The candidate strengths the benchmark's rule chooses from, per suite (benchmarks/perturbation_strengths.py;
 # the rectifier's probes measure at the same severities)
-_TABLE1_GRID = {
+_TABLE1_GRID: dict[str, tuple[float, ...]] = {
     "action_noise/continuous": (0.2, 0.3, 0.4, 0.6),
     "joint_noise/continuous": (0.002, 0.003, 0.005, 0.01),
     "joint_noise/intermittent": (0.03, 0.05, 0.1),
     "image_blur/continuous": (2.0, 4.0, 8.0, 12.0, 16.0),
     "camera_shift/continuous": (5.0, 10.0, 15.0, 20.0),
 }
-_CORRUPTION_GRID = {
+_CORRUPTION_GRID: dict[str, tuple[float, ...]] = {
     "defocus_blur/continuous": (8.0, 16.0, 24.0),  # disk radius px (a disk of radius r has std r / 2)
     "motion_blur/continuous": (16.0, 32.0, 48.0),  # streak length px (std L / sqrt(12))
     "gaussian_noise/continuous": (20.0, 40.0, 80.0),
@@ -307,7 +307,7 @@ _CORRUPTION_GRID = {
     "camera_knock/step40": (5.0, 10.0, 20.0),
     **{name: () for name, spec in CORRUPTION_VARIANTS.items() if spec.parts},
 }
-_ACTION_DOMAIN_GRID = {
+_ACTION_DOMAIN_GRID: dict[str, tuple[float, ...]] = {
     "state_bias/continuous": (0.02, 0.05, 0.1),  # offset norm (m)
     "state_noise/continuous": (0.01, 0.02, 0.05),  # std (m)
     "grasp_slip/continuous": (5.0, 10.0, 20.0),  # steps forced open

@@ -413,7 +413,7 @@ def evaluate_shield(
     cache = ResumableRows(base_cache, ("task", "family", "seed")) if base_cache is not None else None
     made = _base_provenance(cfg, shield.policy)
     cached = {
-        cache.key_of(b): b["base"]
+        pairs.key_of(b): b["base"]  # the cache's rows have the pairs' key fields
         for b in (cache.rows if cache is not None else [])
         if b.get("made") == made(b["task"], b["family"])
     }
