@@ -337,11 +337,13 @@ def test_the_view_rectifier_turns_libero_s_wrist_camera_back_and_finds_its_blur(
     its sigma, a nominal first image is left alone."""
     from types import SimpleNamespace
 
+    from vlashield.envs.actions import LIBERO_ACTIONS
     from vlashield.rectification.view import ViewConfig, fit_view
     from vlashield.rollout.episode import EpisodeEnvs
 
     cameras, wrist, task = ("agentview", "robot0_eye_in_hand"), "robot0_eye_in_hand", "libero_goal/1"
-    policy = SimpleNamespace(observation=SimpleNamespace(cameras=cameras, image_size=128))
+    observation = SimpleNamespace(cameras=cameras, image_size=128)
+    policy = SimpleNamespace(observation=observation, action_space=LIBERO_ACTIONS, name="stand-in")
     view = fit_view(policy, [task], ViewConfig(fit_episodes=6))
     assert view.config.cameras == (wrist,)  # by default: the cameras that ride a body
     envs = EpisodeEnvs(policy)
