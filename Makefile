@@ -49,9 +49,9 @@ XDIST ?= -n 2 --dist loadfile
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(XDIST) $(PYTEST_ARGS)
 
-# the suite without the tests marked slow (end-to-end runs, kill-and-resume): under 3 minutes
+# the suite without the tests marked slow (end-to-end runs, kill-and-resume): about 1.5 minutes
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow and not integration and not lerobot and not libero"
+	$(BIN)/python -m pytest -q $(XDIST) -m "not slow and not integration and not lerobot and not libero"
 
 # the wheel in a fresh venv runs the smoke demo outside the checkout; a headless browser opens the report;
 # SmolVLA (a tiny one built offline) through LeRobot, and LIBERO

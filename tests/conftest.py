@@ -9,6 +9,14 @@ from vlashield.policies.tinyvla import TinyVLA, TinyVLAPolicy
 from .helpers import tiny_vla_config
 
 
+def pytest_configure(config):
+    """One torch thread, as every worker process of vla-shield runs: a batched and a single chunk then
+    agree bit for bit whichever test a process ran first (xdist gives each worker its own order)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
 @pytest.fixture(scope="session")
 def tiny_policy_dir(tmp_path_factory):
     """A randomly initialised tiny TinyVLA saved as a policy folder; returns its path as a string."""
