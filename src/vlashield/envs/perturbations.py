@@ -40,6 +40,7 @@ from vlashield.envs.perturbation_base import (
     Perturbation,
     Schedule,
 )
+from vlashield.io import json_ready
 
 if TYPE_CHECKING:
     from vlashield.envs.metaworld_env import EnvSnapshot, MetaWorldTaskEnv
@@ -396,11 +397,12 @@ class PerturbedEnv:
         """What every perturbation draw of this episode is a function of (module doc): the seed, and per
         perturbation its family and fields (the name keys its random stream; strength, schedule). Two
         runs with equal realisations see the same perturbation at every step, whatever they do; the
-        pairing check compares them over the whole episode, not only up to where the actions part."""
-        return {
+        pairing check compares them over the whole episode, not only up to where the actions part. As
+        JSON values (tuples as lists), so a stored one compares equal to a fresh one."""
+        return json_ready({
             "seed": self.seed,
             "perturbations": [{"family": p.family, **dataclasses.asdict(p)} for p in self.perturbations],
-        }
+        })  # fmt: skip
 
     def snapshot(self) -> PerturbedSnapshot:
         """The simulator's state and the episode seed: with the seed-keyed draws, all a branch needs."""

@@ -56,7 +56,7 @@ from vlashield import seeds
 from vlashield.config import config_to_dict
 from vlashield.envs.perturbations import FAMILIES, VARIANTS, make_variant
 from vlashield.envs.tasks import DEFAULT_TASKS
-from vlashield.io import ResumableRows, atomic_write_text, json_ready, write_json
+from vlashield.io import ResumableRows, atomic_write_text, write_json
 from vlashield.policies.base import SitePolicy
 from vlashield.rollout.episode import digest, same_observation
 from vlashield.rollout.labels import LabelConfig
@@ -194,7 +194,7 @@ class PairWorker:
             "y": "".join(str(int(v)) for v in labels["y"]),
             "actions": _digest(traj.actions),
             "observations": traj.observations,
-            "realisation": json_ready(env.realisation()),
+            "realisation": env.realisation(),
             "policy_calls": int(sum(calls)),
         }
 
@@ -215,8 +215,7 @@ class PairWorker:
         digests = _digest(traj.actions)
         first_acted = int(np.argmax(acted)) if acted.any() else len(trace)
         assert traj.observations is not None  # kept: keep_digests
-        realisation = json_ready(env.realisation())
-        diverged, error = pairing_error(base, traj.observations, digests, first_acted, realisation)
+        diverged, error = pairing_error(base, traj.observations, digests, first_acted, env.realisation())
         if error is not None:
             raise RuntimeError(f"{task} {family} seed {seed}: the pair is not matched: {error}")
         common = min(len(digests), base["length"])
